@@ -1,0 +1,44 @@
+# packcool: two commands do everything on a fresh machine.
+#   make run    set up (if needed) and run the main job
+#   make test   set up (if needed) and run the whole test suite
+# Both are idempotent: a second run reuses .venv and the built interfaces.
+
+PYTHON ?= python3
+VENV   := .venv
+VPY    := $(VENV)/bin/python
+PACKAGES := packcool_sim packcool_controller packcool_trainer packcool_bag
+MSG_SOURCES := $(wildcard packcool_msgs/msg/*.msg packcool_msgs/srv/*.srv) packcool_msgs/CMakeLists.txt packcool_msgs/package.xml
+SETUP_FILES := $(foreach p,$(PACKAGES),$(p)/setup.py $(p)/package.xml)
+
+.PHONY: setup run test bench clean
+
+setup: $(VENV)/.deps-stamp $(VENV)/.msgs-stamp $(VENV)/.packages-stamp
+
+$(VENV)/bin/python:
+	$(PYTHON) -m venv $(VENV)
+
+$(VENV)/.deps-stamp: requirements.txt | $(VENV)/bin/python
+	$(VPY) -m pip install --quiet --upgrade "pip>=24" "setuptools>=70,<80" wheel
+	$(VPY) -m pip install --quiet -r requirements.txt
+	touch $@
+
+$(VENV)/.msgs-stamp: $(VENV)/.deps-stamp scripts/build_msgs.py $(MSG_SOURCES)
+	mkdir -p build
+	$(VPY) scripts/build_msgs.py > build/build_msgs.log 2>&1 || (tail -n 40 build/build_msgs.log; exit 1)
+	touch $@
+
+$(VENV)/.packages-stamp: $(VENV)/.deps-stamp $(SETUP_FILES)
+	$(VPY) -m pip install --quiet --no-deps --no-build-isolation --config-settings editable_mode=compat $(foreach p,$(PACKAGES),-e ./$(p))
+	touch $@
+
+run: setup
+	$(VPY) run_system.py --policy hjbppo
+
+test: setup
+	$(VPY) -m pytest tests
+
+bench: setup
+	$(VPY) benchmarks/bench_plant.py
+
+clean:
+	rm -rf $(VENV) build

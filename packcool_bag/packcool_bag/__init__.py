@@ -1,0 +1,1 @@
+"""packcool_bag: recorder node and bag replay / analysis tools."""

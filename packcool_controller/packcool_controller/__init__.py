@@ -1,0 +1,1 @@
+"""packcool_controller: policies for the pack-cooling plant and the controller node."""

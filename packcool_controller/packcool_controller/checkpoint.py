@@ -1,0 +1,144 @@
+"""The one checkpoint format: a torch file loadable with ``torch.load(weights_only=True)``.
+
+Contents: format tag and version, algorithm, network shapes, actor/critic weights (with their
+observation normalisation buffers), the plant parameters and grid trained on, steps trained, seed,
+and (for --resume) the optimiser, RNG and environment state. Writes are atomic (temp + rename).
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from packcool_controller.networks import Actor, Critic
+from packcool_sim.plant import PlantConfigError, PlantParameters
+
+FORMAT = "packcool-checkpoint"
+VERSION = 1
+ALGORITHMS = ("ppo", "hjb-vi", "hjbppo")
+PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, corrupt, truncated or does not fit; the message is one line."""
+
+
+@dataclass
+class Checkpoint:
+    """A loaded checkpoint: networks ready for inference plus everything it was trained with."""
+
+    algorithm: str
+    plant: PlantParameters
+    critic: Critic
+    actor: Actor | None
+    hidden: list[int]
+    steps: int
+    seed: int
+    action_std: float
+    reward_scale: float
+    extra: dict[str, Any] = field(default_factory=dict)
+    path: Path | None = None
+
+
+def save_checkpoint(path: str | Path, *, algorithm: str, plant: PlantParameters, critic: Critic,
+                    actor: Actor | None, steps: int, seed: int, action_std: float, reward_scale: float,
+                    extra: dict[str, Any] | None = None) -> Path:
+    """Write atomically: a crash mid-write leaves the previous file intact."""
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {algorithm!r}")
+    payload = {
+        "format": FORMAT,
+        "version": VERSION,
+        "algorithm": algorithm,
+        "network": {"obs_dim": critic.obs_dim, "hidden": list(critic.hidden), "activation": "tanh"},
+        "plant": plant.to_dict(),
+        "grid": {"nx": plant.nx, "x0": 0.0, "dx": plant.dx},
+        "critic": critic.state_dict(),
+        "actor": actor.state_dict() if actor is not None else None,
+        "steps": int(steps),
+        "seed": int(seed),
+        "action_std": float(action_std),
+        "reward_scale": float(reward_scale),
+        "extra": extra or {},
+    }
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(descriptor, "wb") as handle:
+            handle.write(buffer.getvalue())
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _require(condition: bool, path: Path, message: str) -> None:
+    if not condition:
+        raise CheckpointError(f"{path}: {message}")
+
+
+def load_checkpoint(path: str | Path, expect_algorithm: str | None = None, need_actor: bool = False) -> Checkpoint:
+    """Load and validate; every failure is a CheckpointError with a one-line message."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint file not found")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # torch raises many types for corrupt or truncated files
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise CheckpointError(f"{path}: not a readable checkpoint (corrupt or truncated?): {reason[:200]}") from None
+    _require(isinstance(payload, dict) and payload.get("format") == FORMAT, path, "not a packcool checkpoint")
+    _require(payload.get("version") == VERSION, path, f"checkpoint version {payload.get('version')} is not {VERSION}")
+    algorithm = payload.get("algorithm")
+    _require(algorithm in ALGORITHMS, path, f"unknown algorithm {algorithm!r}")
+    if expect_algorithm is not None:
+        _require(algorithm == expect_algorithm, path, f"is a {algorithm} checkpoint, expected {expect_algorithm}")
+    try:
+        plant = PlantParameters.from_dict(payload["plant"])
+        network = payload["network"]
+        obs_dim, hidden = int(network["obs_dim"]), [int(h) for h in network["hidden"]]
+        _require(obs_dim == 2 * plant.nx, path, f"network input {obs_dim} does not match the plant grid 2 x {plant.nx}")
+        critic_state = payload["critic"]
+        critic = Critic(obs_dim, hidden, critic_state["centre"], critic_state["scale"])
+        critic.load_state_dict(critic_state)
+        actor = None
+        if payload.get("actor") is not None:
+            actor_state = payload["actor"]
+            actor = Actor(obs_dim, hidden, actor_state["centre"], actor_state["scale"])
+            actor.load_state_dict(actor_state)
+    except CheckpointError:
+        raise
+    except (KeyError, TypeError, ValueError, RuntimeError, PlantConfigError) as error:
+        first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise CheckpointError(f"{path}: checkpoint does not fit its own network description: {first[:200]}") from None
+    _require(not need_actor or actor is not None, path, f"{algorithm} checkpoint has no actor network")
+    for module in (critic, actor):
+        if module is not None:
+            module.eval()
+            for parameter in module.parameters():
+                _require(bool(torch.isfinite(parameter).all()), path, "network weights contain NaN or inf")
+    return Checkpoint(algorithm=algorithm, plant=plant, critic=critic, actor=actor, hidden=hidden,
+                      steps=int(payload.get("steps", 0)), seed=int(payload.get("seed", -1)),
+                      action_std=float(payload.get("action_std", 0.0)),
+                      reward_scale=float(payload.get("reward_scale", 1.0)),
+                      extra=payload.get("extra") or {}, path=path)
+
+
+def pretrained_path(policy: str) -> Path:
+    """The shipped checkpoint for a learned policy name (hjb-greedy uses the hjbppo critic)."""
+    name = {"hjbppo": "hjbppo", "ppo": "ppo", "hjb-vi": "hjb-vi", "hjb-greedy": "hjbppo"}.get(policy)
+    if name is None:
+        raise CheckpointError(f"no pretrained checkpoint for policy {policy!r}")
+    return PRETRAINED_DIR / f"{name}.pt"

@@ -1,0 +1,126 @@
+"""Score a controller on a file of initial conditions: 1000-step episodes, batched over the ICs.
+
+    python -m packcool_controller.evaluate --policy pi --ics tests/data/ics_public.npz [--json]
+
+Prints mean, std and per-IC cumulative reward (reward -dx sum u^2 per step); with --json the last
+line is {"policy", "mean", "std", "per_ic"}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from packcool_controller.checkpoint import CheckpointError
+from packcool_controller.policies import POLICY_NAMES, Policy, make_policy
+from packcool_sim.config import ConfigError, load_plant
+from packcool_sim.plant import PlantParameters
+from packcool_sim.vector_env import PackCoolingVectorEnv
+
+
+@dataclass
+class Evaluation:
+    """Cumulative reward per IC and, if kept, the trajectories."""
+
+    per_ic: np.ndarray                   # (N,)
+    max_temperature: np.ndarray          # (N,) max over x and t of u
+    bounded: np.ndarray                  # (N,) never terminated by blow-up
+    sigma: np.ndarray | None = None      # (N, T)
+    u: np.ndarray | None = None          # (N, T+1, nx)
+    w: np.ndarray | None = None          # (N, T+1, nx)
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.per_ic))
+
+    @property
+    def std(self) -> float:
+        return float(np.std(self.per_ic))
+
+
+def load_initial_conditions(path: str | Path) -> np.ndarray:
+    """Fourier coefficients C of shape (N, modes) from an .npz with key 'C'."""
+    path = Path(path)
+    try:
+        with np.load(path) as data:
+            if "C" not in data:
+                raise ValueError(f"{path}: no key 'C' (Fourier coefficients) in the file")
+            coefficients = np.asarray(data["C"], dtype=np.float64)
+    except FileNotFoundError:
+        raise ValueError(f"{path}: initial-condition file not found") from None
+    except (OSError, EOFError) as error:
+        raise ValueError(f"{path}: not a readable .npz file: {error}") from None
+    if coefficients.ndim != 2 or not np.all(np.isfinite(coefficients)):
+        raise ValueError(f"{path}: 'C' must be a finite (N, modes) array, got shape {coefficients.shape}")
+    return coefficients
+
+
+def evaluate_policy(policy: Policy, coefficients: np.ndarray, params: PlantParameters,
+                    keep_trajectories: bool = False) -> Evaluation:
+    """Run one full episode from each IC, all ICs as one batch."""
+    batch = coefficients.shape[0]
+    env = PackCoolingVectorEnv(batch, params)
+    observation, _ = env.reset(options={"coefficients": coefficients})
+    policy.reset(batch)
+    nx, steps = params.nx, params.episode_steps
+    total = np.zeros(batch)
+    alive = np.ones(batch, dtype=bool)
+    max_u = observation[:, :nx].max(axis=1)
+    if keep_trajectories:
+        sigmas = np.zeros((batch, steps))
+        us = np.zeros((batch, steps + 1, nx))
+        ws = np.zeros((batch, steps + 1, nx))
+        us[:, 0], ws[:, 0] = observation[:, :nx], observation[:, nx:]
+    for step in range(steps):
+        sigma = np.clip(np.asarray(policy(observation[:, :nx], observation[:, nx:]), dtype=np.float64), 0.0, 1.0)
+        observation, reward, terminated, truncated, info = env.step_sigma(sigma)
+        final = info["final_obs"] if "final_obs" in info else observation
+        total += np.where(alive, reward, 0.0)
+        max_u = np.where(alive, np.maximum(max_u, final[:, :nx].max(axis=1)), max_u)
+        if keep_trajectories:
+            sigmas[:, step] = sigma
+            us[:, step + 1], ws[:, step + 1] = final[:, :nx], final[:, nx:]
+        alive &= ~terminated
+        if np.all(terminated | truncated):
+            break
+    result = Evaluation(per_ic=total, max_temperature=max_u, bounded=alive)
+    if keep_trajectories:
+        result.sigma, result.u, result.w = sigmas, us, ws
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m packcool_controller.evaluate", description=__doc__.splitlines()[0])
+    parser.add_argument("--policy", required=True, choices=POLICY_NAMES)
+    parser.add_argument("--checkpoint", help="checkpoint file (default: the shipped one for learned policies)")
+    parser.add_argument("--ics", required=True, help=".npz with key C of shape (N, modes)")
+    parser.add_argument("--config", help="plant file or config folder (default config/plant.yaml)")
+    parser.add_argument("--sigma", type=float, default=0.18, help="sigma of the constant policy")
+    parser.add_argument("--kp", type=float, default=1.0)
+    parser.add_argument("--ki", type=float, default=10.0)
+    parser.add_argument("--json", action="store_true", help="print one JSON object on the last line")
+    args = parser.parse_args(argv)
+    try:
+        params = load_plant(args.config)
+        coefficients = load_initial_conditions(args.ics)
+        policy = make_policy(args.policy, params, args.checkpoint, constant_sigma=args.sigma, kp=args.kp, ki=args.ki)
+        result = evaluate_policy(policy, coefficients, params)
+    except (ConfigError, CheckpointError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    print(f"policy {args.policy}: {result.mean:.2f} +- {result.std:.2f} over {len(result.per_ic)} ICs")
+    for index, value in enumerate(result.per_ic):
+        print(f"  ic {index:3d}: {value:10.2f}")
+    if args.json:
+        print(json.dumps({"policy": args.policy, "mean": result.mean, "std": result.std,
+                          "per_ic": [float(v) for v in result.per_ic]}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,73 @@
+"""Actor and critic MLPs (2 x 64 tanh, as the authors') with a fixed observation normalisation.
+
+The normalisation is part of each network, so V(u, w) is a function of the raw plant state and
+autograd gives dV/du and dV/dw directly (the HJB loss and the greedy controller need them).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from packcool_sim.plant import PlantParameters
+
+
+def default_normalisation(params: PlantParameters) -> tuple[torch.Tensor, torch.Tensor]:
+    """Centre and scale per observation entry: u around 0 with the IC amplitude, w around U/2."""
+    nx = params.nx
+    centre = torch.cat([torch.zeros(nx), torch.full((nx,), params.inlet_temperature / 2.0)])
+    u_scale = max(params.ic_amplitude, 1.0)
+    w_scale = max(abs(params.inlet_temperature) / 2.0, 1.0)
+    scale = torch.cat([torch.full((nx,), u_scale), torch.full((nx,), w_scale)])
+    return centre.double(), scale.double()
+
+
+def mlp(in_features: int, hidden: list[int], out_features: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    width = in_features
+    for size in hidden:
+        layers += [nn.Linear(width, size), nn.Tanh()]
+        width = size
+    layers.append(nn.Linear(width, out_features))
+    return nn.Sequential(*layers)
+
+
+class NormalisedMLP(nn.Module):
+    """MLP on (obs - centre) / scale; buffers travel with the state dict."""
+
+    def __init__(self, obs_dim: int, hidden: list[int], out_features: int,
+                 centre: torch.Tensor, scale: torch.Tensor, output_gain: float = 1.0) -> None:
+        super().__init__()
+        self.obs_dim = obs_dim
+        self.hidden = list(hidden)
+        self.register_buffer("centre", centre.clone().double())
+        self.register_buffer("scale", scale.clone().double())
+        self.body = mlp(obs_dim, hidden, out_features).double()
+        for layer in self.body:
+            if isinstance(layer, nn.Linear):
+                nn.init.orthogonal_(layer.weight, gain=2 ** 0.5)
+                nn.init.zeros_(layer.bias)
+        nn.init.orthogonal_(self.body[-1].weight, gain=output_gain)
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return self.body((observation - self.centre) / self.scale)
+
+
+class Actor(NormalisedMLP):
+    """Mean action mu(s) in [-1, 1] (tanh-squashed output); exploration std is set by the algorithm."""
+
+    def __init__(self, obs_dim: int, hidden: list[int], centre: torch.Tensor, scale: torch.Tensor) -> None:
+        super().__init__(obs_dim, hidden, 1, centre, scale, output_gain=0.01)
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(super().forward(observation))
+
+
+class Critic(NormalisedMLP):
+    """Value V(u, w) in units of the scaled reward."""
+
+    def __init__(self, obs_dim: int, hidden: list[int], centre: torch.Tensor, scale: torch.Tensor) -> None:
+        super().__init__(obs_dim, hidden, 1, centre, scale, output_gain=1.0)
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return super().forward(observation).squeeze(-1)

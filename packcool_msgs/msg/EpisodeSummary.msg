@@ -1,0 +1,16 @@
+# Summary published by the simulator when an episode ends.
+std_msgs/Header header      # stamp = simulation time at the end of the episode
+uint32 episode              # episode counter of this simulator
+int64 seed                  # seed the initial condition was drawn with (-1 if given explicitly)
+float64[] coefficients      # Fourier coefficients C_n of the initial pack temperature [deg C]
+uint32 steps                # steps taken in this episode
+float64 cumulative_reward   # sum of rewards over the episode [deg C^2]
+float64 u_min               # minimum pack temperature seen [deg C]
+float64 u_max               # maximum pack temperature seen [deg C]
+float64 u_mean              # time- and space-averaged pack temperature [deg C]
+float64 sigma_mean          # mean applied coolant speed [normalised]
+uint32 rejected_commands    # commands rejected during the episode (non-finite, out of range, stale)
+uint32 fail_safe_steps      # steps that used the fail-safe sigma
+bool terminated             # ended by a blow-up
+bool truncated              # ended by the step limit
+string policy               # policy seen in the commands (last one)

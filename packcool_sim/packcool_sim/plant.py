@@ -1,0 +1,416 @@
+"""The fluid-cooled battery-pack plant: parameters, semi-discrete dynamics and the stepper.
+
+    u_t = D u_xx + h(u) + (w - u)/R      u_x(0,t) = u_x(1,t) = 0      (pack temperature)
+    w_t = -sigma w_x + (u - w)/R         w(0,t) = U                   (coolant temperature)
+
+The paper (eq. PDE1) prints -D u_xx, which is anti-diffusion and ill-posed; the authors' code and
+the physics use +D u_xx, and so does everything here (stepper and HJB residual alike).
+
+Scheme (paper appendix A, after Kato et al. 2021): Crank-Nicolson in time for diffusion, reaction
+and heat generation; advection by the method of characteristics with linear interpolation of the
+foot (l = sigma dt / dx <= 1). The nonlinear system A+ z' - h(z')/2 = A z + h(z)/2 is solved by
+Newton-Raphson. The w rows are diagonal in w', so w' is eliminated and each Newton iteration is a
+single tridiagonal (Thomas) solve in u': O(nx) per step instead of a dense (2 nx)^2 solve.
+
+Inlet: ``inlet="exact"`` (default) imposes w(0,t) = U whenever sigma > 0. ``inlet="reference"``
+reproduces the authors' inlet row (sign +l U/(2R) in the coupling term and no Dirichlet value),
+which matches their published trajectories to round-off.
+
+No ROS and no torch import here: this module is the single source of the physics.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from dataclasses import dataclass
+from typing import Any
+
+import numba
+import numpy as np
+
+HEAT_GENERATION_KINDS = ("exp", "linear")
+INLET_KINDS = ("exact", "reference")
+
+
+class PlantConfigError(ValueError):
+    """A plant parameter is invalid; the message names the parameter and the allowed range."""
+
+
+@dataclass(frozen=True)
+class PlantParameters:
+    """Every parameter of the plant, with the paper's defaults (appendix A)."""
+
+    nx: int = 101                      # grid nodes on [0, 1]
+    dt: float = 0.01                   # time step [s]
+    diffusion: float = 0.01            # D, thermal diffusion in the pack
+    resistance: float = 2.0            # R, thermal resistance pack <-> coolant
+    inlet_temperature: float = -5.0    # U, coolant temperature at the inlet x = 0
+    heat_generation: str = "exp"       # "exp": h(u) = exp(k u); "linear": h(u) = k u
+    heat_rate: float = 0.1             # k
+    episode_steps: int = 1000          # steps per episode (t in [0, 10])
+    fourier_modes: int = 10            # number of cosine modes C_0..C_{N-1} in the initial condition
+    ic_amplitude: float = 2.0          # C_n ~ U(-ic_amplitude, ic_amplitude)
+    inlet: str = "exact"               # "exact" or "reference" (the authors' inlet row)
+    newton_tolerance: float = 1e-12    # stop when max |update| <= tol * (1 + max |u|)
+    newton_max_iterations: int = 25
+    blowup_limit: float = 1.0e3        # |u| above this ends the episode as terminated
+
+    def __post_init__(self) -> None:
+        def require(condition: bool, message: str) -> None:
+            if not condition:
+                raise PlantConfigError(message)
+
+        for name in ("dt", "diffusion", "resistance", "inlet_temperature", "heat_rate",
+                     "ic_amplitude", "newton_tolerance", "blowup_limit"):
+            value = getattr(self, name)
+            require(isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value),
+                    f"plant parameter {name} must be a finite number, got {value!r}")
+        for name in ("nx", "episode_steps", "fourier_modes", "newton_max_iterations"):
+            value = getattr(self, name)
+            require(isinstance(value, (int, np.integer)) and not isinstance(value, bool),
+                    f"plant parameter {name} must be an integer, got {value!r}")
+        require(self.nx >= 3, f"plant parameter nx must be >= 3, got {self.nx}")
+        require(self.dt > 0, f"plant parameter dt must be > 0, got {self.dt}")
+        require(self.diffusion >= 0, f"plant parameter diffusion (D) must be >= 0, got {self.diffusion}")
+        require(self.resistance > 0, f"plant parameter resistance (R) must be > 0, got {self.resistance}")
+        require(self.heat_rate >= 0, f"plant parameter heat_rate (k) must be >= 0, got {self.heat_rate}")
+        require(self.episode_steps >= 1, f"plant parameter episode_steps must be >= 1, got {self.episode_steps}")
+        require(1 <= self.fourier_modes <= self.nx,
+                f"plant parameter fourier_modes must be in [1, nx={self.nx}], got {self.fourier_modes}")
+        require(self.ic_amplitude >= 0, f"plant parameter ic_amplitude must be >= 0, got {self.ic_amplitude}")
+        require(self.heat_generation in HEAT_GENERATION_KINDS,
+                f"plant parameter heat_generation must be one of {HEAT_GENERATION_KINDS}, got {self.heat_generation!r}")
+        require(self.inlet in INLET_KINDS, f"plant parameter inlet must be one of {INLET_KINDS}, got {self.inlet!r}")
+        require(self.newton_tolerance > 0, f"plant parameter newton_tolerance must be > 0, got {self.newton_tolerance}")
+        require(self.newton_max_iterations >= 1,
+                f"plant parameter newton_max_iterations must be >= 1, got {self.newton_max_iterations}")
+        require(self.blowup_limit > 0, f"plant parameter blowup_limit must be > 0, got {self.blowup_limit}")
+        courant = 1.0 * self.dt / self.dx
+        require(courant <= 1.0 + 1e-12,
+                f"sigma dt / dx = {courant:.4g} > 1 at sigma = 1: the characteristic foot leaves its cell; "
+                f"use dt <= dx = {self.dx:.4g}")
+
+    @property
+    def dx(self) -> float:
+        return 1.0 / (self.nx - 1)
+
+    @property
+    def x(self) -> np.ndarray:
+        return np.linspace(0.0, 1.0, self.nx)
+
+    @property
+    def equilibrium_coolant_temperature(self) -> float:
+        """w at the paper's anchor state u = 0 (the paper writes w = -R)."""
+        return -self.resistance
+
+    def replace(self, **changes: Any) -> "PlantParameters":
+        """A copy with some fields changed (validated)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> "PlantParameters":
+        """Build from a mapping; unknown keys are an error (a typo must not pass silently)."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise PlantConfigError(f"unknown plant parameter(s) {unknown}; known: {sorted(known)}")
+        coerced = {}
+        for field in dataclasses.fields(cls):
+            if field.name in values:
+                value = values[field.name]
+                if field.type == "float" and isinstance(value, int) and not isinstance(value, bool):
+                    value = float(value)
+                coerced[field.name] = value
+        return cls(**coerced)
+
+
+# --------------------------------------------------------------------------------------------
+# Initial conditions and reward
+# --------------------------------------------------------------------------------------------
+
+def cosine_basis(params: PlantParameters) -> np.ndarray:
+    """cos(n pi x) for n < fourier_modes on the grid, shape (fourier_modes, nx)."""
+    n = np.arange(params.fourier_modes)[:, None]
+    return np.cos(np.pi * n * params.x[None, :])
+
+
+def sample_coefficients(rng: np.random.Generator, params: PlantParameters, size: int | None = None) -> np.ndarray:
+    """Draw Fourier coefficients C_n ~ U(-a, a), shape (fourier_modes,) or (size, fourier_modes)."""
+    shape = (params.fourier_modes,) if size is None else (size, params.fourier_modes)
+    return rng.uniform(-params.ic_amplitude, params.ic_amplitude, size=shape)
+
+
+def initial_state(coefficients: np.ndarray, params: PlantParameters) -> tuple[np.ndarray, np.ndarray]:
+    """u(x,0) = sum_n C_n cos(n pi x), w(x,0) = U, batched over leading axes of coefficients.
+
+    Fewer coefficients than fourier_modes are zero-padded; more are an error.
+    """
+    coefficients = np.asarray(coefficients, dtype=np.float64)
+    if coefficients.ndim == 0 or coefficients.shape[-1] > params.fourier_modes:
+        raise ValueError(f"coefficients must have shape (..., <= {params.fourier_modes}), got {coefficients.shape}")
+    if not np.all(np.isfinite(coefficients)):
+        raise ValueError("coefficients must be finite")
+    basis = cosine_basis(params)[: coefficients.shape[-1]]
+    u = coefficients @ basis
+    w = np.full_like(u, params.inlet_temperature)
+    return u, w
+
+
+def reward(u_next: np.ndarray, params: PlantParameters) -> np.ndarray:
+    """r_t = -dx * sum_i u_i(t + dt)^2 (the dx factor the authors' code omits)."""
+    return -params.dx * np.sum(np.square(u_next), axis=-1)
+
+
+# --------------------------------------------------------------------------------------------
+# Semi-discrete dynamics (differentiable: works on numpy arrays and torch tensors alike)
+# --------------------------------------------------------------------------------------------
+
+def _namespace(array: Any) -> tuple[Any, Any]:
+    """(exp, concatenate) for numpy arrays or torch tensors, without importing torch here."""
+    torch = sys.modules.get("torch")
+    if torch is not None and isinstance(array, torch.Tensor):
+        return torch.exp, lambda parts: torch.cat(parts, dim=-1)
+    return np.exp, lambda parts: np.concatenate(parts, axis=-1)
+
+
+def heat_generation(u: Any, params: PlantParameters) -> Any:
+    """h(u): exp(k u) (paper default) or k u."""
+    exp, _ = _namespace(u)
+    if params.heat_generation == "exp":
+        return exp(params.heat_rate * u)
+    return params.heat_rate * u
+
+
+def laplacian(u: Any, params: PlantParameters) -> Any:
+    """Second difference of u with the Neumann ghost nodes u_{-1} = u_1, u_{n} = u_{n-2}, / dx^2."""
+    _, cat = _namespace(u)
+    left = cat([u[..., 1:2], u[..., :-1]])
+    right = cat([u[..., 1:], u[..., -2:-1]])
+    return (left - 2.0 * u + right) / params.dx**2
+
+
+def coolant_gradient(w: Any, params: PlantParameters) -> Any:
+    """B W: first-order upwind w_x with the inlet value U upstream of node 0.
+
+    The paper's B is a central difference; upwind is what the characteristic scheme reduces to at
+    l = 1, it respects the direction of flow and it uses the inlet value, so the greedy controller
+    sees the cold coolant that sigma > 0 brings in.
+    """
+    _, cat = _namespace(w)
+    upstream = cat([w[..., :1] * 0.0 + params.inlet_temperature, w[..., :-1]])
+    return (w - upstream) / params.dx
+
+
+def dynamics(u: Any, w: Any, sigma: Any, params: PlantParameters) -> tuple[Any, Any]:
+    """f(u, w, sigma) of paper eqs. ODE1-ODE2 with +D u_xx: returns (du/dt, dw/dt).
+
+    u, w: (..., nx); sigma: scalar or (...,). Differentiable by torch autograd in u and w.
+    """
+    if not isinstance(sigma, (int, float)):
+        sigma = sigma[..., None]
+    exchange = (w - u) / params.resistance
+    u_dot = params.diffusion * laplacian(u, params) + heat_generation(u, params) + exchange
+    w_dot = -sigma * coolant_gradient(w, params) - exchange
+    return u_dot, w_dot
+
+
+# --------------------------------------------------------------------------------------------
+# Stepper: Crank-Nicolson + characteristics + Newton, w eliminated, batched, compiled
+# --------------------------------------------------------------------------------------------
+
+@numba.njit(cache=True, nogil=True)
+def _step_one(u, w, sigma, u_out, w_out, D, R, U, k, linear, dt, dx, exact_inlet, tol, max_iter):
+    """One step of one plant; returns the Newton iterations used (negative if not converged).
+
+    Reduced system in u' (w' eliminated): M u' - h(u')/2 = b, M tridiagonal with diagonal
+    ``diag``, sub-diagonal -sub[i] and super-diagonal -sup[i] (Neumann rows carry 2c).
+    """
+    n = u.shape[0]
+    l = sigma * dt / dx
+    c = D / (2.0 * dx * dx)
+    inv_dt = 1.0 / dt
+    half_r = 1.0 / (2.0 * R)
+    a = 1.0 / (inv_dt + half_r)             # w' = a (rw + u'/(2R)) from the w rows
+    dirichlet = exact_inlet and l > 0.0
+    work = np.empty((5, n))
+    b, rw, diag, g, jd = work[0], work[1], work[2], work[3], work[4]
+    # ---- right-hand sides: A z + h(z)/2 ----
+    for i in range(n):
+        if i == 0:
+            lap = 2.0 * (u[1] - u[0])
+        elif i == n - 1:
+            lap = 2.0 * (u[n - 2] - u[n - 1])
+        else:
+            lap = u[i - 1] - 2.0 * u[i] + u[i + 1]
+        h = k * u[i] if linear else np.exp(k * u[i])
+        ru = u[i] * inv_dt + c * lap + (w[i] - u[i]) * half_r + 0.5 * h
+        if i == 0:
+            if exact_inlet:
+                w_foot = (1.0 - l) * w[0] + l * U
+                u_foot = (1.0 - l) * u[0] + l * u[1]
+                rw[0] = w_foot * inv_dt + (u_foot - w_foot) * half_r
+            else:
+                # the authors' inlet row: +l U in the coupling term, foot of u reflected at x = 0
+                rw[0] = ((1.0 - l) * w[0] + l * U) * inv_dt \
+                    + ((1.0 - l) * u[0] + l * u[1] - (1.0 - l) * w[0] + l * U) * half_r
+        else:
+            w_foot = (1.0 - l) * w[i] + l * w[i - 1]
+            u_foot = (1.0 - l) * u[i] + l * u[i - 1]
+            rw[i] = w_foot * inv_dt + (u_foot - w_foot) * half_r
+        if i == 0 and dirichlet:
+            b[i] = ru + U * half_r             # w'_0 = U is known
+            diag[i] = inv_dt + half_r + 2.0 * c
+        else:
+            b[i] = ru + a * rw[i] * half_r
+            diag[i] = inv_dt + half_r - a * half_r * half_r + 2.0 * c
+    # ---- Newton-Raphson, one Thomas solve per iteration ----
+    z = u_out
+    for i in range(n):
+        z[i] = u[i]
+    c2 = 2.0 * c
+    iterations = -max_iter
+    previous_step = np.inf
+    for it in range(1, max_iter + 1):
+        scale = 0.0
+        for i in range(n):
+            if linear:
+                h = k * z[i]
+                hp = k
+            else:
+                h = np.exp(k * z[i])
+                hp = k * h
+            mz = diag[i] * z[i]
+            if i == 0:
+                mz -= c2 * z[1]
+            elif i == n - 1:
+                mz -= c2 * z[n - 2]
+            else:
+                mz -= c * (z[i - 1] + z[i + 1])
+            g[i] = mz - 0.5 * h - b[i]
+            jd[i] = diag[i] - 0.5 * hp
+            scale = max(scale, abs(z[i]))
+        # Thomas: forward sweep keeps 1/d'_i in jd, back substitution overwrites g with the update
+        jd[0] = 1.0 / jd[0]
+        for i in range(1, n):
+            sub = c2 if i == n - 1 else c
+            sup_prev = c2 if i == 1 else c
+            jd[i] = 1.0 / (jd[i] - sub * sup_prev * jd[i - 1])
+            g[i] = g[i] + sub * g[i - 1] * jd[i - 1]
+        g[n - 1] = g[n - 1] * jd[n - 1]
+        step = abs(g[n - 1])
+        for i in range(n - 2, -1, -1):
+            sup = c2 if i == 0 else c
+            g[i] = (g[i] + sup * g[i + 1]) * jd[i]
+            step = max(step, abs(g[i]))
+        for i in range(n):
+            z[i] -= g[i]
+        if not (step == step):               # NaN: give up at once
+            break
+        threshold = tol * (1.0 + scale)
+        # converged when this update, or the next one predicted from the quadratic rate, is below tol
+        if linear or step <= threshold or (it > 1 and step < previous_step and step * step / previous_step <= threshold):
+            iterations = it
+            break
+        previous_step = step
+    for i in range(n):
+        w_out[i] = a * (rw[i] + z[i] * half_r)
+    if dirichlet:
+        w_out[0] = U
+    return iterations
+
+
+@numba.njit(cache=True, nogil=True)
+def _step_batch_serial(u, w, sigma, u_out, w_out, iterations, D, R, U, k, linear, dt, dx, exact, tol, max_iter):
+    for p in range(u.shape[0]):
+        iterations[p] = _step_one(u[p], w[p], sigma[p], u_out[p], w_out[p],
+                                  D, R, U, k, linear, dt, dx, exact, tol, max_iter)
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _step_batch_parallel(u, w, sigma, u_out, w_out, iterations, D, R, U, k, linear, dt, dx, exact, tol, max_iter):
+    for p in numba.prange(u.shape[0]):
+        iterations[p] = _step_one(u[p], w[p], sigma[p], u_out[p], w_out[p],
+                                  D, R, U, k, linear, dt, dx, exact, tol, max_iter)
+
+
+PARALLEL_BATCH_THRESHOLD = 64   # below this, thread start-up costs more than it saves
+
+
+class Stepper:
+    """Advances a batch of plants by one dt; one sigma per plant.
+
+    ``step(u, w, sigma)`` takes (B, nx) arrays and a (B,) sigma and returns new (B, nx) arrays and
+    the Newton iterations used per plant (negative: not converged within newton_max_iterations).
+    Preallocated buffers are reused when ``out`` is given.
+    """
+
+    def __init__(self, params: PlantParameters) -> None:
+        self.params = params
+        self._scalars = (float(params.diffusion), float(params.resistance), float(params.inlet_temperature),
+                         float(params.heat_rate), params.heat_generation == "linear", float(params.dt),
+                         float(params.dx), params.inlet == "exact", float(params.newton_tolerance),
+                         int(params.newton_max_iterations))
+
+    def step(self, u: np.ndarray, w: np.ndarray, sigma: np.ndarray,
+             out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        w = np.ascontiguousarray(w, dtype=np.float64)
+        single = u.ndim == 1
+        if single:
+            u, w = u[None], w[None]
+        sigma = np.ascontiguousarray(np.broadcast_to(np.asarray(sigma, dtype=np.float64), (u.shape[0],)))
+        if u.shape[-1] != self.params.nx or w.shape != u.shape:
+            raise ValueError(f"expected u and w of shape (B, {self.params.nx}), got {u.shape} and {w.shape}")
+        if not np.all((sigma >= 0.0) & (sigma <= 1.0)):
+            raise ValueError(f"sigma must lie in [0, 1], got {sigma[~((sigma >= 0) & (sigma <= 1))][:4]}")
+        if out is None or single:
+            u_out, w_out = np.empty_like(u), np.empty_like(w)
+        else:
+            u_out, w_out = out
+        iterations = np.empty(u.shape[0], dtype=np.int64)
+        kernel = _step_batch_parallel if u.shape[0] >= PARALLEL_BATCH_THRESHOLD else _step_batch_serial
+        kernel(u, w, sigma, u_out, w_out, iterations, *self._scalars)
+        if single:
+            return u_out[0], w_out[0], iterations
+        return u_out, w_out, iterations
+
+
+def is_blown_up(u: np.ndarray, w: np.ndarray, params: PlantParameters) -> np.ndarray:
+    """True per plant where a field is non-finite or |u| or |w| exceeds the blow-up limit."""
+    finite = np.all(np.isfinite(u), axis=-1) & np.all(np.isfinite(w), axis=-1)
+    with np.errstate(invalid="ignore"):
+        bounded = np.all(np.abs(u) <= params.blowup_limit, axis=-1) & np.all(np.abs(w) <= params.blowup_limit, axis=-1)
+    return ~(finite & bounded)
+
+
+def sanitise(field: np.ndarray, params: PlantParameters) -> np.ndarray:
+    """Replace non-finite values and clip to +-blowup_limit, so a blown-up state is still finite."""
+    limit = params.blowup_limit
+    return np.clip(np.nan_to_num(field, nan=limit, posinf=limit, neginf=-limit), -limit, limit)
+
+
+@dataclass
+class Transition:
+    """Result of advancing a batch of plants one step (what envs and the sim node publish)."""
+
+    u: np.ndarray                  # (B, nx) pack temperature after the step (finite)
+    w: np.ndarray                  # (B, nx) coolant temperature after the step (finite)
+    reward: np.ndarray             # (B,) -dx sum u^2 (finite)
+    terminated: np.ndarray         # (B,) blow-up or Newton failure
+    newton_iterations: np.ndarray  # (B,) iterations used (negative: not converged)
+
+
+def transition(stepper: Stepper, u: np.ndarray, w: np.ndarray, sigma: np.ndarray) -> Transition:
+    """Step, then end blown-up or unconverged plants as terminated with a finite state and reward."""
+    params = stepper.params
+    with np.errstate(over="ignore", invalid="ignore"):
+        u_next, w_next, iterations = stepper.step(u, w, sigma)
+    u_next, w_next = np.atleast_2d(u_next), np.atleast_2d(w_next)
+    terminated = is_blown_up(u_next, w_next, params) | (iterations < 0)
+    if np.any(terminated):
+        u_next, w_next = sanitise(u_next, params), sanitise(w_next, params)
+    return Transition(u_next, w_next, reward(u_next, params), terminated, iterations)

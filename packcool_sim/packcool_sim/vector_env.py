@@ -1,0 +1,95 @@
+"""Batched vector environment: B plants stepped by one call of the compiled batched stepper.
+
+gymnasium VectorEnv API with same-step autoreset: when a plant's episode ends, the returned
+observation is already the first one of its next episode, and the final observation sits in
+``info["final_obs"]`` (masked by ``info["_final_obs"]``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from packcool_sim.env import action_to_sigma
+from packcool_sim.plant import PlantParameters, Stepper, initial_state, sample_coefficients, transition
+
+
+class PackCoolingVectorEnv(VectorEnv):
+    """``num_envs`` independent PackCooling plants in one batched state."""
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+
+    def __init__(self, num_envs: int, params: PlantParameters | None = None, **overrides: Any) -> None:
+        if int(num_envs) < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        base = params or PlantParameters()
+        self.params = base.replace(**overrides) if overrides else base
+        self.num_envs = int(num_envs)
+        self.stepper = Stepper(self.params)
+        nx = self.params.nx
+        self.single_observation_space = spaces.Box(-self.params.blowup_limit, self.params.blowup_limit, shape=(2 * nx,), dtype=np.float64)
+        self.single_action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.u = np.zeros((self.num_envs, nx))
+        self.w = np.full((self.num_envs, nx), self.params.inlet_temperature)
+        self.steps = np.zeros(self.num_envs, dtype=np.int64)
+        self.coefficients = np.zeros((self.num_envs, self.params.fourier_modes))
+        self._rngs = [seeding.np_random(None)[0] for _ in range(self.num_envs)]
+        self.closed = False
+
+    def _observation(self) -> np.ndarray:
+        return np.concatenate([self.u, self.w], axis=1)
+
+    def _start(self, index: np.ndarray, coefficients: np.ndarray | None = None) -> None:
+        if coefficients is None:
+            coefficients = np.stack([sample_coefficients(self._rngs[i], self.params) for i in index])
+        self.u[index], self.w[index] = initial_state(coefficients, self.params)
+        self.coefficients[index] = coefficients
+        self.steps[index] = 0
+
+    def reset(self, *, seed: int | list[int] | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """Seed plant i with seed + i (as gymnasium's SyncVectorEnv); options["coefficients"]: (B, N)."""
+        if seed is not None:
+            seeds = list(seed) if isinstance(seed, (list, tuple, np.ndarray)) else [int(seed) + i for i in range(self.num_envs)]
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"expected {self.num_envs} seeds, got {len(seeds)}")
+            self._rngs = [seeding.np_random(int(s))[0] for s in seeds]
+        coefficients = (options or {}).get("coefficients")
+        if coefficients is not None:
+            coefficients = np.asarray(coefficients, dtype=np.float64)
+            if coefficients.ndim != 2 or coefficients.shape[0] != self.num_envs:
+                raise ValueError(f"options['coefficients'] must have shape ({self.num_envs}, N), got {coefficients.shape}")
+        self._start(np.arange(self.num_envs), coefficients)
+        return self._observation(), {"coefficients": self.coefficients.copy()}
+
+    def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        actions = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, -1)[:, 0]
+        sigma = action_to_sigma(actions)
+        return self.step_sigma(sigma)
+
+    def step_sigma(self, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """Step with coolant speeds sigma in [0, 1] directly (what controllers produce)."""
+        result = transition(self.stepper, self.u, self.w, sigma)
+        self.u, self.w = result.u, result.w
+        self.steps += 1
+        terminated = result.terminated
+        truncated = (self.steps >= self.params.episode_steps) & ~terminated
+        info: dict[str, Any] = {"sigma": sigma, "step": self.steps.copy(), "t": self.steps * self.params.dt,
+                                "newton_iterations": result.newton_iterations}
+        done = terminated | truncated
+        if np.any(done):
+            info["final_obs"] = self._observation()
+            info["_final_obs"] = done.copy()
+            info["final_coefficients"] = self.coefficients.copy()
+            self._start(np.flatnonzero(done))
+        return self._observation(), result.reward, terminated, truncated, info
+
+    def close_extras(self, **kwargs: Any) -> None:
+        self.closed = True

@@ -1,0 +1,51 @@
+"""Training hyperparameters: the paper's appendix E, plus the choices it leaves open."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass
+class TrainConfig:
+    """Defaults follow the paper (appendix E, Algorithm 3) unless a comment says otherwise."""
+
+    gamma: float = 0.99                 # discount
+    gae_lambda: float = 0.95            # GAE parameter
+    actor_lr: float = 3e-4
+    critic_lr: float = 1e-3
+    epochs: int = 10
+    minibatch_size: int = 64
+    clip: float = 0.2                   # PPO clip epsilon
+    horizon: int = 1024                 # transitions per update, = n_envs * n_steps
+    n_envs: int = 8                     # plants stepped together (batched vector env); our choice
+    hidden: list[int] = field(default_factory=lambda: [64, 64])
+    reward_scale: float = 0.01          # critic units: returns ~ O(1); our choice (paper silent)
+    std_initial: float = 0.3            # s of N(mu, s), Algorithm 3
+    std_decrement: float = 0.01         # s -= 0.01 ...
+    std_decay_episodes: int = 1000      # ... every 1000 episodes
+    std_minimum: float = 0.1            # ... down to 0.1
+    greedy_probability: float = 0.5     # HJBPPO: P(i = 0) in Algorithm 3
+    max_grad_norm: float = 0.5          # gradient clipping (CleanRL / SB3 default); our choice
+    checkpoint_interval: int = 50       # updates between checkpoints
+    critic_return_weight: float = 0.0   # HJB critics: weight of an extra GAE-return regression (paper: 0)
+
+    @property
+    def n_steps(self) -> int:
+        return self.horizon // self.n_envs
+
+    def validate(self) -> None:
+        if self.horizon % self.n_envs:
+            raise ValueError(f"horizon {self.horizon} must be a multiple of n_envs {self.n_envs}")
+        if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1):
+            raise ValueError("gamma must be in (0, 1] and gae_lambda in [0, 1]")
+        if self.minibatch_size < 1 or self.epochs < 1:
+            raise ValueError("minibatch_size and epochs must be >= 1")
+
+    def action_std(self, episodes: int) -> float:
+        """Algorithm 3's schedule: s = max(s_min, s_0 - 0.01 * floor(episodes / 1000))."""
+        return max(self.std_minimum, self.std_initial - self.std_decrement * (episodes // self.std_decay_episodes))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)

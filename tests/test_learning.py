@@ -1,0 +1,114 @@
+"""Learning pieces against hand-computed values: GAE, PPO clip, HJB losses, greedy sign."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from packcool_controller.policies import greedy_sigma, switching_function
+from packcool_sim.plant import PlantParameters
+from packcool_trainer.hjb import hjb_losses, physics_terms
+from packcool_trainer.ppo import clipped_surrogate_loss, gaussian_log_prob
+from packcool_trainer.rollout import RolloutBuffer, generalized_advantage_estimate
+
+
+def test_gae_hand_computed():
+    rewards = np.array([[1.0], [2.0], [3.0]])
+    values = np.array([[0.5], [0.4], [0.3]])
+    next_values = np.array([[0.4], [0.3], [0.2]])
+    advantages, returns = generalized_advantage_estimate(rewards, values, next_values, np.zeros((3, 1)), 0.9, 0.8)
+    assert advantages[:, 0] == pytest.approx([3.699392, 3.9436, 2.88], abs=1e-12)
+    assert returns[:, 0] == pytest.approx([4.199392, 4.3436, 3.18], abs=1e-12)
+    # episode terminated after step 1: no bootstrap and no advantage carried across the end
+    next_values = np.array([[0.4], [0.0], [0.2]])
+    advantages, _ = generalized_advantage_estimate(rewards, values, next_values, np.array([[0.0], [1.0], [0.0]]), 0.9, 0.8)
+    assert advantages[:, 0] == pytest.approx([2.012, 1.6, 2.88], abs=1e-12)
+
+
+def test_rollout_buffer_minibatches_cover_the_horizon_once():
+    buffer = RolloutBuffer(4, 2, 6)
+    for t in range(4):
+        buffer.add(np.full((2, 6), t), np.array([t, -t]), np.zeros(2), np.ones(2), np.zeros(2), np.zeros(2, bool))
+    assert buffer.full
+    seen = torch.cat([batch["actions"] for batch in buffer.minibatches(3, torch.Generator().manual_seed(0))])
+    assert sorted(seen.tolist()) == sorted([0, 0, 1, -1, 2, -2, 3, -3])
+
+
+def test_ppo_clipped_loss_hand_computed():
+    ratio = torch.tensor([1.5, 0.5, 1.1], dtype=torch.float64)
+    advantages = torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64)
+    loss = clipped_surrogate_loss(ratio.log(), torch.zeros(3, dtype=torch.float64), advantages, 0.2)
+    # min(1.5, 1.2) = 1.2; min(0.5, 0.8) = 0.5; min(-1.1, -1.1) = -1.1 -> mean 0.2
+    assert float(loss) == pytest.approx(-0.2, abs=1e-12)
+    value = gaussian_log_prob(torch.tensor([0.3]), torch.tensor([0.1]), 0.5)
+    assert float(value) == pytest.approx(float(torch.distributions.Normal(0.1, 0.5).log_prob(torch.tensor(0.3))), abs=1e-6)
+
+
+class Quadratic(nn.Module):
+    """V(s) = c - sum_i q_i s_i^2: gradients known in closed form."""
+
+    def __init__(self, q: torch.Tensor, c: float) -> None:
+        super().__init__()
+        self.q, self.c = q, c
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        return self.c - (self.q * s.square()).sum(dim=-1)
+
+
+def test_hjb_losses_hand_computed_for_quadratic_critic():
+    params = PlantParameters(nx=3, dt=0.5, diffusion=0.01, resistance=2.0, inlet_temperature=-5.0, heat_rate=0.1,
+                             fourier_modes=3)
+    gamma, dx, D, R, k, U = 0.99, 0.5, 0.01, 2.0, 0.1, -5.0
+    u = np.array([1.0, 0.0, -1.0])
+    w = np.array([-4.0, -3.0, -1.0])
+    q = torch.tensor([0.1, 0.2, 0.3, 0.05, 0.1, 0.15], dtype=torch.float64)
+    critic = Quadratic(q, c=0.7)
+    reward = -0.25
+    # by hand: Neumann ghost nodes, upwind w_x with the inlet value, h = exp(k u)
+    lap = np.array([2 * (u[1] - u[0]), u[0] - 2 * u[1] + u[2], 2 * (u[1] - u[2])]) / dx**2
+    u_dot = D * lap + np.exp(k * u) + (w - u) / R
+    w_exchange = (u - w) / R
+    w_slope = np.array([w[0] - U, w[1] - w[0], w[2] - w[1]]) / dx
+    s = np.concatenate([u, w])
+    value = 0.7 - np.sum(q.numpy() * s**2)
+    grad = -2 * q.numpy() * s
+    switch = np.dot(grad[3:], w_slope)
+    residual = (gamma - 1) * value + reward + gamma * params.dt * (np.dot(grad[:3], u_dot) + np.dot(grad[3:], w_exchange)
+                                                                   + max(0.0, -switch))
+    anchor = np.concatenate([np.zeros(3), np.full(3, -R)])
+    anchor_value = 0.7 - np.sum(q.numpy() * anchor**2)
+    anchor_grad = -2 * q.numpy() * anchor
+    observation = torch.tensor(s[None], dtype=torch.float64)
+    losses = hjb_losses(critic, observation, torch.tensor([reward], dtype=torch.float64), params, gamma)
+    assert float(losses["mse_f"]) == pytest.approx(residual**2, rel=1e-12)
+    assert float(losses["mse_u"]) == pytest.approx(anchor_value**2, rel=1e-12)
+    assert float(losses["mse_n"]) == pytest.approx(np.sum(anchor_grad**2), rel=1e-12)
+    assert float(losses["total"]) == pytest.approx(residual**2 + anchor_value**2 + np.sum(anchor_grad**2), rel=1e-12)
+    drift, slope = physics_terms(observation, params)
+    again = hjb_losses(critic, observation, torch.tensor([reward], dtype=torch.float64), params, gamma, drift, slope)
+    assert float(again["mse_f"]) == pytest.approx(residual**2, rel=1e-12)
+
+
+class Linear(nn.Module):
+    def __init__(self, weights: torch.Tensor) -> None:
+        super().__init__()
+        self.weights = weights
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        return (s * self.weights).sum(dim=-1)
+
+
+def test_greedy_controller_sign_on_constructed_case():
+    params = PlantParameters()
+    nx = params.nx
+    u = np.ones(nx)
+    w = params.inlet_temperature + 6.0 * params.x          # coolant warms along the pipe: B W > 0
+    observation = torch.tensor(np.concatenate([u, w])[None], dtype=torch.float64)
+    prefers_cold = Linear(torch.cat([torch.zeros(nx), -torch.ones(nx)]).double())   # dV/dw < 0
+    prefers_warm = Linear(torch.cat([torch.zeros(nx), torch.ones(nx)]).double())    # dV/dw > 0
+    _, switch = switching_function(prefers_cold, observation, params)
+    assert float(switch) == pytest.approx(-np.sum(np.diff(np.concatenate([[params.inlet_temperature], w]))) / params.dx)
+    assert float(greedy_sigma(prefers_cold, observation, params)) == 1.0   # flush the warm coolant out
+    assert float(greedy_sigma(prefers_warm, observation, params)) == 0.0
