@@ -29,8 +29,13 @@ def trajectory_figure(t: np.ndarray, x: np.ndarray, sigma: np.ndarray, u: np.nda
     axes[0].set_ylabel(r"$\sigma(t)$")
     extent = (float(t[0]), float(t[-1]) if len(t) > 1 else float(t[0]) + 1e-9, float(x[0]), float(x[-1]))
     for axis, field, name, cmap in ((axes[1], u, "u(x,t)  pack", "coolwarm"), (axes[2], w, "w(x,t)  coolant", "viridis")):
-        image = axis.imshow(np.asarray(field).T, origin="lower", aspect="auto", extent=extent, cmap=cmap,
-                            interpolation="nearest")
+        field = np.asarray(field)
+        limits = {}
+        if cmap == "coolwarm":   # pack temperature: symmetric around the set point 0
+            bound = float(np.max(np.abs(field))) if field.size else 1.0
+            limits = {"vmin": -bound, "vmax": bound}
+        image = axis.imshow(field.T, origin="lower", aspect="auto", extent=extent, cmap=cmap,
+                            interpolation="nearest", **limits)
         axis.set_ylabel("x")
         figure.colorbar(image, ax=axis, label=name)
     axes[2].set_xlabel("t [s]")

@@ -1,0 +1,13 @@
+# Simulator node parameters (the plant itself is in plant.yaml).
+/**:
+  ros__parameters:
+    mode: lockstep             # lockstep (one step per command) or realtime (timer)
+    rate: 100.0                # realtime: steps per second at real_time_factor 1 (1/dt)
+    real_time_factor: 1.0      # realtime: 10.0 runs ten times faster than wall time
+    command_timeout: 0.5       # watchdog [wall s]: no valid command -> fail-safe sigma
+    fail_safe_sigma: 1.0       # full cooling is the safe side for a battery
+    seed: 0                    # episode k starts from the initial condition drawn with seed + k
+    episodes: 0                # stop after this many episodes (0 = run until shut down)
+    plant_name: pde
+    retransmit_interval: 0.1   # [wall s] lockstep: republish an unanswered state (late joiners)
+    startup_grace: 30.0        # [wall s] the watchdog waits this long for the very first command

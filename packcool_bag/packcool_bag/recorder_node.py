@@ -1,0 +1,112 @@
+"""Recorder node: writes the packcool topics and /diagnostics to a rosbag2 folder with MCAP storage.
+
+Subscriptions are raw: the CDR bytes received are written unchanged (no re-serialisation). The
+open chunk is flushed to disk every ``flush_interval`` seconds (and whenever it passes 1 MiB), so
+a SIGKILL loses at most about that much; SIGINT / SIGTERM finalise the bag (MCAP summary and
+metadata.yaml with the offered QoS profiles). ``packcool-bag recover`` salvages a killed bag.
+
+    python -m packcool_bag.recorder_node --ros-args -r __ns:=/pack -p bag_path:=runs/x/bag
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+
+from diagnostic_msgs.msg import DiagnosticArray
+from packcool_msgs.msg import CheckpointAnnouncement, CoolingCommand, EpisodeSummary, PackState, TrainingStats
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosgraph_msgs.msg import Clock
+
+from packcool_bag.typestore import packcool_typestore
+from packcool_sim.ros_common import (CLOCK_QOS, COMMAND_QOS, DIAGNOSTICS_QOS, LATCHED_QOS, STATE_QOS,
+                                     NodeConfigError, declare, run_node)
+
+# relative topic name -> (message class, ROS type name, QoS the publishers offer)
+TOPICS = {
+    "state": (PackState, "packcool_msgs/msg/PackState", STATE_QOS),
+    "cooling_command": (CoolingCommand, "packcool_msgs/msg/CoolingCommand", COMMAND_QOS),
+    "episode": (EpisodeSummary, "packcool_msgs/msg/EpisodeSummary", LATCHED_QOS),
+    "training_stats": (TrainingStats, "packcool_msgs/msg/TrainingStats", STATE_QOS),
+    "checkpoint": (CheckpointAnnouncement, "packcool_msgs/msg/CheckpointAnnouncement", LATCHED_QOS),
+    "/diagnostics": (DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", DIAGNOSTICS_QOS),
+    "/clock": (Clock, "rosgraph_msgs/msg/Clock", CLOCK_QOS),
+}
+
+
+def bag_qos(profile: QoSProfile) -> Qos:
+    """rclpy QoS -> the rosbags description stored in metadata.yaml (offered_qos_profiles)."""
+    zero = QosTime(sec=0, nsec=0)
+    return Qos(history=QosHistory.KEEP_LAST, depth=profile.depth,
+               reliability=QosReliability.RELIABLE if profile.reliability == ReliabilityPolicy.RELIABLE
+               else QosReliability.BEST_EFFORT,
+               durability=QosDurability.TRANSIENT_LOCAL if profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
+               else QosDurability.VOLATILE,
+               deadline=zero, lifespan=zero, liveliness=QosLiveliness.AUTOMATIC, liveliness_lease_duration=zero,
+               avoid_ros_namespace_conventions=False)
+
+
+class RecorderNode(Node):
+    def __init__(self) -> None:
+        super().__init__("recorder")
+        default_path = Path("runs") / "bags" / datetime.now().strftime("%Y%m%d-%H%M%S")
+        self.bag_path = Path(declare(self, "bag_path", str(default_path), "rosbag2 folder to create (must not exist)"))
+        self.flush_interval = declare(self, "flush_interval", 0.25, "seconds between chunk flushes", (0.01, 60.0))
+        names = declare(self, "topics", list(TOPICS), "topics to record (relative names resolve in the namespace)")
+        unknown = [name for name in names if name not in TOPICS]
+        if unknown:
+            raise NodeConfigError(f"parameter topics: unknown topic(s) {unknown}; known: {list(TOPICS)}")
+        if self.bag_path.exists():
+            raise NodeConfigError(f"bag_path {self.bag_path} already exists; choose a new folder")
+        self.bag_path.parent.mkdir(parents=True, exist_ok=True)
+        self.writer = Writer(self.bag_path, version=9, storage_plugin=StoragePlugin.MCAP)
+        self.writer.open()
+        typestore = packcool_typestore()
+        self.counts: dict[str, int] = {}
+        self.pending = False
+        for name in names:
+            message_class, type_name, qos = TOPICS[name]
+            topic = self.resolve_topic_name(name)
+            connection = self.writer.add_connection(topic, type_name, typestore=typestore,
+                                                    offered_qos_profiles=[bag_qos(qos)])
+            self.counts[topic] = 0
+            self.create_subscription(message_class, name, self._writer_for(connection, topic), qos, raw=True)
+        self.create_timer(self.flush_interval, self.flush)
+        self.closed = False
+        self.get_logger().info(f"recording {len(names)} topics to {self.bag_path}")
+
+    def _writer_for(self, connection, topic: str):
+        def write(data: bytes) -> None:
+            self.writer.write(connection, time.time_ns(), data)
+            self.counts[topic] += 1
+            self.pending = True
+        return write
+
+    def flush(self) -> None:
+        """Close the open chunk and push it to the OS, bounding what a SIGKILL can lose."""
+        storage = self.writer.storage
+        if self.pending and storage is not None:
+            storage.close_chunk()
+            storage.bio.flush()
+            self.pending = False
+
+    def close(self) -> None:
+        """Finalise: MCAP summary, metadata.yaml. Called on SIGINT/SIGTERM by run_node."""
+        if not self.closed:
+            self.closed = True
+            self.writer.close()
+            total = sum(self.counts.values())
+            print(f"recorder: wrote {total} messages to {self.bag_path}", file=sys.stderr, flush=True)
+
+
+def main(args: list[str] | None = None) -> None:
+    sys.exit(run_node(RecorderNode, args))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,280 @@
+"""Simulator node: the plant behind ROS topics (a thin shell around packcool_sim.plant).
+
+Publishes ``state`` (PackState), ``episode`` (EpisodeSummary), ``/clock`` and ``/diagnostics``;
+subscribes ``cooling_command`` (CoolingCommand); serves ``reset`` (ResetEpisode).
+Modes: ``lockstep`` steps once per valid command for the current step; ``realtime`` steps on a
+timer at rate x real_time_factor with the latest valid command. In both, no valid command within
+``command_timeout`` wall seconds applies ``fail_safe_sigma`` (default 1.0, full cooling) and
+raises a WARN diagnostic until commands return.
+
+    python -m packcool_sim.sim_node --ros-args -r __ns:=/pack --params-file config/plant.yaml --params-file config/sim.yaml
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+import numpy as np
+from packcool_msgs.msg import CoolingCommand, EpisodeSummary, PackState
+from packcool_msgs.srv import ResetEpisode
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+
+from diagnostic_msgs.msg import DiagnosticArray
+
+from packcool_sim.plant import Stepper, initial_state, sample_coefficients, transition
+from packcool_sim.ros_common import (CLOCK_QOS, COMMAND_QOS, DIAGNOSTIC_OK, DIAGNOSTIC_WARN, DIAGNOSTICS_QOS,
+                                     LATCHED_QOS, STATE_QOS, NodeConfigError, declare, declare_plant_parameters,
+                                     diagnostic_array, float_array, run_node)
+
+MODES = ("lockstep", "realtime")
+
+
+class SimNode(Node):
+    """One simulated pack; several run side by side under different namespaces."""
+
+    def __init__(self) -> None:
+        super().__init__("sim")
+        self.params = declare_plant_parameters(self)
+        self.mode = declare(self, "mode", "lockstep", "lockstep or realtime")
+        if self.mode not in MODES:
+            raise NodeConfigError(f"parameter mode must be one of {MODES}, got {self.mode!r}")
+        self.rate = declare(self, "rate", 1.0 / self.params.dt, "realtime: steps per second at real_time_factor 1",
+                            (1e-3, 1e6))
+        self.real_time_factor = declare(self, "real_time_factor", 1.0, "realtime: speed-up over wall time", (1e-3, 1e4))
+        self.command_timeout = declare(self, "command_timeout", 0.5, "watchdog: wall seconds without a valid command",
+                                       (1e-3, 3600.0))
+        self.fail_safe_sigma = declare(self, "fail_safe_sigma", 1.0, "sigma applied when the watchdog trips", (0.0, 1.0))
+        self.base_seed = declare(self, "seed", 0, "episode k draws its initial condition with seed + k", (0, 2**31 - 1))
+        self.max_episodes = declare(self, "episodes", 0, "stop stepping after this many episodes (0 = never)", (0, 10**9))
+        self.plant_name = declare(self, "plant_name", "pde", "name published in PackState.plant")
+        self.clock_topic = declare(self, "clock_topic", "/clock", "where sim time is published")
+        self.retransmit_interval = declare(self, "retransmit_interval", 0.1,
+                                           "lockstep: republish the waiting state after this many wall seconds",
+                                           (0.001, 3600.0))
+        self.startup_grace = declare(self, "startup_grace", 30.0,
+                                     "wall seconds the watchdog waits for the very first command", (0.0, 3600.0))
+        self.stepper = Stepper(self.params)
+        self.state_publisher = self.create_publisher(PackState, "state", STATE_QOS)
+        self.episode_publisher = self.create_publisher(EpisodeSummary, "episode", LATCHED_QOS)
+        self.clock_publisher = self.create_publisher(Clock, self.clock_topic, CLOCK_QOS)
+        self.diagnostics_publisher = self.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
+        self.create_subscription(CoolingCommand, "cooling_command", self.on_command, COMMAND_QOS)
+        self.create_service(ResetEpisode, "reset", self.on_reset)
+        self.episode = -1
+        self.total_steps = 0
+        self.rejected_total = 0
+        self.fail_safe_total = 0
+        self.fail_safe_active = False
+        self.missed_ticks = 0
+        self.finished = False
+        self.last_command_wall = time.monotonic()
+        self.state_published_wall = time.monotonic()
+        self.last_retransmit_wall = time.monotonic()
+        self.latest_sigma: float | None = None
+        self.started_wall = time.monotonic()
+        self.commands_seen = False
+        self.latest_policy = ""
+        self._start_episode(self.base_seed, None)
+        self.create_timer(1.0, self.publish_diagnostics)
+        if self.mode == "lockstep":
+            self.create_timer(min(self.command_timeout / 4.0, self.retransmit_interval / 2.0, 0.05), self.lockstep_watchdog)
+        else:
+            self.tick_period = 1.0 / (self.rate * self.real_time_factor)
+            self.last_tick_wall = time.monotonic()
+            self.create_timer(self.tick_period, self.realtime_tick)
+        self.get_logger().info(f"sim ready: mode {self.mode}, nx {self.params.nx}, dt {self.params.dt}, "
+                               f"inlet {self.params.inlet}, fail-safe sigma {self.fail_safe_sigma}")
+
+    # ------------------------------------------------------------------ episodes
+    def _start_episode(self, seed: int, coefficients: np.ndarray | None) -> None:
+        self.episode += 1
+        if coefficients is None:
+            coefficients = sample_coefficients(np.random.default_rng(seed), self.params)
+            self.seed = seed
+        else:
+            self.seed = -1
+        self.coefficients = coefficients
+        self.u, self.w = initial_state(coefficients, self.params)
+        self.step = 0
+        self.cumulative_reward = 0.0
+        self.u_min, self.u_max, self.u_sum = float(self.u.min()), float(self.u.max()), float(self.u.mean())
+        self.sigma_sum = 0.0
+        self.rejected_episode = 0
+        self.fail_safe_episode = 0
+        self.last_sigma, self.last_reward, self.terminated, self.truncated = 0.0, 0.0, False, False
+        self.last_fail_safe = False
+        self.publish_state()
+
+    def _state_message(self) -> PackState:
+        message = PackState()
+        sim_time = self.total_steps * self.params.dt
+        message.header.stamp.sec = int(sim_time)
+        message.header.stamp.nanosec = int(round((sim_time - int(sim_time)) * 1e9)) % 1_000_000_000
+        message.header.frame_id = self.plant_name
+        message.episode, message.step = self.episode, self.step
+        message.t, message.dt = self.step * self.params.dt, self.params.dt
+        message.x0, message.dx = 0.0, self.params.dx
+        message.u, message.w = float_array(self.u), float_array(self.w)
+        message.sigma, message.reward = self.last_sigma, self.last_reward
+        message.terminated, message.truncated, message.fail_safe = self.terminated, self.truncated, self.last_fail_safe
+        message.plant = self.plant_name
+        message.plant_parameters = [self.params.diffusion, self.params.resistance, self.params.inlet_temperature,
+                                    self.params.heat_rate]
+        return message
+
+    def publish_state(self) -> PackState:
+        message = self._state_message()
+        self.state_publisher.publish(message)
+        self.state_published_wall = time.monotonic()
+        clock = Clock()
+        clock.clock = message.header.stamp
+        self.clock_publisher.publish(clock)
+        return message
+
+    def advance(self, sigma: float, fail_safe: bool) -> None:
+        """Step the plant with sigma; publish the state; end and restart episodes."""
+        if self.finished:
+            return
+        result = transition(self.stepper, self.u, self.w, np.array([sigma]))
+        self.u, self.w = result.u[0], result.w[0]
+        self.step += 1
+        self.total_steps += 1
+        self.last_sigma, self.last_reward, self.last_fail_safe = sigma, float(result.reward[0]), fail_safe
+        self.cumulative_reward += self.last_reward
+        self.terminated = bool(result.terminated[0])
+        self.truncated = self.step >= self.params.episode_steps and not self.terminated
+        self.u_min, self.u_max = min(self.u_min, float(self.u.min())), max(self.u_max, float(self.u.max()))
+        self.u_sum += float(self.u.mean())
+        self.sigma_sum += sigma
+        if fail_safe:
+            self.fail_safe_episode += 1
+            self.fail_safe_total += 1
+        self.publish_state()
+        if self.terminated or self.truncated:
+            self.publish_summary()
+            if self.max_episodes and self.episode + 1 >= self.max_episodes:
+                self.finished = True
+                self.get_logger().info(f"finished {self.max_episodes} episode(s)")
+            else:
+                self._start_episode(self.base_seed + self.episode + 1, None)
+
+    def publish_summary(self) -> None:
+        summary = EpisodeSummary()
+        summary.header.stamp = self._state_message().header.stamp
+        summary.episode, summary.seed = self.episode, self.seed
+        summary.coefficients = float_array(self.coefficients)
+        summary.steps, summary.cumulative_reward = self.step, self.cumulative_reward
+        summary.u_min, summary.u_max, summary.u_mean = self.u_min, self.u_max, self.u_sum / (self.step + 1)
+        summary.sigma_mean = self.sigma_sum / max(self.step, 1)
+        summary.rejected_commands, summary.fail_safe_steps = self.rejected_episode, self.fail_safe_episode
+        summary.terminated, summary.truncated, summary.policy = self.terminated, self.truncated, self.latest_policy
+        self.episode_publisher.publish(summary)
+        self.get_logger().info(f"episode {self.episode} ended after {self.step} steps: "
+                               f"cumulative reward {self.cumulative_reward:.3f}")
+
+    # ------------------------------------------------------------------ commands
+    def reject(self, reason: str, message: CoolingCommand) -> None:
+        self.rejected_total += 1
+        self.rejected_episode += 1
+        self.get_logger().warn(f"rejected command (episode {message.episode}, step {message.step}, "
+                               f"sigma {message.sigma!r}): {reason}", throttle_duration_sec=1.0)
+
+    def on_command(self, message: CoolingCommand) -> None:
+        sigma = message.sigma
+        if not math.isfinite(sigma):
+            return self.reject("sigma is not finite", message)
+        if not 0.0 <= sigma <= 1.0:
+            return self.reject("sigma outside [0, 1]", message)
+        if self.mode == "lockstep" and (message.episode != self.episode or message.step != self.step):
+            return self.reject(f"answers episode {message.episode} step {message.step}, "
+                               f"current is episode {self.episode} step {self.step}", message)
+        self.latest_policy = message.policy
+        self.latest_sigma = sigma
+        self.commands_seen = True
+        self.last_command_wall = time.monotonic()
+        if self.fail_safe_active:
+            self.fail_safe_active = False
+            self.get_logger().info("valid commands again: leaving fail-safe")
+        if self.mode == "lockstep":
+            self.advance(sigma, fail_safe=False)
+
+    def _trip_watchdog(self) -> None:
+        if not self.fail_safe_active:
+            self.fail_safe_active = True
+            self.get_logger().warn(f"no valid command for {self.command_timeout} s: applying fail-safe sigma "
+                                   f"{self.fail_safe_sigma}")
+            self.publish_diagnostics()
+
+    def _in_startup_grace(self) -> bool:
+        """Before the first command ever, give controllers time to start (sim time does not pass)."""
+        return not self.commands_seen and time.monotonic() - self.started_wall < self.startup_grace
+
+    def lockstep_watchdog(self) -> None:
+        """Republish a state nobody answered (a subscriber may have joined late); trip the fail-safe."""
+        if self.finished:
+            return
+        now = time.monotonic()
+        waited = now - self.state_published_wall
+        if self._in_startup_grace() or waited <= self.command_timeout:
+            if now - self.last_retransmit_wall > self.retransmit_interval and waited > self.retransmit_interval:
+                self.last_retransmit_wall = now
+                self.state_publisher.publish(self._state_message())
+            return
+        self._trip_watchdog()
+        self.advance(self.fail_safe_sigma, fail_safe=True)
+
+    def realtime_tick(self) -> None:
+        now = time.monotonic()
+        late = now - self.last_tick_wall
+        if late > 1.5 * self.tick_period:
+            self.missed_ticks += int(late / self.tick_period) - 1
+        self.last_tick_wall = now
+        if self._in_startup_grace():
+            return
+        if self.latest_sigma is None or now - self.last_command_wall > self.command_timeout:
+            self._trip_watchdog()
+            self.advance(self.fail_safe_sigma, fail_safe=True)
+        else:
+            self.advance(self.latest_sigma, fail_safe=False)
+
+    # ------------------------------------------------------------------ reset service
+    def on_reset(self, request: ResetEpisode.Request, response: ResetEpisode.Response) -> ResetEpisode.Response:
+        coefficients = np.asarray(request.coefficients, dtype=np.float64)
+        if coefficients.size:
+            if coefficients.size > self.params.fourier_modes or not np.all(np.isfinite(coefficients)):
+                response.success = False
+                response.message = (f"coefficients must be finite and at most {self.params.fourier_modes} values, "
+                                    f"got {coefficients.size}")
+                return response
+            self.finished = False
+            self._start_episode(-1, coefficients)
+        else:
+            seed = request.seed if request.seed >= 0 else self.base_seed + self.episode + 1
+            self.finished = False
+            self._start_episode(int(seed), None)
+        response.success, response.message = True, ""
+        response.state = self._state_message()
+        return response
+
+    # ------------------------------------------------------------------ diagnostics
+    def publish_diagnostics(self) -> None:
+        level = DIAGNOSTIC_WARN if self.fail_safe_active else DIAGNOSTIC_OK
+        text = f"fail-safe sigma {self.fail_safe_sigma} applied: no valid command" if self.fail_safe_active else "running"
+        if self.finished:
+            text = "finished"
+        self.diagnostics_publisher.publish(diagnostic_array(self, f"{self.get_fully_qualified_name()}", level, text, {
+            "mode": self.mode, "episode": self.episode, "step": self.step, "total_steps": self.total_steps,
+            "rejected_commands": self.rejected_total, "fail_safe_steps": self.fail_safe_total,
+            "missed_ticks": self.missed_ticks, "fail_safe_active": self.fail_safe_active,
+        }))
+
+
+def main(args: list[str] | None = None) -> None:
+    sys.exit(run_node(SimNode, args))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,270 @@
+"""Run the packcool system: simulator, controller (or trainer) and recorder as separate processes.
+
+    python run_system.py --policy hjbppo                 # one episode, recorded, with the shipped HJBPPO
+    python run_system.py --policy pi --episodes 3 --seed 7 --mode realtime --real-time-factor 5
+
+Writes runs/<timestamp>-<policy>/: the bag (rosbag2 + MCAP), the configuration used, summary.json
+and the trajectory figure of each episode. Exit code 0 on success, 1 if a node failed, 2 on an
+invalid configuration. Ctrl-C stops everything cleanly and leaves a finalised bag.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent
+DEFAULT_DOMAIN_ID = "42"
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description="Run simulator + controller + recorder over ROS 2.")
+    parser.add_argument("--policy", default="hjbppo",
+                        choices=["hjbppo", "hjb-greedy", "ppo", "hjb-vi", "constant", "pi", "bang-bang"])
+    parser.add_argument("--checkpoint", help="checkpoint for a learned policy (default: the shipped one)")
+    parser.add_argument("--episodes", type=int, default=1, help="episodes to run (default 1)")
+    parser.add_argument("--seed", type=int, default=0, help="episode k starts from the IC drawn with seed + k")
+    parser.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
+    parser.add_argument("--rate", type=float, help="realtime: steps per second at real-time factor 1 (default 1/dt)")
+    parser.add_argument("--real-time-factor", type=float, default=1.0)
+    parser.add_argument("--no-record", action="store_true", help="do not start the recorder")
+    parser.add_argument("--train", choices=["ppo", "hjb-vi", "hjbppo"], help="run the trainer node instead of a controller")
+    parser.add_argument("--train-steps", type=int, default=20480, help="with --train: timesteps to train")
+    parser.add_argument("--config", type=Path, default=REPO / "config", help="folder with plant.yaml, sim.yaml, ...")
+    parser.add_argument("--namespace", default="/pack")
+    parser.add_argument("--out", type=Path, default=REPO / "runs", help="parent folder of the run folder")
+    parser.add_argument("--timeout", type=float, default=0.0, help="give up after this many wall seconds (0 = never)")
+    args = parser.parse_args(argv)
+    if args.episodes < 1:
+        parser.error("--episodes must be >= 1")
+    if not args.namespace.startswith("/"):
+        args.namespace = "/" + args.namespace
+    return args
+
+
+def fail_config(message: str) -> int:
+    print(f"configuration error: {message}", file=sys.stderr)
+    return 2
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    os.environ.setdefault("ROS_DOMAIN_ID", DEFAULT_DOMAIN_ID)
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    from packcool_sim.config import ConfigError, load_plant, read_parameters
+
+    node_files = {"sim": "sim.yaml", "controller": "controller.yaml", "trainer": "trainer.yaml"}
+    try:
+        params = load_plant(args.config / "plant.yaml")
+        for name, file in node_files.items():
+            if (args.config / file).exists():
+                read_parameters(args.config / file)
+    except ConfigError as error:
+        return fail_config(str(error))
+    if args.checkpoint and not Path(args.checkpoint).is_file():
+        return fail_config(f"checkpoint {args.checkpoint} not found")
+
+    label = f"train-{args.train}" if args.train else args.policy
+    run_dir = args.out / f"{datetime.now().strftime('%Y%m%d-%H%M%S')}-{label}"
+    suffix = 1
+    while run_dir.exists():
+        run_dir = args.out / f"{datetime.now().strftime('%Y%m%d-%H%M%S')}-{label}-{suffix}"
+        suffix += 1
+    (run_dir / "config").mkdir(parents=True)
+    for file in ["plant.yaml", *node_files.values()]:
+        if (args.config / file).exists():
+            shutil.copy(args.config / file, run_dir / "config" / file)
+    (run_dir / "config" / "command_line.json").write_text(json.dumps(vars(args), default=str, indent=2))
+
+    return SystemLauncher(args, params, run_dir).run()
+
+
+class SystemLauncher:
+    """Starts the node processes, follows the episodes over ROS, writes the run folder, shuts down."""
+
+    def __init__(self, args: argparse.Namespace, params, run_dir: Path) -> None:
+        self.args, self.params, self.run_dir = args, params, run_dir
+        self.processes: dict[str, subprocess.Popen] = {}
+        self.summaries: list = []
+        self.trajectories: dict[int, dict[str, list]] = {}
+
+    def node_command(self, module: str, node_file: str | None, overrides: dict[str, object]) -> list[str]:
+        command = [sys.executable, "-m", module, "--ros-args", "-r", f"__ns:={self.args.namespace}",
+                   "--params-file", str(self.run_dir / "config" / "plant.yaml")]
+        if node_file and (self.run_dir / "config" / node_file).exists():
+            command += ["--params-file", str(self.run_dir / "config" / node_file)]
+        for name, value in overrides.items():
+            text = json.dumps(value) if not isinstance(value, str) else value
+            command += ["-p", f"{name}:={text}"]
+        return command
+
+    def start(self, name: str, command: list[str]) -> None:
+        log = (self.run_dir / f"{name}.log").open("w")
+        self.processes[name] = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
+
+    def launch(self) -> None:
+        args = self.args
+        sim = {"episodes": 0 if args.train else args.episodes, "seed": args.seed, "mode": args.mode,
+               "real_time_factor": float(args.real_time_factor)}
+        if args.rate:
+            sim["rate"] = float(args.rate)
+        if args.train:
+            sim["command_timeout"] = 300.0   # the trainer pauses to update; its lockstep is the safety here
+        if not args.no_record:
+            self.start("recorder", self.node_command("packcool_bag.recorder_node", None,
+                                                     {"bag_path": str(self.run_dir / "bag")}))
+        if args.train:
+            self.start("trainer", self.node_command("packcool_trainer.trainer_node", "trainer.yaml", {
+                "algorithm": args.train, "steps": args.train_steps, "out": str(self.run_dir / "training")}))
+        else:
+            controller = {"policy": args.policy}
+            if args.checkpoint:
+                controller["checkpoint"] = str(Path(args.checkpoint).resolve())
+            self.start("controller", self.node_command("packcool_controller.controller_node", "controller.yaml",
+                                                       controller))
+        time.sleep(0.5 if args.no_record else 1.5)   # let the recorder subscribe before the first state
+        self.start("sim", self.node_command("packcool_sim.sim_node", "sim.yaml", sim))
+
+    def failed_process(self) -> str | None:
+        for name, process in self.processes.items():
+            if process.poll() is not None:
+                return name
+        return None
+
+    def follow(self) -> int:
+        """Spin a listener until every episode has been summarised, a node dies or the user stops."""
+        import numpy as np
+        import rclpy
+        from packcool_msgs.msg import EpisodeSummary, PackState
+
+        from packcool_sim.ros_common import LATCHED_QOS, STATE_QOS
+
+        rclpy.init()
+        node = rclpy.create_node("run_system", namespace=self.args.namespace)
+
+        def on_state(message: PackState) -> None:
+            record = self.trajectories.setdefault(message.episode, {"u": [], "w": [], "sigma": [], "reward": []})
+            if message.step != len(record["u"]):
+                return  # a retransmission, or a state before the first one seen
+            record["u"].append(np.frombuffer(message.u, dtype=np.float64).copy())
+            record["w"].append(np.frombuffer(message.w, dtype=np.float64).copy())
+            if message.step > 0:
+                record["sigma"].append(message.sigma)
+                record["reward"].append(message.reward)
+
+        def on_summary(message: EpisodeSummary) -> None:
+            if all(s.episode != message.episode for s in self.summaries):
+                self.summaries.append(message)
+                print(f"episode {message.episode} (seed {message.seed}): cumulative reward "
+                      f"{message.cumulative_reward:.3f} over {message.steps} steps, "
+                      f"u in [{message.u_min:.2f}, {message.u_max:.2f}], {message.rejected_commands} rejected commands, "
+                      f"{message.fail_safe_steps} fail-safe steps", flush=True)
+
+        node.create_subscription(PackState, "state", on_state, STATE_QOS)
+        node.create_subscription(EpisodeSummary, "episode", on_summary, LATCHED_QOS)
+        code = 0
+        start = time.monotonic()
+        try:
+            self.launch()
+            wanted = self.args.episodes if not self.args.train else None
+            while True:
+                rclpy.spin_once(node, timeout_sec=0.1)
+                if wanted is not None and len(self.summaries) >= wanted:
+                    self._drain(node, rclpy)
+                    break
+                dead = self.failed_process()
+                if dead is not None:
+                    if self.args.train and dead == "trainer" and self.processes[dead].returncode == 0:
+                        break
+                    print(f"node '{dead}' exited with code {self.processes[dead].returncode}; "
+                          f"see {self.run_dir / (dead + '.log')}", file=sys.stderr)
+                    code = 1
+                    break
+                if self.args.timeout and time.monotonic() - start > self.args.timeout:
+                    print(f"timed out after {self.args.timeout} s", file=sys.stderr)
+                    code = 1
+                    break
+        except KeyboardInterrupt:
+            print("interrupted: shutting down", file=sys.stderr)
+            code = 130
+        finally:
+            node.destroy_node()
+            rclpy.try_shutdown()
+        return code
+
+    def _drain(self, node, rclpy, seconds: float = 2.0) -> None:
+        """States and summaries travel on different topics: wait for the last states to arrive."""
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            complete = all(len(self.trajectories.get(s.episode, {"u": []})["u"]) >= s.steps + 1 for s in self.summaries)
+            if complete:
+                return
+            rclpy.spin_once(node, timeout_sec=0.05)
+
+    def shutdown(self) -> int:
+        """SIGINT every node (recorder last, so it records to the end), wait, escalate if needed."""
+        code = 0
+        order = [n for n in ("sim", "controller", "trainer", "recorder") if n in self.processes]
+        for name in order:
+            process = self.processes[name]
+            if process.poll() is None:
+                process.send_signal(signal.SIGINT)
+                try:
+                    process.wait(timeout=20)
+                except subprocess.TimeoutExpired:
+                    process.kill()
+                    process.wait()
+                    code = 1
+            if process.returncode not in (0, -signal.SIGINT):
+                print(f"node '{name}' exited with code {process.returncode}; see {self.run_dir / (name + '.log')}",
+                      file=sys.stderr)
+                code = 1
+        return code
+
+    def write_outputs(self) -> None:
+        import numpy as np
+
+        from packcool_sim.plotting import save_figure, trajectory_figure
+
+        episodes = []
+        for summary in sorted(self.summaries, key=lambda s: s.episode):
+            record = self.trajectories.get(summary.episode)
+            entry = {"episode": summary.episode, "seed": summary.seed, "steps": summary.steps,
+                     "cumulative_reward": summary.cumulative_reward, "u_min": summary.u_min, "u_max": summary.u_max,
+                     "u_mean": summary.u_mean, "sigma_mean": summary.sigma_mean,
+                     "rejected_commands": summary.rejected_commands, "fail_safe_steps": summary.fail_safe_steps,
+                     "terminated": summary.terminated, "truncated": summary.truncated, "policy": summary.policy}
+            if record and len(record["u"]) == summary.steps + 1:
+                t = np.arange(summary.steps + 1) * self.params.dt
+                figure = trajectory_figure(t, self.params.x if len(record["u"][0]) == self.params.nx
+                                           else np.linspace(0, 1, len(record["u"][0])),
+                                           np.asarray(record["sigma"]), np.asarray(record["u"]), np.asarray(record["w"]),
+                                           title=f"{summary.policy or self.args.policy}, episode {summary.episode}: "
+                                                 f"cumulative reward {summary.cumulative_reward:.2f}")
+                entry["figure"] = str(save_figure(figure, self.run_dir / f"trajectory_episode{summary.episode}.png"))
+            episodes.append(entry)
+        summary = {"policy": self.args.train and f"train-{self.args.train}" or self.args.policy,
+                   "mode": self.args.mode, "seed": self.args.seed, "episodes": episodes,
+                   "bag": None if self.args.no_record else str(self.run_dir / "bag")}
+        (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+
+    def run(self) -> int:
+        code = self.follow()
+        shutdown_code = self.shutdown()
+        self.write_outputs()
+        if not self.args.no_record:
+            print(f"bag: {self.run_dir / 'bag'}")
+        print(f"run folder: {self.run_dir}")
+        return code or shutdown_code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,247 @@
+"""The ROS 2 system with real processes: run_system, bad commands, watchdog, recorder, trainer."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from packcool_msgs.msg import CoolingCommand, EpisodeSummary, PackState
+
+from packcool_controller.evaluate import evaluate_policy
+from packcool_controller.policies import PIPolicy
+from packcool_sim.plant import PlantParameters, sample_coefficients
+from packcool_sim.ros_common import COMMAND_QOS, DIAGNOSTICS_QOS, LATCHED_QOS, STATE_QOS
+from ros_util import REPO, Processes, node_command, spin_until
+
+
+@pytest.fixture(scope="module")
+def ros_node():
+    rclpy.init()
+    node = rclpy.create_node("test_system")
+    yield node
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+
+@pytest.fixture
+def processes(tmp_path):
+    group = Processes(tmp_path)
+    yield group
+    group.stop_all()
+
+
+class Listener:
+    """Collects states, summaries and diagnostics of one namespace."""
+
+    def __init__(self, node, namespace: str) -> None:
+        self.states: list[PackState] = []
+        self.summaries: list[EpisodeSummary] = []
+        self.diagnostics: list = []
+        self.subscriptions = [
+            node.create_subscription(PackState, f"{namespace}/state", self.states.append, STATE_QOS),
+            node.create_subscription(EpisodeSummary, f"{namespace}/episode", self.summaries.append, LATCHED_QOS),
+            node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: self.diagnostics.extend(m.status),
+                                     DIAGNOSTICS_QOS),
+        ]
+        self.node = node
+
+    def close(self) -> None:
+        for subscription in self.subscriptions:
+            self.node.destroy_subscription(subscription)
+
+    def latest_diagnostic(self, name_part: str) -> dict[str, str] | None:
+        for status in reversed(self.diagnostics):
+            if name_part in status.name:
+                return {kv.key: kv.value for kv in status.values} | {"_level": status.level, "_message": status.message}
+        return None
+
+
+def test_run_system_episode_matches_in_process_evaluation(tmp_path):
+    result = subprocess.run([sys.executable, "run_system.py", "--policy", "pi", "--episodes", "2", "--seed", "3",
+                             "--out", str(tmp_path), "--timeout", "120"], cwd=REPO, capture_output=True, text=True,
+                            timeout=180)
+    assert result.returncode == 0, result.stdout + result.stderr
+    run_dir = next(tmp_path.iterdir())
+    summary = json.loads((run_dir / "summary.json").read_text())
+    params = PlantParameters()
+    coefficients = np.stack([sample_coefficients(np.random.default_rng(s), params) for s in (3, 4)])
+    expected = evaluate_policy(PIPolicy(params.dt), coefficients, params).per_ic
+    got = [episode["cumulative_reward"] for episode in summary["episodes"]]
+    assert got == pytest.approx(expected.tolist(), rel=1e-9)
+    assert all(e["fail_safe_steps"] == 0 and e["rejected_commands"] == 0 for e in summary["episodes"])
+    assert (run_dir / "bag" / "metadata.yaml").exists() and list((run_dir / "bag").glob("*.mcap"))
+    assert (run_dir / "trajectory_episode0.png").stat().st_size > 10_000
+    assert (run_dir / "config" / "plant.yaml").exists()
+    assert "cumulative reward" in result.stdout and "bag:" in result.stdout
+
+    from rosbags.rosbag2 import Reader
+    with Reader(run_dir / "bag") as reader:
+        topics = {c.topic: c.msgcount for c in reader.connections}
+    assert topics["/pack/state"] >= 2002 and topics["/pack/cooling_command"] == 2000 and topics["/pack/episode"] == 2
+
+
+def test_malformed_config_exits_2_with_one_line(tmp_path):
+    config = tmp_path / "config"
+    config.mkdir()
+    (config / "plant.yaml").write_text("/**:\n  ros__parameters:\n    plant:\n      nx: 101\n      dt: 0.5\n")
+    result = subprocess.run([sys.executable, "run_system.py", "--policy", "pi", "--config", str(config),
+                             "--out", str(tmp_path / "runs")], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "sigma dt / dx" in lines[0] and "Traceback" not in result.stderr
+    (config / "plant.yaml").write_text("/**:\n  ros__parameters:\n    plant: [1, 2\n")
+    result = subprocess.run([sys.executable, "run_system.py", "--config", str(config)], cwd=REPO,
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1
+
+
+def test_node_refuses_out_of_range_parameter(processes):
+    process = processes.start("sim", node_command("packcool_sim.sim_node", "/bad", "fail_safe_sigma:=3.0"))
+    assert process.wait(timeout=60) == 2
+    assert "fail_safe_sigma" in processes.log("sim")
+
+
+def test_bad_commands_rejected_counted_and_state_untouched(ros_node, processes):
+    namespace = "/badcmd"
+    listener = Listener(ros_node, namespace)
+    publisher = ros_node.create_publisher(CoolingCommand, f"{namespace}/cooling_command", COMMAND_QOS)
+    processes.start("sim", node_command("packcool_sim.sim_node", namespace, node_file="sim.yaml"))
+    assert spin_until(ros_node, lambda: listener.states and publisher.get_subscription_count() > 0, 60)
+    first = listener.states[0]
+    for sigma, step in ((float("nan"), 0), (float("inf"), 0), (-3.0, 0), (7.0, 0), (0.5, 5)):
+        command = CoolingCommand(episode=first.episode, step=step, sigma=sigma, policy="test")
+        publisher.publish(command)
+    assert spin_until(ros_node, lambda: (d := listener.latest_diagnostic("sim")) is not None
+                      and d["rejected_commands"] == "5", 20)
+    assert all(s.step == 0 for s in listener.states)              # nothing advanced the plant
+    publisher.publish(CoolingCommand(episode=first.episode, step=0, sigma=0.5, policy="test"))
+    assert spin_until(ros_node, lambda: any(s.step == 1 for s in listener.states), 20)
+    stepped = next(s for s in listener.states if s.step == 1)
+    assert stepped.sigma == 0.5 and not stepped.fail_safe
+    assert np.all(np.isfinite(stepped.u)) and np.all(np.isfinite(stepped.w))
+    listener.close()
+
+
+def test_watchdog_fail_safe_after_controller_kill_and_restart(ros_node, processes):
+    namespace = "/watchdog"
+    listener = Listener(ros_node, namespace)
+    processes.start("sim", node_command("packcool_sim.sim_node", namespace, "command_timeout:=0.3", node_file="sim.yaml"))
+    controller = node_command("packcool_controller.controller_node", namespace, "policy:=pi")
+    processes.start("controller", controller)
+    assert spin_until(ros_node, lambda: len(listener.states) > 300, 90)
+    processes.running["controller"].send_signal(signal.SIGKILL)
+    processes.running["controller"].wait()
+    killed_at = len(listener.states)
+    assert spin_until(ros_node, lambda: sum(s.fail_safe for s in listener.states[killed_at:]) >= 3, 10)
+    fail_safe = [s for s in listener.states[killed_at:] if s.fail_safe]
+    assert all(s.sigma == 1.0 for s in fail_safe)
+    gaps = np.diff([s.header.stamp.sec + 1e-9 * s.header.stamp.nanosec for s in fail_safe])
+    assert spin_until(ros_node, lambda: (d := listener.latest_diagnostic("sim")) is not None and d["_level"] == b"\x01", 5)
+    processes.start("controller2", controller)
+    restarted_at = len(listener.states)
+    assert spin_until(ros_node, lambda: sum(not s.fail_safe for s in listener.states[restarted_at:]) > 50, 90)
+    tail = listener.states[-20:]
+    assert not any(s.fail_safe for s in tail)
+    assert all(np.all(np.isfinite(s.u)) for s in listener.states)
+    assert np.all(gaps > 0)
+    listener.close()
+
+
+def test_controller_rejects_malformed_states(ros_node, processes):
+    namespace = "/malformed"
+    commands: list[CoolingCommand] = []
+    diagnostics: list = []
+    ros_node.create_subscription(CoolingCommand, f"{namespace}/cooling_command", commands.append, COMMAND_QOS)
+    ros_node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: diagnostics.extend(m.status), DIAGNOSTICS_QOS)
+    publisher = ros_node.create_publisher(PackState, f"{namespace}/state", STATE_QOS)
+    processes.start("controller", node_command("packcool_controller.controller_node", namespace, "policy:=pi"))
+    assert spin_until(ros_node, lambda: publisher.get_subscription_count() > 0, 60)
+    time.sleep(0.5)
+    good = PackState(episode=0, step=1, dx=0.01, dt=0.01, u=[0.1] * 101, w=[-5.0] * 101)
+    short = PackState(episode=0, step=2, dx=0.01, dt=0.01, u=[0.1] * 50, w=[-5.0] * 50)
+    nan = PackState(episode=0, step=3, dx=0.01, dt=0.01, u=[float("nan")] * 101, w=[-5.0] * 101)
+    for message in (short, nan, good):
+        publisher.publish(message)
+    assert spin_until(ros_node, lambda: len(commands) >= 1, 20)
+    assert [c.step for c in commands] == [1] and 0.0 <= commands[0].sigma <= 1.0
+    def rejected() -> bool:
+        values = [{kv.key: kv.value for kv in s.values} for s in diagnostics if "controller" in s.name]
+        return any(v.get("rejected_states") == "2" for v in values)
+    assert spin_until(ros_node, rejected, 10)
+
+
+def test_recorder_sigterm_finalises_and_sigkill_keeps_all_but_the_last_second(ros_node, processes, tmp_path):
+    from mcap.reader import NonSeekingReader, make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from rosbags.rosbag2 import Reader
+
+    namespace = "/rec"
+    publisher = ros_node.create_publisher(PackState, f"{namespace}/state", STATE_QOS)
+    results = {}
+    for how in ("term", "kill"):
+        bag = tmp_path / f"bag_{how}"
+        processes.start(f"recorder_{how}", node_command("packcool_bag.recorder_node", namespace, f"bag_path:={bag}"))
+        assert spin_until(ros_node, lambda: publisher.get_subscription_count() > 0, 60)
+        time.sleep(1.0)
+        sent = 0
+        start = time.monotonic()
+        while time.monotonic() - start < 3.0:
+            publisher.publish(PackState(episode=1, step=sent, dx=0.01, u=[float(sent)] * 101, w=[0.0] * 101))
+            sent += 1
+            rclpy.spin_once(ros_node, timeout_sec=0.002)
+        time.sleep(1.5)           # let the recorder receive and flush everything
+        rate = sent / 3.0
+        processes.stop(f"recorder_{how}", signal.SIGTERM if how == "term" else signal.SIGKILL)
+        results[how] = (bag, sent, rate)
+    bag, sent, _ = results["term"]
+    with Reader(bag) as reader:
+        assert reader.message_count == sent
+        (connection,) = [c for c in reader.connections if c.topic == f"{namespace}/state"]
+        assert connection.ext.offered_qos_profiles and connection.msgcount == sent
+    with open(next(bag.glob("*.mcap")), "rb") as handle:
+        decoded = [m for _, _, _, m in make_reader(handle, decoder_factories=[DecoderFactory()]).iter_decoded_messages()]
+    assert [m.step for m in decoded] == list(range(sent))
+    bag, sent, rate = results["kill"]
+    assert not (bag / "metadata.yaml").exists()
+    with open(next(bag.glob("*.mcap")), "rb") as handle:
+        steps = [m.step for _, _, _, m in NonSeekingReader(handle, decoder_factories=[DecoderFactory()]).iter_decoded_messages()]
+    assert steps == list(range(len(steps)))
+    assert len(steps) >= sent - rate * 1.0
+
+
+def test_several_sims_side_by_side_and_trainer_sees_every_transition_once(ros_node, processes, tmp_path):
+    namespaces = ["/p1", "/p2"]
+    listeners = [Listener(ros_node, ns) for ns in namespaces]
+    for ns in namespaces:
+        processes.start(f"sim{ns[1:]}", node_command("packcool_sim.sim_node", ns, "command_timeout:=300.0",
+                                                     f"clock_topic:={ns}/clock", node_file="sim.yaml"))
+    out = tmp_path / "training"
+    trainer = processes.start("trainer", node_command(
+        "packcool_trainer.trainer_node", "/", "algorithm:=ppo", "steps:=2048", "horizon:=512", "epochs:=2",
+        "minibatch_size:=128", f"out:={out}", "sims:=['/p1', '/p2']", "seed:=5"))
+    deadline = time.monotonic() + 240
+    while trainer.poll() is None and time.monotonic() < deadline:
+        rclpy.spin_once(ros_node, timeout_sec=0.05)
+    assert trainer.returncode == 0, processes.log("trainer")
+    spin_until(ros_node, lambda: False, 1.0)
+    log = np.load(out / "transitions.npy")
+    assert (out / "final.pt").exists()
+    for index, listener in enumerate(listeners):
+        taken = [tuple(row[1:]) for row in log if row[0] == index]
+        assert len(taken) == len(set(taken)), "duplicates"
+        episodes = sorted({e for e, _ in taken})
+        for episode in episodes:
+            steps = sorted(s for e, s in taken if e == episode)
+            assert steps == list(range(len(steps))), "gap in the steps"
+        published = {(s.episode, s.step) for s in listener.states if s.episode in episodes}
+        assert set(taken) <= published
+        assert len(taken) == 2048 // 2 + len(episodes)       # one per command, plus each episode's first state
+        listener.close()
