@@ -140,10 +140,10 @@ def test_watchdog_fail_safe_after_controller_kill_and_restart(ros_node, processe
     processes.running["controller"].send_signal(signal.SIGKILL)
     processes.running["controller"].wait()
     killed_at = len(listener.states)
-    assert spin_until(ros_node, lambda: sum(s.fail_safe for s in listener.states[killed_at:]) >= 3, 10)
+    assert spin_until(ros_node, lambda: len({s.step for s in listener.states[killed_at:] if s.fail_safe}) >= 3, 10)
     fail_safe = [s for s in listener.states[killed_at:] if s.fail_safe]
     assert all(s.sigma == 1.0 for s in fail_safe)
-    gaps = np.diff([s.header.stamp.sec + 1e-9 * s.header.stamp.nanosec for s in fail_safe])
+    fail_safe_steps = sorted({s.step for s in fail_safe})
     assert spin_until(ros_node, lambda: (d := listener.latest_diagnostic("sim")) is not None and d["_level"] == b"\x01", 5)
     processes.start("controller2", controller)
     restarted_at = len(listener.states)
@@ -151,7 +151,8 @@ def test_watchdog_fail_safe_after_controller_kill_and_restart(ros_node, processe
     tail = listener.states[-20:]
     assert not any(s.fail_safe for s in tail)
     assert all(np.all(np.isfinite(s.u)) for s in listener.states)
-    assert np.all(gaps > 0)
+    # the plant kept advancing under the fail-safe (retransmits of a waiting state share a step)
+    assert len(fail_safe_steps) >= 3 and np.all(np.diff(fail_safe_steps) == 1)
     listener.close()
 
 
@@ -179,7 +180,10 @@ def test_controller_rejects_malformed_states(ros_node, processes):
 
 
 def test_recorder_sigterm_finalises_and_sigkill_keeps_all_but_the_last_second(ros_node, processes, tmp_path):
-    from mcap.reader import NonSeekingReader, make_reader
+    from mcap.exceptions import EndOfFile
+    from mcap.reader import make_reader
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import StreamReader
     from mcap_ros2.decoder import DecoderFactory
     from rosbags.rosbag2 import Reader
 
@@ -211,8 +215,20 @@ def test_recorder_sigterm_finalises_and_sigkill_keeps_all_but_the_last_second(ro
     assert [m.step for m in decoded] == list(range(sent))
     bag, sent, rate = results["kill"]
     assert not (bag / "metadata.yaml").exists()
+    steps = []
+    decoders, schemas, channels = DecoderFactory(), {}, {}
     with open(next(bag.glob("*.mcap")), "rb") as handle:
-        steps = [m.step for _, _, _, m in NonSeekingReader(handle, decoder_factories=[DecoderFactory()]).iter_decoded_messages()]
+        try:                      # a killed writer leaves no footer: read record by record up to the cut
+            for record in StreamReader(handle).records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, Message) and channels[record.channel_id].topic == f"{namespace}/state":
+                    schema = schemas[channels[record.channel_id].schema_id]
+                    steps.append(decoders.decoder_for("cdr", schema)(record.data).step)
+        except EndOfFile:
+            pass
     assert steps == list(range(len(steps)))
     assert len(steps) >= sent - rate * 1.0
 
