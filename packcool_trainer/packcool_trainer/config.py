@@ -30,6 +30,7 @@ class TrainConfig:
     max_grad_norm: float = 0.5          # gradient clipping (CleanRL / SB3 default); our choice
     checkpoint_interval: int = 50       # updates between checkpoints
     critic_return_weight: float = 0.0   # HJB critics: weight of an extra GAE-return regression (paper: 0)
+    residual_scale: float = 100.0       # HJB residual x this before squaring (eq. HJBLoss2): 1/dt, rate units; our choice
 
     @property
     def n_steps(self) -> int:

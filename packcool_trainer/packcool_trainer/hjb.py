@@ -5,6 +5,11 @@ Choices where the paper is inconsistent (also listed in the README):
   gradient term: (gamma - 1) V + L + gamma dt [grad_u V . u_dot + grad_w V . (u - w)/R
   + max(0, -grad_w V . B W)]. The paper's eq. HJBLoss2 drops gamma, puts dt on two of the three
   gradient terms only and multiplies the square by dt; that mixes units, so we do not follow it.
+- Residual scale: the residual of one step is O((1 - gamma) V), about 1e-2 of the anchor terms,
+  so at weight 1 MSE_u and MSE_n dominate J and the critic stays nearly flat. We multiply the
+  residual by ``residual_scale`` = 1/dt before squaring (the continuous-time HJB in units of V
+  per second); on 300k-step runs this took the HJBPPO actor from worse than sigma = 0 to about
+  -2300 on held-out ICs. ``--residual-scale 1`` restores the paper's weighting.
 - Physics: u_dot and B W come from packcool_sim.plant.dynamics (+D u_xx, upwind w_x with the
   inlet value), the single source of the plant model.
 - Reward scale: L is the observed step reward times ``reward_scale``, the same scale the critic
@@ -52,7 +57,7 @@ def anchor_state(params: PlantParameters, dtype: torch.dtype = torch.float64) ->
 
 def hjb_losses(critic: Critic, observation: torch.Tensor, scaled_reward: torch.Tensor,
                params: PlantParameters, gamma: float, drift: torch.Tensor | None = None,
-               coolant_slope: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+               coolant_slope: torch.Tensor | None = None, residual_scale: float = 1.0) -> dict[str, torch.Tensor]:
     """MSE_f (eq. HJBLoss2), MSE_u (eq. HJBInitLoss), MSE_n (eq. HJBNeumannLoss) and their sum.
 
     The residual per sample is Theorem 1 with the sup over sigma solved in closed form:
@@ -70,7 +75,7 @@ def hjb_losses(critic: Critic, observation: torch.Tensor, scaled_reward: torch.T
     switch = (gradient_batch[:, nx:] * coolant_slope).sum(dim=-1)          # grad_W V . B W
     hamiltonian = (gradient_batch * drift).sum(dim=-1) + torch.relu(-switch)   # sup over sigma in [0, 1]
     residual = (gamma - 1.0) * value_batch + scaled_reward + gamma * params.dt * hamiltonian
-    mse_f = residual.square().mean()
+    mse_f = (residual_scale * residual).square().mean()
     mse_u = value[batch:].square().mean()
     mse_n = gradient[batch:].square().sum()
     return {"total": mse_f + mse_u + mse_n, "mse_f": mse_f, "mse_u": mse_u, "mse_n": mse_n,

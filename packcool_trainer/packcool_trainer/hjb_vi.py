@@ -24,7 +24,7 @@ def critic_hjb_step(critic: Critic, optimizer: torch.optim.Optimizer, batch: dic
                     params: PlantParameters, config: TrainConfig) -> dict[str, float]:
     """One gradient step on J(phi) = MSE_f + MSE_u + MSE_n (Algorithm 1 step 3-4, Algorithm 2 step 7-8)."""
     losses = hjb_losses(critic, batch["observations"], batch["rewards"], params, config.gamma,
-                        batch["drift"], batch["coolant_slope"])
+                        batch["drift"], batch["coolant_slope"], config.residual_scale)
     total = losses["total"]
     if config.critic_return_weight > 0.0:   # optional TD(lambda) regression next to the HJB terms
         total = total + config.critic_return_weight * 0.5 * (critic(batch["observations"]) - batch["returns"]).square().mean()

@@ -273,6 +273,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoint-interval", type=int, default=TrainConfig.checkpoint_interval)
     parser.add_argument("--critic-return-weight", type=float, default=TrainConfig.critic_return_weight,
                         help="HJB critics: add this weight x MSE to the GAE returns (paper: 0)")
+    parser.add_argument("--residual-scale", type=float, default=TrainConfig.residual_scale,
+                        help="HJB critics: multiply the residual of eq. HJBLoss2 by this before squaring")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1 is fastest for 2x64 MLPs)")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--no-tensorboard", action="store_true")
@@ -281,7 +283,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         params = load_plant(args.config)
         config = TrainConfig(n_envs=args.n_envs, checkpoint_interval=args.checkpoint_interval,
-                             critic_return_weight=args.critic_return_weight)
+                             critic_return_weight=args.critic_return_weight,
+                             residual_scale=args.residual_scale)
         config.validate()
         trainer = train(args.algo, args.seed, args.steps, args.out, params, config, resume=args.resume,
                         progress=not args.no_progress, tensorboard=not args.no_tensorboard)
