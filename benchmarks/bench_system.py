@@ -2,10 +2,13 @@
 
     python benchmarks/bench_system.py [--lockstep-steps 5000] [--realtime-seconds 10]
 
-1. lockstep: sim + PI controller + recorder as separate processes; steps/s over the run and the
-   state-to-command latency (state received -> its command received, both seen by this process).
-2. realtime at 100 Hz and 1 kHz (rate x real-time factor): steps published against steps expected,
-   and the sim's own missed-tick count from /diagnostics.
+1. lockstep: sim + PI controller + recorder as separate processes; steps/s over the run (from
+   the episode summaries) and the state-to-command latency the sim measures (state published ->
+   its command received), p50 / p99 from the sim's /diagnostics.
+2. realtime at 100 Hz and 1 kHz (rate x real-time factor): steps done against steps expected over
+   the interval between two diagnostics messages; how many steps the sim did late (a late timer
+   tick catches up) and dropped (more than 10 steps behind).
+This process listens only to low-rate topics, so it adds no load at the step rate.
 """
 
 from __future__ import annotations
@@ -56,118 +59,116 @@ class Group:
                 process.kill()
 
 
-def spin_for(rclpy, ros_node, seconds: float, until=lambda: False) -> None:
+def spin_for(executor, seconds: float, until=lambda: False) -> None:
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline and not until():
-        rclpy.spin_once(ros_node, timeout_sec=0.01)
+        executor.spin_once(timeout_sec=0.05)
 
 
-def lockstep(rclpy, ros_node, logs: Path, steps: int) -> dict[str, float]:
-    from packcool_msgs.msg import CoolingCommand, PackState
+class SimWatcher:
+    """Follows one sim through its low-rate topics only (episode summaries, /diagnostics), so that
+    the benchmark adds no load at the step rate."""
 
-    from packcool_sim.ros_common import COMMAND_QOS, STATE_QOS
+    def __init__(self, ros_node, namespace: str) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from packcool_msgs.msg import EpisodeSummary
 
+        from packcool_sim.ros_common import DIAGNOSTICS_QOS, LATCHED_QOS
+
+        self.namespace, self.ros_node = namespace, ros_node
+        self.summaries: list[tuple[float, int]] = []            # (arrival, episode)
+        self.diagnostics: list[tuple[float, dict[str, str]]] = []  # (arrival, values)
+        self.subscriptions = [
+            ros_node.create_subscription(EpisodeSummary, f"{namespace}/episode", self.on_summary, LATCHED_QOS),
+            ros_node.create_subscription(DiagnosticArray, "/diagnostics", self.on_diagnostics, DIAGNOSTICS_QOS)]
+
+    def on_summary(self, message) -> None:
+        self.summaries.append((time.perf_counter(), message.episode))
+
+    def on_diagnostics(self, message) -> None:
+        for status in message.status:
+            if status.name == f"{self.namespace}/sim":
+                self.diagnostics.append((time.perf_counter(), {kv.key: kv.value for kv in status.values}))
+
+    def close(self) -> None:
+        for subscription in self.subscriptions:
+            self.ros_node.destroy_subscription(subscription)
+
+
+def lockstep(executor, ros_node, logs: Path, steps: int) -> dict[str, float]:
     namespace = "/bench_lockstep"
-    state_seen: dict[tuple[int, int], float] = {}
-    latencies: list[float] = []
-
-    def on_state(message: PackState) -> None:
-        state_seen.setdefault((message.episode, message.step), time.perf_counter())
-
-    def on_command(message: CoolingCommand) -> None:
-        sent = state_seen.get((message.episode, message.step))
-        if sent is not None:
-            latencies.append(time.perf_counter() - sent)
-
-    subscriptions = [ros_node.create_subscription(PackState, f"{namespace}/state", on_state, STATE_QOS),
-                     ros_node.create_subscription(CoolingCommand, f"{namespace}/cooling_command", on_command, COMMAND_QOS)]
+    episodes = max(2, int(np.ceil(steps / 1000)) + 1)
+    watcher = SimWatcher(ros_node, namespace)
     group = Group(logs)
-    episodes = max(1, int(np.ceil(steps / 1000)))
     group.start("recorder", node("packcool_bag.recorder_node", namespace, None, bag_path=str(logs / "bag")))
     group.start("controller", node("packcool_controller.controller_node", namespace, "controller.yaml", policy="pi"))
     time.sleep(1.5)
     group.start("sim", node("packcool_sim.sim_node", namespace, "sim.yaml", mode="lockstep", episodes=episodes))
-    spin_for(rclpy, ros_node, 60, until=lambda: len(state_seen) > 0)
-    spin_for(rclpy, ros_node, 600, until=lambda: len(state_seen) >= episodes * 1001)
+    spin_for(executor, 600, until=lambda: len(watcher.summaries) >= episodes)
+    first_diagnostics = len(watcher.diagnostics)
+    spin_for(executor, 3.0, until=lambda: len(watcher.diagnostics) > first_diagnostics)
     group.stop()
-    for subscription in subscriptions:
-        ros_node.destroy_subscription(subscription)
-    times = np.sort(np.fromiter(state_seen.values(), dtype=float))
-    latency = np.asarray(latencies) * 1e3
-    return {"steps": len(times) - episodes, "seconds": times[-1] - times[0],
-            "steps_per_s": (len(times) - episodes) / (times[-1] - times[0]),
-            "latency_p50_ms": float(np.percentile(latency, 50)), "latency_p99_ms": float(np.percentile(latency, 99))}
+    watcher.close()
+    (start, _), (end, _) = watcher.summaries[0], watcher.summaries[-1]    # episode 0 is warm-up
+    measured = (episodes - 1) * 1000
+    values = watcher.diagnostics[-1][1]
+    return {"steps": measured, "seconds": end - start, "steps_per_s": measured / (end - start),
+            "latency_p50_ms": float(values["command_latency_p50_ms"]),
+            "latency_p99_ms": float(values["command_latency_p99_ms"])}
 
 
-def realtime(rclpy, ros_node, logs: Path, rate: float, seconds: float) -> dict[str, float]:
-    from diagnostic_msgs.msg import DiagnosticArray
-    from packcool_msgs.msg import PackState
-
-    from packcool_sim.ros_common import DIAGNOSTICS_QOS, STATE_QOS
-
+def realtime(executor, ros_node, logs: Path, rate: float, seconds: float) -> dict[str, float]:
     namespace = f"/bench_rt{int(rate)}"
-    steps: set[tuple[int, int]] = set()
-    first: list[float] = []
-    missed: list[int] = []
-
-    def on_state(message: PackState) -> None:
-        if not first:
-            first.append(time.perf_counter())
-        steps.add((message.episode, message.step))
-
-    def on_diagnostics(message: DiagnosticArray) -> None:
-        for status in message.status:
-            if namespace in status.name or status.name.endswith("sim"):
-                values = {kv.key: kv.value for kv in status.values}
-                if "missed_ticks" in values and namespace.strip("/") in status.name:
-                    missed.append(int(values["missed_ticks"]))
-
-    subscriptions = [ros_node.create_subscription(PackState, f"{namespace}/state", on_state, STATE_QOS),
-                     ros_node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, DIAGNOSTICS_QOS)]
+    watcher = SimWatcher(ros_node, namespace)
     group = Group(logs)
     group.start("controller_rt", node("packcool_controller.controller_node", namespace, "controller.yaml", policy="pi"))
     time.sleep(1.5)
-    episodes = int(np.ceil(rate * (seconds + 5) / 1000)) + 1
+    episodes = int(np.ceil(rate * (seconds + 10) / 1000)) + 1
     group.start("sim_rt", node("packcool_sim.sim_node", namespace, "sim.yaml", mode="realtime", rate=float(rate),
                                episodes=episodes))
-    spin_for(rclpy, ros_node, 60, until=lambda: bool(first))
-    spin_for(rclpy, ros_node, 3.0)                        # settle past start-up
-    start_steps, start = len(steps), time.perf_counter()
-    start_missed = missed[-1] if missed else 0
-    spin_for(rclpy, ros_node, seconds)
-    elapsed, received = time.perf_counter() - start, len(steps) - start_steps
-    spin_for(rclpy, ros_node, 1.2)                        # one more diagnostics message
+    spin_for(executor, 60, until=lambda: any(int(v["total_steps"]) > rate for _, v in watcher.diagnostics))
+    begin = len(watcher.diagnostics) - 1
+    spin_for(executor, seconds + 1.5, until=lambda: watcher.diagnostics[-1][0] - watcher.diagnostics[begin][0] >= seconds)
     group.stop()
-    for subscription in subscriptions:
-        ros_node.destroy_subscription(subscription)
-    expected = rate * elapsed
-    return {"rate": rate, "expected": expected, "received": received,
-            "missed_pct": 100.0 * max(0.0, expected - received) / expected,
-            "sim_missed_ticks": (missed[-1] - start_missed) if missed else -1}
+    watcher.close()
+    (t0, v0), (t1, v1) = watcher.diagnostics[begin], watcher.diagnostics[-1]
+    expected, done = rate * (t1 - t0), int(v1["total_steps"]) - int(v0["total_steps"])
+    return {"rate": rate, "seconds": t1 - t0, "expected": expected, "done": done,
+            "missed_pct": 100.0 * max(0.0, expected - done) / expected,
+            "late": int(v1["late_steps"]) - int(v0["late_steps"]),
+            "dropped": int(v1["missed_steps"]) - int(v0["missed_steps"])}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--lockstep-steps", type=int, default=5000)
     parser.add_argument("--realtime-seconds", type=float, default=10.0)
+    parser.add_argument("--logs", type=Path, help="keep the node logs and the bag in this folder")
     args = parser.parse_args()
     os.environ.setdefault("ROS_DOMAIN_ID", "43")
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     import rclpy
 
-    rclpy.init()
-    ros_node = rclpy.create_node("bench_system")
+    from rclpy.signals import SignalHandlerOptions
+
+    from packcool_sim.ros_common import NODE_OPTIONS
+
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)   # Ctrl-C: Python's KeyboardInterrupt
+    ros_node = rclpy.create_node("bench_system", **NODE_OPTIONS)
+    executor = rclpy.executors.SingleThreadedExecutor()
+    executor.add_node(ros_node)
     with tempfile.TemporaryDirectory() as folder:
-        logs = Path(folder)
-        result = lockstep(rclpy, ros_node, logs, args.lockstep_steps)
+        logs = args.logs or Path(folder)
+        logs.mkdir(parents=True, exist_ok=True)
+        result = lockstep(executor, ros_node, logs, args.lockstep_steps)
         print(f"lockstep, sim + PI controller + recorder: {result['steps']} steps in {result['seconds']:.2f} s = "
               f"{result['steps_per_s']:.0f} steps/s; state-to-command latency p50 {result['latency_p50_ms']:.2f} ms, "
               f"p99 {result['latency_p99_ms']:.2f} ms", flush=True)
         for rate in (100.0, 1000.0):
-            result = realtime(rclpy, ros_node, logs, rate, args.realtime_seconds)
-            print(f"realtime {rate:.0f} Hz: {result['received']} of {result['expected']:.0f} expected steps in "
-                  f"{args.realtime_seconds:.0f} s, missed {result['missed_pct']:.2f}% "
-                  f"(sim's missed-tick count {result['sim_missed_ticks']})", flush=True)
+            result = realtime(executor, ros_node, logs, rate, args.realtime_seconds)
+            print(f"realtime {rate:.0f} Hz: {result['done']} of {result['expected']:.0f} expected steps in "
+                  f"{result['seconds']:.1f} s, missed {result['missed_pct']:.2f}% "
+                  f"({result['late']} steps caught up late, {result['dropped']} dropped)", flush=True)
     ros_node.destroy_node()
     rclpy.try_shutdown()
 

@@ -24,7 +24,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosgraph_msgs.msg import Clock
 
 from packcool_bag.typestore import packcool_typestore
-from packcool_sim.ros_common import (CLOCK_QOS, COMMAND_QOS, DIAGNOSTICS_QOS, LATCHED_QOS, STATE_QOS,
+from packcool_sim.ros_common import (CLOCK_QOS, COMMAND_QOS, DIAGNOSTICS_QOS, LATCHED_QOS, NODE_OPTIONS, STATE_QOS,
                                      NodeConfigError, declare, run_node)
 
 # relative topic name -> (message class, ROS type name, QoS the publishers offer)
@@ -37,6 +37,11 @@ TOPICS = {
     "/diagnostics": (DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", DIAGNOSTICS_QOS),
     "/clock": (Clock, "rosgraph_msgs/msg/Clock", CLOCK_QOS),
 }
+
+
+# /clock repeats the state stamps (sim time) once per step; recording it would cost the recorder a
+# third more work at the step rate for no information. Add it with -p topics:=[..., /clock].
+DEFAULT_TOPICS = [name for name in TOPICS if name != "/clock"]
 
 
 def bag_qos(profile: QoSProfile) -> Qos:
@@ -53,11 +58,11 @@ def bag_qos(profile: QoSProfile) -> Qos:
 
 class RecorderNode(Node):
     def __init__(self) -> None:
-        super().__init__("recorder")
+        super().__init__("recorder", **NODE_OPTIONS)
         default_path = Path("runs") / "bags" / datetime.now().strftime("%Y%m%d-%H%M%S")
         self.bag_path = Path(declare(self, "bag_path", str(default_path), "rosbag2 folder to create (must not exist)"))
         self.flush_interval = declare(self, "flush_interval", 0.25, "seconds between chunk flushes", (0.01, 60.0))
-        names = declare(self, "topics", list(TOPICS), "topics to record (relative names resolve in the namespace)")
+        names = declare(self, "topics", DEFAULT_TOPICS, "topics to record (relative names resolve in the namespace)")
         unknown = [name for name in names if name not in TOPICS]
         if unknown:
             raise NodeConfigError(f"parameter topics: unknown topic(s) {unknown}; known: {list(TOPICS)}")

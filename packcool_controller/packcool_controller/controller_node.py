@@ -22,7 +22,7 @@ from rclpy.node import Node
 from packcool_controller.checkpoint import CheckpointError
 from packcool_controller.policies import POLICY_NAMES, make_policy
 from packcool_sim.ros_common import (COMMAND_QOS, DIAGNOSTIC_ERROR, DIAGNOSTIC_OK, DIAGNOSTIC_WARN, DIAGNOSTICS_QOS,
-                                     LATCHED_QOS, STATE_QOS, NodeConfigError, declare, declare_plant_parameters,
+                                     LATCHED_QOS, NODE_OPTIONS, STATE_QOS, NodeConfigError, declare, declare_plant_parameters,
                                      diagnostic_array, run_node)
 
 
@@ -30,7 +30,7 @@ class ControllerNode(Node):
     """A thin shell: message in, policy call, message out."""
 
     def __init__(self) -> None:
-        super().__init__("controller")
+        super().__init__("controller", **NODE_OPTIONS)
         self.params = declare_plant_parameters(self)
         self.policy_name = declare(self, "policy", "hjbppo", f"one of {', '.join(POLICY_NAMES)}")
         self.checkpoint = declare(self, "checkpoint", "", "checkpoint file; empty = the shipped one")
@@ -41,6 +41,7 @@ class ControllerNode(Node):
             raise NodeConfigError(f"parameter policy must be one of {POLICY_NAMES}, got {self.policy_name!r}")
         self.policy = self._load(self.checkpoint or None)
         self.command_publisher = self.create_publisher(CoolingCommand, "cooling_command", COMMAND_QOS)
+        self.command = CoolingCommand()   # reused for every answer (fields overwritten)
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
         self.create_subscription(PackState, "state", self.on_state, STATE_QOS)
         self.create_subscription(CheckpointAnnouncement, "checkpoint", self.on_checkpoint, LATCHED_QOS)
@@ -105,7 +106,7 @@ class ControllerNode(Node):
         sigma = float(np.asarray(self.policy(u[None], w[None])).reshape(-1)[0])
         if not np.isfinite(sigma):
             return self._reject("policy produced a non-finite sigma")
-        command = CoolingCommand()
+        command = self.command
         command.header.stamp = message.header.stamp
         command.episode, command.step = message.episode, message.step
         command.sigma = min(max(sigma, 0.0), 1.0)

@@ -324,17 +324,38 @@ def _step_one(u, w, sigma, u_out, w_out, D, R, U, k, linear, dt, dx, exact_inlet
 
 
 @numba.njit(cache=True, nogil=True)
-def _step_batch_serial(u, w, sigma, u_out, w_out, iterations, D, R, U, k, linear, dt, dx, exact, tol, max_iter):
+def _finish_one(u_out, w_out, iterations, dx, limit):
+    """Reward -dx sum u^2 and the terminated flag of one plant; a blown-up state is made finite."""
+    total = 0.0
+    blown = iterations < 0
+    for i in range(u_out.shape[0]):
+        if not (abs(u_out[i]) <= limit and abs(w_out[i]) <= limit):     # also catches NaN
+            blown = True
+    if blown:
+        for i in range(u_out.shape[0]):
+            u_out[i] = min(max(u_out[i], -limit), limit) if u_out[i] == u_out[i] else limit
+            w_out[i] = min(max(w_out[i], -limit), limit) if w_out[i] == w_out[i] else limit
+    for i in range(u_out.shape[0]):
+        total += u_out[i] * u_out[i]
+    return -dx * total, blown
+
+
+@numba.njit(cache=True, nogil=True)
+def _step_batch_serial(u, w, sigma, u_out, w_out, iterations, rewards, terminated, limit,
+                       D, R, U, k, linear, dt, dx, exact, tol, max_iter):
     for p in range(u.shape[0]):
         iterations[p] = _step_one(u[p], w[p], sigma[p], u_out[p], w_out[p],
                                   D, R, U, k, linear, dt, dx, exact, tol, max_iter)
+        rewards[p], terminated[p] = _finish_one(u_out[p], w_out[p], iterations[p], dx, limit)
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
-def _step_batch_parallel(u, w, sigma, u_out, w_out, iterations, D, R, U, k, linear, dt, dx, exact, tol, max_iter):
+def _step_batch_parallel(u, w, sigma, u_out, w_out, iterations, rewards, terminated, limit,
+                         D, R, U, k, linear, dt, dx, exact, tol, max_iter):
     for p in numba.prange(u.shape[0]):
         iterations[p] = _step_one(u[p], w[p], sigma[p], u_out[p], w_out[p],
                                   D, R, U, k, linear, dt, dx, exact, tol, max_iter)
+        rewards[p], terminated[p] = _finish_one(u_out[p], w_out[p], iterations[p], dx, limit)
 
 
 PARALLEL_BATCH_THRESHOLD = 64   # below this, thread start-up costs more than it saves
@@ -357,6 +378,14 @@ class Stepper:
 
     def step(self, u: np.ndarray, w: np.ndarray, sigma: np.ndarray,
              out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        result = self.advance(u, w, sigma, out)
+        if np.ndim(u) == 1:
+            return result.u[0], result.w[0], result.newton_iterations
+        return result.u, result.w, result.newton_iterations
+
+    def advance(self, u: np.ndarray, w: np.ndarray, sigma: np.ndarray,
+                out: tuple[np.ndarray, np.ndarray] | None = None) -> "Transition":
+        """One step of a (B, nx) or (nx,) batch with reward and blow-up checks fused into the kernel."""
         u = np.ascontiguousarray(u, dtype=np.float64)
         w = np.ascontiguousarray(w, dtype=np.float64)
         single = u.ndim == 1
@@ -371,26 +400,14 @@ class Stepper:
             u_out, w_out = np.empty_like(u), np.empty_like(w)
         else:
             u_out, w_out = out
-        iterations = np.empty(u.shape[0], dtype=np.int64)
-        kernel = _step_batch_parallel if u.shape[0] >= PARALLEL_BATCH_THRESHOLD else _step_batch_serial
-        kernel(u, w, sigma, u_out, w_out, iterations, *self._scalars)
-        if single:
-            return u_out[0], w_out[0], iterations
-        return u_out, w_out, iterations
-
-
-def is_blown_up(u: np.ndarray, w: np.ndarray, params: PlantParameters) -> np.ndarray:
-    """True per plant where a field is non-finite or |u| or |w| exceeds the blow-up limit."""
-    finite = np.all(np.isfinite(u), axis=-1) & np.all(np.isfinite(w), axis=-1)
-    with np.errstate(invalid="ignore"):
-        bounded = np.all(np.abs(u) <= params.blowup_limit, axis=-1) & np.all(np.abs(w) <= params.blowup_limit, axis=-1)
-    return ~(finite & bounded)
-
-
-def sanitise(field: np.ndarray, params: PlantParameters) -> np.ndarray:
-    """Replace non-finite values and clip to +-blowup_limit, so a blown-up state is still finite."""
-    limit = params.blowup_limit
-    return np.clip(np.nan_to_num(field, nan=limit, posinf=limit, neginf=-limit), -limit, limit)
+        batch = u.shape[0]
+        iterations = np.empty(batch, dtype=np.int64)
+        rewards = np.empty(batch)
+        terminated = np.empty(batch, dtype=np.bool_)
+        kernel = _step_batch_parallel if batch >= PARALLEL_BATCH_THRESHOLD else _step_batch_serial
+        kernel(u, w, sigma, u_out, w_out, iterations, rewards, terminated, float(self.params.blowup_limit),
+               *self._scalars)
+        return Transition(u_out, w_out, rewards, terminated, iterations)
 
 
 @dataclass
@@ -406,11 +423,4 @@ class Transition:
 
 def transition(stepper: Stepper, u: np.ndarray, w: np.ndarray, sigma: np.ndarray) -> Transition:
     """Step, then end blown-up or unconverged plants as terminated with a finite state and reward."""
-    params = stepper.params
-    with np.errstate(over="ignore", invalid="ignore"):
-        u_next, w_next, iterations = stepper.step(u, w, sigma)
-    u_next, w_next = np.atleast_2d(u_next), np.atleast_2d(w_next)
-    terminated = is_blown_up(u_next, w_next, params) | (iterations < 0)
-    if np.any(terminated):
-        u_next, w_next = sanitise(u_next, params), sanitise(w_next, params)
-    return Transition(u_next, w_next, reward(u_next, params), terminated, iterations)
+    return stepper.advance(u, w, sigma)

@@ -15,6 +15,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from packcool_sim.plant import PlantConfigError, PlantParameters
@@ -49,6 +50,13 @@ _PLANT_DESCRIPTORS: dict[str, tuple[str, tuple[float, float] | None]] = {
     "newton_max_iterations": ("Newton iteration cap", (1, 1000)),
     "blowup_limit": ("|u| above this terminates the episode", (1e-6, 1e12)),
 }
+
+
+# Parameters come from the YAML files and the command line at start-up; the nodes do not support
+# changing them at run time, so the parameter and type-description services stay off. Each service
+# is one more entity in every executor wait, and the lockstep loop waits twice per step.
+NODE_OPTIONS = {"start_parameter_services": False,
+                "parameter_overrides": [Parameter("start_type_description_service", value=False)]}
 
 
 class NodeConfigError(ValueError):

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections import deque
 
 import numpy as np
 from packcool_msgs.msg import CoolingCommand, EpisodeSummary, PackState
@@ -26,17 +27,21 @@ from diagnostic_msgs.msg import DiagnosticArray
 
 from packcool_sim.plant import Stepper, initial_state, sample_coefficients, transition
 from packcool_sim.ros_common import (CLOCK_QOS, COMMAND_QOS, DIAGNOSTIC_OK, DIAGNOSTIC_WARN, DIAGNOSTICS_QOS,
-                                     LATCHED_QOS, STATE_QOS, NodeConfigError, declare, declare_plant_parameters,
+                                     LATCHED_QOS, NODE_OPTIONS, STATE_QOS, NodeConfigError, declare, declare_plant_parameters,
                                      diagnostic_array, float_array, run_node)
 
 MODES = ("lockstep", "realtime")
+
+
+MAX_CATCH_UP = 10       # realtime: most steps one timer tick may do to catch up with wall time
+LATENCY_WINDOW = 5000   # commands kept for the latency percentiles in /diagnostics
 
 
 class SimNode(Node):
     """One simulated pack; several run side by side under different namespaces."""
 
     def __init__(self) -> None:
-        super().__init__("sim")
+        super().__init__("sim", **NODE_OPTIONS)
         self.params = declare_plant_parameters(self)
         self.mode = declare(self, "mode", "lockstep", "lockstep or realtime")
         if self.mode not in MODES:
@@ -57,6 +62,10 @@ class SimNode(Node):
         self.startup_grace = declare(self, "startup_grace", 30.0,
                                      "wall seconds the watchdog waits for the very first command", (0.0, 3600.0))
         self.stepper = Stepper(self.params)
+        self.state_message = PackState(dt=self.params.dt, x0=0.0, dx=self.params.dx, plant=self.plant_name,
+                                       plant_parameters=[self.params.diffusion, self.params.resistance,
+                                                         self.params.inlet_temperature, self.params.heat_rate])
+        self.state_message.header.frame_id = self.plant_name
         self.state_publisher = self.create_publisher(PackState, "state", STATE_QOS)
         self.episode_publisher = self.create_publisher(EpisodeSummary, "episode", LATCHED_QOS)
         self.clock_publisher = self.create_publisher(Clock, self.clock_topic, CLOCK_QOS)
@@ -68,7 +77,8 @@ class SimNode(Node):
         self.rejected_total = 0
         self.fail_safe_total = 0
         self.fail_safe_active = False
-        self.missed_ticks = 0
+        self.late_steps = 0      # realtime: steps done after their deadline (caught up)
+        self.missed_steps = 0    # realtime: steps dropped, more than MAX_CATCH_UP behind
         self.finished = False
         self.last_command_wall = time.monotonic()
         self.state_published_wall = time.monotonic()
@@ -77,13 +87,14 @@ class SimNode(Node):
         self.started_wall = time.monotonic()
         self.commands_seen = False
         self.latest_policy = ""
+        self.command_latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)   # lockstep: state -> command [s]
         self._start_episode(self.base_seed, None)
         self.create_timer(1.0, self.publish_diagnostics)
         if self.mode == "lockstep":
             self.create_timer(min(self.command_timeout / 4.0, self.retransmit_interval / 2.0, 0.05), self.lockstep_watchdog)
         else:
             self.tick_period = 1.0 / (self.rate * self.real_time_factor)
-            self.last_tick_wall = time.monotonic()
+            self.realtime_origin, self.realtime_steps = time.monotonic(), 0
             self.create_timer(self.tick_period, self.realtime_tick)
         self.get_logger().info(f"sim ready: mode {self.mode}, nx {self.params.nx}, dt {self.params.dt}, "
                                f"inlet {self.params.inlet}, fail-safe sigma {self.fail_safe_sigma}")
@@ -109,29 +120,26 @@ class SimNode(Node):
         self.publish_state()
 
     def _state_message(self) -> PackState:
-        message = PackState()
+        """The current state as a PackState; one message object is reused (its fields are overwritten)."""
+        message = self.state_message
         sim_time = self.total_steps * self.params.dt
         message.header.stamp.sec = int(sim_time)
         message.header.stamp.nanosec = int(round((sim_time - int(sim_time)) * 1e9)) % 1_000_000_000
-        message.header.frame_id = self.plant_name
         message.episode, message.step = self.episode, self.step
-        message.t, message.dt = self.step * self.params.dt, self.params.dt
-        message.x0, message.dx = 0.0, self.params.dx
+        message.t = self.step * self.params.dt
         message.u, message.w = float_array(self.u), float_array(self.w)
         message.sigma, message.reward = self.last_sigma, self.last_reward
         message.terminated, message.truncated, message.fail_safe = self.terminated, self.truncated, self.last_fail_safe
-        message.plant = self.plant_name
-        message.plant_parameters = [self.params.diffusion, self.params.resistance, self.params.inlet_temperature,
-                                    self.params.heat_rate]
         return message
 
     def publish_state(self) -> PackState:
         message = self._state_message()
         self.state_publisher.publish(message)
         self.state_published_wall = time.monotonic()
-        clock = Clock()
-        clock.clock = message.header.stamp
-        self.clock_publisher.publish(clock)
+        if self.clock_publisher.get_subscription_count():   # sim time for whoever uses it
+            clock = Clock()
+            clock.clock = message.header.stamp
+            self.clock_publisher.publish(clock)
         return message
 
     def advance(self, sigma: float, fail_safe: bool) -> None:
@@ -199,6 +207,7 @@ class SimNode(Node):
             self.fail_safe_active = False
             self.get_logger().info("valid commands again: leaving fail-safe")
         if self.mode == "lockstep":
+            self.command_latencies.append(time.monotonic() - self.state_published_wall)
             self.advance(sigma, fail_safe=False)
 
     def _trip_watchdog(self) -> None:
@@ -227,18 +236,29 @@ class SimNode(Node):
         self.advance(self.fail_safe_sigma, fail_safe=True)
 
     def realtime_tick(self) -> None:
+        """Do every step whose deadline has passed: sim time stays locked to wall time x factor.
+
+        A late timer tick catches up (those steps count as ``late_steps``); more than
+        MAX_CATCH_UP steps behind, the backlog is dropped (``missed_steps``) and the clock re-based.
+        """
         now = time.monotonic()
-        late = now - self.last_tick_wall
-        if late > 1.5 * self.tick_period:
-            self.missed_ticks += int(late / self.tick_period) - 1
-        self.last_tick_wall = now
         if self._in_startup_grace():
+            self.realtime_origin, self.realtime_steps = now, 0
             return
-        if self.latest_sigma is None or now - self.last_command_wall > self.command_timeout:
-            self._trip_watchdog()
-            self.advance(self.fail_safe_sigma, fail_safe=True)
-        else:
-            self.advance(self.latest_sigma, fail_safe=False)
+        due = round((now - self.realtime_origin) / self.tick_period) - self.realtime_steps   # jitter < half a tick
+        if due > MAX_CATCH_UP:
+            self.missed_steps += due - MAX_CATCH_UP
+            self.realtime_steps += due - MAX_CATCH_UP
+            due = MAX_CATCH_UP
+        if due > 1:
+            self.late_steps += due - 1
+        for _ in range(due):
+            self.realtime_steps += 1
+            if self.latest_sigma is None or now - self.last_command_wall > self.command_timeout:
+                self._trip_watchdog()
+                self.advance(self.fail_safe_sigma, fail_safe=True)
+            else:
+                self.advance(self.latest_sigma, fail_safe=False)
 
     # ------------------------------------------------------------------ reset service
     def on_reset(self, request: ResetEpisode.Request, response: ResetEpisode.Response) -> ResetEpisode.Response:
@@ -265,11 +285,14 @@ class SimNode(Node):
         text = f"fail-safe sigma {self.fail_safe_sigma} applied: no valid command" if self.fail_safe_active else "running"
         if self.finished:
             text = "finished"
-        self.diagnostics_publisher.publish(diagnostic_array(self, f"{self.get_fully_qualified_name()}", level, text, {
-            "mode": self.mode, "episode": self.episode, "step": self.step, "total_steps": self.total_steps,
-            "rejected_commands": self.rejected_total, "fail_safe_steps": self.fail_safe_total,
-            "missed_ticks": self.missed_ticks, "fail_safe_active": self.fail_safe_active,
-        }))
+        values = {"mode": self.mode, "episode": self.episode, "step": self.step, "total_steps": self.total_steps,
+                  "rejected_commands": self.rejected_total, "fail_safe_steps": self.fail_safe_total,
+                  "late_steps": self.late_steps, "missed_steps": self.missed_steps, "fail_safe_active": self.fail_safe_active}
+        if self.command_latencies:
+            latency_ms = 1e3 * np.asarray(self.command_latencies)
+            values["command_latency_p50_ms"] = f"{np.percentile(latency_ms, 50):.3f}"
+            values["command_latency_p99_ms"] = f"{np.percentile(latency_ms, 99):.3f}"
+        self.diagnostics_publisher.publish(diagnostic_array(self, self.get_fully_qualified_name(), level, text, values))
 
 
 def main(args: list[str] | None = None) -> None:

@@ -19,7 +19,7 @@ from packcool_msgs.msg import CheckpointAnnouncement, TrainingStats
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
-from packcool_sim.ros_common import LATCHED_QOS, STATE_QOS, NodeConfigError, declare, declare_plant_parameters
+from packcool_sim.ros_common import LATCHED_QOS, NODE_OPTIONS, STATE_QOS, NodeConfigError, declare, declare_plant_parameters
 from packcool_trainer.config import TrainConfig
 from packcool_trainer.ros_source import RolloutError, RosRolloutSource
 from packcool_trainer.train import ALGORITHM_CLASSES, Trainer
@@ -27,7 +27,7 @@ from packcool_trainer.train import ALGORITHM_CLASSES, Trainer
 
 class TrainerNode(Node):
     def __init__(self) -> None:
-        super().__init__("trainer")
+        super().__init__("trainer", **NODE_OPTIONS)
         self.params = declare_plant_parameters(self)
         self.algorithm = declare(self, "algorithm", "hjbppo", "ppo, hjb-vi or hjbppo")
         if self.algorithm not in ALGORITHM_CLASSES:
