@@ -73,11 +73,13 @@ def figures(out: Path, seeds: int) -> None:
     params = load_plant()
     curves = {}
     for algorithm in ALGORITHMS:
-        runs = [episode_rewards(run_dir(out, algorithm, s)) for s in range(seeds) if (run_dir(out, algorithm, s) / "episodes.csv").exists()]
+        runs = [episode_rewards(run_dir(out, algorithm, s)) for s in range(seeds)
+                if (run_dir(out, algorithm, s) / "final.pt").exists()]      # finished runs only
         if runs:
             length = min(len(r) for r in runs)
             curves[LABELS[algorithm]] = np.stack([r[:length] for r in runs])
-    save_figure(reward_curves_figure(curves, title=f"Reward curves, {seeds} seeds (training episodes, random ICs)"),
+    done = {label: len(runs) for label, runs in curves.items()}
+    save_figure(reward_curves_figure(curves, title=f"Reward curves, seeds finished: {done} (training episodes, random ICs)"),
                 docs / "reward_curves.png")
     ics = load_initial_conditions(REPO / "tests" / "data" / "ics_public.npz")
     report: dict[str, dict] = {}
@@ -89,6 +91,11 @@ def figures(out: Path, seeds: int) -> None:
                 policy = make_policy(algorithm, params, checkpoint)
                 scores[seed] = evaluate_policy(policy, ics, params).mean
         report[algorithm] = {"per_seed": scores, "mean": float(np.mean(list(scores.values()))) if scores else None}
+        if algorithm == "hjbppo":      # the same checkpoints' critic, acting greedily (the paper's controller)
+            greedy = {seed: evaluate_policy(make_policy("hjb-greedy", params, run_dir(out, algorithm, seed) / "final.pt"),
+                                            ics, params).mean for seed in scores}
+            report["hjbppo-greedy"] = {"per_seed": greedy,
+                                       "mean": float(np.mean(list(greedy.values()))) if greedy else None}
         checkpoint = run_dir(out, algorithm, 0) / "final.pt"
         if checkpoint.exists():
             policy = make_policy(algorithm, params, checkpoint)

@@ -54,13 +54,14 @@ class NormalisedMLP(nn.Module):
 
 
 class Actor(NormalisedMLP):
-    """Mean action mu(s) in [-1, 1] (tanh-squashed output); exploration std is set by the algorithm."""
+    """Mean action mu(s), unsquashed (as in SB3 / CleanRL); the plant clips sigma = (a + 1)/2 to [0, 1].
+
+    A tanh-squashed mean saturated in our runs: Gaussian samples beyond +-1 all act as +-1, their
+    gradients push the pre-activation without bound, tanh' -> 0 and PPO stalls at sigma = 1.
+    """
 
     def __init__(self, obs_dim: int, hidden: list[int], centre: torch.Tensor, scale: torch.Tensor) -> None:
         super().__init__(obs_dim, hidden, 1, centre, scale, output_gain=0.01)
-
-    def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(super().forward(observation))
 
 
 class Critic(NormalisedMLP):
