@@ -7,11 +7,15 @@ import pytest
 import torch
 from torch import nn
 
-from packcool_controller.policies import greedy_sigma, switching_function
+from packcool_controller.checkpoint import load_checkpoint
+from packcool_controller.evaluate import evaluate_policy, load_initial_conditions
+from packcool_controller.policies import ActorPolicy, greedy_sigma, switching_function
 from packcool_sim.plant import PlantParameters
+from packcool_trainer.config import TrainConfig
 from packcool_trainer.hjb import hjb_losses, physics_terms
 from packcool_trainer.ppo import clipped_surrogate_loss, gaussian_log_prob
 from packcool_trainer.rollout import RolloutBuffer, generalized_advantage_estimate
+from packcool_trainer.train import train
 
 
 def test_gae_hand_computed():
@@ -82,9 +86,9 @@ def test_hjb_losses_hand_computed_for_quadratic_critic():
     anchor_grad = -2 * q.numpy() * anchor
     observation = torch.tensor(s[None], dtype=torch.float64)
     losses = hjb_losses(critic, observation, torch.tensor([reward], dtype=torch.float64), params, gamma)
-    assert float(losses["mse_f"]) == pytest.approx(residual**2, rel=1e-12)
-    assert float(losses["mse_u"]) == pytest.approx(anchor_value**2, rel=1e-12)
-    assert float(losses["mse_n"]) == pytest.approx(np.sum(anchor_grad**2), rel=1e-12)
+    assert float(losses["mse_f"].detach()) == pytest.approx(residual**2, rel=1e-12)
+    assert float(losses["mse_u"].detach()) == pytest.approx(anchor_value**2, rel=1e-12)
+    assert float(losses["mse_n"].detach()) == pytest.approx(np.sum(anchor_grad**2), rel=1e-12)
     assert float(losses["total"]) == pytest.approx(residual**2 + anchor_value**2 + np.sum(anchor_grad**2), rel=1e-12)
     drift, slope = physics_terms(observation, params)
     again = hjb_losses(critic, observation, torch.tensor([reward], dtype=torch.float64), params, gamma, drift, slope)
@@ -112,3 +116,16 @@ def test_greedy_controller_sign_on_constructed_case():
     assert float(switch) == pytest.approx(-np.sum(np.diff(np.concatenate([[params.inlet_temperature], w]))) / params.dx)
     assert float(greedy_sigma(prefers_cold, observation, params)) == 1.0   # flush the warm coolant out
     assert float(greedy_sigma(prefers_warm, observation, params)) == 0.0
+
+
+def test_short_ppo_training_improves_on_its_initial_policy(tmp_path, data_dir):
+    """40k PPO steps on random ICs beat the untrained actor (sigma ~ 0.5) on 6 fixed scoring ICs."""
+    params = PlantParameters()
+    ics = load_initial_conditions(data_dir / "ics_public.npz")[:6]
+    config = TrainConfig(checkpoint_interval=1)
+    train("ppo", 0, 0, tmp_path / "start", params, config, progress=False, tensorboard=False)   # no update
+    initial = evaluate_policy(ActorPolicy(load_checkpoint(tmp_path / "start" / "final.pt"), "ppo"), ics, params).mean
+    trained_run = train("ppo", 0, 40_960, tmp_path / "trained", params, config, progress=False, tensorboard=False)
+    trained = evaluate_policy(ActorPolicy(load_checkpoint(tmp_path / "trained" / "final.pt"), "ppo"), ics, params).mean
+    assert trained_run.timesteps == 40_960
+    assert trained > initial + 300.0, (initial, trained)
