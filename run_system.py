@@ -110,7 +110,8 @@ class SystemLauncher:
         log = (self.run_dir / f"{name}.log").open("w")
         self.processes[name] = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
 
-    def launch(self) -> None:
+    def launch(self, node, rclpy) -> None:
+        """Start the recorder and the controller (or trainer), wait until they listen, then the sim."""
         args = self.args
         sim = {"episodes": 0 if args.train else args.episodes, "seed": args.seed, "mode": args.mode,
                "real_time_factor": float(args.real_time_factor)}
@@ -130,7 +131,12 @@ class SystemLauncher:
                 controller["checkpoint"] = str(Path(args.checkpoint).resolve())
             self.start("controller", self.node_command("packcool_controller.controller_node", "controller.yaml",
                                                        controller))
-        time.sleep(0.5 if args.no_record else 1.5)   # let the recorder subscribe before the first state
+        listeners = 2 + (0 if args.no_record else 1)      # this launcher, the controller/trainer, the recorder
+        deadline = time.monotonic() + 120.0
+        while node.count_subscribers(f"{args.namespace}/state") < listeners and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.05)       # so that the bag holds the very first state
+            if self.failed_process() is not None:
+                return
         self.start("sim", self.node_command("packcool_sim.sim_node", "sim.yaml", sim))
 
     def failed_process(self) -> str | None:
@@ -173,7 +179,7 @@ class SystemLauncher:
         code = 0
         start = time.monotonic()
         try:
-            self.launch()
+            self.launch(node, rclpy)
             wanted = self.args.episodes if not self.args.train else None
             while True:
                 rclpy.spin_once(node, timeout_sec=0.1)

@@ -15,6 +15,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from packcool_msgs.msg import CoolingCommand, EpisodeSummary, PackState
 
+from packcool_bag.reader import read_episodes
 from packcool_controller.evaluate import evaluate_policy
 from packcool_controller.policies import PIPolicy
 from packcool_sim.plant import PlantParameters, sample_coefficients
@@ -86,6 +87,11 @@ def test_run_system_episode_matches_in_process_evaluation(tmp_path):
     with Reader(run_dir / "bag") as reader:
         topics = {c.topic: c.msgcount for c in reader.connections}
     assert topics["/pack/state"] >= 2002 and topics["/pack/cooling_command"] == 2000 and topics["/pack/episode"] == 2
+    episodes = list(read_episodes(run_dir / "bag"))
+    assert [e.episode for e in episodes] == [0, 1] and all(e.steps == 1000 and e.truncated for e in episodes)
+    assert [e.cumulative_reward for e in episodes] == pytest.approx(expected.tolist(), rel=1e-9)
+    for episode in episodes:      # the recorded fields reproduce the recorded rewards
+        assert np.allclose(episode.recomputed_reward, episode.reward, rtol=1e-12)
 
 
 def test_malformed_config_exits_2_with_one_line(tmp_path):
