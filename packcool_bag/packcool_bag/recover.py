@@ -1,0 +1,80 @@
+"""Salvage a bag whose writer was killed: copy every complete record into a new, finalised bag.
+
+A killed writer leaves an .mcap without summary or footer and no metadata.yaml. The mcap stream
+reader walks the file record by record (chunks are self-contained and CRC-checked) up to the cut;
+everything read is written again with the rosbags writer, which adds the index, the summary and
+metadata.yaml.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from mcap.exceptions import McapError
+from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import StreamReader
+from rosbags.rosbag2 import StoragePlugin, Writer
+
+from packcool_bag.reader import BagError
+from packcool_bag.typestore import packcool_typestore
+
+
+@dataclass
+class Recovery:
+    output: Path
+    messages: int                  # messages copied
+    per_topic: dict[str, int]
+    stopped_by: str                # why reading ended: "end of file" or the error at the cut
+
+
+def find_mcap(path: Path) -> Path:
+    if path.is_file() and path.suffix == ".mcap":
+        return path
+    files = sorted(path.glob("*.mcap")) if path.is_dir() else []
+    if not files:
+        raise BagError(f"{path}: no .mcap file to recover")
+    return files[0]
+
+
+def recover(source: str | Path, output: str | Path) -> Recovery:
+    """Copy the readable part of ``source`` (a bag folder or .mcap file) into the new bag ``output``."""
+    mcap_path, output = find_mcap(Path(source)), Path(output)
+    if output.exists():
+        raise BagError(f"{output} already exists; choose a new folder")
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    messages: list[Message] = []
+    stopped_by = "end of file"
+    with mcap_path.open("rb") as handle:
+        try:
+            for record in StreamReader(handle, skip_magic=False).records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, Message):
+                    messages.append(record)
+        except (McapError, EOFError, ValueError) as error:     # the cut: a partial record
+            stopped_by = f"{type(error).__name__} at the cut" if not str(error) else str(error).splitlines()[0]
+    if not channels:
+        raise BagError(f"{mcap_path}: no readable channel in the file")
+    typestore = packcool_typestore()
+    writer = Writer(output, version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    connections, per_topic = {}, {}
+    try:
+        for channel_id, channel in channels.items():
+            type_name = schemas[channel.schema_id].name if channel.schema_id in schemas else ""
+            if type_name not in typestore.fielddefs:
+                continue
+            connections[channel_id] = writer.add_connection(channel.topic, type_name, typestore=typestore)
+            per_topic[channel.topic] = 0
+        for message in messages:
+            connection = connections.get(message.channel_id)
+            if connection is not None:
+                writer.write(connection, message.log_time, message.data)
+                per_topic[connection.topic] += 1
+    finally:
+        writer.close()
+    return Recovery(output, sum(per_topic.values()), per_topic, stopped_by)

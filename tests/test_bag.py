@@ -1,0 +1,124 @@
+"""Bag tools on bags written here with rosbags: reader API, info, summary, recover, bad input."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from rosbags.rosbag2 import StoragePlugin, Writer
+
+from packcool_bag.cli import bag_info, bag_summary, main
+from packcool_bag.reader import BagError, read_episodes
+from packcool_bag.recover import recover
+from packcool_bag.typestore import packcool_typestore
+from packcool_sim.plant import PlantParameters, Stepper, initial_state, sample_coefficients
+
+
+def write_bag(path, episodes: int = 2, steps: int = 50, retransmit: bool = True) -> list[float]:
+    """A bag as the recorder writes it (PackState with real plant fields); returns each episode's reward."""
+    store = packcool_typestore()
+    PackState = store.types["packcool_msgs/msg/PackState"]
+    Header = store.types["std_msgs/msg/Header"]
+    Time = store.types["builtin_interfaces/msg/Time"]
+    params = PlantParameters()
+    stepper = Stepper(params)
+    totals = []
+    writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    connection = writer.add_connection("/pack/state", "packcool_msgs/msg/PackState", typestore=store)
+    stamp = 0
+    for episode in range(episodes):
+        u, w = initial_state(sample_coefficients(np.random.default_rng(episode), params), params)
+        sigma, reward, total = 0.0, 0.0, 0.0
+        for step in range(steps + 1):
+            message = PackState(header=Header(stamp=Time(sec=0, nanosec=0), frame_id="pde"), episode=episode, step=step,
+                                t=step * params.dt, dt=params.dt, x0=0.0, dx=params.dx, u=u.copy(), w=w.copy(),
+                                sigma=sigma, reward=reward, terminated=False, truncated=step == steps, fail_safe=False,
+                                plant="pde", plant_parameters=np.array([0.01, 2.0, -5.0, 0.1]))
+            data = store.serialize_cdr(message, "packcool_msgs/msg/PackState")
+            writer.write(connection, stamp, data)
+            if retransmit and step == 3:
+                writer.write(connection, stamp + 1, data)        # lockstep re-send of an unanswered state
+            stamp += 10_000_000
+            if step % 100 == 99:
+                writer.storage.close_chunk()          # the recorder closes a chunk every 0.25 s
+            sigma = (step % 7) / 7.0
+            result = stepper.advance(u, w, np.array([sigma]))
+            u, w, reward = result.u[0], result.w[0], float(result.reward[0])
+            if step < steps:
+                total += reward
+        totals.append(total)
+    writer.close()
+    return totals
+
+
+def test_reader_gives_episodes_as_arrays_and_drops_retransmissions(tmp_path):
+    totals = write_bag(tmp_path / "bag")
+    episodes = list(read_episodes(tmp_path / "bag"))
+    assert [e.episode for e in episodes] == [0, 1]
+    for episode, total in zip(episodes, totals):
+        assert episode.u.shape == (51, 101) and episode.w.shape == (51, 101) and episode.sigma.shape == (50,)
+        assert episode.truncated and episode.cumulative_reward == pytest.approx(total, rel=1e-12)
+        assert np.allclose(episode.recomputed_reward, episode.reward, rtol=1e-12)
+        assert np.allclose(episode.t, np.arange(51) * 0.01)
+
+
+def test_info_and_summary(tmp_path, capsys):
+    write_bag(tmp_path / "bag")
+    info = bag_info(tmp_path / "bag")
+    assert info["topics"]["/pack/state"] == {"type": "packcool_msgs/msg/PackState", "messages": 2 * 52}
+    rows = bag_summary(tmp_path / "bag")
+    assert len(rows) == 2 and all(r["rewards_match"] and r["steps"] == 50 and r["ended"] == "truncated" for r in rows)
+    assert main(["summary", str(tmp_path / "bag")]) == 0
+    assert "yes" in capsys.readouterr().out
+
+
+def test_tampered_reward_is_flagged(tmp_path):
+    """summary recomputes the reward from the fields: a bag whose rewards disagree says so."""
+    store = packcool_typestore()
+    write_bag(tmp_path / "bag", episodes=1, steps=5, retransmit=False)
+    from rosbags.rosbag2 import Reader
+    with Reader(tmp_path / "bag") as reader:
+        records = [(c, t, store.deserialize_cdr(raw, c.msgtype)) for c, t, raw in reader.messages()]
+    writer = Writer(tmp_path / "tampered", version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    connection = writer.add_connection("/pack/state", "packcool_msgs/msg/PackState", typestore=store)
+    for _, stamp, message in records:
+        if message.step == 2:
+            message.reward = message.reward * 0.5
+        writer.write(connection, stamp, store.serialize_cdr(message, "packcool_msgs/msg/PackState"))
+    writer.close()
+    assert [r["rewards_match"] for r in bag_summary(tmp_path / "tampered")] == [False]
+
+
+def test_bad_input_one_line_errors(tmp_path):
+    (tmp_path / "not_a_bag").mkdir()
+    (tmp_path / "not_a_bag" / "notes.txt").write_text("hello")
+    for path in (tmp_path / "missing", tmp_path / "not_a_bag"):
+        with pytest.raises(BagError):
+            bag_info(path)
+        result = subprocess.run([sys.executable, "-m", "packcool_bag", "summary", str(path)], capture_output=True, text=True)
+        assert result.returncode == 1 and result.stderr.count("\n") == 1 and result.stderr.startswith("error:")
+        assert "Traceback" not in result.stderr
+
+
+def test_truncated_bag_is_refused_then_recovered(tmp_path):
+    write_bag(tmp_path / "bag", episodes=3, steps=300, retransmit=False)
+    (mcap,) = (tmp_path / "bag").glob("*.mcap")
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    data = mcap.read_bytes()
+    (cut / "cut.mcap").write_bytes(data[: int(len(data) * 0.6)])     # a killed writer: no footer, no metadata
+    result = subprocess.run([sys.executable, "-m", "packcool_bag", "summary", str(cut)], capture_output=True, text=True)
+    assert result.returncode == 1 and "Traceback" not in result.stderr and result.stderr.count("\n") == 1
+    recovered = recover(cut, tmp_path / "recovered")
+    assert 0 < recovered.messages < 3 * 301
+    episodes = list(read_episodes(tmp_path / "recovered"))
+    assert episodes and episodes[0].steps == 300
+    assert sum(e.steps + 1 for e in episodes) == recovered.messages
+    with pytest.raises(BagError):
+        recover(cut, tmp_path / "recovered")                        # refuses to overwrite
+    shutil.rmtree(tmp_path / "recovered")
