@@ -5,6 +5,7 @@ from __future__ import annotations
 import shutil
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -122,3 +123,52 @@ def test_truncated_bag_is_refused_then_recovered(tmp_path):
     with pytest.raises(BagError):
         recover(cut, tmp_path / "recovered")                        # refuses to overwrite
     shutil.rmtree(tmp_path / "recovered")
+
+
+def test_plot_export_compare(tmp_path):
+    import pyarrow.parquet as pq
+
+    totals = write_bag(tmp_path / "a", episodes=2, steps=40)
+    write_bag(tmp_path / "b", episodes=1, steps=40)
+    assert main(["plot", str(tmp_path / "a"), "--out", str(tmp_path / "plots")]) == 0
+    figures = sorted((tmp_path / "plots").glob("*.png"))
+    assert len(figures) == 2 and all(f.stat().st_size > 10_000 for f in figures)
+    assert main(["export", str(tmp_path / "a"), str(tmp_path / "a.parquet")]) == 0
+    table = pq.read_table(tmp_path / "a.parquet")
+    assert table.num_rows == 2 * 41 and table.num_columns == 6 + 2 * 101
+    rewards = table.column("reward").to_numpy()
+    episode = table.column("episode").to_numpy()
+    assert np.nansum(rewards[episode == 1]) == pytest.approx(totals[1], rel=1e-12)
+    assert main(["export", str(tmp_path / "a"), str(tmp_path / "a.csv")]) == 0
+    assert len((tmp_path / "a.csv").read_text().splitlines()) == 1 + 2 * 41
+    assert main(["compare", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "cmp.png")]) == 0
+    assert (tmp_path / "cmp.png").stat().st_size > 10_000
+
+
+def test_play_publishes_the_recorded_states(tmp_path):
+    import rclpy
+    from packcool_msgs.msg import PackState
+
+    from packcool_sim.ros_common import STATE_QOS
+
+    write_bag(tmp_path / "bag", episodes=1, steps=100, retransmit=False)
+    rclpy.init()
+    try:
+        node = rclpy.create_node("play_listener")
+        received: list[PackState] = []
+        node.create_subscription(PackState, "/pack/state", received.append, STATE_QOS)
+        player = subprocess.Popen([sys.executable, "-m", "packcool_bag", "play", str(tmp_path / "bag"), "--rate", "0.5"],
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        deadline = time.monotonic() + 60
+        while player.poll() is None and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        for _ in range(20):
+            rclpy.spin_once(node, timeout_sec=0.05)
+        output = player.stdout.read()
+        assert player.returncode == 0, output
+        assert "played 101 messages" in output
+        steps = [m.step for m in received]
+        assert len(steps) >= 90 and steps == sorted(steps)      # discovery may miss the first few
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown()

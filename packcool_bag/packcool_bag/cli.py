@@ -3,6 +3,14 @@
     packcool-bag info BAG            topics, types, counts, duration, episodes, policies
     packcool-bag summary BAG         per episode: reward recomputed from the states vs recorded, u and sigma
                                      statistics, fail-safe steps
+    packcool-bag plot BAG [--out DIR] [--format png|pdf]
+                                     the paper's trajectory figure per episode
+    packcool-bag export BAG OUT.csv|OUT.parquet
+                                     one row per step: episode, step, t, sigma, reward, u_0.., w_0..
+    packcool-bag compare BAG BAG ... [--out FIG] [--episode N]
+                                     cumulative reward and sigma(t) overlaid, and a table
+    packcool-bag play BAG [--rate F] [--loop] [--start S]
+                                     publish the bag's messages on their topics, with /clock
     packcool-bag recover BAG OUT     salvage a bag whose writer was killed into the new bag OUT
 
 Errors (not a bag, a truncated bag, no packcool topics) print one line and exit with 1.
@@ -68,6 +76,66 @@ def bag_summary(path: Path) -> list[dict]:
     return rows
 
 
+def plot_bag(path: Path, out: Path, fmt: str = "png") -> list[Path]:
+    from packcool_sim.plotting import save_figure, trajectory_figure
+
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for episode in read_episodes(path):
+        name = episode.topic.strip("/").replace("/", "_")
+        figure = trajectory_figure(episode.t, episode.x, episode.sigma, episode.u, episode.w,
+                                   title=f"{episode.topic}, episode {episode.episode}: "
+                                         f"cumulative reward {episode.cumulative_reward:.2f}")
+        written.append(save_figure(figure, out / f"{name}_episode{episode.episode}.{fmt}"))
+    return written
+
+
+def export_bag(path: Path, out: Path) -> int:
+    """Per-step table; the state after each step with the sigma and reward of that step (step 0: NaN)."""
+    import pyarrow as pa
+    import pyarrow.csv as pa_csv
+    import pyarrow.parquet as pq
+
+    columns: dict[str, list[np.ndarray]] = {}
+    for episode in read_episodes(path):
+        steps = episode.steps + 1
+        nan = np.array([np.nan])
+        parts = {"topic": np.full(steps, episode.topic), "episode": np.full(steps, episode.episode),
+                 "step": np.arange(steps), "t": episode.t, "sigma": np.concatenate([nan, episode.sigma]),
+                 "reward": np.concatenate([nan, episode.reward])}
+        parts.update({f"u_{i}": episode.u[:, i] for i in range(episode.u.shape[1])})
+        parts.update({f"w_{i}": episode.w[:, i] for i in range(episode.w.shape[1])})
+        for key, value in parts.items():
+            columns.setdefault(key, []).append(value)
+    if not columns:
+        raise BagError(f"{path}: no complete episode to export")
+    table = pa.table({key: np.concatenate(values) for key, values in columns.items()})
+    if out.suffix == ".parquet":
+        pq.write_table(table, out)
+    elif out.suffix == ".csv":
+        pa_csv.write_csv(table, out)
+    else:
+        raise BagError(f"{out}: export writes .csv or .parquet")
+    return table.num_rows
+
+
+def compare_bags(paths: list[Path], out: Path, episode_number: int) -> list[dict]:
+    from packcool_sim.plotting import overlay_figure, save_figure
+
+    series, rows = [], []
+    for path in paths:
+        chosen = [e for e in read_episodes(path) if e.episode == episode_number]
+        if not chosen:
+            raise BagError(f"{path}: no episode {episode_number}")
+        episode = chosen[0]
+        label = path.name if path.name != "bag" else path.parent.name
+        series.append((label, episode.t[1:], episode.sigma, episode.reward))
+        rows.append({"bag": label, "episode": episode_number, "cumulative_reward": episode.cumulative_reward,
+                     "u_max": float(episode.u.max()), "sigma_mean": float(episode.sigma.mean())})
+    save_figure(overlay_figure(series, title=f"episode {episode_number}"), out)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="packcool-bag", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
@@ -75,6 +143,22 @@ def main(argv: list[str] | None = None) -> int:
         sub = commands.add_parser(name)
         sub.add_argument("bag", type=Path)
         sub.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    sub = commands.add_parser("plot")
+    sub.add_argument("bag", type=Path)
+    sub.add_argument("--out", type=Path, help="folder for the figures (default: next to the bag)")
+    sub.add_argument("--format", choices=["png", "pdf"], default="png")
+    sub = commands.add_parser("export")
+    sub.add_argument("bag", type=Path)
+    sub.add_argument("output", type=Path, help="OUT.csv or OUT.parquet")
+    sub = commands.add_parser("compare")
+    sub.add_argument("bags", type=Path, nargs="+")
+    sub.add_argument("--out", type=Path, default=Path("compare.png"))
+    sub.add_argument("--episode", type=int, default=0)
+    sub = commands.add_parser("play")
+    sub.add_argument("bag", type=Path)
+    sub.add_argument("--rate", type=float, default=1.0, help="speed factor over the recorded timing")
+    sub.add_argument("--loop", action="store_true")
+    sub.add_argument("--start", type=float, default=0.0, help="skip the first S seconds of the bag")
     sub = commands.add_parser("recover")
     sub.add_argument("bag", type=Path)
     sub.add_argument("output", type=Path)
@@ -99,6 +183,21 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"{r['topic']:20s} {r['episode']:7d} {r['steps']:6d} {r['cumulative_reward']:11.3f} "
                           f"{r['recomputed_reward']:11.3f}  {'yes' if r['rewards_match'] else 'NO':5s} {r['u_min']:7.2f} "
                           f"{r['u_max']:7.2f} {r['sigma_mean']:11.3f} {r['fail_safe_steps']:10d}  {r['ended']}")
+        elif args.command == "plot":
+            for written in plot_bag(args.bag, args.out or args.bag.parent / "plots", args.format):
+                print(written)
+        elif args.command == "export":
+            print(f"wrote {export_bag(args.bag, args.output)} rows to {args.output}")
+        elif args.command == "compare":
+            rows = compare_bags(args.bags, args.out, args.episode)
+            for r in rows:
+                print(f"{r['bag']:40s} episode {r['episode']}: cumulative reward {r['cumulative_reward']:10.3f}, "
+                      f"u max {r['u_max']:6.2f}, sigma mean {r['sigma_mean']:.3f}")
+            print(f"figure: {args.out}")
+        elif args.command == "play":
+            from packcool_bag.play import play
+
+            return play(args.bag, args.rate, args.loop, args.start)
         else:
             result = recover(args.bag, args.output)
             print(f"recovered {result.messages} messages into {result.output} (reading stopped: {result.stopped_by})")
