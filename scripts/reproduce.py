@@ -109,6 +109,16 @@ def figures(out: Path, seeds: int) -> None:
     print(json.dumps(report, indent=2))
 
 
+def ship(out: Path) -> None:
+    """Copy each algorithm's seed-0 final checkpoint, without training state, to the shipped folder."""
+    from packcool_controller.checkpoint import PRETRAINED_DIR, save_for_inference
+
+    for algorithm in ALGORITHMS:
+        source = run_dir(out, algorithm, 0) / "final.pt"
+        if source.exists():
+            print(f"shipped {save_for_inference(source, PRETRAINED_DIR / f'{algorithm}.pt')}", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=1_000_000)
@@ -116,10 +126,13 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (one per core)")
     parser.add_argument("--out", type=Path, default=REPO / "runs" / "reproduce")
     parser.add_argument("--figures-only", action="store_true")
+    parser.add_argument("--ship", action="store_true", help="copy the seed-0 checkpoints to packcool_controller/pretrained")
     args = parser.parse_args()
     if not args.figures_only:
         train_all(args.out, args.steps, args.seeds, args.jobs)
     figures(args.out, args.seeds)
+    if args.ship:
+        ship(args.out)
 
 
 if __name__ == "__main__":

@@ -142,3 +142,12 @@ def pretrained_path(policy: str) -> Path:
     if name is None:
         raise CheckpointError(f"no pretrained checkpoint for policy {policy!r}")
     return PRETRAINED_DIR / f"{name}.pt"
+
+
+def save_for_inference(source: str | Path, destination: str | Path) -> Path:
+    """The same checkpoint without its training state (optimiser moments, rollout state): what ships."""
+    checkpoint = load_checkpoint(source)
+    return save_checkpoint(destination, algorithm=checkpoint.algorithm, plant=checkpoint.plant,
+                           critic=checkpoint.critic, actor=checkpoint.actor, steps=checkpoint.steps,
+                           seed=checkpoint.seed, action_std=checkpoint.action_std,
+                           reward_scale=checkpoint.reward_scale)
