@@ -172,3 +172,17 @@ def test_play_publishes_the_recorded_states(tmp_path):
         node.destroy_node()
     finally:
         rclpy.try_shutdown()
+
+
+def test_bag_without_packcool_topics_is_refused(tmp_path):
+    store = packcool_typestore()
+    String = store.types["std_msgs/msg/String"]
+    writer = Writer(tmp_path / "other", version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    connection = writer.add_connection("/chatter", "std_msgs/msg/String", typestore=store)
+    writer.write(connection, 1, store.serialize_cdr(String(data="hi"), "std_msgs/msg/String"))
+    writer.close()
+    for command in ("info", "summary"):
+        result = subprocess.run([sys.executable, "-m", "packcool_bag", command, str(tmp_path / "other")],
+                                capture_output=True, text=True)
+        assert result.returncode == 1 and result.stderr.count("\n") == 1 and "packcool" in result.stderr

@@ -71,6 +71,7 @@ def bag_summary(path: Path) -> list[dict]:
             "sigma_mean": float(episode.sigma.mean()) if episode.steps else float("nan"),
             "sigma_std": float(episode.sigma.std()) if episode.steps else float("nan"),
             "fail_safe_steps": int(episode.fail_safe.sum()),
+            "watchdog_trips": int(np.sum(np.diff(np.concatenate([[False], episode.fail_safe]).astype(int)) == 1)),
             "ended": "terminated" if episode.terminated else "truncated" if episode.truncated else "cut off",
         })
     return rows
@@ -178,11 +179,13 @@ def main(argv: list[str] | None = None) -> int:
             if args.json:
                 print(json.dumps(rows))
             else:
-                print("topic                episode  steps  cumulative  recomputed  match   u min   u max  sigma mean  fail-safe  ended")
+                print("topic                episode  steps  cumulative  recomputed  match   u min   u max  sigma mean  "
+                      "fail-safe (trips)  ended")
                 for r in rows:
                     print(f"{r['topic']:20s} {r['episode']:7d} {r['steps']:6d} {r['cumulative_reward']:11.3f} "
                           f"{r['recomputed_reward']:11.3f}  {'yes' if r['rewards_match'] else 'NO':5s} {r['u_min']:7.2f} "
-                          f"{r['u_max']:7.2f} {r['sigma_mean']:11.3f} {r['fail_safe_steps']:10d}  {r['ended']}")
+                          f"{r['u_max']:7.2f} {r['sigma_mean']:11.3f} {r['fail_safe_steps']:10d} ({r['watchdog_trips']:3d})   "
+                          f"{r['ended']}")
         elif args.command == "plot":
             for written in plot_bag(args.bag, args.out or args.bag.parent / "plots", args.format):
                 print(written)
