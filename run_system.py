@@ -40,6 +40,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--train-steps", type=int, default=20480, help="with --train: timesteps to train")
     parser.add_argument("--config", type=Path, default=REPO / "config", help="folder with plant.yaml, sim.yaml, ...")
     parser.add_argument("--namespace", default="/pack")
+    parser.add_argument("--plant", choices=["pde", "lumped"], default="pde",
+                        help="pde: the packcool PDE stepper; lumped: N cells in a coolant loop (scipy ODEs)")
+    parser.add_argument("--sigma", type=float, help="the constant policy's sigma (default from controller.yaml)")
     parser.add_argument("--out", type=Path, default=REPO / "runs", help="parent folder of the run folder")
     parser.add_argument("--timeout", type=float, default=0.0, help="give up after this many wall seconds (0 = never)")
     args = parser.parse_args(argv)
@@ -114,6 +117,7 @@ class SystemLauncher:
         """Start the recorder and the controller (or trainer), wait until they listen, then the sim."""
         args = self.args
         sim = {"episodes": 0 if args.train else args.episodes, "seed": args.seed, "mode": args.mode,
+               "plant_model": args.plant,
                "real_time_factor": float(args.real_time_factor)}
         if args.rate:
             sim["rate"] = float(args.rate)
@@ -127,6 +131,8 @@ class SystemLauncher:
                 "algorithm": args.train, "steps": args.train_steps, "out": str(self.run_dir / "training")}))
         else:
             controller = {"policy": args.policy}
+            if args.sigma is not None:
+                controller["constant_sigma"] = float(args.sigma)
             if args.checkpoint:
                 controller["checkpoint"] = str(Path(args.checkpoint).resolve())
             self.start("controller", self.node_command("packcool_controller.controller_node", "controller.yaml",

@@ -173,12 +173,14 @@ def test_controller_rejects_malformed_states(ros_node, processes):
     assert spin_until(ros_node, lambda: publisher.get_subscription_count() > 0, 60)
     time.sleep(0.5)
     good = PackState(episode=0, step=1, dx=0.01, dt=0.01, u=[0.1] * 101, w=[-5.0] * 101)
-    short = PackState(episode=0, step=2, dx=0.01, dt=0.01, u=[0.1] * 50, w=[-5.0] * 50)
+    short = PackState(episode=0, step=2, dx=0.01, dt=0.01, u=[0.1] * 50, w=[-5.0] * 101)   # u and w disagree
     nan = PackState(episode=0, step=3, dx=0.01, dt=0.01, u=[float("nan")] * 101, w=[-5.0] * 101)
-    for message in (short, nan, good):
+    # another grid (51 nodes, dx = 0.02) is resampled, not rejected: same answer as on 101 nodes
+    coarse = PackState(episode=0, step=4, dx=0.02, dt=0.01, u=[0.1] * 51, w=[-5.0] * 51)
+    for message in (short, nan, good, coarse):
         publisher.publish(message)
-    assert spin_until(ros_node, lambda: len(commands) >= 1, 20)
-    assert [c.step for c in commands] == [1] and 0.0 <= commands[0].sigma <= 1.0
+    assert spin_until(ros_node, lambda: len(commands) >= 2, 20)
+    assert [c.step for c in commands] == [1, 4] and 0.0 <= commands[0].sigma <= 1.0
     def rejected() -> bool:
         values = [{kv.key: kv.value for kv in s.values} for s in diagnostics if "controller" in s.name]
         return any(v.get("rejected_states") == "2" for v in values)

@@ -20,7 +20,7 @@ from packcool_msgs.msg import CheckpointAnnouncement, CoolingCommand, PackState
 from rclpy.node import Node
 
 from packcool_controller.checkpoint import CheckpointError
-from packcool_controller.policies import POLICY_NAMES, make_policy
+from packcool_controller.policies import POLICY_NAMES, make_policy, resampling_matrix
 from packcool_sim.ros_common import (COMMAND_QOS, DIAGNOSTIC_ERROR, DIAGNOSTIC_OK, DIAGNOSTIC_WARN, DIAGNOSTICS_QOS,
                                      LATCHED_QOS, NODE_OPTIONS, STATE_QOS, NodeConfigError, declare, declare_plant_parameters,
                                      diagnostic_array, run_node)
@@ -42,6 +42,8 @@ class ControllerNode(Node):
         self.policy = self._load(self.checkpoint or None)
         self.command_publisher = self.create_publisher(CoolingCommand, "cooling_command", COMMAND_QOS)
         self.command = CoolingCommand()   # reused for every answer (fields overwritten)
+        self.resampled_grid: tuple | None = None
+        self.resampling = np.eye(self.params.nx)
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
         self.create_subscription(PackState, "state", self.on_state, STATE_QOS)
         self.create_subscription(CheckpointAnnouncement, "checkpoint", self.on_checkpoint, LATCHED_QOS)
@@ -95,10 +97,19 @@ class ControllerNode(Node):
             return  # a retransmitted state we already answered
         u = np.frombuffer(message.u, dtype=np.float64) if len(message.u) else np.zeros(0)
         w = np.frombuffer(message.w, dtype=np.float64) if len(message.w) else np.zeros(0)
-        if u.size != self.params.nx or w.size != self.params.nx:
-            return self._reject(f"u has {u.size} and w {w.size} nodes, expected {self.params.nx}")
-        if not (np.all(np.isfinite(u)) and np.all(np.isfinite(w))):
-            return self._reject("state contains NaN or inf")
+        if u.size < 2 or w.size != u.size:
+            return self._reject(f"u has {u.size} and w {w.size} nodes: need the same number, at least 2")
+        if not (np.all(np.isfinite(u)) and np.all(np.isfinite(w)) and np.isfinite(message.x0)
+                and np.isfinite(message.dx) and message.dx > 0):
+            return self._reject("state contains NaN or inf, or a grid spacing that is not > 0")
+        grid = (u.size, message.x0, message.dx)
+        if grid != (self.params.nx, 0.0, self.params.dx):
+            if grid != self.resampled_grid:
+                self.resampled_grid = grid
+                self.resampling = resampling_matrix(message.x0 + message.dx * np.arange(u.size), self.params.x)
+                self.get_logger().warn(f"plant grid has {u.size} nodes from x0={message.x0:g} with dx={message.dx:g}; "
+                                       f"resampling to the policy's {self.params.nx} nodes by linear interpolation")
+            u, w = self.resampling @ u, self.resampling @ w
         self._check_plant(message)
         if message.step == 0 or message.episode != self.current_episode:
             self.policy.reset(1)

@@ -81,6 +81,13 @@ class PIPolicy:
         return np.clip(0.5 + self.kp * m + self.ki * self.integral, 0.0, 1.0)
 
 
+def resampling_matrix(source_x: np.ndarray, target_x: np.ndarray) -> np.ndarray:
+    """M with M @ f(source_x) = linear interpolation of f at target_x (np.interp: held constant
+    beyond the source's ends). A state on another grid is mapped to the policy's grid by u @ M.T;
+    every policy, hjb-greedy included, then works on its own grid only (grad_W V and w_x alike)."""
+    return np.stack([np.interp(target_x, source_x, column) for column in np.eye(len(source_x))], axis=1)
+
+
 def switching_function(critic: Critic, observation: torch.Tensor, params: PlantParameters,
                        create_graph: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """(V, grad_W V . B W) at a batch of observations concat(u, w); the greedy law's sign.

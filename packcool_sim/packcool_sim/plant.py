@@ -376,6 +376,9 @@ class Stepper:
                          float(params.dx), params.inlet == "exact", float(params.newton_tolerance),
                          int(params.newton_max_iterations))
 
+    def initial_state(self, coefficients: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return initial_state(coefficients, self.params)
+
     def step(self, u: np.ndarray, w: np.ndarray, sigma: np.ndarray,
              out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         result = self.advance(u, w, sigma, out)

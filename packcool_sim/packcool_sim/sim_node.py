@@ -25,7 +25,8 @@ from rosgraph_msgs.msg import Clock
 
 from diagnostic_msgs.msg import DiagnosticArray
 
-from packcool_sim.plant import Stepper, initial_state, sample_coefficients, transition
+from packcool_sim.lumped import LumpedPack, LumpedParameters
+from packcool_sim.plant import Stepper, sample_coefficients, transition
 from packcool_sim.ros_common import (CLOCK_QOS, COMMAND_QOS, DIAGNOSTIC_OK, DIAGNOSTIC_WARN, DIAGNOSTICS_QOS,
                                      LATCHED_QOS, NODE_OPTIONS, STATE_QOS, NodeConfigError, declare, declare_plant_parameters,
                                      diagnostic_array, float_array, run_node)
@@ -33,6 +34,7 @@ from packcool_sim.ros_common import (CLOCK_QOS, COMMAND_QOS, DIAGNOSTIC_OK, DIAG
 MODES = ("lockstep", "realtime")
 
 
+PLANT_MODELS = ("pde", "lumped")
 MAX_CATCH_UP = 10       # realtime: most steps one timer tick may do to catch up with wall time
 LATENCY_WINDOW = 5000   # commands kept for the latency percentiles in /diagnostics
 
@@ -61,8 +63,18 @@ class SimNode(Node):
                                            (0.001, 3600.0))
         self.startup_grace = declare(self, "startup_grace", 30.0,
                                      "wall seconds the watchdog waits for the very first command", (0.0, 3600.0))
-        self.stepper = Stepper(self.params)
-        self.state_message = PackState(dt=self.params.dt, x0=0.0, dx=self.params.dx, plant=self.plant_name,
+        plant_model = declare(self, "plant_model", "pde", "pde (the PDE stepper) or lumped (N cells, scipy ODEs)")
+        cells = declare(self, "cells", 8, "lumped plant: number of cells", (2, 1000))
+        conductance = declare(self, "conductance", 0.5, "lumped plant: cell-to-cell conductance [1/s]", (0.0, 1e6))
+        if plant_model not in PLANT_MODELS:
+            raise NodeConfigError(f"parameter plant_model must be one of {PLANT_MODELS}, got {plant_model!r}")
+        if plant_model == "lumped":
+            self.stepper = LumpedPack(self.params, LumpedParameters(cells=cells, conductance=conductance))
+            x0, dx = float(self.stepper.x[0]), self.stepper.dx
+        else:
+            self.stepper = Stepper(self.params)
+            x0, dx = 0.0, self.params.dx
+        self.state_message = PackState(dt=self.params.dt, x0=x0, dx=dx, plant=self.plant_name,
                                        plant_parameters=[self.params.diffusion, self.params.resistance,
                                                          self.params.inlet_temperature, self.params.heat_rate])
         self.state_message.header.frame_id = self.plant_name
@@ -96,7 +108,8 @@ class SimNode(Node):
             self.tick_period = 1.0 / (self.rate * self.real_time_factor)
             self.realtime_origin, self.realtime_steps = time.monotonic(), 0
             self.create_timer(self.tick_period, self.realtime_tick)
-        self.get_logger().info(f"sim ready: mode {self.mode}, nx {self.params.nx}, dt {self.params.dt}, "
+        self.get_logger().info(f"sim ready: plant {plant_model}, mode {self.mode}, nodes {self.stepper.params.nx}, "
+                               f"dt {self.params.dt}, "
                                f"inlet {self.params.inlet}, fail-safe sigma {self.fail_safe_sigma}")
 
     # ------------------------------------------------------------------ episodes
@@ -108,7 +121,7 @@ class SimNode(Node):
         else:
             self.seed = -1
         self.coefficients = coefficients
-        self.u, self.w = initial_state(coefficients, self.params)
+        self.u, self.w = self.stepper.initial_state(coefficients)
         self.step = 0
         self.cumulative_reward = 0.0
         self.u_min, self.u_max, self.u_sum = float(self.u.min()), float(self.u.max()), float(self.u.mean())
