@@ -269,3 +269,28 @@ def test_several_sims_side_by_side_and_trainer_sees_every_transition_once(ros_no
         assert set(taken) <= published
         assert len(taken) == 2048 // 2 + len(episodes)       # one per command, plus each episode's first state
         listener.close()
+
+
+@pytest.mark.parametrize("policy", ["hjb-greedy", "pi"])
+def test_controller_keeps_the_lumped_plant_bounded_where_no_cooling_runs_away(tmp_path, policy):
+    """The unchanged controller node on the 8-cell lumped plant (resampled to its 101-node grid), 20 s."""
+    import shutil
+
+    import yaml
+
+    config = tmp_path / "config"
+    shutil.copytree(REPO / "config", config)
+    plant = yaml.safe_load((config / "plant.yaml").read_text())
+    plant["/**"]["ros__parameters"]["plant"]["episode_steps"] = 2000
+    (config / "plant.yaml").write_text(yaml.safe_dump(plant))
+    results = {}
+    for label, extra in ((policy, ["--policy", policy]), ("off", ["--policy", "constant", "--sigma", "0"])):
+        result = subprocess.run([sys.executable, "run_system.py", *extra, "--plant", "lumped", "--config", str(config),
+                                 "--no-record", "--out", str(tmp_path / label), "--timeout", "200"], cwd=REPO,
+                                capture_output=True, text=True, timeout=260)
+        assert result.returncode == 0, result.stdout + result.stderr
+        (episode,) = json.loads(next((tmp_path / label).iterdir()).joinpath("summary.json").read_text())["episodes"]
+        results[label] = episode
+    controlled, off = results[policy], results["off"]
+    assert controlled["truncated"] and controlled["steps"] == 2000 and max(abs(controlled["u_min"]), controlled["u_max"]) < 10
+    assert off["terminated"] or off["u_max"] > 20.0           # thermal runaway (blow-up ends the episode)
