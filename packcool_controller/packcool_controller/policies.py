@@ -142,6 +142,20 @@ class HJBGreedyPolicy:
         return greedy_sigma(self.critic, observation, self.checkpoint.plant).detach().numpy()
 
 
+class ResampledPolicy:
+    """A policy for one grid applied to states on another (see ``resampling_matrix``)."""
+
+    def __init__(self, policy: Policy, source_x: np.ndarray, target_x: np.ndarray) -> None:
+        self.policy, self.name = policy, getattr(policy, "name", "policy")
+        self.matrix = resampling_matrix(np.asarray(source_x, dtype=np.float64), np.asarray(target_x, dtype=np.float64))
+
+    def reset(self, batch_size: int) -> None:
+        self.policy.reset(batch_size)
+
+    def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+        return self.policy(u @ self.matrix.T, w @ self.matrix.T)
+
+
 def make_policy(name: str, params: PlantParameters, checkpoint: str | Path | None = None,
                 constant_sigma: float = 0.18, kp: float = 1.0, ki: float = 10.0) -> Policy:
     """Build a controller by name; learned ones load ``checkpoint`` or the shipped one."""
