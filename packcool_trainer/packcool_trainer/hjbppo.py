@@ -16,26 +16,17 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from packcool_controller.networks import Actor, Critic
 from packcool_controller.policies import greedy_sigma
 from packcool_sim.env import sigma_to_action
-from packcool_sim.plant import PlantParameters
-from packcool_trainer.config import TrainConfig
 from packcool_trainer.hjb_vi import critic_hjb_step
-from packcool_trainer.ppo import actor_step, gaussian_log_prob
+from packcool_trainer.ppo import PPO, actor_step, gaussian_log_prob
 from packcool_trainer.rollout import RolloutBuffer
 
 
-class HJBPPO:
-    """PPO actor + HJB critic, mixed greedy / Gaussian exploration."""
+class HJBPPO(PPO):
+    """PPO actor + HJB critic, mixed greedy / Gaussian exploration (networks and optimisers as PPO's)."""
 
     name = "hjbppo"
-
-    def __init__(self, params: PlantParameters, config: TrainConfig, actor: Actor, critic: Critic,
-                 generator: torch.Generator) -> None:
-        self.params, self.config, self.actor, self.critic, self.generator = params, config, actor, critic, generator
-        self.actor_optimizer = torch.optim.Adam(actor.parameters(), lr=config.actor_lr, fused=True)
-        self.critic_optimizer = torch.optim.Adam(critic.parameters(), lr=config.critic_lr, fused=True)
 
     def act(self, observation: torch.Tensor, std: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Algorithm 3: i ~ {0, 1}; i = 0 -> greedy action, else a sample of the policy."""
@@ -58,10 +49,3 @@ class HJBPPO:
                                                   self.config).items():
                     stats.setdefault(key, []).append(value)
         return {key: float(np.mean(values)) for key, values in stats.items()}
-
-    def optimizer_state(self) -> dict:
-        return {"actor": self.actor_optimizer.state_dict(), "critic": self.critic_optimizer.state_dict()}
-
-    def load_optimizer_state(self, state: dict) -> None:
-        self.actor_optimizer.load_state_dict(state["actor"])
-        self.critic_optimizer.load_state_dict(state["critic"])
