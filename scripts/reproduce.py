@@ -78,8 +78,8 @@ def figures(out: Path, seeds: int) -> None:
         if runs:
             length = min(len(r) for r in runs)
             curves[LABELS[algorithm]] = np.stack([r[:length] for r in runs])
-    done = {label: len(runs) for label, runs in curves.items()}
-    save_figure(reward_curves_figure(curves, title=f"Reward curves, seeds finished: {done} (training episodes, random ICs)"),
+    done = ", ".join(f"{label} {len(runs)}" for label, runs in curves.items())
+    save_figure(reward_curves_figure(curves, title=f"Training reward, random ICs (seeds: {done})"),
                 docs / "reward_curves.png")
     ics = load_initial_conditions(REPO / "tests" / "data" / "ics_public.npz")
     report: dict[str, dict] = {}
