@@ -11,3 +11,6 @@
     plant_name: pde
     retransmit_interval: 0.1   # [wall s] lockstep: republish an unanswered state (late joiners)
     startup_grace: 30.0        # [wall s] the watchdog waits this long for the very first command
+    plant_model: pde           # pde (the PDE stepper) or lumped (N cells in a coolant loop, scipy ODEs)
+    cells: 8                   # lumped: number of cells
+    conductance: 0.5           # lumped: cell-to-cell conductance [1/s]

@@ -1,4 +1,5 @@
-"""Simulator node: the plant behind ROS topics (a thin shell around packcool_sim.plant).
+"""Simulator node: the plant behind ROS topics (a thin shell around packcool_sim.plant, or around
+packcool_sim.lumped with ``plant_model: lumped``).
 
 Publishes ``state`` (PackState), ``episode`` (EpisodeSummary), ``/clock`` and ``/diagnostics``;
 subscribes ``cooling_command`` (CoolingCommand); serves ``reset`` (ResetEpisode).
