@@ -143,6 +143,7 @@ class SystemLauncher:
             rclpy.spin_once(node, timeout_sec=0.05)       # so that the bag holds the very first state
             if self.failed_process() is not None:
                 return
+        sim["wait_for_subscribers"] = listeners
         self.start("sim", self.node_command("packcool_sim.sim_node", "sim.yaml", sim))
 
     def failed_process(self) -> str | None:
@@ -246,6 +247,7 @@ class SystemLauncher:
 
         from packcool_sim.plotting import save_figure, trajectory_figure
 
+        self._trajectories_from_bag()
         episodes = []
         for summary in sorted(self.summaries, key=lambda s: s.episode):
             record = self.trajectories.get(summary.episode)
@@ -267,6 +269,20 @@ class SystemLauncher:
                    "mode": self.args.mode, "seed": self.args.seed, "episodes": episodes,
                    "bag": None if self.args.no_record else str(self.run_dir / "bag")}
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+
+    def _trajectories_from_bag(self) -> None:
+        """The finalised bag is the complete record: prefer it to what this listener caught live."""
+        bag = self.run_dir / "bag"
+        if self.args.no_record or not (bag / "metadata.yaml").exists():
+            return
+        from packcool_bag.reader import BagError, read_episodes
+
+        try:
+            for episode in read_episodes(bag, topic=f"{self.args.namespace}/state"):
+                self.trajectories[episode.episode] = {"u": list(episode.u), "w": list(episode.w),
+                                                      "sigma": list(episode.sigma), "reward": list(episode.reward)}
+        except BagError as error:
+            print(f"could not read the bag back for the figures: {error}", file=sys.stderr)
 
     def run(self) -> int:
         code = self.follow()

@@ -20,8 +20,10 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from packcool_sim.plant import PlantConfigError, PlantParameters
 
-# Lockstep control must not lose a state or a command: reliable, a short queue.
-STATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
+# Lockstep control must not lose a state or a command, and the recorder must not lose either when
+# it falls behind on a loaded machine: reliable, with 2000 messages (2 s at 1 kHz) of history. At
+# depth 50 a starved recorder lost 30% of a run's states under full CPU load.
+STATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2000, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)
 COMMAND_QOS = STATE_QOS
 # Episode summaries and checkpoint announcements are rare and matter to late joiners (recorder, CLI).

@@ -101,7 +101,15 @@ class SimNode(Node):
         self.commands_seen = False
         self.latest_policy = ""
         self.command_latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)   # lockstep: state -> command [s]
-        self._start_episode(self.base_seed, None)
+        self.wait_for_subscribers = declare(self, "wait_for_subscribers", 0,
+                                            "publish the first state once this many subscribers listen "
+                                            "(or after startup_grace), so that none misses it", (0, 1000))
+        self.step = 0
+        if self.wait_for_subscribers:
+            self.finished = True                       # nothing steps before the first episode
+            self.start_timer = self.create_timer(0.02, self._start_when_listened)
+        else:
+            self._start_episode(self.base_seed, None)
         self.create_timer(1.0, self.publish_diagnostics)
         if self.mode == "lockstep":
             self.create_timer(min(self.command_timeout / 4.0, self.retransmit_interval / 2.0, 0.05), self.lockstep_watchdog)
@@ -114,6 +122,13 @@ class SimNode(Node):
                                f"inlet {self.params.inlet}, fail-safe sigma {self.fail_safe_sigma}")
 
     # ------------------------------------------------------------------ episodes
+    def _start_when_listened(self) -> None:
+        listening = self.state_publisher.get_subscription_count() >= self.wait_for_subscribers
+        if listening or time.monotonic() - self.started_wall > self.startup_grace:
+            self.destroy_timer(self.start_timer)
+            self.finished = False
+            self._start_episode(self.base_seed, None)
+
     def _start_episode(self, seed: int, coefficients: np.ndarray | None) -> None:
         self.episode += 1
         if coefficients is None:
