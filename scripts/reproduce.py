@@ -109,14 +109,30 @@ def figures(out: Path, seeds: int) -> None:
     print(json.dumps(report, indent=2))
 
 
-def ship(out: Path) -> None:
-    """Copy each algorithm's seed-0 final checkpoint, without training state, to the shipped folder."""
-    from packcool_controller.checkpoint import PRETRAINED_DIR, save_for_inference
+VALIDATION_SEED = 999   # held-out random ICs for choosing what ships; ics_public is for scoring only
 
+
+def ship(out: Path, seeds: int) -> None:
+    """Ship, per algorithm, the finished seed that scores best on 20 held-out random ICs (drawn with
+    VALIDATION_SEED from the training distribution), as an inference-only copy."""
+    from packcool_controller.checkpoint import PRETRAINED_DIR, save_for_inference
+    from packcool_controller.evaluate import evaluate_policy
+    from packcool_controller.policies import make_policy
+    from packcool_sim.config import load_plant
+    from packcool_sim.plant import sample_coefficients
+
+    params = load_plant()
+    validation = sample_coefficients(np.random.default_rng(VALIDATION_SEED), params, 20)
     for algorithm in ALGORITHMS:
-        source = run_dir(out, algorithm, 0) / "final.pt"
-        if source.exists():
-            print(f"shipped {save_for_inference(source, PRETRAINED_DIR / f'{algorithm}.pt')}", flush=True)
+        scores = {}
+        for seed in range(seeds):
+            source = run_dir(out, algorithm, seed) / "final.pt"
+            if source.exists():
+                scores[seed] = evaluate_policy(make_policy(algorithm, params, source), validation, params).mean
+        if scores:
+            best = max(scores, key=scores.get)
+            path = save_for_inference(run_dir(out, algorithm, best) / "final.pt", PRETRAINED_DIR / f"{algorithm}.pt")
+            print(f"shipped {algorithm} seed {best} (validation {scores[best]:.1f}; all {scores}) -> {path}", flush=True)
 
 
 def main() -> None:
@@ -126,13 +142,13 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (one per core)")
     parser.add_argument("--out", type=Path, default=REPO / "runs" / "reproduce")
     parser.add_argument("--figures-only", action="store_true")
-    parser.add_argument("--ship", action="store_true", help="copy the seed-0 checkpoints to packcool_controller/pretrained")
+    parser.add_argument("--ship", action="store_true", help="copy the best seed (held-out validation ICs) to packcool_controller/pretrained")
     args = parser.parse_args()
     if not args.figures_only:
         train_all(args.out, args.steps, args.seeds, args.jobs)
     figures(args.out, args.seeds)
     if args.ship:
-        ship(args.out)
+        ship(args.out, args.seeds)
 
 
 if __name__ == "__main__":
