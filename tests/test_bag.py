@@ -168,7 +168,7 @@ def test_play_publishes_the_recorded_states(tmp_path):
         assert player.returncode == 0, output
         assert "played 101 messages" in output
         steps = [m.step for m in received]
-        assert len(steps) >= 90 and steps == sorted(steps)      # discovery may miss the first few
+        assert steps == list(range(101))          # the player waited for this subscriber: nothing missed
         node.destroy_node()
     finally:
         rclpy.try_shutdown()

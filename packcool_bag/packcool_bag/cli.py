@@ -160,6 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_argument("--rate", type=float, default=1.0, help="speed factor over the recorded timing")
     sub.add_argument("--loop", action="store_true")
     sub.add_argument("--start", type=float, default=0.0, help="skip the first S seconds of the bag")
+    sub.add_argument("--wait", type=float, default=2.0, help="seconds to wait for a subscriber before playing")
     sub = commands.add_parser("recover")
     sub.add_argument("bag", type=Path)
     sub.add_argument("output", type=Path)
@@ -200,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "play":
             from packcool_bag.play import play
 
-            return play(args.bag, args.rate, args.loop, args.start)
+            return play(args.bag, args.rate, args.loop, args.start, args.wait)
         else:
             result = recover(args.bag, args.output)
             print(f"recovered {result.messages} messages into {result.output} (reading stopped: {result.stopped_by})")

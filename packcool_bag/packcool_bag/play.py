@@ -17,8 +17,12 @@ from packcool_bag.reader import BagError
 from packcool_bag.typestore import packcool_typestore
 
 
-def play(path: Path, rate: float = 1.0, loop: bool = False, start: float = 0.0) -> int:
-    """Publish every message at its recorded time / rate, starting ``start`` seconds into the bag."""
+def play(path: Path, rate: float = 1.0, loop: bool = False, start: float = 0.0, wait: float = 2.0) -> int:
+    """Publish every message at its recorded time / rate, starting ``start`` seconds into the bag.
+
+    Waits up to ``wait`` seconds for a subscriber to match first, so a listener started with the
+    player does not miss the opening messages to discovery.
+    """
     if rate <= 0:
         raise BagError(f"--rate must be > 0, got {rate}")
     os.environ.setdefault("ROS_DOMAIN_ID", "42")
@@ -43,6 +47,9 @@ def play(path: Path, rate: float = 1.0, loop: bool = False, start: float = 0.0) 
     publishers = {c.id: node.create_publisher(classes[c.msgtype][0], c.topic, classes[c.msgtype][1])
                   for c in connections}
     clock_publisher = node.create_publisher(Clock, "/clock", CLOCK_QOS)
+    deadline = time.monotonic() + wait
+    while time.monotonic() < deadline and not any(p.get_subscription_count() for p in publishers.values()):
+        time.sleep(0.02)
     begin = reader.start_time + int(start * 1e9)
     published = 0
     try:
