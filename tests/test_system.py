@@ -247,6 +247,9 @@ def test_several_sims_side_by_side_and_trainer_sees_every_transition_once(ros_no
     for ns in namespaces:
         processes.start(f"sim{ns[1:]}", node_command("packcool_sim.sim_node", ns, "command_timeout:=300.0",
                                                      f"clock_topic:={ns}/clock", node_file="sim.yaml"))
+    # the test's own listeners must be matched before the trainer starts the episodes, or they miss the first states
+    assert spin_until(ros_node, lambda: all(l.subscriptions[0].get_publisher_count() > 0 for l in listeners), 60)
+    time.sleep(1.0)
     out = tmp_path / "training"
     trainer = processes.start("trainer", node_command(
         "packcool_trainer.trainer_node", "/", "algorithm:=ppo", "steps:=2048", "horizon:=512", "epochs:=2",
