@@ -109,30 +109,29 @@ def figures(out: Path, seeds: int) -> None:
     print(json.dumps(report, indent=2))
 
 
-VALIDATION_SEED = 999   # held-out random ICs for choosing what ships; ics_public is for scoring only
-
-
 def ship(out: Path, seeds: int) -> None:
-    """Ship, per algorithm, the finished seed that scores best on 20 held-out random ICs (drawn with
-    VALIDATION_SEED from the training distribution), as an inference-only copy."""
+    """Ship, per algorithm, the run whose best checkpoint (``best.pt``: the training CLI keeps the one
+    that scored highest on the held-out validation ICs) scores best there, as an inference-only copy."""
     from packcool_controller.checkpoint import PRETRAINED_DIR, save_for_inference
-    from packcool_controller.evaluate import evaluate_policy
+    from packcool_controller.evaluate import evaluate_policy, validation_coefficients
     from packcool_controller.policies import make_policy
     from packcool_sim.config import load_plant
-    from packcool_sim.plant import sample_coefficients
 
     params = load_plant()
-    validation = sample_coefficients(np.random.default_rng(VALIDATION_SEED), params, 20)
+    validation = validation_coefficients(params)
     for algorithm in ALGORITHMS:
         scores = {}
         for seed in range(seeds):
-            source = run_dir(out, algorithm, seed) / "final.pt"
-            if source.exists():
-                scores[seed] = evaluate_policy(make_policy(algorithm, params, source), validation, params).mean
+            path = run_dir(out, algorithm, seed)
+            source = path / "best.pt" if (path / "best.pt").exists() else path / "final.pt"
+            if (path / "final.pt").exists():
+                scores[seed] = (evaluate_policy(make_policy(algorithm, params, source), validation, params).mean, source)
         if scores:
-            best = max(scores, key=scores.get)
-            path = save_for_inference(run_dir(out, algorithm, best) / "final.pt", PRETRAINED_DIR / f"{algorithm}.pt")
-            print(f"shipped {algorithm} seed {best} (validation {scores[best]:.1f}; all {scores}) -> {path}", flush=True)
+            best = max(scores, key=lambda seed: scores[seed][0])
+            score, source = scores[best]
+            destination = save_for_inference(source, PRETRAINED_DIR / f"{algorithm}.pt")
+            print(f"shipped {algorithm} seed {best} {source.name} (validation {score:.1f}; all "
+                  f"{ {seed: round(value[0], 1) for seed, value in scores.items()} }) -> {destination}", flush=True)
 
 
 def main() -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import subprocess
 import sys
@@ -11,7 +12,7 @@ import pytest
 import torch
 
 from packcool_controller.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from packcool_controller.evaluate import evaluate_policy
+from packcool_controller.evaluate import evaluate_policy, validation_coefficients
 from packcool_controller.networks import Actor, Critic, default_normalisation
 from packcool_controller.policies import ActorPolicy, HJBGreedyPolicy, PIPolicy, make_policy
 from packcool_sim.plant import PlantParameters, sample_coefficients
@@ -104,6 +105,13 @@ def test_resume_is_bit_identical(tmp_path):
     resumed_rows = (tmp_path / "resumed" / "progress.csv").read_text().splitlines()
     strip = lambda rows: [",".join(r.split(",")[:-2]) for r in rows]      # drop the timing columns
     assert strip(straight_rows) == strip(resumed_rows) and len(straight_rows) == 5
+    validation = (tmp_path / "straight" / "validation.csv").read_text()
+    assert validation == (tmp_path / "resumed" / "validation.csv").read_text()
+    scores = [float(row["validation_reward"]) for row in csv.DictReader(validation.splitlines())]
+    assert len(scores) == 2                       # one per checkpoint (updates 2 and 4)
+    best = evaluate_policy(make_policy("hjbppo", params, tmp_path / "resumed" / "best.pt"),
+                           validation_coefficients(params), params).mean
+    assert best == pytest.approx(max(scores), abs=1e-6)
 
 
 @pytest.mark.parametrize("algorithm", ["ppo", "hjbppo", "hjb-vi"])

@@ -119,13 +119,17 @@ def test_greedy_controller_sign_on_constructed_case():
 
 
 def test_short_ppo_training_improves_on_its_initial_policy(tmp_path, data_dir):
-    """40k PPO steps on random ICs beat the untrained actor (sigma ~ 0.5) on 6 fixed scoring ICs."""
+    """40k PPO steps on random ICs beat the untrained actor (sigma ~ 0.5) on 6 fixed scoring ICs.
+
+    With the paper's lambda = 0.95, whose short-horizon advantages improve fastest at first (our
+    default lambda = 1 dips before it climbs, around 100k steps): this checks the update machinery."""
     params = PlantParameters()
     ics = load_initial_conditions(data_dir / "ics_public.npz")[:6]
-    config = TrainConfig(checkpoint_interval=1)
-    train("ppo", 0, 0, tmp_path / "start", params, config, progress=False, tensorboard=False)   # no update
+    config = TrainConfig(checkpoint_interval=1, gae_lambda=0.95)
+    train("ppo", 0, 0, tmp_path / "start", params, config, progress=False, tensorboard=False, validate=False)   # no update
     initial = evaluate_policy(ActorPolicy(load_checkpoint(tmp_path / "start" / "final.pt"), "ppo"), ics, params).mean
-    trained_run = train("ppo", 0, 40_960, tmp_path / "trained", params, config, progress=False, tensorboard=False)
+    trained_run = train("ppo", 0, 40_960, tmp_path / "trained", params, config, progress=False, tensorboard=False,
+                        validate=False)
     trained = evaluate_policy(ActorPolicy(load_checkpoint(tmp_path / "trained" / "final.pt"), "ppo"), ics, params).mean
     assert trained_run.timesteps == 40_960
     assert trained > initial + 300.0, (initial, trained)

@@ -19,7 +19,7 @@ import numpy as np
 from packcool_controller.checkpoint import CheckpointError
 from packcool_controller.policies import POLICY_NAMES, Policy, make_policy
 from packcool_sim.config import ConfigError, load_plant
-from packcool_sim.plant import PlantParameters
+from packcool_sim.plant import PlantParameters, sample_coefficients
 from packcool_sim.vector_env import PackCoolingVectorEnv
 
 
@@ -41,6 +41,15 @@ class Evaluation:
     @property
     def std(self) -> float:
         return float(np.std(self.per_ic))
+
+
+VALIDATION_SEED = 999   # held-out random ICs for model selection; the IC files are for scoring only
+
+
+def validation_coefficients(params: PlantParameters, count: int = 20) -> np.ndarray:
+    """``count`` random ICs from the training distribution, drawn with VALIDATION_SEED (never trained on:
+    training draws its ICs from the run's seed)."""
+    return sample_coefficients(np.random.default_rng(VALIDATION_SEED), params, count)
 
 
 def load_initial_conditions(path: str | Path) -> np.ndarray:

@@ -12,7 +12,11 @@ class TrainConfig:
     """Defaults follow the paper (appendix E, Algorithm 3) unless a comment says otherwise."""
 
     gamma: float = 0.99                 # discount
-    gae_lambda: float = 0.95            # GAE parameter
+    # GAE parameter. Paper: 0.95. Ours: 1.0 (Monte-Carlo advantages over the gamma horizon). One
+    # step of sigma moves the return by ~1e-3 of its noise, so the critic cannot resolve it; lambda
+    # = 0.95 then credits only the next ~0.17 s, where cooling always pays, and PPO drifted to
+    # sigma = 1 on 2 of 3 seeds (lambda 0.99 too); lambda = 1 follows the true, longer-term effect.
+    gae_lambda: float = 1.0
     actor_lr: float = 3e-4
     critic_lr: float = 1e-3
     epochs: int = 10
@@ -28,7 +32,7 @@ class TrainConfig:
     std_minimum: float = 0.1            # ... down to 0.1
     greedy_probability: float = 0.5     # HJBPPO: P(i = 0) in Algorithm 3
     max_grad_norm: float = 0.5          # gradient clipping (CleanRL / SB3 default); our choice
-    checkpoint_interval: int = 50       # updates between checkpoints
+    checkpoint_interval: int = 25       # updates between checkpoints (each also scored on the validation ICs)
     critic_return_weight: float = 0.0   # HJB critics: weight of an extra GAE-return regression (paper: 0)
     residual_scale: float = 100.0       # HJB residual x this before squaring (eq. HJBLoss2): 1/dt, rate units; our choice
 

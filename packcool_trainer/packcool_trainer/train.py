@@ -4,7 +4,9 @@
 
 Writes DIR/progress.csv (one row per update), DIR/episodes.csv (one row per finished episode),
 TensorBoard logs in DIR/tensorboard, DIR/checkpoint.pt every --checkpoint-interval updates
-(atomic) and DIR/final.pt at the end. ``--resume`` continues from DIR/checkpoint.pt after a kill,
+(atomic) and DIR/final.pt at the end. At every checkpoint the deployed policy (actor mean; greedy for
+HJB value iteration) is scored on 20 held-out validation ICs (DIR/validation.csv) and the best so
+far is kept as DIR/best.pt, as SB3's EvalCallback does. ``--resume`` continues from DIR/checkpoint.pt after a kill,
 bit-for-bit as if never stopped (CPU, same thread count). Training uses random initial
 conditions only.
 """
@@ -14,6 +16,8 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
+import shutil
 import sys
 import time
 from collections import deque
@@ -42,6 +46,46 @@ PROGRESS_FIELDS = ["update", "timesteps", "episodes", "mean_episode_reward", "ac
                    "value_loss", "mse_f", "mse_u", "mse_n", "hjb_residual", "entropy", "clip_fraction",
                    "greedy_fraction", "steps_per_second", "wall_seconds"]
 EPISODE_FIELDS = ["episode", "timesteps", "env", "reward"]
+VALIDATION_FIELDS = ["update", "timesteps", "validation_reward"]
+
+
+class Validator:
+    """Scores checkpoints on the held-out validation ICs and keeps the best one as best.pt."""
+
+    def __init__(self, algorithm: str, params: PlantParameters, out_dir: Path, resume_update: int | None) -> None:
+        from packcool_controller.evaluate import validation_coefficients
+
+        self.algorithm, self.params, self.out_dir = algorithm, params, out_dir
+        self.coefficients = validation_coefficients(params)
+        self.csv_path, self.best_path = out_dir / "validation.csv", out_dir / "best.pt"
+        self.best = -float("inf")
+        if resume_update is None:
+            self.csv_path.unlink(missing_ok=True)
+            self.best_path.unlink(missing_ok=True)
+        else:
+            _truncate_csv(self.csv_path, lambda row: int(row["update"]) <= resume_update)
+            if self.csv_path.exists():
+                with self.csv_path.open() as handle:
+                    self.best = max((float(row["validation_reward"]) for row in csv.DictReader(handle)),
+                                    default=-float("inf"))
+
+    def __call__(self, checkpoint: Path, update: int, timesteps: int) -> float:
+        from packcool_controller.evaluate import evaluate_policy
+        from packcool_controller.policies import make_policy
+
+        score = evaluate_policy(make_policy(self.algorithm, self.params, checkpoint), self.coefficients, self.params).mean
+        new = not self.csv_path.exists()
+        with self.csv_path.open("a", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=VALIDATION_FIELDS)
+            if new:
+                writer.writeheader()
+            writer.writerow({"update": update, "timesteps": timesteps, "validation_reward": f"{score:.6f}"})
+        if score > self.best:
+            self.best = score
+            temporary = self.best_path.with_suffix(".pt.tmp")
+            shutil.copyfile(checkpoint, temporary)
+            os.replace(temporary, self.best_path)
+        return score
 
 
 def build_algorithm(name: str, params: PlantParameters, config: TrainConfig, seed: int):
@@ -202,20 +246,22 @@ def _truncate_csv(path: Path, keep: Callable[[dict[str, str]], bool]) -> None:
 
 def train(algorithm: str, seed: int, steps: int, out_dir: Path, params: PlantParameters,
           config: TrainConfig | None = None, resume: bool = False, progress: bool = True,
-          tensorboard: bool = True) -> Trainer:
+          tensorboard: bool = True, validate: bool = True) -> Trainer:
     """Run training to ``steps`` timesteps with logs and checkpoints in out_dir."""
     config = config or TrainConfig()
     out_dir.mkdir(parents=True, exist_ok=True)
     trainer = Trainer(algorithm, params, config, seed, out_dir)
     checkpoint_path = out_dir / "checkpoint.pt"
     progress_path, episodes_path = out_dir / "progress.csv", out_dir / "episodes.csv"
-    if resume and checkpoint_path.exists():
+    resumed = resume and checkpoint_path.exists()
+    if resumed:
         trainer.restore(checkpoint_path)
         _truncate_csv(progress_path, lambda row: int(row["update"]) <= trainer.update_index)
         _truncate_csv(episodes_path, lambda row: int(row["timesteps"]) <= trainer.timesteps)
     else:
         for path in (progress_path, episodes_path):
             path.unlink(missing_ok=True)
+    validator = Validator(algorithm, params, out_dir, trainer.update_index if resumed else None) if validate else None
     (out_dir / "config.json").write_text(json.dumps({"algorithm": algorithm, "seed": seed, "steps": steps,
                                                      "train": config.to_dict(), "plant": params.to_dict()}, indent=2))
     writer = None
@@ -254,10 +300,15 @@ def train(algorithm: str, seed: int, steps: int, out_dir: Path, params: PlantPar
                 progress_file.flush()
                 episode_file.flush()
                 trainer.save(checkpoint_path)
+                if validator is not None:
+                    score = validator(checkpoint_path, trainer.update_index, trainer.timesteps)
+                    if writer is not None:
+                        writer.add_scalar("validation/reward", score, trainer.timesteps)
         bar.close()
     if writer is not None:
         writer.close()
     trainer.save(out_dir / "final.pt")
+    trainer.best_validation = validator.best if validator is not None else float("nan")
     return trainer
 
 
@@ -271,6 +322,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", help="plant file or config folder (default config/plant.yaml)")
     parser.add_argument("--n-envs", type=int, default=TrainConfig.n_envs)
     parser.add_argument("--checkpoint-interval", type=int, default=TrainConfig.checkpoint_interval)
+    parser.add_argument("--std-initial", type=float, default=TrainConfig.std_initial,
+                        help="initial std of the Gaussian exploration, decayed per Algorithm 3 (paper: 0.3)")
+    parser.add_argument("--gae-lambda", type=float, default=TrainConfig.gae_lambda, help="GAE lambda (paper: 0.95)")
+    parser.add_argument("--gamma", type=float, default=TrainConfig.gamma, help="discount per step (paper: 0.99)")
     parser.add_argument("--critic-return-weight", type=float, default=TrainConfig.critic_return_weight,
                         help="HJB critics: add this weight x MSE to the GAE returns (paper: 0)")
     parser.add_argument("--residual-scale", type=float, default=TrainConfig.residual_scale,
@@ -278,22 +333,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1 is fastest for 2x64 MLPs)")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--no-tensorboard", action="store_true")
+    parser.add_argument("--no-validation", action="store_true", help="skip scoring checkpoints on the validation ICs")
     args = parser.parse_args(argv)
     torch.set_num_threads(max(1, args.threads))
     try:
         params = load_plant(args.config)
-        config = TrainConfig(n_envs=args.n_envs, checkpoint_interval=args.checkpoint_interval,
+        config = TrainConfig(gamma=args.gamma, gae_lambda=args.gae_lambda, std_initial=args.std_initial, n_envs=args.n_envs, checkpoint_interval=args.checkpoint_interval,
                              critic_return_weight=args.critic_return_weight,
                              residual_scale=args.residual_scale)
         config.validate()
         trainer = train(args.algo, args.seed, args.steps, args.out, params, config, resume=args.resume,
-                        progress=not args.no_progress, tensorboard=not args.no_tensorboard)
+                        progress=not args.no_progress, tensorboard=not args.no_tensorboard,
+                        validate=not args.no_validation)
     except (ConfigError, CheckpointError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     print(f"trained {args.algo} seed {args.seed}: {trainer.timesteps} steps in {trainer.wall_seconds:.0f} s, "
           f"recent mean episode reward {np.mean(trainer.recent_rewards) if trainer.recent_rewards else float('nan'):.1f}; "
-          f"checkpoint {args.out / 'final.pt'}")
+          f"checkpoint {args.out / 'final.pt'}"
+          + (f"; best validation {trainer.best_validation:.1f} in {args.out / 'best.pt'}"
+             if np.isfinite(trainer.best_validation) else ""))
     return 0
 
 
