@@ -5,8 +5,13 @@
 Runs are independent processes (``--jobs`` at a time, one per core), each resumable: rerunning the
 command after a kill continues every unfinished run from its last checkpoint and skips finished
 ones. At the end it draws the paper's figures into docs/: the reward curves (mean over seeds of
-20-episode averages, shaded 0.2 std) and the trajectory of each algorithm's seed-0 policy from one
-fixed initial condition, and writes docs/reproduction.json with every run's score on ics_public.
+20-episode averages, shaded 0.2 std), the validation curves of the deterministic policies beside
+the classical controllers, and the trajectory of each algorithm's selected policy from one fixed
+initial condition; it writes docs/reproduction.json with every run's score on ics_public.
+
+Selection (what ``--ship`` copies and the trajectories show): per algorithm, the run whose
+``best.pt`` (the checkpoint that scored best on the held-out validation ICs during training)
+scores best on those ICs. ics_public chooses nothing; it only scores.
 """
 
 from __future__ import annotations
@@ -63,46 +68,82 @@ def episode_rewards(path: Path) -> np.ndarray:
         return np.array([float(row["reward"]) for row in csv.DictReader(handle)])
 
 
+def validation_curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    with (path / "validation.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    return np.array([int(r["timesteps"]) for r in rows]), np.array([float(r["validation_reward"]) for r in rows])
+
+
+def select(out: Path, seeds: int, algorithm: str) -> tuple[int, Path, dict[int, float]] | None:
+    """(seed, checkpoint, validation score per seed) of the run that ships for this algorithm."""
+    scores, sources = {}, {}
+    for seed in range(seeds):
+        path = run_dir(out, algorithm, seed)
+        if (path / "final.pt").exists() and (path / "validation.csv").exists():
+            timesteps, values = validation_curve(path)
+            scores[seed], sources[seed] = float(values.max()), path / "best.pt"
+    if not scores:
+        return None
+    best = max(scores, key=scores.get)
+    return best, sources[best], scores
+
+
 def figures(out: Path, seeds: int) -> None:
-    from packcool_controller.evaluate import evaluate_policy, load_initial_conditions
+    from packcool_controller.evaluate import evaluate_policy, load_initial_conditions, validation_coefficients
     from packcool_controller.policies import make_policy
     from packcool_sim.config import load_plant
-    from packcool_sim.plotting import reward_curves_figure, save_figure, trajectory_figure
+    from packcool_sim.plotting import (reward_curves_figure, save_figure, trajectory_figure,
+                                       validation_curves_figure)
 
     docs = REPO / "docs"
     params = load_plant()
+    finished_runs = {a: [s for s in range(seeds) if (run_dir(out, a, s) / "final.pt").exists()] for a in ALGORITHMS}
     curves = {}
     for algorithm in ALGORITHMS:
-        runs = [episode_rewards(run_dir(out, algorithm, s)) for s in range(seeds)
-                if (run_dir(out, algorithm, s) / "final.pt").exists()]      # finished runs only
+        runs = [episode_rewards(run_dir(out, algorithm, s)) for s in finished_runs[algorithm]]
         if runs:
             length = min(len(r) for r in runs)
             curves[LABELS[algorithm]] = np.stack([r[:length] for r in runs])
     done = ", ".join(f"{label} {len(runs)}" for label, runs in curves.items())
     save_figure(reward_curves_figure(curves, title=f"Training reward, random ICs (seeds: {done})"),
                 docs / "reward_curves.png")
-    ics = load_initial_conditions(REPO / "tests" / "data" / "ics_public.npz")
-    report: dict[str, dict] = {}
+
+    validation = validation_coefficients(params)
+    references = {name: evaluate_policy(make_policy(name, params), validation, params).mean
+                  for name in ("pi", "bang-bang", "constant")}
+    references = {"PI": references["pi"], "bang-bang": references["bang-bang"], "best constant": references["constant"]}
+    validation_curves = {}
     for algorithm in ALGORITHMS:
-        scores = {}
-        for seed in range(seeds):
-            checkpoint = run_dir(out, algorithm, seed) / "final.pt"
-            if checkpoint.exists():
-                policy = make_policy(algorithm, params, checkpoint)
-                scores[seed] = evaluate_policy(policy, ics, params).mean
-        report[algorithm] = {"per_seed": scores, "mean": float(np.mean(list(scores.values()))) if scores else None}
+        series = [validation_curve(run_dir(out, algorithm, s)) for s in finished_runs[algorithm]]
+        if series:
+            length = min(len(t) for t, _ in series)
+            validation_curves[LABELS[algorithm]] = (series[0][0][:length], np.stack([v[:length] for _, v in series]))
+    save_figure(validation_curves_figure(validation_curves, references,
+                                         title="Deterministic policy on 20 held-out random ICs during training"),
+                docs / "validation_curves.png")
+
+    ics = load_initial_conditions(REPO / "tests" / "data" / "ics_public.npz")
+    score = lambda name, checkpoint: evaluate_policy(make_policy(name, params, checkpoint), ics, params).mean
+    report: dict[str, dict] = {"validation_references": references}
+    for algorithm in ALGORITHMS:
+        final = {s: score(algorithm, run_dir(out, algorithm, s) / "final.pt") for s in finished_runs[algorithm]}
+        best = {s: score(algorithm, run_dir(out, algorithm, s) / "best.pt") for s in finished_runs[algorithm]}
+        report[algorithm] = {"final_per_seed": final, "best_per_seed": best,
+                             "final_mean": float(np.mean(list(final.values()))) if final else None,
+                             "best_mean": float(np.mean(list(best.values()))) if best else None}
         if algorithm == "hjbppo":      # the same checkpoints' critic, acting greedily (the paper's controller)
-            greedy = {seed: evaluate_policy(make_policy("hjb-greedy", params, run_dir(out, algorithm, seed) / "final.pt"),
-                                            ics, params).mean for seed in scores}
-            report["hjbppo-greedy"] = {"per_seed": greedy,
-                                       "mean": float(np.mean(list(greedy.values()))) if greedy else None}
-        checkpoint = run_dir(out, algorithm, 0) / "final.pt"
-        if checkpoint.exists():
-            policy = make_policy(algorithm, params, checkpoint)
-            trajectory = evaluate_policy(policy, ics[:1], params, keep_trajectories=True)
+            greedy = {s: score("hjb-greedy", run_dir(out, algorithm, s) / "final.pt") for s in finished_runs[algorithm]}
+            report["hjbppo-greedy"] = {"final_per_seed": greedy,
+                                       "final_mean": float(np.mean(list(greedy.values()))) if greedy else None}
+        chosen = select(out, seeds, algorithm)
+        if chosen is not None:
+            seed, checkpoint, validation_scores = chosen
+            report[algorithm]["selected"] = {"seed": seed, "checkpoint": str(checkpoint.relative_to(out)),
+                                             "validation_per_seed": validation_scores, "ics_public": best[seed]}
+            trajectory = evaluate_policy(make_policy(algorithm, params, checkpoint), ics[:1], params, keep_trajectories=True)
             t = np.arange(params.episode_steps + 1) * params.dt
             figure = trajectory_figure(t, params.x, trajectory.sigma[0], trajectory.u[0], trajectory.w[0],
-                                       title=f"{LABELS[algorithm]} (seed 0), IC 0 of ics_public: "
+                                       title=f"{LABELS[algorithm]} (selected: seed {seed}, best.pt), IC 0 of ics_public: "
                                              f"cumulative reward {trajectory.per_ic[0]:.1f}")
             save_figure(figure, docs / f"trajectory_{algorithm}.png")
     (docs / "reproduction.json").write_text(json.dumps(report, indent=2))
@@ -110,28 +151,17 @@ def figures(out: Path, seeds: int) -> None:
 
 
 def ship(out: Path, seeds: int) -> None:
-    """Ship, per algorithm, the run whose best checkpoint (``best.pt``: the training CLI keeps the one
-    that scored highest on the held-out validation ICs) scores best there, as an inference-only copy."""
+    """Copy each algorithm's selected checkpoint (see ``select``) to packcool_controller/pretrained,
+    without its training state."""
     from packcool_controller.checkpoint import PRETRAINED_DIR, save_for_inference
-    from packcool_controller.evaluate import evaluate_policy, validation_coefficients
-    from packcool_controller.policies import make_policy
-    from packcool_sim.config import load_plant
 
-    params = load_plant()
-    validation = validation_coefficients(params)
     for algorithm in ALGORITHMS:
-        scores = {}
-        for seed in range(seeds):
-            path = run_dir(out, algorithm, seed)
-            source = path / "best.pt" if (path / "best.pt").exists() else path / "final.pt"
-            if (path / "final.pt").exists():
-                scores[seed] = (evaluate_policy(make_policy(algorithm, params, source), validation, params).mean, source)
-        if scores:
-            best = max(scores, key=lambda seed: scores[seed][0])
-            score, source = scores[best]
+        chosen = select(out, seeds, algorithm)
+        if chosen is not None:
+            seed, source, scores = chosen
             destination = save_for_inference(source, PRETRAINED_DIR / f"{algorithm}.pt")
-            print(f"shipped {algorithm} seed {best} {source.name} (validation {score:.1f}; all "
-                  f"{ {seed: round(value[0], 1) for seed, value in scores.items()} }) -> {destination}", flush=True)
+            print(f"shipped {algorithm} seed {seed} {source.name} (validation {scores[seed]:.1f}; all "
+                  f"{ {s: round(v, 1) for s, v in scores.items()} }) -> {destination}", flush=True)
 
 
 def main() -> None:

@@ -91,8 +91,10 @@ def test_pi_conditional_integration_stops_windup():
 
 
 def test_resume_is_bit_identical(tmp_path):
+    """A 256-step run resumed to 512 equals a straight 512-step run (fixed learning rates here: an
+    annealed schedule spans the --steps of the run, which this extension changes)."""
     params = PlantParameters(episode_steps=100)
-    config = TrainConfig(horizon=128, n_envs=4, epochs=2, minibatch_size=32, checkpoint_interval=2)
+    config = TrainConfig(horizon=128, n_envs=4, epochs=2, minibatch_size=32, checkpoint_interval=2, anneal_lr=False)
     straight = train("hjbppo", 3, 512, tmp_path / "straight", params, config, progress=False, tensorboard=False)
     train("hjbppo", 3, 256, tmp_path / "resumed", params, config, progress=False, tensorboard=False)
     resumed = train("hjbppo", 3, 512, tmp_path / "resumed", params, config, resume=True, progress=False,
@@ -112,6 +114,17 @@ def test_resume_is_bit_identical(tmp_path):
     best = evaluate_policy(make_policy("hjbppo", params, tmp_path / "resumed" / "best.pt"),
                            validation_coefficients(params), params).mean
     assert best == pytest.approx(max(scores), abs=1e-6)
+
+
+def test_learning_rates_anneal_linearly_over_the_run(tmp_path):
+    params = PlantParameters(episode_steps=100)
+    config = TrainConfig(horizon=128, n_envs=4, epochs=1, minibatch_size=64, checkpoint_interval=10)
+    trainer = train("ppo", 0, 512, tmp_path, params, config, progress=False, tensorboard=False, validate=False)
+    # the 4th and last update ran after 384 of 512 steps: lr = (1 - 384/512) x the configured rate
+    assert trainer.algorithm.actor_optimizer.param_groups[0]["lr"] == pytest.approx(0.25 * config.actor_lr)
+    assert trainer.algorithm.critic_optimizer.param_groups[0]["lr"] == pytest.approx(0.25 * config.critic_lr)
+    fractions = [float(row["learning_rate_fraction"]) for row in csv.DictReader((tmp_path / "progress.csv").open())]
+    assert fractions == pytest.approx([1.0, 0.75, 0.5, 0.25])
 
 
 @pytest.mark.parametrize("algorithm", ["ppo", "hjbppo", "hjb-vi"])

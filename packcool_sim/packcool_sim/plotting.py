@@ -87,6 +87,31 @@ def reward_curves_figure(curves: dict[str, np.ndarray], episodes_per_point: int 
     return figure
 
 
+def validation_curves_figure(curves: dict[str, tuple[np.ndarray, np.ndarray]], references: dict[str, float],
+                             title: str = "") -> Figure:
+    """Score of the deterministic policy over training, mean over seeds with the min-max band, beside
+    horizontal reference lines (classical controllers on the same ICs).
+
+    curves: name -> (timesteps (K,), scores (seeds, K)).
+    """
+    figure = Figure(figsize=(8, 5), layout="constrained")
+    FigureCanvasAgg(figure)
+    axis = figure.subplots()
+    for name, (timesteps, scores) in curves.items():
+        scores = np.atleast_2d(np.asarray(scores, dtype=float))
+        line, = axis.plot(timesteps, scores.mean(axis=0), label=f"{name} ({scores.shape[0]} seeds)")
+        axis.fill_between(timesteps, scores.min(axis=0), scores.max(axis=0), color=line.get_color(), alpha=0.2)
+    for (name, value), style in zip(references.items(), ["--", ":", "-.", (0, (5, 5))]):
+        axis.axhline(value, color="0.3", linestyle=style, linewidth=1.0, label=f"{name} ({value:.0f})")
+    axis.set_xlabel("training timesteps")
+    axis.set_ylabel("cumulative reward on the validation ICs")
+    axis.grid(alpha=0.3)
+    axis.legend(fontsize="small")
+    if title:
+        axis.set_title(title)
+    return figure
+
+
 def overlay_figure(series: Sequence[tuple[str, np.ndarray, np.ndarray, np.ndarray]], title: str = "") -> Figure:
     """Several runs side by side: cumulative reward over time and sigma(t) overlaid.
 

@@ -32,6 +32,10 @@ class TrainConfig:
     std_minimum: float = 0.1            # ... down to 0.1
     greedy_probability: float = 0.5     # HJBPPO: P(i = 0) in Algorithm 3
     max_grad_norm: float = 0.5          # gradient clipping (CleanRL / SB3 default); our choice
+    # Learning rates decay linearly to 0 over the run (CleanRL's anneal_lr; paper silent). Without it
+    # PPO's held-out score peaked near 330k steps and fell back (-1553 -> -2201 at 1M, seed 0); with
+    # it the same seed kept improving to -1461 at 1M.
+    anneal_lr: bool = True
     checkpoint_interval: int = 25       # updates between checkpoints (each also scored on the validation ICs)
     critic_return_weight: float = 0.0   # HJB critics: weight of an extra GAE-return regression (paper: 0)
     residual_scale: float = 100.0       # HJB residual x this before squaring (eq. HJBLoss2): 1/dt, rate units; our choice
@@ -47,6 +51,12 @@ class TrainConfig:
             raise ValueError("gamma must be in (0, 1] and gae_lambda in [0, 1]")
         if self.minibatch_size < 1 or self.epochs < 1:
             raise ValueError("minibatch_size and epochs must be >= 1")
+
+    def learning_rate_fraction(self, timesteps: int, total_steps: int | None) -> float:
+        """Fraction of the initial learning rates for the update after ``timesteps`` of ``total_steps``."""
+        if not self.anneal_lr or not total_steps:
+            return 1.0
+        return max(0.0, 1.0 - timesteps / total_steps)
 
     def action_std(self, episodes: int) -> float:
         """Algorithm 3's schedule: s = max(s_min, s_0 - 0.01 * floor(episodes / 1000))."""

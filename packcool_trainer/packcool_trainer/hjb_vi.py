@@ -59,6 +59,10 @@ class HJBValueIteration:
                     stats.setdefault(key, []).append(value)
         return {key: float(np.mean(values)) for key, values in stats.items()}
 
+    def set_learning_rate_fraction(self, fraction: float) -> None:
+        for group in self.critic_optimizer.param_groups:
+            group["lr"] = fraction * self.config.critic_lr
+
     def optimizer_state(self) -> dict:
         return {"critic": self.critic_optimizer.state_dict()}
 

@@ -91,6 +91,12 @@ class PPO:
                 stats.setdefault("value_loss", []).append(float(value_loss.detach()))
         return {key: float(np.mean(values)) for key, values in stats.items()}
 
+    def set_learning_rate_fraction(self, fraction: float) -> None:
+        """lr = fraction x the configured rate, for this update (the trainer's annealing schedule)."""
+        for optimizer, rate in ((self.actor_optimizer, self.config.actor_lr), (self.critic_optimizer, self.config.critic_lr)):
+            for group in optimizer.param_groups:
+                group["lr"] = fraction * rate
+
     def optimizer_state(self) -> dict:
         return {"actor": self.actor_optimizer.state_dict(), "critic": self.critic_optimizer.state_dict()}
 

@@ -44,7 +44,7 @@ from packcool_trainer.rollout import RolloutBuffer
 ALGORITHM_CLASSES = {"ppo": PPO, "hjb-vi": HJBValueIteration, "hjbppo": HJBPPO}
 PROGRESS_FIELDS = ["update", "timesteps", "episodes", "mean_episode_reward", "action_std", "policy_loss",
                    "value_loss", "mse_f", "mse_u", "mse_n", "hjb_residual", "entropy", "clip_fraction",
-                   "greedy_fraction", "steps_per_second", "wall_seconds"]
+                   "greedy_fraction", "learning_rate_fraction", "steps_per_second", "wall_seconds"]
 EPISODE_FIELDS = ["episode", "timesteps", "env", "reward"]
 VALIDATION_FIELDS = ["update", "timesteps", "validation_reward"]
 
@@ -109,9 +109,10 @@ class Trainer:
     """
 
     def __init__(self, algorithm_name: str, params: PlantParameters, config: TrainConfig, seed: int,
-                 out_dir: Path | None, source: Any | None = None) -> None:
+                 out_dir: Path | None, source: Any | None = None, total_steps: int | None = None) -> None:
         config.validate()
         self.params, self.config, self.seed, self.out_dir = params, config, seed, out_dir
+        self.total_steps = total_steps          # the learning rates anneal over this many timesteps
         self.algorithm = build_algorithm(algorithm_name, params, config, seed)
         self.source = source if source is not None else PackCoolingVectorEnv(config.n_envs, params)
         self.buffer = RolloutBuffer(config.n_steps, config.n_envs, 2 * params.nx)
@@ -167,10 +168,12 @@ class Trainer:
     # ---------------------------------------------------------------- one iteration
     def iterate(self) -> tuple[dict[str, float], list[tuple[int, int, float]]]:
         start = time.perf_counter()
+        fraction = self.config.learning_rate_fraction(self.timesteps, self.total_steps)
         finished = self.collect()
         self.buffer.compute_physics(lambda observations: physics_terms(observations, self.params))
         self.buffer.compute_advantages(self.config.gamma, self.config.gae_lambda)
         std = self.config.action_std(self.episodes)
+        self.algorithm.set_learning_rate_fraction(fraction)
         stats = self.algorithm.update(self.buffer, std)
         self.update_index += 1
         elapsed = time.perf_counter() - start
@@ -178,7 +181,7 @@ class Trainer:
         stats.update({
             "update": self.update_index, "timesteps": self.timesteps, "episodes": self.episodes,
             "mean_episode_reward": float(np.mean(self.recent_rewards)) if self.recent_rewards else float("nan"),
-            "action_std": std, "greedy_fraction": float(self.buffer.greedy.mean()),
+            "action_std": std, "learning_rate_fraction": fraction, "greedy_fraction": float(self.buffer.greedy.mean()),
             "steps_per_second": self.buffer.n_steps * self.buffer.n_envs / elapsed,
             "wall_seconds": self.wall_seconds,
         })
@@ -250,7 +253,7 @@ def train(algorithm: str, seed: int, steps: int, out_dir: Path, params: PlantPar
     """Run training to ``steps`` timesteps with logs and checkpoints in out_dir."""
     config = config or TrainConfig()
     out_dir.mkdir(parents=True, exist_ok=True)
-    trainer = Trainer(algorithm, params, config, seed, out_dir)
+    trainer = Trainer(algorithm, params, config, seed, out_dir, total_steps=steps)
     checkpoint_path = out_dir / "checkpoint.pt"
     progress_path, episodes_path = out_dir / "progress.csv", out_dir / "episodes.csv"
     resumed = resume and checkpoint_path.exists()

@@ -75,7 +75,8 @@ class TrainerNode(Node):
 
     def train(self) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
-        trainer = Trainer(self.algorithm, self.params, self.config, self.seed, self.out, source=self.source)
+        trainer = Trainer(self.algorithm, self.params, self.config, self.seed, self.out, source=self.source,
+                          total_steps=self.steps)
         trainer.on_update.append(self.publish_stats)
         self.get_logger().info(f"training {self.algorithm} on {len(self.sims)} simulator(s) {self.sims} "
                                f"for {self.steps} steps")
