@@ -157,7 +157,8 @@ def test_play_publishes_the_recorded_states(tmp_path):
         node = rclpy.create_node("play_listener")
         received: list[PackState] = []
         node.create_subscription(PackState, "/pack/state", received.append, STATE_QOS)
-        player = subprocess.Popen([sys.executable, "-m", "packcool_bag", "play", str(tmp_path / "bag"), "--rate", "0.5"],
+        player = subprocess.Popen([sys.executable, "-m", "packcool_bag", "play", str(tmp_path / "bag"), "--rate", "0.5",
+                                   "--wait", "30"],      # discovery can take seconds on a loaded machine
                                   stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         deadline = time.monotonic() + 60
         while player.poll() is None and time.monotonic() < deadline:
