@@ -29,6 +29,8 @@ import torch
 from tqdm import tqdm
 
 from packcool_controller.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from packcool_controller.evaluate import evaluate_policy, validation_coefficients
+from packcool_controller.policies import make_policy
 from packcool_controller.networks import Actor, Critic, default_normalisation
 from packcool_sim.config import ConfigError, load_plant
 from packcool_sim.env import action_to_sigma
@@ -53,8 +55,6 @@ class Validator:
     """Scores checkpoints on the held-out validation ICs and keeps the best one as best.pt."""
 
     def __init__(self, algorithm: str, params: PlantParameters, out_dir: Path, resume_update: int | None) -> None:
-        from packcool_controller.evaluate import validation_coefficients
-
         self.algorithm, self.params, self.out_dir = algorithm, params, out_dir
         self.coefficients = validation_coefficients(params)
         self.csv_path, self.best_path = out_dir / "validation.csv", out_dir / "best.pt"
@@ -70,9 +70,6 @@ class Validator:
                                     default=-float("inf"))
 
     def __call__(self, checkpoint: Path, update: int, timesteps: int) -> float:
-        from packcool_controller.evaluate import evaluate_policy
-        from packcool_controller.policies import make_policy
-
         score = evaluate_policy(make_policy(self.algorithm, self.params, checkpoint), self.coefficients, self.params).mean
         new = not self.csv_path.exists()
         with self.csv_path.open("a", newline="") as handle:
@@ -113,6 +110,7 @@ class Trainer:
         config.validate()
         self.params, self.config, self.seed, self.out_dir = params, config, seed, out_dir
         self.total_steps = total_steps          # the learning rates anneal over this many timesteps
+        self.best_validation = float("nan")     # best score on the validation ICs, set by train()
         self.algorithm = build_algorithm(algorithm_name, params, config, seed)
         self.source = source if source is not None else PackCoolingVectorEnv(config.n_envs, params)
         self.buffer = RolloutBuffer(config.n_steps, config.n_envs, 2 * params.nx)
@@ -341,7 +339,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(max(1, args.threads))
     try:
         params = load_plant(args.config)
-        config = TrainConfig(gamma=args.gamma, gae_lambda=args.gae_lambda, std_initial=args.std_initial, n_envs=args.n_envs, checkpoint_interval=args.checkpoint_interval,
+        config = TrainConfig(gamma=args.gamma, gae_lambda=args.gae_lambda, std_initial=args.std_initial,
+                             n_envs=args.n_envs, checkpoint_interval=args.checkpoint_interval,
                              critic_return_weight=args.critic_return_weight,
                              residual_scale=args.residual_scale)
         config.validate()
