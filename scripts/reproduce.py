@@ -1,6 +1,11 @@
 """Reproduce the paper's experiment: PPO, HJB value iteration and HJBPPO, 5 seeds x 1M steps each.
 
     python scripts/reproduce.py [--steps 1000000] [--seeds 5] [--jobs 2] [--out runs/reproduce] [--figures-only]
+    python scripts/reproduce.py --recipe shipped --ship      # train and ship the pretrained checkpoints
+
+``--recipe paper`` (default) is the paper's protocol with our defaults. ``--recipe shipped`` trains
+what ``packcool_controller/pretrained`` holds (``SHIPPED``: longer runs, and for HJBPPO the
+options that keep its actor from collapsing) into runs/pretrained; it draws no figures.
 
 Runs are independent processes (``--jobs`` at a time, one per core), each resumable: rerunning the
 command after a kill continues every unfinished run from its last checkpoint and skips finished
@@ -10,8 +15,9 @@ the classical controllers, and the trajectory of each algorithm's selected polic
 initial condition; it writes docs/reproduction.json with every run's score on ics_public.
 
 Selection (what ``--ship`` copies and the trajectories show): per algorithm, the run whose
-``best.pt`` (the checkpoint that scored best on the held-out validation ICs during training)
-scores best on those ICs. ics_public chooses nothing; it only scores.
+``final.pt`` (trained the full run, at least 1M steps) scores best on the held-out validation ICs.
+``best.pt`` (the best checkpoint on those ICs during training, possibly early) is reported beside
+it but never shipped. ics_public chooses nothing; it only scores.
 """
 
 from __future__ import annotations
@@ -40,18 +46,40 @@ def finished(path: Path, steps: int) -> bool:
     return (path / "final.pt").exists() and config.exists() and json.loads(config.read_text())["steps"] <= steps
 
 
-def train_all(out: Path, steps: int, seeds: int, jobs: int) -> None:
-    pending = [(a, s) for s in range(seeds) for a in ALGORITHMS if not finished(run_dir(out, a, s), steps)]
+# What ships in packcool_controller/pretrained: algorithm -> (seeds, steps, extra training flags).
+# PPO and HJBPPO train 3M steps (PPO seed 3: -1272 on the validation ICs at 1M, -996 at 3M). HJBPPO
+# uses the critic of HJBLoss2 at the paper's weight plus return regression, and the greedy half of
+# Algorithm 3 only for the first 5% of the run (see the README: its actor otherwise learns to be the
+# complement of a greedy law that seldom cools). Seeds were chosen on the validation ICs only.
+SHIPPED: dict[str, tuple[tuple[int, ...], int, list[str]]] = {
+    "ppo": ((3,), 3_000_000, []),
+    "hjb-vi": ((0, 1, 2, 3, 4), 1_000_000, []),
+    "hjbppo": ((2, 3), 3_000_000, ["--residual-scale", "1", "--critic-return-weight", "1",
+                                   "--greedy-decay-fraction", "0.05", "--mean-bound-penalty", "10"]),
+}
+
+
+def paper_runs(steps: int, seeds: int) -> list[tuple[str, int, int, list[str]]]:
+    return [(a, s, steps, []) for s in range(seeds) for a in ALGORITHMS]
+
+
+def shipped_runs() -> list[tuple[str, int, int, list[str]]]:
+    return [(a, s, steps, flags) for a, (seeds, steps, flags) in SHIPPED.items() for s in seeds]
+
+
+def train_all(out: Path, runs: list[tuple[str, int, int, list[str]]], jobs: int) -> None:
+    """Train (algorithm, seed, steps, flags) runs, ``jobs`` at a time, each resumable."""
+    pending = [run for run in runs if not finished(run_dir(out, run[0], run[1]), run[2])]
     running: list[tuple[subprocess.Popen, str]] = []
     print(f"{len(pending)} runs to do, {jobs} at a time", flush=True)
     while pending or running:
         while pending and len(running) < jobs:
-            algorithm, seed = pending.pop(0)
+            algorithm, seed, steps, flags = pending.pop(0)
             path = run_dir(out, algorithm, seed)
             path.mkdir(parents=True, exist_ok=True)
             log = (path / "train.log").open("a")
             command = [sys.executable, "-m", "packcool_trainer.train", "--algo", algorithm, "--seed", str(seed),
-                       "--steps", str(steps), "--out", str(path), "--resume", "--no-progress"]
+                       "--steps", str(steps), "--out", str(path), "--resume", "--no-progress", *flags]
             running.append((subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, cwd=REPO), path.name))
             print(f"started {path.name}", flush=True)
         time.sleep(2)
@@ -74,14 +102,14 @@ def validation_curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return np.array([int(r["timesteps"]) for r in rows]), np.array([float(r["validation_reward"]) for r in rows])
 
 
-def select(out: Path, seeds: int, algorithm: str) -> tuple[int, Path, dict[int, float]] | None:
+def select(out: Path, seeds: range | tuple[int, ...], algorithm: str) -> tuple[int, Path, dict[int, float]] | None:
     """(seed, checkpoint, validation score per seed) of the run that ships for this algorithm."""
     scores, sources = {}, {}
-    for seed in range(seeds):
+    for seed in seeds:
         path = run_dir(out, algorithm, seed)
         if (path / "final.pt").exists() and (path / "validation.csv").exists():
             timesteps, values = validation_curve(path)
-            scores[seed], sources[seed] = float(values.max()), path / "best.pt"
+            scores[seed], sources[seed] = float(values[np.argmax(timesteps)]), path / "final.pt"
     if not scores:
         return None
     best = max(scores, key=scores.get)
@@ -135,28 +163,28 @@ def figures(out: Path, seeds: int) -> None:
             greedy = {s: score("hjb-greedy", run_dir(out, algorithm, s) / "final.pt") for s in finished_runs[algorithm]}
             report["hjbppo-greedy"] = {"final_per_seed": greedy,
                                        "final_mean": float(np.mean(list(greedy.values()))) if greedy else None}
-        chosen = select(out, seeds, algorithm)
+        chosen = select(out, range(seeds), algorithm)
         if chosen is not None:
             seed, checkpoint, validation_scores = chosen
             report[algorithm]["selected"] = {"seed": seed, "checkpoint": str(checkpoint.relative_to(out)),
-                                             "validation_per_seed": validation_scores, "ics_public": best[seed]}
+                                             "validation_per_seed": validation_scores, "ics_public": final[seed]}
             trajectory = evaluate_policy(make_policy(algorithm, params, checkpoint), ics[:1], params, keep_trajectories=True)
             t = np.arange(params.episode_steps + 1) * params.dt
             figure = trajectory_figure(t, params.x, trajectory.sigma[0], trajectory.u[0], trajectory.w[0],
-                                       title=f"{LABELS[algorithm]} (selected: seed {seed}, best.pt), IC 0 of ics_public: "
+                                       title=f"{LABELS[algorithm]} (selected: seed {seed}, final.pt), IC 0 of ics_public: "
                                              f"cumulative reward {trajectory.per_ic[0]:.1f}")
             save_figure(figure, docs / f"trajectory_{algorithm}.png")
     (docs / "reproduction.json").write_text(json.dumps(report, indent=2))
     print(json.dumps(report, indent=2))
 
 
-def ship(out: Path, seeds: int) -> None:
+def ship(out: Path, seeds: dict[str, range | tuple[int, ...]]) -> None:
     """Copy each algorithm's selected checkpoint (see ``select``) to packcool_controller/pretrained,
     without its training state."""
     from packcool_controller.checkpoint import PRETRAINED_DIR, save_for_inference
 
     for algorithm in ALGORITHMS:
-        chosen = select(out, seeds, algorithm)
+        chosen = select(out, seeds[algorithm], algorithm)
         if chosen is not None:
             seed, source, scores = chosen
             destination = save_for_inference(source, PRETRAINED_DIR / f"{algorithm}.pt")
@@ -169,15 +197,19 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=1_000_000)
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (one per core)")
-    parser.add_argument("--out", type=Path, default=REPO / "runs" / "reproduce")
+    parser.add_argument("--out", type=Path, help="runs folder (default runs/reproduce, or runs/pretrained for --recipe shipped)")
+    parser.add_argument("--recipe", choices=("paper", "shipped"), default="paper")
     parser.add_argument("--figures-only", action="store_true")
     parser.add_argument("--ship", action="store_true", help="copy the best seed (held-out validation ICs) to packcool_controller/pretrained")
     args = parser.parse_args()
+    shipped = args.recipe == "shipped"
+    out = args.out or REPO / "runs" / ("pretrained" if shipped else "reproduce")
     if not args.figures_only:
-        train_all(args.out, args.steps, args.seeds, args.jobs)
-    figures(args.out, args.seeds)
+        train_all(out, shipped_runs() if shipped else paper_runs(args.steps, args.seeds), args.jobs)
+    if not shipped:
+        figures(out, args.seeds)
     if args.ship:
-        ship(args.out, args.seeds)
+        ship(out, {a: SHIPPED[a][0] for a in ALGORITHMS} if shipped else {a: range(args.seeds) for a in ALGORITHMS})
 
 
 if __name__ == "__main__":

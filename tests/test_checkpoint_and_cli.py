@@ -78,6 +78,20 @@ def test_evaluation_cli_anchors(data_dir):
         assert report["mean"] == pytest.approx(mean, rel=0.01) and report["std"] == pytest.approx(std, rel=0.01)
 
 
+def test_shipped_checkpoints_are_trained_1m_steps_and_hjbppo_beats_bang_bang(data_dir):
+    """Issue 4's quality bar on the shipped files: >= 1M training steps each; HJBPPO's actor beats
+    bang-bang on ics_public (both scored here, nothing hard-coded)."""
+    from packcool_controller.checkpoint import pretrained_path
+    from packcool_controller.evaluate import load_initial_conditions
+
+    for name in ("ppo", "hjb-vi", "hjbppo"):
+        assert load_checkpoint(pretrained_path(name)).steps >= 1_000_000, name
+    params = PlantParameters()
+    ics = load_initial_conditions(data_dir / "ics_public.npz")
+    score = lambda name: evaluate_policy(make_policy(name, params), ics, params).mean
+    assert score("hjbppo") > score("bang-bang")
+
+
 def test_pi_conditional_integration_stops_windup():
     pi = PIPolicy(dt=0.01)
     pi.reset(1)
@@ -125,6 +139,21 @@ def test_learning_rates_anneal_linearly_over_the_run(tmp_path):
     assert trainer.algorithm.critic_optimizer.param_groups[0]["lr"] == pytest.approx(0.25 * config.critic_lr)
     fractions = [float(row["learning_rate_fraction"]) for row in csv.DictReader((tmp_path / "progress.csv").open())]
     assert fractions == pytest.approx([1.0, 0.75, 0.5, 0.25])
+
+
+def test_greedy_probability_decays_to_zero_over_its_fraction_of_the_run(tmp_path):
+    """HJBPPO with greedy_decay_fraction 0.5: P(greedy) = 0.5 (1 - progress / 0.5), 0 from half-way on."""
+    params = PlantParameters(episode_steps=100)
+    config = TrainConfig(horizon=256, n_envs=4, epochs=1, minibatch_size=64, checkpoint_interval=10,
+                         greedy_decay_fraction=0.5)
+    assert [config.greedy_probability_at(p) for p in (0.0, 0.25, 0.5, 0.9)] == pytest.approx([0.5, 0.25, 0.0, 0.0])
+    assert TrainConfig().greedy_probability_at(0.9) == 0.5           # the paper's fixed probability by default
+    train("hjbppo", 0, 1024, tmp_path, params, config, progress=False, tensorboard=False, validate=False)
+    greedy = [float(row["greedy_fraction"]) for row in csv.DictReader((tmp_path / "progress.csv").open())]
+    assert greedy[0] == pytest.approx(0.5, abs=0.1) and greedy[1] == pytest.approx(0.25, abs=0.1)
+    assert greedy[2:] == [0.0, 0.0]
+    with pytest.raises(ValueError, match="greedy_decay_fraction"):
+        TrainConfig(greedy_decay_fraction=0.0).validate()
 
 
 @pytest.mark.parametrize("algorithm", ["ppo", "hjbppo", "hjb-vi"])

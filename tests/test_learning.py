@@ -13,7 +13,8 @@ from packcool_controller.policies import ActorPolicy, greedy_sigma, switching_fu
 from packcool_sim.plant import PlantParameters
 from packcool_trainer.config import TrainConfig
 from packcool_trainer.hjb import hjb_losses, physics_terms
-from packcool_trainer.ppo import clipped_surrogate_loss, gaussian_log_prob
+from packcool_controller.networks import Actor
+from packcool_trainer.ppo import actor_step, clipped_surrogate_loss, gaussian_log_prob
 from packcool_trainer.rollout import RolloutBuffer, generalized_advantage_estimate
 from packcool_trainer.train import train
 
@@ -48,6 +49,24 @@ def test_ppo_clipped_loss_hand_computed():
     assert float(loss) == pytest.approx(-0.2, abs=1e-12)
     value = gaussian_log_prob(torch.tensor([0.3]), torch.tensor([0.1]), 0.5)
     assert float(value) == pytest.approx(float(torch.distributions.Normal(0.1, 0.5).log_prob(torch.tensor(0.3))), abs=1e-6)
+
+
+def test_mean_bound_penalty_pulls_a_saturated_mean_back():
+    """Past |mu| = 1 + s every sample clips alike and the surrogate is flat; the penalty restores mu."""
+    torch.manual_seed(0)
+    actor = Actor(4, [8], torch.zeros(4, dtype=torch.float64), torch.ones(4, dtype=torch.float64))
+    with torch.no_grad():
+        actor.body[-1].bias.fill_(3.0)                           # mu ~ 3: sigma = 1 for any sample
+    observations = torch.randn(64, 4, dtype=torch.float64)
+    batch = {"observations": observations, "actions": torch.full((64,), 3.0, dtype=torch.float64),
+             "log_probs": torch.zeros(64, dtype=torch.float64), "advantages": torch.zeros(64, dtype=torch.float64)}
+    before = actor(observations).mean().item()
+    for penalty, moves in ((0.0, False), (10.0, True)):
+        optimizer = torch.optim.SGD(actor.parameters(), lr=0.01)
+        actor_step(actor, optimizer, batch, 0.3, TrainConfig(mean_bound_penalty=penalty))
+        after = actor(observations).mean().item()
+        assert (after < before - 1e-3) == moves, (penalty, before, after)
+        before = after
 
 
 class Quadratic(nn.Module):

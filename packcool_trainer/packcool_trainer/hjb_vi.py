@@ -59,7 +59,9 @@ class HJBValueIteration:
                     stats.setdefault(key, []).append(value)
         return {key: float(np.mean(values)) for key, values in stats.items()}
 
-    def set_learning_rate_fraction(self, fraction: float) -> None:
+    def set_progress(self, progress: float) -> None:
+        """Schedules after ``progress`` (0..1) of the run (learning-rate annealing)."""
+        fraction = self.config.learning_rate_fraction(progress)
         for group in self.critic_optimizer.param_groups:
             group["lr"] = fraction * self.config.critic_lr
 

@@ -6,6 +6,10 @@ by the environment. Both kinds are stored and train the actor (Algorithm 3's tex
 Choice (paper silent): the stored log-probability of a greedy action is that of a = +-1 under the
 Gaussian N(mu, s) at collection time, so PPO's ratio treats it like any other sample.
 
+Options, off by default: ``greedy_decay_fraction`` lets P(greedy) fall to 0 early in
+the run, ``critic_return_weight`` adds return regression to the critic's J, and
+``mean_bound_penalty`` bounds the actor mean; the shipped HJBPPO uses all three (README).
+
 The update, top to bottom: advantages by GAE from the HJB-trained critic; then for each epoch and
 minibatch, (1) the clipped surrogate step on the actor (Algorithm 2 steps 4-6), (2) one step on
 J = MSE_f + MSE_u + MSE_n for the critic (steps 7-8).
@@ -28,13 +32,21 @@ class HJBPPO(PPO):
 
     name = "hjbppo"
 
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.greedy_probability = self.config.greedy_probability
+
+    def set_progress(self, progress: float) -> None:
+        super().set_progress(progress)
+        self.greedy_probability = self.config.greedy_probability_at(progress)
+
     def act(self, observation: torch.Tensor, std: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Algorithm 3: i ~ {0, 1}; i = 0 -> greedy action, else a sample of the policy."""
         greedy_action = sigma_to_action(greedy_sigma(self.critic, observation, self.params).numpy())
         with torch.no_grad():
             mean = self.actor(observation).squeeze(-1)
             sample = mean + std * torch.randn(mean.shape, generator=self.generator, dtype=mean.dtype)
-            use_greedy = torch.rand(mean.shape, generator=self.generator, dtype=mean.dtype) < self.config.greedy_probability
+            use_greedy = torch.rand(mean.shape, generator=self.generator, dtype=mean.dtype) < self.greedy_probability
             action = torch.where(use_greedy, torch.from_numpy(greedy_action), sample)
             log_prob = gaussian_log_prob(action, mean, std)
         return action.numpy(), log_prob.numpy(), use_greedy.numpy()

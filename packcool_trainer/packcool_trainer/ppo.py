@@ -31,8 +31,11 @@ def actor_step(actor: Actor, optimizer: torch.optim.Optimizer, batch: dict[str, 
     advantages = batch["advantages"]
     if advantages.numel() > 1:
         advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-    log_prob = gaussian_log_prob(batch["actions"], actor(batch["observations"]).squeeze(-1), std)
+    mean = actor(batch["observations"]).squeeze(-1)
+    log_prob = gaussian_log_prob(batch["actions"], mean, std)
     loss = clipped_surrogate_loss(log_prob, batch["log_probs"], advantages, config.clip)
+    if config.mean_bound_penalty > 0.0:
+        loss = loss + config.mean_bound_penalty * torch.relu(mean.abs() - 1.0 - std).square().mean()
     optimizer.zero_grad()
     loss.backward()
     nn.utils.clip_grad_norm_(actor.parameters(), config.max_grad_norm)
@@ -91,8 +94,9 @@ class PPO:
                 stats.setdefault("value_loss", []).append(float(value_loss.detach()))
         return {key: float(np.mean(values)) for key, values in stats.items()}
 
-    def set_learning_rate_fraction(self, fraction: float) -> None:
-        """lr = fraction x the configured rate, for this update (the trainer's annealing schedule)."""
+    def set_progress(self, progress: float) -> None:
+        """Schedules after ``progress`` (0..1) of the run: lr = (1 - progress) x the configured rate if annealed."""
+        fraction = self.config.learning_rate_fraction(progress)
         for optimizer, rate in ((self.actor_optimizer, self.config.actor_lr), (self.critic_optimizer, self.config.critic_lr)):
             for group in optimizer.param_groups:
                 group["lr"] = fraction * rate

@@ -124,6 +124,11 @@ class Trainer:
         self.on_update: list[Callable[[dict[str, float]], None]] = []
         self._writer = None
 
+    @property
+    def progress(self) -> float:
+        """Fraction of the run done (0 without a total): drives the lr and P(greedy) schedules."""
+        return min(1.0, self.timesteps / self.total_steps) if self.total_steps else 0.0
+
     # ---------------------------------------------------------------- collection
     def collect(self) -> list[tuple[int, int, float]]:
         """Fill the buffer with one horizon; returns finished episodes as (env, timesteps, reward)."""
@@ -166,12 +171,12 @@ class Trainer:
     # ---------------------------------------------------------------- one iteration
     def iterate(self) -> tuple[dict[str, float], list[tuple[int, int, float]]]:
         start = time.perf_counter()
-        fraction = self.config.learning_rate_fraction(self.timesteps, self.total_steps)
+        progress = self.progress
+        self.algorithm.set_progress(progress)
         finished = self.collect()
         self.buffer.compute_physics(lambda observations: physics_terms(observations, self.params))
         self.buffer.compute_advantages(self.config.gamma, self.config.gae_lambda)
         std = self.config.action_std(self.episodes)
-        self.algorithm.set_learning_rate_fraction(fraction)
         stats = self.algorithm.update(self.buffer, std)
         self.update_index += 1
         elapsed = time.perf_counter() - start
@@ -179,7 +184,7 @@ class Trainer:
         stats.update({
             "update": self.update_index, "timesteps": self.timesteps, "episodes": self.episodes,
             "mean_episode_reward": float(np.mean(self.recent_rewards)) if self.recent_rewards else float("nan"),
-            "action_std": std, "learning_rate_fraction": fraction, "greedy_fraction": float(self.buffer.greedy.mean()),
+            "action_std": std, "learning_rate_fraction": self.config.learning_rate_fraction(progress), "greedy_fraction": float(self.buffer.greedy.mean()),
             "steps_per_second": self.buffer.n_steps * self.buffer.n_envs / elapsed,
             "wall_seconds": self.wall_seconds,
         })
@@ -325,10 +330,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoint-interval", type=int, default=TrainConfig.checkpoint_interval)
     parser.add_argument("--std-initial", type=float, default=TrainConfig.std_initial,
                         help="initial std of the Gaussian exploration, decayed per Algorithm 3 (paper: 0.3)")
+    parser.add_argument("--greedy-probability", type=float, default=TrainConfig.greedy_probability,
+                        help="HJBPPO: P(greedy action) in Algorithm 3 (paper: 0.5)")
+    parser.add_argument("--greedy-decay-fraction", type=float, default=TrainConfig.greedy_decay_fraction,
+                        help="HJBPPO: P(greedy action) falls linearly to 0 over this fraction of the run (paper: fixed)")
     parser.add_argument("--gae-lambda", type=float, default=TrainConfig.gae_lambda, help="GAE lambda (paper: 0.95)")
     parser.add_argument("--gamma", type=float, default=TrainConfig.gamma, help="discount per step (paper: 0.99)")
     parser.add_argument("--critic-return-weight", type=float, default=TrainConfig.critic_return_weight,
                         help="HJB critics: add this weight x MSE to the GAE returns (paper: 0)")
+    parser.add_argument("--mean-bound-penalty", type=float, default=TrainConfig.mean_bound_penalty,
+                        help="actor loss + this x mean(relu(|mu| - 1 - std)^2) (0: off)")
     parser.add_argument("--residual-scale", type=float, default=TrainConfig.residual_scale,
                         help="HJB critics: multiply the residual of eq. HJBLoss2 by this before squaring")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1 is fastest for 2x64 MLPs)")
@@ -342,7 +353,8 @@ def main(argv: list[str] | None = None) -> int:
         config = TrainConfig(gamma=args.gamma, gae_lambda=args.gae_lambda, std_initial=args.std_initial,
                              n_envs=args.n_envs, checkpoint_interval=args.checkpoint_interval,
                              critic_return_weight=args.critic_return_weight,
-                             residual_scale=args.residual_scale)
+                             residual_scale=args.residual_scale,
+                             mean_bound_penalty=args.mean_bound_penalty, greedy_decay_fraction=args.greedy_decay_fraction)
         config.validate()
         trainer = train(args.algo, args.seed, args.steps, args.out, params, config, resume=args.resume,
                         progress=not args.no_progress, tensorboard=not args.no_tensorboard,
