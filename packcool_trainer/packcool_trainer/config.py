@@ -64,6 +64,8 @@ class TrainConfig:
             raise ValueError(f"greedy_probability must lie in [0, 1], got {self.greedy_probability}")
         if self.greedy_decay_fraction is not None and not 0.0 < self.greedy_decay_fraction <= 1.0:
             raise ValueError(f"greedy_decay_fraction must lie in (0, 1], got {self.greedy_decay_fraction}")
+        if self.mean_bound_penalty < 0.0 or self.critic_return_weight < 0.0:
+            raise ValueError("mean_bound_penalty and critic_return_weight must be >= 0")
         if self.minibatch_size < 1 or self.epochs < 1:
             raise ValueError("minibatch_size and epochs must be >= 1")
 
