@@ -117,11 +117,10 @@ def select(out: Path, seeds: range | tuple[int, ...], algorithm: str) -> tuple[i
 
 
 def figures(out: Path, seeds: int) -> None:
-    from packcool_controller.evaluate import evaluate_policy, load_initial_conditions, validation_coefficients
+    from packcool_controller.evaluate import evaluate_policy, load_initial_conditions
     from packcool_controller.policies import make_policy
     from packcool_sim.config import load_plant
-    from packcool_sim.plotting import (reward_curves_figure, save_figure, trajectory_figure,
-                                       validation_curves_figure)
+    from packcool_sim.plotting import reward_curves_figure, save_figure, validation_curves_figure
 
     docs = REPO / "docs"
     params = load_plant()
@@ -136,10 +135,7 @@ def figures(out: Path, seeds: int) -> None:
     save_figure(reward_curves_figure(curves, title=f"Training reward, random ICs (seeds: {done})"),
                 docs / "reward_curves.png")
 
-    validation = validation_coefficients(params)
-    references = {name: evaluate_policy(make_policy(name, params), validation, params).mean
-                  for name in ("pi", "bang-bang", "constant")}
-    references = {"PI": references["pi"], "bang-bang": references["bang-bang"], "best constant": references["constant"]}
+    references = validation_references(params)
     validation_curves = {}
     for algorithm in ALGORITHMS:
         series = [validation_curve(run_dir(out, algorithm, s)) for s in finished_runs[algorithm]]
@@ -168,14 +164,58 @@ def figures(out: Path, seeds: int) -> None:
             seed, checkpoint, validation_scores = chosen
             report[algorithm]["selected"] = {"seed": seed, "checkpoint": str(checkpoint.relative_to(out)),
                                              "validation_per_seed": validation_scores, "ics_public": final[seed]}
-            trajectory = evaluate_policy(make_policy(algorithm, params, checkpoint), ics[:1], params, keep_trajectories=True)
-            t = np.arange(params.episode_steps + 1) * params.dt
-            figure = trajectory_figure(t, params.x, trajectory.sigma[0], trajectory.u[0], trajectory.w[0],
-                                       title=f"{LABELS[algorithm]} (selected: seed {seed}, final.pt), IC 0 of ics_public: "
-                                             f"cumulative reward {trajectory.per_ic[0]:.1f}")
-            save_figure(figure, docs / f"trajectory_{algorithm}.png")
+            trajectory_plot(algorithm, checkpoint, f"{LABELS[algorithm]} (selected: seed {seed}, final.pt)",
+                            docs / f"trajectory_{algorithm}.png")
     (docs / "reproduction.json").write_text(json.dumps(report, indent=2))
     print(json.dumps(report, indent=2))
+
+
+def validation_references(params) -> dict[str, float]:
+    """PI, bang-bang and the best constant on the validation ICs (the lines beside the curves)."""
+    from packcool_controller.evaluate import evaluate_policy, validation_coefficients
+    from packcool_controller.policies import make_policy
+
+    validation = validation_coefficients(params)
+    score = lambda name: evaluate_policy(make_policy(name, params), validation, params).mean
+    return {"PI": score("pi"), "bang-bang": score("bang-bang"), "best constant": score("constant")}
+
+
+def trajectory_plot(algorithm: str, checkpoint: Path, label: str, path: Path) -> None:
+    """The policy's closed loop from IC 0 of ics_public, drawn to ``path``."""
+    from packcool_controller.evaluate import evaluate_policy, load_initial_conditions
+    from packcool_controller.policies import make_policy
+    from packcool_sim.config import load_plant
+    from packcool_sim.plotting import save_figure, trajectory_figure
+
+    params = load_plant()
+    ics = load_initial_conditions(REPO / "tests" / "data" / "ics_public.npz")
+    trajectory = evaluate_policy(make_policy(algorithm, params, checkpoint), ics[:1], params, keep_trajectories=True)
+    t = np.arange(params.episode_steps + 1) * params.dt
+    save_figure(trajectory_figure(t, params.x, trajectory.sigma[0], trajectory.u[0], trajectory.w[0],
+                                  title=f"{label}, IC 0 of ics_public: cumulative reward {trajectory.per_ic[0]:.1f}"), path)
+
+
+def shipped_figures(out: Path) -> None:
+    """Validation curves of the shipped recipe's runs (band: min-max over seeds) and the shipped
+    HJBPPO's trajectory, into docs/."""
+    from packcool_sim.config import load_plant
+    from packcool_sim.plotting import save_figure, validation_curves_figure
+
+    curves = {}
+    for algorithm in ("ppo", "hjbppo"):
+        seeds, steps, _ = SHIPPED[algorithm]
+        series = [validation_curve(run_dir(out, algorithm, s)) for s in seeds if finished(run_dir(out, algorithm, s), steps)]
+        if series:
+            length = min(len(t) for t, _ in series)
+            curves[f"{LABELS[algorithm]}, shipped recipe"] = (series[0][0][:length], np.stack([v[:length] for _, v in series]))
+    save_figure(validation_curves_figure(curves, validation_references(load_plant()),
+                                         title="Shipped recipes: deterministic policy on the 20 validation ICs"),
+                REPO / "docs" / "validation_curves_shipped.png")
+    chosen = select(out, SHIPPED["hjbppo"][0], "hjbppo")
+    if chosen is not None:
+        seed, checkpoint, _ = chosen
+        trajectory_plot("hjbppo", checkpoint, f"HJBPPO shipped (seed {seed}, 3M steps)",
+                        REPO / "docs" / "trajectory_hjbppo_shipped.png")
 
 
 def ship(out: Path, seeds: dict[str, range | tuple[int, ...]]) -> None:
@@ -206,7 +246,9 @@ def main() -> None:
     out = args.out or REPO / "runs" / ("pretrained" if shipped else "reproduce")
     if not args.figures_only:
         train_all(out, shipped_runs() if shipped else paper_runs(args.steps, args.seeds), args.jobs)
-    if not shipped:
+    if shipped:
+        shipped_figures(out)
+    else:
         figures(out, args.seeds)
     if args.ship:
         ship(out, {a: SHIPPED[a][0] for a in ALGORITHMS} if shipped else {a: range(args.seeds) for a in ALGORITHMS})
