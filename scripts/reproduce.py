@@ -5,7 +5,8 @@
 
 ``--recipe paper`` (default) is the paper's protocol with our defaults. ``--recipe shipped`` trains
 what ``packcool_controller/pretrained`` holds (``SHIPPED``: longer runs, and for HJBPPO the
-options that keep its actor from collapsing) into runs/pretrained; it draws no figures.
+options that keep its actor from collapsing) into runs/pretrained, and draws their validation
+curves and the shipped HJBPPO's trajectory (docs/*_shipped.png).
 
 Runs are independent processes (``--jobs`` at a time, one per core), each resumable: rerunning the
 command after a kill continues every unfinished run from its last checkpoint and skips finished
