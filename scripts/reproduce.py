@@ -51,11 +51,12 @@ def finished(path: Path, steps: int) -> bool:
 # PPO and HJBPPO train 3M steps (PPO seed 3: -1272 on the validation ICs at 1M, -996 at 3M). HJBPPO
 # uses the critic of HJBLoss2 at the paper's weight plus return regression, and the greedy half of
 # Algorithm 3 only for the first 5% of the run (see the README: its actor otherwise learns to be the
-# complement of a greedy law that seldom cools). Seeds were chosen on the validation ICs only.
+# complement of a greedy law that seldom cools). The seed that ships is chosen on the validation ICs
+# only (HJBPPO seeds 0-3 ended at -1051, -925, -2223, -933 there; seed 1 ships).
 SHIPPED: dict[str, tuple[tuple[int, ...], int, list[str]]] = {
     "ppo": ((3,), 3_000_000, []),
     "hjb-vi": ((0, 1, 2, 3, 4), 1_000_000, []),
-    "hjbppo": ((2, 3), 3_000_000, ["--residual-scale", "1", "--critic-return-weight", "1",
+    "hjbppo": ((0, 1, 2, 3), 3_000_000, ["--residual-scale", "1", "--critic-return-weight", "1",
                                    "--greedy-decay-fraction", "0.05", "--mean-bound-penalty", "10"]),
 }
 
