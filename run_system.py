@@ -38,6 +38,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--no-record", action="store_true", help="do not start the recorder")
     parser.add_argument("--train", choices=["ppo", "hjb-vi", "hjbppo"], help="run the trainer node instead of a controller")
     parser.add_argument("--train-steps", type=int, default=20480, help="with --train: timesteps to train")
+    parser.add_argument("--train-out", type=Path, help="with --train: the trainer's folder (default RUN/training)")
+    parser.add_argument("--resume", action="store_true", help="with --train: continue from TRAIN_OUT/checkpoint.pt")
     parser.add_argument("--config", type=Path, default=REPO / "config", help="folder with plant.yaml, sim.yaml, ...")
     parser.add_argument("--namespace", default="/pack")
     parser.add_argument("--plant", choices=["pde", "lumped"], default="pde",
@@ -98,6 +100,7 @@ class SystemLauncher:
         self.processes: dict[str, subprocess.Popen] = {}
         self.summaries: list = []
         self.trajectories: dict[int, dict[str, list]] = {}
+        self.training_dir = args.train_out or run_dir / "training"
 
     def node_command(self, module: str, node_file: str | None, overrides: dict[str, object]) -> list[str]:
         command = [sys.executable, "-m", module, "--ros-args", "-r", f"__ns:={self.args.namespace}",
@@ -128,7 +131,8 @@ class SystemLauncher:
                                                      {"bag_path": str(self.run_dir / "bag")}))
         if args.train:
             self.start("trainer", self.node_command("packcool_trainer.trainer_node", "trainer.yaml", {
-                "algorithm": args.train, "steps": args.train_steps, "out": str(self.run_dir / "training")}))
+                "algorithm": args.train, "steps": args.train_steps, "out": str(self.training_dir.resolve()),
+                "resume": bool(args.resume)}))
         else:
             controller = {"policy": args.policy}
             if args.sigma is not None:
@@ -290,6 +294,9 @@ class SystemLauncher:
         self.write_outputs()
         if not self.args.no_record:
             print(f"bag: {self.run_dir / 'bag'}")
+        if self.args.train and (self.training_dir / "final.pt").exists():
+            print(f"trained checkpoint: {self.training_dir / 'final.pt'} "
+                  f"(run it: python run_system.py --policy {self.args.train} --checkpoint {self.training_dir / 'final.pt'})")
         print(f"run folder: {self.run_dir}")
         return code or shutdown_code
 

@@ -1,13 +1,12 @@
-# Trainer node parameters (the plant is in plant.yaml). Paper appendix E defaults.
+# Trainer node parameters (the plant is in plant.yaml). Every training option of
+# `python -m packcool_trainer.train --help` is a parameter of the same name (gae_lambda, ...);
+# unset ones take TrainConfig's defaults (the paper's appendix E unless it says otherwise).
 /**:
   ros__parameters:
     algorithm: hjbppo          # ppo, hjb-vi or hjbppo
     steps: 1000000
     seed: 0
     out: runs/trainer
-    sims: [""]                 # simulator namespaces; "" = the trainer's own namespace
-    horizon: 1024
-    epochs: 10
-    minibatch_size: 64
-    checkpoint_interval: 10
-    timeout: 10.0
+    sims: [""]                 # simulator namespaces; "" = the trainer's own namespace; n_envs = their number
+    horizon: 1024              # transitions per update, over all simulators
+    timeout: 10.0              # seconds to wait for a simulator's next state

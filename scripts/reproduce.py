@@ -43,8 +43,15 @@ def run_dir(out: Path, algorithm: str, seed: int) -> Path:
 
 
 def finished(path: Path, steps: int) -> bool:
-    config = path / "config.json"
-    return (path / "final.pt").exists() and config.exists() and json.loads(config.read_text())["steps"] <= steps
+    """final.pt exists and was trained at least ``steps`` (a 1M run is not done when 3M are asked)."""
+    if not (path / "final.pt").exists():
+        return False
+    from packcool_controller.checkpoint import CheckpointError, load_checkpoint
+
+    try:
+        return load_checkpoint(path / "final.pt").steps >= steps
+    except CheckpointError:
+        return False
 
 
 # What ships in packcool_controller/pretrained: algorithm -> (seeds, steps, extra training flags).

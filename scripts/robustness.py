@@ -18,43 +18,35 @@ import json
 from pathlib import Path
 
 import numpy as np
-
 from packcool_controller.evaluate import evaluate_policy, load_initial_conditions
 from packcool_controller.policies import ResampledPolicy, make_policy
 from packcool_sim.config import load_plant
 from packcool_sim.lumped import LumpedPack
-from packcool_sim.plant import PlantParameters
+from packcool_sim.plant import Plant, PlantParameters, Stepper
 
 REPO = Path(__file__).resolve().parent.parent
 POLICIES = ("hjbppo", "hjb-greedy", "ppo", "hjb-vi", "pi")
 BOUND = 10.0
 
 
-def plants(default: PlantParameters) -> dict[str, PlantParameters | str]:
-    variants: dict[str, PlantParameters | str] = {"default": default}
+def plants(default: PlantParameters) -> dict[str, Plant]:
+    variants: dict[str, Plant] = {"default": Stepper(default)}
     for field, label in (("diffusion", "D"), ("resistance", "R"), ("inlet_temperature", "U"), ("heat_rate", "k")):
         for factor in (0.5, 1.5):
-            variants[f"{label} x{factor:g}"] = dataclasses.replace(default, **{field: getattr(default, field) * factor})
-    variants["nx = 51"] = dataclasses.replace(default, nx=51)
-    variants["nx = 201"] = dataclasses.replace(default, nx=201, dt=0.005, episode_steps=2000)
-    variants["lumped, 8 cells"] = "lumped"
+            variants[f"{label} x{factor:g}"] = Stepper(dataclasses.replace(default, **{field: getattr(default, field) * factor}))
+    variants["nx = 51"] = Stepper(dataclasses.replace(default, nx=51))
+    variants["nx = 201"] = Stepper(dataclasses.replace(default, nx=201, dt=0.005, episode_steps=2000))
+    variants["lumped, 8 cells"] = LumpedPack(default)
     return variants
 
 
-def run_lumped(policy, coefficients: np.ndarray, default: PlantParameters) -> tuple[np.ndarray, np.ndarray]:
-    plant = LumpedPack(default)
-    u, w = plant.initial_state(coefficients)
-    policy = ResampledPolicy(policy, plant.x, default.x)
-    policy.reset(len(coefficients))
-    total, max_u, alive = np.zeros(len(u)), u.max(axis=1), np.ones(len(u), dtype=bool)
-    for _ in range(default.episode_steps):
-        sigma = np.clip(np.asarray(policy(u, w), dtype=np.float64).reshape(-1), 0.0, 1.0)
-        result = plant.advance(u, w, sigma)
-        u, w = result.u, result.w
-        total += np.where(alive, result.reward, 0.0)
-        max_u = np.where(alive, np.maximum(max_u, np.abs(u).max(axis=1)), max_u)
-        alive &= ~result.terminated
-    return total, np.where(alive, max_u, np.inf)
+def controller(name: str, plant: Plant, default: PlantParameters):
+    """The policy for the plant it controls: classical ones with that plant's dt, learned ones on their
+    own grid with the plant's states resampled to it."""
+    if name in ("pi", "bang-bang", "constant"):
+        return make_policy(name, plant.params)
+    policy = make_policy(name, default)
+    return policy if plant.params.nx == default.nx else ResampledPolicy(policy, plant.x, default.x)
 
 
 def main() -> None:
@@ -68,15 +60,10 @@ def main() -> None:
     for plant_name, plant in plants(default).items():
         report[plant_name] = {}
         for name in POLICIES:
-            if plant == "lumped":
-                total, max_u = run_lumped(make_policy(name, default), coefficients, default)
-            else:
-                policy = make_policy(name, plant)
-                if plant.nx != default.nx:
-                    policy = ResampledPolicy(make_policy(name, default), plant.x, default.x)
-                result = evaluate_policy(policy, coefficients, plant)
-                total = result.per_ic * plant.dt / default.dt
-                max_u = np.where(result.bounded, result.max_temperature, np.inf)
+            policy = controller(name, plant, default)
+            result = evaluate_policy(policy, coefficients, plant.params, plant=plant)
+            total = result.per_ic * plant.params.dt / default.dt
+            max_u = np.where(result.bounded, result.max_abs_temperature, np.inf)
             report[plant_name][name] = {"mean": float(total.mean()), "max_u": float(np.max(max_u)),
                                         "bounded": int(np.sum(max_u < BOUND)), "n": len(total)}
             print(f"{plant_name:16s} {name:11s} {total.mean():10.1f}  max u {np.max(max_u):8.2f}", flush=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import subprocess
 import sys
@@ -108,11 +109,12 @@ def test_resume_is_bit_identical(tmp_path):
     """A 256-step run resumed to 512 equals a straight 512-step run (fixed learning rates here: an
     annealed schedule spans the --steps of the run, which this extension changes)."""
     params = PlantParameters(episode_steps=100)
-    config = TrainConfig(horizon=128, n_envs=4, epochs=2, minibatch_size=32, checkpoint_interval=2, anneal_lr=False)
-    straight = train("hjbppo", 3, 512, tmp_path / "straight", params, config, progress=False, tensorboard=False)
-    train("hjbppo", 3, 256, tmp_path / "resumed", params, config, progress=False, tensorboard=False)
-    resumed = train("hjbppo", 3, 512, tmp_path / "resumed", params, config, resume=True, progress=False,
-                    tensorboard=False)
+    config = TrainConfig(algorithm="hjbppo", seed=3, steps=512, out=str(tmp_path / "straight"), horizon=128, n_envs=4,
+                         epochs=2, minibatch_size=32, checkpoint_interval=2, anneal_lr=False, tensorboard=False)
+    straight = train(config, params, progress=False)
+    resumed_config = dataclasses.replace(config, out=str(tmp_path / "resumed"))
+    train(dataclasses.replace(resumed_config, steps=256), params, progress=False)
+    resumed = train(resumed_config, params, resume=True, progress=False)
     for a, b in zip(straight.algorithm.actor.parameters(), resumed.algorithm.actor.parameters()):
         assert torch.equal(a, b)
     for a, b in zip(straight.algorithm.critic.parameters(), resumed.algorithm.critic.parameters()):
@@ -132,11 +134,12 @@ def test_resume_is_bit_identical(tmp_path):
 
 def test_learning_rates_anneal_linearly_over_the_run(tmp_path):
     params = PlantParameters(episode_steps=100)
-    config = TrainConfig(horizon=128, n_envs=4, epochs=1, minibatch_size=64, checkpoint_interval=10)
-    trainer = train("ppo", 0, 512, tmp_path, params, config, progress=False, tensorboard=False, validate=False)
+    config = TrainConfig(algorithm="ppo", steps=512, out=str(tmp_path), horizon=128, n_envs=4, epochs=1,
+                         minibatch_size=64, checkpoint_interval=10, tensorboard=False, validation=False)
+    trainer = train(config, params, progress=False)
     # the 4th and last update ran after 384 of 512 steps: lr = (1 - 384/512) x the configured rate
-    assert trainer.algorithm.actor_optimizer.param_groups[0]["lr"] == pytest.approx(0.25 * config.actor_lr)
-    assert trainer.algorithm.critic_optimizer.param_groups[0]["lr"] == pytest.approx(0.25 * config.critic_lr)
+    assert trainer.algorithm.learning_rate("actor") == pytest.approx(0.25 * config.actor_lr)
+    assert trainer.algorithm.learning_rate("critic") == pytest.approx(0.25 * config.critic_lr)
     fractions = [float(row["learning_rate_fraction"]) for row in csv.DictReader((tmp_path / "progress.csv").open())]
     assert fractions == pytest.approx([1.0, 0.75, 0.5, 0.25])
 
@@ -144,23 +147,25 @@ def test_learning_rates_anneal_linearly_over_the_run(tmp_path):
 def test_greedy_probability_decays_to_zero_over_its_fraction_of_the_run(tmp_path):
     """HJBPPO with greedy_decay_fraction 0.5: P(greedy) = 0.5 (1 - progress / 0.5), 0 from half-way on."""
     params = PlantParameters(episode_steps=100)
-    config = TrainConfig(horizon=256, n_envs=4, epochs=1, minibatch_size=64, checkpoint_interval=10,
-                         greedy_decay_fraction=0.5)
+    config = TrainConfig(algorithm="hjbppo", steps=1024, out=str(tmp_path), horizon=256, n_envs=4, epochs=1,
+                         minibatch_size=64, checkpoint_interval=10, greedy_decay_fraction=0.5, tensorboard=False,
+                         validation=False)
     assert [config.greedy_probability_at(p) for p in (0.0, 0.25, 0.5, 0.9)] == pytest.approx([0.5, 0.25, 0.0, 0.0])
     assert TrainConfig().greedy_probability_at(0.9) == 0.5           # the paper's fixed probability by default
-    train("hjbppo", 0, 1024, tmp_path, params, config, progress=False, tensorboard=False, validate=False)
+    train(config, params, progress=False)
     greedy = [float(row["greedy_fraction"]) for row in csv.DictReader((tmp_path / "progress.csv").open())]
     assert greedy[0] == pytest.approx(0.5, abs=0.1) and greedy[1] == pytest.approx(0.25, abs=0.1)
     assert greedy[2:] == [0.0, 0.0]
     with pytest.raises(ValueError, match="greedy_decay_fraction"):
-        TrainConfig(greedy_decay_fraction=0.0).validate()
+        TrainConfig(greedy_decay_fraction=-0.1).validate()
 
 
 @pytest.mark.parametrize("algorithm", ["ppo", "hjbppo", "hjb-vi"])
 def test_trained_checkpoints_load_as_policies(tmp_path, algorithm):
     params = PlantParameters(episode_steps=50)
-    config = TrainConfig(horizon=128, n_envs=4, epochs=1, minibatch_size=64)
-    train(algorithm, 0, 128, tmp_path, params, config, progress=False, tensorboard=False)
+    config = TrainConfig(algorithm=algorithm, steps=128, out=str(tmp_path), horizon=128, n_envs=4, epochs=1,
+                         minibatch_size=64, tensorboard=False)
+    train(config, params, progress=False)
     policy = make_policy(algorithm if algorithm != "hjb-vi" else "hjb-vi", params, tmp_path / "final.pt")
     assert isinstance(policy, HJBGreedyPolicy if algorithm == "hjb-vi" else ActorPolicy)
     greedy = make_policy("hjb-greedy", params, tmp_path / "final.pt")

@@ -5,18 +5,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from torch import nn
-
 from packcool_controller.checkpoint import load_checkpoint
 from packcool_controller.evaluate import evaluate_policy, load_initial_conditions
+from packcool_controller.mlp_math import FlatMLP
+from packcool_controller.networks import Actor, Critic
 from packcool_controller.policies import ActorPolicy, greedy_sigma, switching_function
 from packcool_sim.plant import PlantParameters
 from packcool_trainer.config import TrainConfig
-from packcool_trainer.hjb import hjb_losses, physics_terms
-from packcool_controller.networks import Actor
-from packcool_trainer.ppo import actor_step, clipped_surrogate_loss, gaussian_log_prob
-from packcool_trainer.rollout import RolloutBuffer, generalized_advantage_estimate
-from packcool_trainer.train import train
+from packcool_trainer.hjb import HJBLoss, greedy_actions, physics_terms
+from packcool_trainer.ppo import actor_loss_and_mean_gradient, clipped_surrogate, gaussian_log_prob
+from packcool_trainer.rollout import RolloutBuffer, RolloutSamples, generalized_advantage_estimate, minibatches
+from packcool_trainer.train import Trainer, train
+from torch import nn
 
 
 def test_gae_hand_computed():
@@ -37,16 +37,18 @@ def test_rollout_buffer_minibatches_cover_the_horizon_once():
     for t in range(4):
         buffer.add(np.full((2, 6), t), np.array([t, -t]), np.zeros(2), np.ones(2), np.zeros(2), np.zeros(2, bool))
     assert buffer.full
-    seen = torch.cat([batch["actions"] for batch in buffer.minibatches(3, torch.Generator().manual_seed(0))])
+    seen = torch.cat([batch.actions for batch in minibatches(buffer.samples(), 3, torch.Generator().manual_seed(0))])
     assert sorted(seen.tolist()) == sorted([0, 0, 1, -1, 2, -2, 3, -3])
 
 
 def test_ppo_clipped_loss_hand_computed():
     ratio = torch.tensor([1.5, 0.5, 1.1], dtype=torch.float64)
     advantages = torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64)
-    loss = clipped_surrogate_loss(ratio.log(), torch.zeros(3, dtype=torch.float64), advantages, 0.2)
+    loss, d_ratio = clipped_surrogate(ratio, advantages, 0.2)
     # min(1.5, 1.2) = 1.2; min(0.5, 0.8) = 0.5; min(-1.1, -1.1) = -1.1 -> mean 0.2
     assert float(loss) == pytest.approx(-0.2, abs=1e-12)
+    # clipped from above with A > 0: no gradient; otherwise -A / n
+    assert d_ratio.tolist() == pytest.approx([0.0, -1.0 / 3, 1.0 / 3], abs=1e-12)
     value = gaussian_log_prob(torch.tensor([0.3]), torch.tensor([0.1]), 0.5)
     assert float(value) == pytest.approx(float(torch.distributions.Normal(0.1, 0.5).log_prob(torch.tensor(0.3))), abs=1e-6)
 
@@ -57,37 +59,33 @@ def test_mean_bound_penalty_pulls_a_saturated_mean_back():
     actor = Actor(4, [8], torch.zeros(4, dtype=torch.float64), torch.ones(4, dtype=torch.float64))
     with torch.no_grad():
         actor.body[-1].bias.fill_(3.0)                           # mu ~ 3: sigma = 1 for any sample
+    network = FlatMLP(actor)
     observations = torch.randn(64, 4, dtype=torch.float64)
-    batch = {"observations": observations, "actions": torch.full((64,), 3.0, dtype=torch.float64),
-             "log_probs": torch.zeros(64, dtype=torch.float64), "advantages": torch.zeros(64, dtype=torch.float64)}
+    zeros = torch.zeros(64, dtype=torch.float64)
+    batch = RolloutSamples(observations, torch.full((64,), 3.0, dtype=torch.float64), zeros, zeros, zeros, zeros, None)
     before = actor(observations).mean().item()
     for penalty, moves in ((0.0, False), (10.0, True)):
-        optimizer = torch.optim.SGD(actor.parameters(), lr=0.01)
-        actor_step(actor, optimizer, batch, 0.3, TrainConfig(mean_bound_penalty=penalty))
+        mean, _, cache = network.forward(observations)
+        _, d_mean, _ = actor_loss_and_mean_gradient(mean, batch, 0.3, 0.2, penalty)
+        network.flat.sub_(0.01 * network.backward(cache, d_mean))       # one SGD step
+        network.write_back()
         after = actor(observations).mean().item()
         assert (after < before - 1e-3) == moves, (penalty, before, after)
         before = after
 
 
-class Quadratic(nn.Module):
-    """V(s) = c - sum_i q_i s_i^2: gradients known in closed form."""
-
-    def __init__(self, q: torch.Tensor, c: float) -> None:
-        super().__init__()
-        self.q, self.c = q, c
-
-    def forward(self, s: torch.Tensor) -> torch.Tensor:
-        return self.c - (self.q * s.square()).sum(dim=-1)
-
-
-def test_hjb_losses_hand_computed_for_quadratic_critic():
+def test_hjb_losses_hand_computed_for_a_linear_critic():
+    """V(s) = c + g . s (a critic with no hidden layer): the HJB terms by hand."""
     params = PlantParameters(nx=3, dt=0.5, diffusion=0.01, resistance=2.0, inlet_temperature=-5.0, heat_rate=0.1,
                              fourier_modes=3)
     gamma, dx, D, R, k, U = 0.99, 0.5, 0.01, 2.0, 0.1, -5.0
     u = np.array([1.0, 0.0, -1.0])
     w = np.array([-4.0, -3.0, -1.0])
-    q = torch.tensor([0.1, 0.2, 0.3, 0.05, 0.1, 0.15], dtype=torch.float64)
-    critic = Quadratic(q, c=0.7)
+    g = np.array([0.1, -0.2, 0.3, 0.05, -0.1, 0.15])
+    critic = Critic(6, [], torch.zeros(6, dtype=torch.float64), torch.ones(6, dtype=torch.float64))
+    with torch.no_grad():
+        critic.body[0].weight.copy_(torch.tensor(g)[None])
+        critic.body[0].bias.fill_(0.7)
     reward = -0.25
     # by hand: Neumann ghost nodes, upwind w_x with the inlet value, h = exp(k u)
     lap = np.array([2 * (u[1] - u[0]), u[0] - 2 * u[1] + u[2], 2 * (u[1] - u[2])]) / dx**2
@@ -95,23 +93,21 @@ def test_hjb_losses_hand_computed_for_quadratic_critic():
     w_exchange = (u - w) / R
     w_slope = np.array([w[0] - U, w[1] - w[0], w[2] - w[1]]) / dx
     s = np.concatenate([u, w])
-    value = 0.7 - np.sum(q.numpy() * s**2)
-    grad = -2 * q.numpy() * s
-    switch = np.dot(grad[3:], w_slope)
-    residual = (gamma - 1) * value + reward + gamma * params.dt * (np.dot(grad[:3], u_dot) + np.dot(grad[3:], w_exchange)
+    value = 0.7 + g @ s
+    switch = np.dot(g[3:], w_slope)
+    residual = (gamma - 1) * value + reward + gamma * params.dt * (np.dot(g[:3], u_dot) + np.dot(g[3:], w_exchange)
                                                                    + max(0.0, -switch))
     anchor = np.concatenate([np.zeros(3), np.full(3, -R)])
-    anchor_value = 0.7 - np.sum(q.numpy() * anchor**2)
-    anchor_grad = -2 * q.numpy() * anchor
+    anchor_value = 0.7 + g @ anchor
     observation = torch.tensor(s[None], dtype=torch.float64)
-    losses = hjb_losses(critic, observation, torch.tensor([reward], dtype=torch.float64), params, gamma)
-    assert float(losses["mse_f"].detach()) == pytest.approx(residual**2, rel=1e-12)
-    assert float(losses["mse_u"].detach()) == pytest.approx(anchor_value**2, rel=1e-12)
-    assert float(losses["mse_n"].detach()) == pytest.approx(np.sum(anchor_grad**2), rel=1e-12)
-    assert float(losses["total"]) == pytest.approx(residual**2 + anchor_value**2 + np.sum(anchor_grad**2), rel=1e-12)
-    drift, slope = physics_terms(observation, params)
-    again = hjb_losses(critic, observation, torch.tensor([reward], dtype=torch.float64), params, gamma, drift, slope)
-    assert float(again["mse_f"]) == pytest.approx(residual**2, rel=1e-12)
+    drift, direction = physics_terms(observation.numpy(), params)
+    tangents = torch.from_numpy(np.stack([drift, direction], axis=1))
+    losses, _ = HJBLoss(params, gamma, 1.0)(FlatMLP(critic), observation, torch.tensor([reward], dtype=torch.float64),
+                                            tangents)
+    assert float(losses["mse_f"]) == pytest.approx(residual**2, rel=1e-12)
+    assert float(losses["mse_u"]) == pytest.approx(anchor_value**2, rel=1e-12)
+    assert float(losses["mse_n"]) == pytest.approx(np.sum(g**2), rel=1e-12)
+    assert float(losses["total"]) == pytest.approx(residual**2 + anchor_value**2 + np.sum(g**2), rel=1e-12)
 
 
 class Linear(nn.Module):
@@ -135,6 +131,11 @@ def test_greedy_controller_sign_on_constructed_case():
     assert float(switch) == pytest.approx(-np.sum(np.diff(np.concatenate([[params.inlet_temperature], w]))) / params.dx)
     assert float(greedy_sigma(prefers_cold, observation, params)) == 1.0   # flush the warm coolant out
     assert float(greedy_sigma(prefers_warm, observation, params)) == 0.0
+    for weights, action in ((-1.0, 1.0), (1.0, -1.0)):      # the trainer's closed-form greedy law agrees
+        critic = Critic(2 * nx, [], torch.zeros(2 * nx, dtype=torch.float64), torch.ones(2 * nx, dtype=torch.float64))
+        with torch.no_grad():
+            critic.body[0].weight.copy_(torch.cat([torch.zeros(nx), torch.full((nx,), weights)]).double()[None])
+        assert float(greedy_actions(FlatMLP(critic), observation, params)[1]) == action
 
 
 def test_short_ppo_training_improves_on_its_initial_policy(tmp_path, data_dir):
@@ -144,11 +145,11 @@ def test_short_ppo_training_improves_on_its_initial_policy(tmp_path, data_dir):
     default lambda = 1 dips before it climbs, around 100k steps): this checks the update machinery."""
     params = PlantParameters()
     ics = load_initial_conditions(data_dir / "ics_public.npz")[:6]
-    config = TrainConfig(checkpoint_interval=1, gae_lambda=0.95)
-    train("ppo", 0, 0, tmp_path / "start", params, config, progress=False, tensorboard=False, validate=False)   # no update
-    initial = evaluate_policy(ActorPolicy(load_checkpoint(tmp_path / "start" / "final.pt"), "ppo"), ics, params).mean
-    trained_run = train("ppo", 0, 40_960, tmp_path / "trained", params, config, progress=False, tensorboard=False,
-                        validate=False)
+    config = TrainConfig(algorithm="ppo", seed=0, steps=40_960, out=str(tmp_path / "trained"), checkpoint_interval=1,
+                         gae_lambda=0.95, tensorboard=False, validation=False)
+    Trainer(config, params).save(tmp_path / "start.pt")                       # the untrained networks
+    initial = evaluate_policy(ActorPolicy(load_checkpoint(tmp_path / "start.pt"), "ppo"), ics, params).mean
+    trained_run = train(config, params, progress=False)
     trained = evaluate_policy(ActorPolicy(load_checkpoint(tmp_path / "trained" / "final.pt"), "ppo"), ics, params).mean
     assert trained_run.timesteps == 40_960
     assert trained > initial + 300.0, (initial, trained)

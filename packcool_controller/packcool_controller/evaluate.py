@@ -19,7 +19,7 @@ import numpy as np
 from packcool_controller.checkpoint import CheckpointError
 from packcool_controller.policies import POLICY_NAMES, Policy, make_policy
 from packcool_sim.config import ConfigError, load_plant
-from packcool_sim.plant import PlantParameters, sample_coefficients
+from packcool_sim.plant import Plant, PlantParameters, sample_coefficients
 from packcool_sim.vector_env import PackCoolingVectorEnv
 
 
@@ -28,7 +28,7 @@ class Evaluation:
     """Cumulative reward per IC and, if kept, the trajectories."""
 
     per_ic: np.ndarray                   # (N,)
-    max_temperature: np.ndarray          # (N,) max over x and t of u
+    max_abs_temperature: np.ndarray      # (N,) max over x and t of |u| (until a blow-up)
     bounded: np.ndarray                  # (N,) never terminated by blow-up
     sigma: np.ndarray | None = None      # (N, T)
     u: np.ndarray | None = None          # (N, T+1, nx)
@@ -70,16 +70,16 @@ def load_initial_conditions(path: str | Path) -> np.ndarray:
 
 
 def evaluate_policy(policy: Policy, coefficients: np.ndarray, params: PlantParameters,
-                    keep_trajectories: bool = False) -> Evaluation:
-    """Run one full episode from each IC, all ICs as one batch."""
+                    keep_trajectories: bool = False, plant: Plant | None = None) -> Evaluation:
+    """Run one full episode from each IC, all ICs as one batch, on ``plant`` (default: the PDE for params)."""
     batch = coefficients.shape[0]
-    env = PackCoolingVectorEnv(batch, params)
+    env = PackCoolingVectorEnv(batch, params, plant=plant)
     observation, _ = env.reset(options={"coefficients": coefficients})
     policy.reset(batch)
-    nx, steps = params.nx, params.episode_steps
+    nx, steps = env.params.nx, env.params.episode_steps
     total = np.zeros(batch)
     alive = np.ones(batch, dtype=bool)
-    max_u = observation[:, :nx].max(axis=1)
+    max_u = np.abs(observation[:, :nx]).max(axis=1)
     if keep_trajectories:
         sigmas = np.zeros((batch, steps))
         us = np.zeros((batch, steps + 1, nx))
@@ -90,14 +90,14 @@ def evaluate_policy(policy: Policy, coefficients: np.ndarray, params: PlantParam
         observation, reward, terminated, truncated, info = env.step_sigma(sigma)
         final = info["final_obs"] if "final_obs" in info else observation
         total += np.where(alive, reward, 0.0)
-        max_u = np.where(alive, np.maximum(max_u, final[:, :nx].max(axis=1)), max_u)
+        max_u = np.where(alive, np.maximum(max_u, np.abs(final[:, :nx]).max(axis=1)), max_u)
         if keep_trajectories:
             sigmas[:, step] = sigma
             us[:, step + 1], ws[:, step + 1] = final[:, :nx], final[:, nx:]
         alive &= ~terminated
         if np.all(terminated | truncated):
             break
-    result = Evaluation(per_ic=total, max_temperature=max_u, bounded=alive)
+    result = Evaluation(per_ic=total, max_abs_temperature=max_u, bounded=alive)
     if keep_trajectories:
         result.sigma, result.u, result.w = sigmas, us, ws
     return result

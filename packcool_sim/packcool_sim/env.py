@@ -112,4 +112,5 @@ def register_environment() -> None:
     """Register PackCooling-v0 once (import of packcool_sim calls this)."""
     if ENV_ID not in gym.registry:
         gym.register(id=ENV_ID, entry_point="packcool_sim.env:PackCoolingEnv",
+                     vector_entry_point="packcool_sim.vector_env:PackCoolingVectorEnv",
                      max_episode_steps=None, disable_env_checker=False)

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from packcool_sim.plant import PlantConfigError, PlantParameters, Transition
+from packcool_sim.plant import PlantConfigError, PlantParameters, Transition, finish_transition
 
 
 @dataclass(frozen=True)
@@ -35,7 +35,7 @@ class LumpedParameters:
 
 
 class LumpedPack:
-    """Batched lumped plant with the Stepper's interface (``advance``, ``params``, grid)."""
+    """Batched lumped plant; a ``Plant`` like the PDE Stepper (``advance``, ``initial_state``, grid)."""
 
     def __init__(self, plant: PlantParameters, lumped: LumpedParameters | None = None) -> None:
         self.lumped = lumped or LumpedParameters()
@@ -78,11 +78,5 @@ class LumpedPack:
             solution = solve_ivp(lambda _, y: self._rates(y, sigma, batch), (0.0, self.params.dt), state,
                                  method="LSODA", rtol=1e-8, atol=1e-10)
         end = solution.y[:, -1].reshape(batch, 2, self.lumped.cells)
-        u_next, w_next = end[:, 0].copy(), end[:, 1].copy()
-        limit = self.params.blowup_limit
-        terminated = ~(np.all(np.abs(u_next) <= limit, axis=1) & np.all(np.abs(w_next) <= limit, axis=1))
-        terminated |= not solution.success
-        u_next = np.clip(np.nan_to_num(u_next, nan=limit), -limit, limit)
-        w_next = np.clip(np.nan_to_num(w_next, nan=limit), -limit, limit)
-        reward = -self.dx * np.square(u_next).sum(axis=1)
-        return Transition(u_next, w_next, reward, terminated, np.full(batch, 1 if solution.success else -1))
+        return finish_transition(end[:, 0], end[:, 1], np.full(batch, bool(solution.success)), self.dx,
+                                 self.params.blowup_limit)

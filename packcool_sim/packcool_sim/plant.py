@@ -24,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numba
 import numpy as np
@@ -376,6 +376,14 @@ class Stepper:
                          float(params.dx), params.inlet == "exact", float(params.newton_tolerance),
                          int(params.newton_max_iterations))
 
+    @property
+    def x(self) -> np.ndarray:
+        return self.params.x
+
+    @property
+    def dx(self) -> float:
+        return self.params.dx
+
     def initial_state(self, coefficients: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return initial_state(coefficients, self.params)
 
@@ -424,6 +432,36 @@ class Transition:
     newton_iterations: np.ndarray  # (B,) iterations used (negative: not converged)
 
 
-def transition(stepper: Stepper, u: np.ndarray, w: np.ndarray, sigma: np.ndarray) -> Transition:
+class Plant(Protocol):
+    """What every plant offers (the PDE Stepper, the lumped pack, a user's model), in the manner of
+    Gymnasium's FuncEnv: evaluation, robustness and the vector env take any Plant."""
+
+    params: PlantParameters      # dt, episode length and the physical parameters; nx = len(x)
+
+    @property
+    def x(self) -> np.ndarray: ...            # node (or cell-centre) positions, what the plant publishes
+
+    @property
+    def dx(self) -> float: ...                # the weight of the reward -dx sum u^2
+
+    def initial_state(self, coefficients: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def advance(self, u: np.ndarray, w: np.ndarray, sigma: np.ndarray) -> Transition: ...
+
+
+def finish_transition(u_next: np.ndarray, w_next: np.ndarray, converged: np.ndarray, dx: float,
+                      limit: float) -> Transition:
+    """Reward -dx sum u^2 and the blow-up check for a (B, nx) batch a plant has advanced, with the
+    compiled kernel's own ``_finish_one`` (the one definition of both): a blown-up or unconverged
+    plant ends as terminated, with a finite state and reward."""
+    u_next, w_next = np.ascontiguousarray(u_next, dtype=np.float64), np.ascontiguousarray(w_next, dtype=np.float64)
+    iterations = np.where(converged, 1, -1).astype(np.int64)
+    rewards, terminated = np.empty(len(u_next)), np.empty(len(u_next), dtype=np.bool_)
+    for index in range(len(u_next)):
+        rewards[index], terminated[index] = _finish_one(u_next[index], w_next[index], iterations[index], dx, limit)
+    return Transition(u_next, w_next, rewards, terminated, iterations)
+
+
+def transition(stepper: Plant, u: np.ndarray, w: np.ndarray, sigma: np.ndarray) -> Transition:
     """Step, then end blown-up or unconverged plants as terminated with a finite state and reward."""
     return stepper.advance(u, w, sigma)

@@ -105,6 +105,7 @@ class SimNode(Node):
                                             "publish the first state once this many subscribers listen "
                                             "(or after startup_grace), so that none misses it", (0, 1000))
         self.step = 0
+        self.start_timer = None
         if self.wait_for_subscribers:
             self.finished = True                       # nothing steps before the first episode
             self.start_timer = self.create_timer(0.02, self._start_when_listened)
@@ -126,6 +127,7 @@ class SimNode(Node):
         listening = self.state_publisher.get_subscription_count() >= self.wait_for_subscribers
         if listening or time.monotonic() - self.started_wall > self.startup_grace:
             self.destroy_timer(self.start_timer)
+            self.start_timer = None
             self.finished = False
             self._start_episode(self.base_seed, None)
 
@@ -291,6 +293,9 @@ class SimNode(Node):
 
     # ------------------------------------------------------------------ reset service
     def on_reset(self, request: ResetEpisode.Request, response: ResetEpisode.Response) -> ResetEpisode.Response:
+        if self.start_timer is not None:           # an explicit reset replaces the automatic first episode,
+            self.destroy_timer(self.start_timer)   # which would otherwise start later, mid-way through this one
+            self.start_timer = None
         coefficients = np.asarray(request.coefficients, dtype=np.float64)
         if coefficients.size:
             if coefficients.size > self.params.fourier_modes or not np.all(np.isfinite(coefficients)):

@@ -1,4 +1,4 @@
-"""Batched vector environment: B plants stepped by one call of the compiled batched stepper.
+"""Batched vector environment: B plants stepped by one call of the compiled batched stepper (or any Plant).
 
 gymnasium VectorEnv API with same-step autoreset: when a plant's episode ends, the returned
 observation is already the first one of its next episode, and the final observation sits in
@@ -16,7 +16,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from packcool_sim.env import action_to_sigma
-from packcool_sim.plant import PlantParameters, Stepper, initial_state, sample_coefficients, transition
+from packcool_sim.plant import Plant, PlantParameters, Stepper, sample_coefficients, transition
 
 
 class PackCoolingVectorEnv(VectorEnv):
@@ -24,13 +24,17 @@ class PackCoolingVectorEnv(VectorEnv):
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
 
-    def __init__(self, num_envs: int, params: PlantParameters | None = None, **overrides: Any) -> None:
+    def __init__(self, num_envs: int, params: PlantParameters | None = None, plant: Plant | None = None,
+                 **overrides: Any) -> None:
+        """``plant``: any Plant (default: the PDE Stepper for ``params`` with ``overrides``)."""
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        base = params or PlantParameters()
-        self.params = base.replace(**overrides) if overrides else base
+        if plant is None:
+            base = params or PlantParameters()
+            plant = Stepper(base.replace(**overrides) if overrides else base)
+        self.stepper = plant
+        self.params = plant.params
         self.num_envs = int(num_envs)
-        self.stepper = Stepper(self.params)
         nx = self.params.nx
         self.single_observation_space = spaces.Box(-self.params.blowup_limit, self.params.blowup_limit, shape=(2 * nx,), dtype=np.float64)
         self.single_action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
@@ -49,7 +53,9 @@ class PackCoolingVectorEnv(VectorEnv):
     def _start(self, index: np.ndarray, coefficients: np.ndarray | None = None) -> None:
         if coefficients is None:
             coefficients = np.stack([sample_coefficients(self._rngs[i], self.params) for i in index])
-        self.u[index], self.w[index] = initial_state(coefficients, self.params)
+        self.u[index], self.w[index] = self.stepper.initial_state(coefficients)
+        if coefficients.shape[1] != self.coefficients.shape[1]:     # a plant may take more modes than its grid
+            self.coefficients = np.zeros((self.num_envs, coefficients.shape[1]))
         self.coefficients[index] = coefficients
         self.steps[index] = 0
 
@@ -87,9 +93,24 @@ class PackCoolingVectorEnv(VectorEnv):
         if np.any(done):
             info["final_obs"] = self._observation()
             info["_final_obs"] = done.copy()
-            info["final_coefficients"] = self.coefficients.copy()
             self._start(np.flatnonzero(done))
         return self._observation(), result.reward, terminated, truncated, info
+
+    def get_state(self) -> dict[str, Any]:
+        """Everything needed to continue these plants exactly: states, step counters, ICs, RNG states."""
+        return {"u": self.u.copy(), "w": self.w.copy(), "steps": self.steps.copy(),
+                "coefficients": self.coefficients.copy(), "rngs": [rng.bit_generator.state for rng in self._rngs]}
+
+    def set_state(self, state: dict[str, Any]) -> bool:
+        """Restore a ``get_state()``; False (nothing changed) for an empty or foreign state."""
+        if not state or np.shape(state.get("u")) != self.u.shape or len(state.get("rngs", ())) != self.num_envs:
+            return False
+        self.u, self.w = np.array(state["u"], dtype=np.float64), np.array(state["w"], dtype=np.float64)
+        self.steps = np.array(state["steps"], dtype=np.int64)
+        self.coefficients = np.array(state["coefficients"], dtype=np.float64)
+        for rng, rng_state in zip(self._rngs, state["rngs"]):
+            rng.bit_generator.state = rng_state
+        return True
 
     def close_extras(self, **kwargs: Any) -> None:
         self.closed = True

@@ -1,73 +1,112 @@
-"""Training hyperparameters: the paper's appendix E, plus the choices it leaves open."""
+"""Training options: the one place they are defined (paper appendix E, plus the choices it leaves open).
+
+Every field carries its help text. ``python -m packcool_trainer.train`` builds its flags from these
+fields (``--gae-lambda`` for ``gae_lambda``), and the trainer node declares one ROS parameter per
+field (``config/trainer.yaml``), so an option exists once and reaches both the same way.
+"""
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, get_type_hints
+
+ALGORITHMS = ("ppo", "hjb-vi", "hjbppo")
+
+
+def option(default: Any, help: str, **extra: Any) -> Any:
+    """A dataclass field with its help text (and, for lists, a default factory)."""
+    metadata = {"help": help, **extra}
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata=metadata)
+    return field(default=default, metadata=metadata)
 
 
 @dataclass
 class TrainConfig:
-    """Defaults follow the paper (appendix E, Algorithm 3) unless a comment says otherwise."""
+    """Defaults follow the paper (appendix E, Algorithm 3) unless the help text says otherwise."""
 
-    gamma: float = 0.99                 # discount
-    # GAE parameter. Paper: 0.95. Ours: 1.0 (Monte-Carlo advantages over the gamma horizon). One
-    # step of sigma moves the return by ~1e-3 of its noise, so the critic cannot resolve it; lambda
-    # = 0.95 then credits only the next ~0.17 s, where cooling always pays, and PPO drifted to
-    # sigma = 1 on 2 of 3 seeds (lambda 0.99 too); lambda = 1 follows the true, longer-term effect.
-    gae_lambda: float = 1.0
-    actor_lr: float = 3e-4
-    critic_lr: float = 1e-3
-    epochs: int = 10
-    minibatch_size: int = 64
-    clip: float = 0.2                   # PPO clip epsilon
-    horizon: int = 1024                 # transitions per update, = n_envs * n_steps
-    n_envs: int = 8                     # plants stepped together (batched vector env); our choice
-    hidden: list[int] = field(default_factory=lambda: [64, 64])
-    reward_scale: float = 0.01          # critic units: returns ~ O(1); our choice (paper silent)
-    std_initial: float = 0.3            # s of N(mu, s), Algorithm 3
-    std_decrement: float = 0.01         # s -= 0.01 ...
-    std_decay_episodes: int = 1000      # ... every 1000 episodes
-    std_minimum: float = 0.1            # ... down to 0.1
-    greedy_probability: float = 0.5     # HJBPPO: P(i = 0) in Algorithm 3
-    # HJBPPO: P(i = 0) falls linearly to 0 over this fraction of the run; None keeps the paper's fixed
-    # 0.5. With 0.5 throughout, the actor learns to be the complement of a greedy law that seldom
-    # cools (seed 2: greedy mean sigma 0.04, actor 0.30) and over-cools when deployed alone.
-    greedy_decay_fraction: float | None = None
-    # Actor loss + this x mean(relu(|mu| - 1 - s)^2). Past |mu| = 1 + s nearly every sample of
-    # N(mu, s) clips to the same sigma and the surrogate has no gradient left; this pulls such a mean
-    # back (the greedy phase of HJBPPO can push it there). 0: off (paper).
-    mean_bound_penalty: float = 0.0
-    max_grad_norm: float = 0.5          # gradient clipping (CleanRL / SB3 default); our choice
-    # Learning rates decay linearly to 0 over the run (CleanRL's anneal_lr; paper silent). Without it
-    # PPO's held-out score peaked near 330k steps and fell back (-1553 -> -2201 at 1M, seed 0); with
-    # it the same seed kept improving to -1461 at 1M.
-    anneal_lr: bool = True
-    checkpoint_interval: int = 25       # updates between checkpoints (each also scored on the validation ICs)
-    # HJB critics: weight of an extra regression on the GAE returns (paper: 0). The HJB critic alone
-    # is a poor baseline for PPO's advantages: HJBPPO with no greedy actions at all (P = 0) reached
-    # -4163 on the validation ICs at 384k steps where PPO's critic gave -1683.
-    critic_return_weight: float = 0.0
-    residual_scale: float = 100.0       # HJB residual x this before squaring (eq. HJBLoss2): 1/dt, rate units; our choice
+    # the run
+    algorithm: str = option("hjbppo", "ppo, hjb-vi or hjbppo", choices=ALGORITHMS, aliases=("--algo",))
+    seed: int = option(0, "seed of the networks, the exploration and the plants' initial conditions")
+    steps: int = option(1_000_000, "environment timesteps to train for")
+    out: str = option("runs/train", "output folder: logs, checkpoint.pt, best.pt, final.pt")
+    init_checkpoint: str = option("", "start the networks from this checkpoint's weights (critic, and actor where "
+                                      "both have one); empty: random initialisation")
+    checkpoint_interval: int = option(25, "updates between checkpoints (each also scored on the validation ICs)")
+    validation: bool = option(True, "score every checkpoint's deployed policy on 20 held-out ICs; keep best.pt")
+    tensorboard: bool = option(True, "write TensorBoard logs to OUT/tensorboard")
+    threads: int = option(1, "torch intra-op threads (1 is fastest for 2 x 64 MLPs)")
+    dtype: str = option("float32", "training arithmetic: float32 (about 1.5x faster) or float64; checkpoints and "
+                                   "controllers are float64 either way", choices=("float32", "float64"))
+    # hyperparameters
+    gamma: float = option(0.99, "discount per step (paper: 0.99)")
+    gae_lambda: float = option(1.0, "GAE lambda (paper: 0.95; ours 1.0: with 0.95 PPO drifted to sigma = 1 on 2 "
+                                    "of 3 seeds, see the README's choices)")
+    actor_lr: float = option(3e-4, "actor learning rate (Adam)")
+    critic_lr: float = option(1e-3, "critic learning rate (Adam)")
+    epochs: int = option(10, "passes over each horizon per update")
+    minibatch_size: int = option(64, "transitions per gradient step")
+    clip: float = option(0.2, "PPO clip epsilon")
+    horizon: int = option(1024, "transitions per update, = n_envs x steps per plant")
+    n_envs: int = option(8, "plants stepped together (batched vector env); our choice")
+    hidden: list[int] = option([64, 64], "hidden layer widths of actor and critic (tanh)")
+    reward_scale: float = option(0.01, "critic units: reward x this, returns ~ O(1); our choice (paper silent)")
+    std_initial: float = option(0.3, "initial std s of the Gaussian exploration N(mu, s) (Algorithm 3)")
+    std_decrement: float = option(0.01, "s -= this ...")
+    std_decay_episodes: int = option(1000, "... every this many episodes ...")
+    std_minimum: float = option(0.1, "... down to this")
+    greedy_probability: float = option(0.5, "HJBPPO: P(greedy action) in Algorithm 3 (paper: 0.5)")
+    greedy_decay_fraction: float = option(0.0, "HJBPPO: P(greedy) falls linearly to 0 over this fraction of the "
+                                               "run; 0 keeps the paper's fixed probability")
+    mean_bound_penalty: float = option(0.0, "actor loss + this x mean(relu(|mu| - 1 - s)^2): pulls back a mean "
+                                            "past which every sample clips alike; 0: off (paper)")
+    max_grad_norm: float = option(0.5, "gradient-norm clip (CleanRL / SB3 default); our choice")
+    anneal_lr: bool = option(True, "learning rates decay linearly to 0 over the run (CleanRL's anneal_lr)")
+    critic_return_weight: float = option(0.0, "HJB critics: weight of an extra regression on the GAE returns "
+                                              "(paper: 0)")
+    residual_scale: float = option(100.0, "HJB residual x this before squaring (eq. HJBLoss2): 1/dt, rate units; "
+                                          "1 is the paper's weighting")
 
     @property
     def n_steps(self) -> int:
         return self.horizon // self.n_envs
 
+    @property
+    def torch_dtype(self):
+        import torch
+
+        return getattr(torch, self.dtype)
+
     def validate(self) -> None:
+        """Raise ValueError (one line) for an option no run can use."""
+        if self.dtype not in ("float32", "float64"):
+            raise ValueError(f"dtype must be float32 or float64, got {self.dtype!r}")
+        if self.algorithm not in ALGORITHMS:
+            raise ValueError(f"algorithm must be one of {', '.join(ALGORITHMS)}, got {self.algorithm!r}")
+        positive = ("steps", "checkpoint_interval", "threads", "epochs", "minibatch_size", "horizon", "n_envs",
+                    "std_decay_episodes")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.horizon % self.n_envs:
             raise ValueError(f"horizon {self.horizon} must be a multiple of n_envs {self.n_envs}")
         if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1):
             raise ValueError("gamma must be in (0, 1] and gae_lambda in [0, 1]")
         if not 0.0 <= self.greedy_probability <= 1.0:
             raise ValueError(f"greedy_probability must lie in [0, 1], got {self.greedy_probability}")
-        if self.greedy_decay_fraction is not None and not 0.0 < self.greedy_decay_fraction <= 1.0:
-            raise ValueError(f"greedy_decay_fraction must lie in (0, 1], got {self.greedy_decay_fraction}")
-        if self.mean_bound_penalty < 0.0 or self.critic_return_weight < 0.0:
-            raise ValueError("mean_bound_penalty and critic_return_weight must be >= 0")
-        if self.minibatch_size < 1 or self.epochs < 1:
-            raise ValueError("minibatch_size and epochs must be >= 1")
+        if not 0.0 <= self.greedy_decay_fraction <= 1.0:
+            raise ValueError(f"greedy_decay_fraction must lie in [0, 1], got {self.greedy_decay_fraction}")
+        nonnegative = ("mean_bound_penalty", "critic_return_weight", "std_decrement", "residual_scale")
+        for name in nonnegative:
+            if getattr(self, name) < 0.0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("actor_lr", "critic_lr", "clip", "std_initial", "std_minimum", "reward_scale", "max_grad_norm"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not self.hidden or any(width < 1 for width in self.hidden):
+            raise ValueError(f"hidden must list positive layer widths, got {self.hidden}")
 
     def learning_rate_fraction(self, progress: float) -> float:
         """Fraction of the initial learning rates after ``progress`` (0..1) of the run."""
@@ -79,9 +118,47 @@ class TrainConfig:
 
     def greedy_probability_at(self, progress: float) -> float:
         """HJBPPO's P(greedy) after ``progress`` (0..1) of the run."""
-        if self.greedy_decay_fraction is None:
+        if self.greedy_decay_fraction <= 0.0:
             return self.greedy_probability
         return self.greedy_probability * max(0.0, 1.0 - progress / self.greedy_decay_fraction)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> TrainConfig:
+        """Build from a mapping of field names (unknown names are an error)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - names)
+        if unknown:
+            raise ValueError(f"unknown training option(s): {', '.join(unknown)}")
+        return cls(**values)
+
+
+def config_fields() -> list[tuple[dataclasses.Field, type]]:
+    """(field, resolved type) of every TrainConfig option, in declaration order."""
+    hints = get_type_hints(TrainConfig)
+    return [(f, hints[f.name]) for f in dataclasses.fields(TrainConfig)]
+
+
+def flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """One flag per TrainConfig field, its help from the field's help text and default."""
+    for item, kind in config_fields():
+        default = item.default if item.default is not dataclasses.MISSING else item.default_factory()
+        text = f"{item.metadata['help']} (default: {default})"
+        if kind is bool:
+            parser.add_argument(flag(item.name), dest=item.name, action=argparse.BooleanOptionalAction,
+                                default=default, help=text)
+        elif kind == list[int]:
+            parser.add_argument(flag(item.name), dest=item.name, type=int, nargs="+", default=default, help=text)
+        else:
+            parser.add_argument(flag(item.name), *item.metadata.get("aliases", ()), dest=item.name, type=kind,
+                                default=default, help=text, choices=item.metadata.get("choices"))
+
+
+def config_from_arguments(arguments: argparse.Namespace) -> TrainConfig:
+    return TrainConfig(**{item.name: getattr(arguments, item.name) for item, _ in config_fields()})

@@ -12,6 +12,9 @@ Choices where the paper is inconsistent (also listed in the README):
   -2300 on held-out ICs. ``--residual-scale 1`` restores the paper's weighting.
 - Physics: u_dot and B W come from packcool_sim.plant.dynamics (+D u_xx, upwind w_x with the
   inlet value), the single source of the plant model.
+- Computation: grad V . f and grad_W V . B W are directional derivatives of the critic, computed
+  with the critic in one forward pass with tangents, and the loss gradient in closed form
+  (packcool_controller.mlp_math): no double backward through autograd.
 - Reward scale: L is the observed step reward times ``reward_scale``, the same scale the critic
   sees in GAE for PPO advantages (one network, one scale).
 - Anchor (eqs. HJBInitLoss, HJBNeumannLoss): the paper's state u = 0, w = -R, where u_t = 0
@@ -22,14 +25,17 @@ Choices where the paper is inconsistent (also listed in the README):
 
 from __future__ import annotations
 
+import numpy as np
 import torch
-
-from packcool_controller.networks import Critic
+from packcool_controller.mlp_math import FlatMLP
 from packcool_sim.plant import PlantParameters, coolant_gradient, dynamics
 
+from packcool_trainer.algorithm import Algorithm
+from packcool_trainer.rollout import RolloutSamples
 
-def physics_terms(observation, params: PlantParameters):
-    """(drift, B W) of the plant at observations concat(u, w): numpy or torch, no network involved.
+
+def physics_terms(observation: np.ndarray, params: PlantParameters) -> tuple[np.ndarray, np.ndarray]:
+    """(drift, (0, B W)) at observations concat(u, w), no network involved.
 
     drift = concat(u_dot, w_dot at sigma = 0) and B W the upwind w_x, from plant.dynamics. They do
     not depend on the critic, so the trainer computes them once per horizon, not per minibatch.
@@ -37,16 +43,16 @@ def physics_terms(observation, params: PlantParameters):
     nx = params.nx
     u, w = observation[..., :nx], observation[..., nx:]
     u_dot, w_dot_without_advection = dynamics(u, w, 0.0, params)
-    _, cat = _concatenate(observation)
-    return cat([u_dot, w_dot_without_advection]), coolant_gradient(w, params)
+    drift = np.concatenate([u_dot, w_dot_without_advection], axis=-1)
+    return drift, coolant_direction(w, params)
 
 
-def _concatenate(array):
-    import numpy as np
-
-    if isinstance(array, torch.Tensor):
-        return torch, lambda parts: torch.cat(parts, dim=-1)
-    return np, lambda parts: np.concatenate(parts, axis=-1)
+def coolant_direction(w, params: PlantParameters):
+    """(0, B W): the direction in (u, w) along which grad V gives the switching function grad_W V . B W."""
+    slope = coolant_gradient(w, params)
+    if isinstance(slope, torch.Tensor):
+        return torch.cat([torch.zeros_like(slope), slope], dim=-1)
+    return np.concatenate([np.zeros_like(slope), slope], axis=-1)
 
 
 def anchor_state(params: PlantParameters, dtype: torch.dtype = torch.float64) -> torch.Tensor:
@@ -55,28 +61,73 @@ def anchor_state(params: PlantParameters, dtype: torch.dtype = torch.float64) ->
                       torch.full((params.nx,), params.equilibrium_coolant_temperature, dtype=dtype)])[None]
 
 
-def hjb_losses(critic: Critic, observation: torch.Tensor, scaled_reward: torch.Tensor,
-               params: PlantParameters, gamma: float, drift: torch.Tensor | None = None,
-               coolant_slope: torch.Tensor | None = None, residual_scale: float = 1.0) -> dict[str, torch.Tensor]:
-    """MSE_f (eq. HJBLoss2), MSE_u (eq. HJBInitLoss), MSE_n (eq. HJBNeumannLoss) and their sum.
+def greedy_actions(critic: FlatMLP, observation: torch.Tensor, params: PlantParameters
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(V, a) with the greedy action a = +1 where grad_W V . B W < 0, else -1 (eq. OptimalControlExperiment)."""
+    nx = params.nx
+    direction = coolant_direction(observation[..., nx:], params)
+    value, switch, _ = critic.forward(observation, direction[None])
+    return value, torch.where(switch[0] < 0.0, 1.0, -1.0).to(observation.dtype)
+
+
+class HJBLoss:
+    """J = MSE_f + MSE_u + MSE_n (eqs. HJBLoss2, HJBInitLoss, HJBNeumannLoss) and its gradient.
 
     The residual per sample is Theorem 1 with the sup over sigma solved in closed form:
-    (gamma - 1) V + L + gamma dt [grad V . drift + max(0, -grad_W V . B W)].
-    The anchor row is appended to the batch so that one forward and one gradient pass serve both.
+    (gamma - 1) V + L + gamma dt [grad V . drift + max(0, -grad_W V . B W)], where grad V . drift
+    and grad_W V . B W are the critic's directional derivatives along the two tangents.
+    The anchor row rides in the same pass: MSE_n = |grad V(anchor)|^2 has the parameter gradient
+    of grad V . c with c = 2 grad V(anchor) held fixed, a directional derivative along c.
     """
-    nx = params.nx
-    if drift is None or coolant_slope is None:
-        drift, coolant_slope = physics_terms(observation.detach(), params)
-    batch = observation.shape[0]
-    inputs = torch.cat([observation.detach(), anchor_state(params, observation.dtype)]).requires_grad_(True)
-    value = critic(inputs)
-    (gradient,) = torch.autograd.grad(value.sum(), inputs, create_graph=True)
-    value_batch, gradient_batch = value[:batch], gradient[:batch]
-    switch = (gradient_batch[:, nx:] * coolant_slope).sum(dim=-1)          # grad_W V . B W
-    hamiltonian = (gradient_batch * drift).sum(dim=-1) + torch.relu(-switch)   # sup over sigma in [0, 1]
-    residual = (gamma - 1.0) * value_batch + scaled_reward + gamma * params.dt * hamiltonian
-    mse_f = (residual_scale * residual).square().mean()
-    mse_u = value[batch:].square().mean()
-    mse_n = gradient[batch:].square().sum()
-    return {"total": mse_f + mse_u + mse_n, "mse_f": mse_f, "mse_u": mse_u, "mse_n": mse_n,
-            "residual": residual.detach()}
+
+    def __init__(self, params: PlantParameters, gamma: float, residual_scale: float,
+                 return_weight: float = 0.0, dtype: torch.dtype = torch.float64) -> None:
+        self.params, self.gamma, self.residual_scale, self.return_weight = params, gamma, residual_scale, return_weight
+        self.anchor = anchor_state(params, dtype)
+
+    def __call__(self, critic: FlatMLP, observations: torch.Tensor, scaled_rewards: torch.Tensor,
+                 tangents: torch.Tensor, returns: torch.Tensor | None = None, normalised: bool = False
+                 ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """(losses, d J / d parameters) on a minibatch; tangents (M, 2, 2 nx) are (drift, (0, B W)).
+
+        With ``normalised`` the observations and tangents are in the critic's input units already.
+        """
+        batch = observations.shape[0]
+        _, anchor_gradient = critic.input_gradient(self.anchor)
+        anchor, anchor_tangents = critic.normalise(self.anchor, torch.stack([2.0 * anchor_gradient,
+                                                                             torch.zeros_like(anchor_gradient)]))
+        if not normalised:
+            observations, tangents = critic.normalise(observations, tangents)
+        inputs = torch.cat([observations, anchor])
+        directions = torch.cat([tangents.transpose(0, 1), anchor_tangents], dim=1)
+        value, derivatives, cache = critic.forward(inputs, directions, normalised=True)
+        value_batch, drift_term, switch = value[:batch], derivatives[0, :batch], derivatives[1, :batch]
+        hamiltonian = drift_term + torch.relu(-switch)                        # sup over sigma in [0, 1]
+        residual = (self.gamma - 1.0) * value_batch + scaled_rewards + self.gamma * self.params.dt * hamiltonian
+        scale2 = self.residual_scale ** 2
+        mse_f = scale2 * residual.square().mean()
+        mse_u = value[batch].square()
+        mse_n = 0.5 * derivatives[0, batch]                                  # grad V . 2 grad V / 2
+        d_residual = 2.0 * scale2 * residual / batch                          # chain rule to V and the derivatives
+        d_hamiltonian = self.gamma * self.params.dt * d_residual
+        d_batch = (self.gamma - 1.0) * d_residual
+        if self.return_weight > 0.0 and returns is not None:   # optional regression on the GAE returns
+            d_batch = d_batch + self.return_weight * (value_batch - returns) / batch
+        d_value = torch.cat([d_batch, (2.0 * value[batch])[None]])
+        one = torch.ones(1, dtype=value.dtype)
+        d_derivatives = torch.stack([torch.cat([d_hamiltonian, one]),
+                                     torch.cat([-d_hamiltonian * (switch < 0.0), 0.0 * one])])
+        losses = {"total": mse_f + mse_u + mse_n, "mse_f": mse_f, "mse_u": mse_u, "mse_n": mse_n,
+                  "hjb_residual": residual.abs().mean()}
+        return losses, critic.backward(cache, d_value, d_derivatives)
+
+
+class HJBCriticMixin:
+    """The critic step shared by HJB value iteration and HJBPPO (Algorithm 1 steps 3-4, Algorithm 2 steps 7-8)."""
+
+    def hjb_critic_step(self: Algorithm, batch: RolloutSamples) -> dict[str, torch.Tensor]:
+        losses, grad = self.hjb_loss(self.critic_net, batch.observations, batch.rewards, batch.tangents,
+                                     batch.returns, normalised=True)
+        self.optimise("critic", grad)
+        return {"value_loss": losses["total"], "mse_f": losses["mse_f"], "mse_u": losses["mse_u"],
+                "mse_n": losses["mse_n"], "hjb_residual": losses["hjb_residual"]}

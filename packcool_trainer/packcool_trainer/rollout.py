@@ -7,6 +7,8 @@ episode was truncated (time limit, bootstrapped), 0 where it terminated.
 
 from __future__ import annotations
 
+from typing import Callable, Iterator, NamedTuple
+
 import numpy as np
 import torch
 
@@ -26,6 +28,18 @@ def generalized_advantage_estimate(rewards: np.ndarray, values: np.ndarray, next
     return advantages, advantages + values
 
 
+class RolloutSamples(NamedTuple):
+    """One minibatch of flattened transitions (torch tensors), as SB3's RolloutBufferSamples."""
+
+    observations: torch.Tensor      # (M, 2 nx)
+    actions: torch.Tensor           # (M,) raw actions
+    log_probs: torch.Tensor         # (M,) log-probabilities at collection time
+    rewards: torch.Tensor           # (M,) scaled rewards
+    advantages: torch.Tensor        # (M,)
+    returns: torch.Tensor           # (M,) advantages + values
+    tangents: torch.Tensor | None   # (M, 2, 2 nx): plant drift f(s, sigma = 0) and (0, B W); HJB losses only
+
+
 class RolloutBuffer:
     """Fixed-size storage for one horizon; arrays are (n_steps, n_envs, ...)."""
 
@@ -39,8 +53,7 @@ class RolloutBuffer:
         self.next_values = np.zeros((n_steps, n_envs))
         self.episode_ends = np.zeros((n_steps, n_envs))
         self.greedy = np.zeros((n_steps, n_envs), dtype=bool)  # action came from the HJB-greedy law
-        self.drift = np.zeros((n_steps, n_envs, obs_dim))      # plant drift f(s, sigma = 0), for the HJB loss
-        self.coolant_slope = np.zeros((n_steps, n_envs, obs_dim // 2))  # B W, for the HJB loss
+        self.tangents: np.ndarray | None = None                # (n_steps, n_envs, 2, obs_dim), HJB only
         self.advantages = np.zeros((n_steps, n_envs))
         self.returns = np.zeros((n_steps, n_envs))
         self.position = 0
@@ -60,30 +73,37 @@ class RolloutBuffer:
         return self.position >= self.n_steps
 
     def compute_physics(self, terms) -> None:
-        """Fill drift and B W from a function obs -> (drift, B W) (they do not depend on the networks)."""
-        self.drift, self.coolant_slope = terms(self.observations)
+        """Fill the HJB tangents from a function obs -> (drift, (0, B W)); they do not depend on the networks."""
+        drift, coolant_direction = terms(self.observations)
+        self.tangents = np.stack([drift, coolant_direction], axis=-2)
 
     def compute_advantages(self, gamma: float, lam: float) -> None:
         self.advantages, self.returns = generalized_advantage_estimate(
             self.rewards, self.values, self.next_values, self.episode_ends, gamma, lam)
 
-    def minibatches(self, batch_size: int, generator: torch.Generator):
-        """Shuffled minibatches of flattened tensors (one epoch)."""
+    def samples(self, dtype: torch.dtype = torch.float64, normalise: Callable | None = None) -> RolloutSamples:
+        """The whole horizon flattened to torch tensors of ``dtype``; ``normalise(obs, tangents)`` maps
+        observations and tangents to network input units once, so that minibatches need not."""
         total = self.n_steps * self.n_envs
-        flat = {
-            "observations": torch.from_numpy(self.observations.reshape(total, self.obs_dim)),
-            "actions": torch.from_numpy(self.actions.reshape(total)),
-            "log_probs": torch.from_numpy(self.log_probs.reshape(total)),
-            "rewards": torch.from_numpy(self.rewards.reshape(total)),
-            "advantages": torch.from_numpy(self.advantages.reshape(total)),
-            "returns": torch.from_numpy(self.returns.reshape(total)),
-            "drift": torch.from_numpy(self.drift.reshape(total, self.obs_dim)),
-            "coolant_slope": torch.from_numpy(self.coolant_slope.reshape(total, self.obs_dim // 2)),
-        }
-        order = torch.randperm(total, generator=generator)
-        for start in range(0, total, batch_size):
-            index = order[start:start + batch_size]
-            yield {key: value[index] for key, value in flat.items()}
+
+        def tensor(array: np.ndarray, *shape: int) -> torch.Tensor:
+            return torch.from_numpy(array.reshape(total, *shape)).to(dtype)
+
+        observations = tensor(self.observations, self.obs_dim)
+        tangents = tensor(self.tangents, 2, self.obs_dim) if self.tangents is not None else None
+        if normalise is not None:
+            observations, tangents = normalise(observations, tangents)
+        return RolloutSamples(observations=observations, actions=tensor(self.actions), log_probs=tensor(self.log_probs),
+                              rewards=tensor(self.rewards), advantages=tensor(self.advantages),
+                              returns=tensor(self.returns), tangents=tangents)
 
     def reset(self) -> None:
         self.position = 0
+
+
+def minibatches(samples: RolloutSamples, batch_size: int, generator: torch.Generator) -> Iterator[RolloutSamples]:
+    """One epoch of shuffled minibatches: one permutation gather per field, then slices (views)."""
+    order = torch.randperm(samples.observations.shape[0], generator=generator)
+    shuffled = RolloutSamples(*(field[order] if field is not None else None for field in samples))
+    for start in range(0, order.numel(), batch_size):
+        yield RolloutSamples(*(field[start:start + batch_size] if field is not None else None for field in shuffled))

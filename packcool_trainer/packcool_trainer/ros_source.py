@@ -10,16 +10,17 @@ that tests can prove nothing was duplicated or skipped.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import rclpy
-from packcool_msgs.msg import CoolingCommand, PackState
-from packcool_msgs.srv import ResetEpisode
-from rclpy.node import Node
-
 from packcool_sim.plant import PlantParameters
 from packcool_sim.ros_common import COMMAND_QOS, STATE_QOS
+from rclpy.node import Node
+
+from packcool_msgs.msg import CoolingCommand, PackState
+from packcool_msgs.srv import ResetEpisode
 
 
 class RolloutError(RuntimeError):
@@ -62,6 +63,17 @@ class RosRolloutSource:
             del self.inbox[index][stale]          # retransmissions of states already taken
         self.log.append((index, episode, step))
         return message
+
+    def get_state(self) -> dict[str, Any]:
+        """Simulators over ROS cannot be checkpointed from here: a resumed run starts new episodes."""
+        return {}
+
+    def set_state(self, state: dict[str, Any]) -> bool:
+        return False
+
+    def save_log(self, path: Path) -> None:
+        """The (sim, episode, step) of every state taken, for tests that check nothing was lost."""
+        np.save(path, np.asarray(self.log, dtype=np.int64).reshape(-1, 3))
 
     @staticmethod
     def _observation(message: PackState) -> np.ndarray:

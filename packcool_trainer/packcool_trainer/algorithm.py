@@ -1,0 +1,145 @@
+"""What PPO, HJB value iteration and HJBPPO share: networks on flat parameters, Adam, the
+learning-rate schedule, optimiser state, and the epoch / minibatch loop (as SB3's base classes).
+
+An algorithm writes ``act`` (collection) and ``train_step`` (one minibatch); the loop, the
+optimisers and their checkpointed state live here once. Gradients come from the closed-form passes
+of ``packcool_controller.mlp_math``; Adam and gradient clipping act on one flat tensor per network
+(the same arithmetic as torch.optim.Adam and nn.utils.clip_grad_norm_, a handful of vector ops).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from packcool_controller.mlp_math import FlatMLP
+from packcool_controller.networks import Actor, Critic
+from packcool_sim.plant import PlantParameters
+
+from packcool_trainer.config import TrainConfig
+from packcool_trainer.rollout import RolloutBuffer, RolloutSamples, minibatches
+
+
+class Actions(NamedTuple):
+    """What ``act`` returns for a batch of observations (numpy, one entry per plant)."""
+
+    actions: np.ndarray      # raw actions a (the env maps sigma = (a + 1)/2, clipped)
+    log_probs: np.ndarray    # log N(a; mu, s) at collection time (0 where there is no actor)
+    greedy: np.ndarray       # the action came from the HJB-greedy law
+    values: np.ndarray       # critic V(s), for GAE
+
+
+class FlatAdam:
+    """torch.optim.Adam (no weight decay, no amsgrad) on one flat parameter tensor, in place."""
+
+    def __init__(self, parameters: torch.Tensor, lr: float, betas: tuple[float, float] = (0.9, 0.999),
+                 eps: float = 1e-8) -> None:
+        self.parameters, self.lr, self.betas, self.eps = parameters, float(lr), betas, eps
+        self.exp_avg = torch.zeros_like(parameters)
+        self.exp_avg_sq = torch.zeros_like(parameters)
+        self.steps = 0
+
+    def step(self, grad: torch.Tensor) -> None:
+        beta1, beta2 = self.betas
+        self.steps += 1
+        self.exp_avg.lerp_(grad, 1.0 - beta1)
+        self.exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1.0 - beta2)
+        bias_correction1 = 1.0 - beta1 ** self.steps
+        bias_correction2_sqrt = math.sqrt(1.0 - beta2 ** self.steps)
+        denominator = (self.exp_avg_sq.sqrt() / bias_correction2_sqrt).add_(self.eps)
+        self.parameters.addcdiv_(self.exp_avg, denominator, value=-self.lr / bias_correction1)
+
+    def state_dict(self) -> dict:
+        return {"exp_avg": self.exp_avg.clone(), "exp_avg_sq": self.exp_avg_sq.clone(), "steps": self.steps,
+                "lr": self.lr}
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["exp_avg"].shape != self.exp_avg.shape:
+            raise ValueError(f"optimiser state for {state['exp_avg'].numel()} parameters, "
+                             f"the network has {self.exp_avg.numel()}")
+        self.exp_avg.copy_(state["exp_avg"])
+        self.exp_avg_sq.copy_(state["exp_avg_sq"])
+        self.steps, self.lr = int(state["steps"]), float(state["lr"])
+
+
+def clip_gradient(grad: torch.Tensor, max_norm: float) -> torch.Tensor:
+    """Scale ``grad`` in place to norm <= max_norm (nn.utils.clip_grad_norm_'s rule)."""
+    return grad.mul_(torch.clamp(max_norm / (grad.norm() + 1e-6), max=1.0))
+
+
+class Algorithm:
+    """Base: a critic (always), an actor (if the algorithm has one), one Adam each, the update loop."""
+
+    name = ""
+    needs_physics = False       # the update uses the plant drift and B W (the HJB losses)
+
+    def __init__(self, params: PlantParameters, config: TrainConfig, actor: Actor | None, critic: Critic,
+                 generator: torch.Generator) -> None:
+        self.params, self.config, self.actor, self.critic, self.generator = params, config, actor, critic, generator
+        self.dtype = config.torch_dtype
+        self.critic_net = FlatMLP(critic, self.dtype)
+        self.actor_net = FlatMLP(actor, self.dtype) if actor is not None else None
+        if actor is not None and not (torch.equal(actor.centre, critic.centre) and torch.equal(actor.scale, critic.scale)):
+            raise ValueError("actor and critic must share one observation normalisation (a horizon is normalised once)")
+        self.optimizers: dict[str, FlatAdam] = {"critic": FlatAdam(self.critic_net.flat, config.critic_lr)}
+        if self.actor_net is not None:
+            self.optimizers["actor"] = FlatAdam(self.actor_net.flat, config.actor_lr)
+        self.base_rates = {"critic": config.critic_lr, "actor": config.actor_lr}
+
+    def act(self, observation: torch.Tensor, std: float) -> Actions:
+        raise NotImplementedError
+
+    def train_step(self, batch: RolloutSamples, std: float) -> dict[str, torch.Tensor]:
+        """One gradient step per network on one minibatch; returns scalar diagnostics."""
+        raise NotImplementedError
+
+    def update(self, buffer: RolloutBuffer, std: float) -> dict[str, float]:
+        """``epochs`` passes over the horizon in shuffled minibatches; mean diagnostics.
+
+        Minibatch observations and tangents arrive in network input units (normalised once).
+        """
+        stats: dict[str, list[torch.Tensor]] = {}
+        samples = buffer.samples(self.dtype, normalise=self.critic_net.normalise)
+        for _ in range(self.config.epochs):
+            for batch in minibatches(samples, self.config.minibatch_size, self.generator):
+                for key, value in self.train_step(batch, std).items():
+                    stats.setdefault(key, []).append(value)
+        return {key: float(torch.stack(values).mean()) for key, values in stats.items()}
+
+    def networks(self) -> list[FlatMLP]:
+        return [net for net in (self.critic_net, self.actor_net) if net is not None]
+
+    def write_back(self) -> None:
+        """The float64 modules <- the training parameters (before a checkpoint is written)."""
+        for net in self.networks():
+            net.write_back()
+
+    def read_from_modules(self) -> None:
+        """The training parameters <- the modules (after a checkpoint was loaded into them)."""
+        for net in self.networks():
+            net.read_from_module()
+
+    def optimise(self, network: str, grad: torch.Tensor) -> None:
+        """Clip the gradient and take one Adam step on ``network`` ("actor" or "critic")."""
+        self.optimizers[network].step(clip_gradient(grad, self.config.max_grad_norm))
+
+    def set_progress(self, progress: float) -> None:
+        """Schedules after ``progress`` (0..1) of the run: lr = (1 - progress) x the configured rate if annealed."""
+        fraction = self.config.learning_rate_fraction(progress)
+        for name, optimizer in self.optimizers.items():
+            optimizer.lr = fraction * self.base_rates[name]
+
+    def learning_rate(self, network: str) -> float:
+        return self.optimizers[network].lr
+
+    def optimizer_state(self) -> dict:
+        return {name: optimizer.state_dict() for name, optimizer in self.optimizers.items()}
+
+    def load_optimizer_state(self, state: dict) -> None:
+        if set(state) != set(self.optimizers) or any("exp_avg" not in value for value in state.values()):
+            raise ValueError("the checkpoint's optimiser state is not this version's (retrain, or resume with "
+                             "the packcool version that wrote it)")
+        for name, optimizer in self.optimizers.items():
+            optimizer.load_state_dict(state[name])

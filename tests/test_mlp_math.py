@@ -1,0 +1,180 @@
+"""The closed-form network passes and optimiser steps against autograd and torch.optim.
+
+Training uses ``packcool_controller.mlp_math`` and ``packcool_trainer.algorithm`` instead of
+autograd for speed; these tests pin them to what autograd and torch.optim.Adam compute.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from packcool_controller.mlp_math import FlatMLP
+from packcool_controller.networks import Actor, Critic, default_normalisation
+from packcool_sim.plant import PlantParameters
+from packcool_trainer.algorithm import FlatAdam, clip_gradient
+from packcool_trainer.config import TrainConfig
+from packcool_trainer.hjb import HJBLoss, anchor_state, physics_terms
+from packcool_trainer.ppo import actor_loss_and_mean_gradient, gaussian_log_prob
+from packcool_trainer.rollout import RolloutSamples
+from torch import nn
+
+PARAMS = PlantParameters(nx=11, fourier_modes=4)
+
+
+def networks(kind=Critic, hidden=(16, 16), seed=0):
+    torch.manual_seed(seed)
+    centre, scale = default_normalisation(PARAMS)
+    fast = kind(2 * PARAMS.nx, list(hidden), centre, scale)
+    reference = kind(2 * PARAMS.nx, list(hidden), centre, scale)
+    with torch.no_grad():                       # non-trivial weights (the actor's output layer starts at ~0)
+        for parameter in fast.parameters():
+            parameter.copy_(torch.randn_like(parameter) * 0.3)
+    reference.load_state_dict(fast.state_dict())
+    return FlatMLP(fast), reference
+
+
+def flat_gradient(module: nn.Module, loss: torch.Tensor) -> torch.Tensor:
+    return torch.cat([g.reshape(-1) for g in torch.autograd.grad(loss, list(module.parameters()))])
+
+
+def states(rows: int, seed: int = 1) -> torch.Tensor:
+    generator = torch.Generator().manual_seed(seed)
+    u = 2.0 * torch.randn(rows, PARAMS.nx, generator=generator, dtype=torch.float64)
+    w = PARAMS.inlet_temperature + 2.0 * torch.rand(rows, PARAMS.nx, generator=generator, dtype=torch.float64)
+    return torch.cat([u, w], dim=1)
+
+
+@pytest.mark.parametrize("hidden", [(16, 16), (8,), (12, 10, 6)])
+def test_value_directional_derivatives_and_their_gradients_match_autograd(hidden):
+    fast, reference = networks(hidden=hidden)
+    x = states(9)
+    tangents = torch.randn(2, 9, x.shape[1], dtype=torch.float64)
+    dy, dt = torch.randn(9, dtype=torch.float64), torch.randn(2, 9, dtype=torch.float64)
+    y, ydot, cache = fast.forward(x, tangents)
+    grad = fast.backward(cache, dy, dt).clone()
+    xr = x.clone().requires_grad_(True)
+    value = reference(xr)
+    (input_gradient,) = torch.autograd.grad(value.sum(), xr, create_graph=True)
+    ydot_reference = (input_gradient[None] * tangents).sum(-1)
+    expected = flat_gradient(reference, (dy * value).sum() + (dt * ydot_reference).sum())
+    torch.testing.assert_close(y, value.detach(), rtol=0, atol=1e-12)
+    torch.testing.assert_close(ydot, ydot_reference.detach(), rtol=0, atol=1e-12)
+    torch.testing.assert_close(grad, expected, rtol=0, atol=1e-11)
+    y_only, none, cache = fast.forward(x)                   # no tangents: plain backprop
+    assert none is None
+    torch.testing.assert_close(fast.backward(cache, dy), flat_gradient(reference, (dy * reference(x)).sum()),
+                               rtol=0, atol=1e-12)
+
+
+def test_all_directions_at_one_state_give_the_input_gradient_and_accumulate():
+    fast, reference = networks()
+    x = states(1)
+    unit = torch.eye(x.shape[1], dtype=torch.float64)[None]
+    y, gradient, cache = fast.forward(x, unit)
+    xr = x.clone().requires_grad_(True)
+    (expected,) = torch.autograd.grad(reference(xr).sum(), xr, create_graph=True)
+    torch.testing.assert_close(gradient[0], expected[0].detach(), rtol=0, atol=1e-12)
+    before = fast.backward(*fast.forward(x)[2:], torch.ones(1, dtype=torch.float64)).clone()
+    total = fast.backward(cache, 2.0 * y, 2.0 * gradient, accumulate=True)
+    loss = reference(x).sum() + reference(xr).square().sum() + expected.square().sum()
+    torch.testing.assert_close(total, flat_gradient(reference, loss), rtol=0, atol=1e-11)
+    assert not torch.equal(before, total)
+
+
+def test_flat_copy_writes_back_to_and_reads_from_the_module():
+    fast, reference = networks()
+    fast.flat.add_(1.0)
+    assert torch.equal(fast.module.body[0].bias, reference.body[0].bias)    # untouched until write_back
+    torch.testing.assert_close(fast.biases[0], reference.body[0].bias + 1.0)
+    fast.write_back()
+    torch.testing.assert_close(fast.module.body[0].bias, reference.body[0].bias + 1.0)
+    fast.module.load_state_dict(reference.state_dict())
+    fast.read_from_module()
+    torch.testing.assert_close(fast.flat, FlatMLP(reference).flat, rtol=0, atol=0)
+    single = FlatMLP(reference, torch.float32)                       # the training precision
+    x = states(5)
+    torch.testing.assert_close(single.forward(x.float())[0].double(), reference(x).detach(), rtol=1e-5, atol=1e-5)
+
+
+def hjb_reference(critic: nn.Module, observation, reward, params, gamma, residual_scale, returns, weight):
+    """The HJB critic loss written with autograd (double backward), as the paper states it."""
+    nx = params.nx
+    drift, direction = (torch.from_numpy(a) for a in physics_terms(observation.numpy(), params))
+    inputs = torch.cat([observation, anchor_state(params)]).requires_grad_(True)
+    value = critic(inputs)
+    (gradient,) = torch.autograd.grad(value.sum(), inputs, create_graph=True)
+    batch = observation.shape[0]
+    switch = (gradient[:batch, nx:] * direction[:, nx:]).sum(-1)
+    hamiltonian = (gradient[:batch] * drift).sum(-1) + torch.relu(-switch)
+    residual = (gamma - 1.0) * value[:batch] + reward + gamma * params.dt * hamiltonian
+    total = (residual_scale * residual).square().mean() + value[batch:].square().mean() + gradient[batch:].square().sum()
+    return total + weight * 0.5 * (value[:batch] - returns).square().mean()
+
+
+@pytest.mark.parametrize("residual_scale,weight", [(100.0, 0.0), (1.0, 1.0)])
+def test_hjb_loss_gradient_matches_autograd(residual_scale, weight):
+    fast, reference = networks()
+    observation = states(12, seed=3)
+    reward, returns = -torch.rand(12, dtype=torch.float64), torch.randn(12, dtype=torch.float64)
+    drift, direction = physics_terms(observation.numpy(), PARAMS)
+    tangents = torch.from_numpy(np.stack([drift, direction], axis=1))
+    losses, grad = HJBLoss(PARAMS, 0.99, residual_scale, weight)(fast, observation, reward, tangents, returns)
+    expected_loss = hjb_reference(reference, observation, reward, PARAMS, 0.99, residual_scale, returns, weight)
+    expected = flat_gradient(reference, expected_loss)
+    if weight == 0.0:
+        assert float(losses["total"]) == pytest.approx(float(expected_loss.detach()), rel=1e-12)
+    torch.testing.assert_close(grad, expected, rtol=1e-10, atol=1e-11)
+
+
+@pytest.mark.parametrize("penalty", [0.0, 10.0])
+def test_ppo_actor_gradient_matches_autograd(penalty):
+    fast, reference = networks(Actor)
+    observation = states(32, seed=5)
+    with torch.no_grad():
+        old_mean = reference(observation).squeeze(-1)
+    std = 0.3
+    generator = torch.Generator().manual_seed(0)
+    actions = old_mean + std * torch.randn(32, generator=generator, dtype=torch.float64)
+    actions[:4] = 2.5                                      # some samples far out (clipped ratios, saturated means)
+    log_probs = gaussian_log_prob(actions, old_mean, std) + 0.3 * torch.randn(32, generator=generator, dtype=torch.float64)
+    advantages = torch.randn(32, generator=generator, dtype=torch.float64)
+    batch = RolloutSamples(observation, actions, log_probs, torch.zeros(32), advantages, torch.zeros(32), None)
+    mean, _, cache = fast.forward(observation)
+    loss, d_mean, _ = actor_loss_and_mean_gradient(mean, batch, std, 0.2, penalty)
+    grad = fast.backward(cache, d_mean)
+    mean_reference = reference(observation).squeeze(-1)
+    normalised = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    ratio = torch.exp(gaussian_log_prob(actions, mean_reference, std) - log_probs)
+    expected_loss = -torch.min(ratio * normalised, torch.clamp(ratio, 0.8, 1.2) * normalised).mean()
+    expected_loss = expected_loss + penalty * torch.relu(mean_reference.abs() - 1.0 - std).square().mean()
+    assert float(loss) == pytest.approx(float(expected_loss), rel=1e-12)
+    torch.testing.assert_close(grad, flat_gradient(reference, expected_loss), rtol=1e-10, atol=1e-12)
+
+
+def test_flat_adam_and_clipping_match_torch():
+    fast, reference = networks()
+    optimizer = FlatAdam(fast.flat, lr=1e-3)
+    torch_optimizer = torch.optim.Adam(reference.parameters(), lr=1e-3)
+    x = states(16, seed=7)
+    for step in range(5):
+        y, _, cache = fast.forward(x)
+        optimizer.lr = torch_optimizer.param_groups[0]["lr"] = 1e-3 * (1.0 - 0.1 * step)
+        optimizer.step(clip_gradient(fast.backward(cache, (y - 1.0) / 16), 0.5))
+        torch_optimizer.zero_grad()
+        (0.5 * (reference(x) - 1.0).square().mean()).backward()
+        nn.utils.clip_grad_norm_(reference.parameters(), 0.5)
+        torch_optimizer.step()
+    expected = torch.cat([p.detach().reshape(-1) for p in reference.parameters()])
+    torch.testing.assert_close(fast.flat, expected, rtol=0, atol=1e-13)
+    state = optimizer.state_dict()
+    again = FlatAdam(fast.flat.clone(), lr=0.0)
+    again.load_state_dict(state)
+    assert again.steps == 5 and torch.equal(again.exp_avg_sq, optimizer.exp_avg_sq)
+
+
+def test_config_rejects_options_no_run_can_use():
+    for bad in ({"n_envs": 0}, {"checkpoint_interval": 0}, {"steps": 0}, {"steps": -1}, {"actor_lr": 0.0},
+                {"hidden": []}, {"greedy_decay_fraction": 1.5}, {"algorithm": "sac"}):
+        with pytest.raises(ValueError):
+            TrainConfig(**bad).validate()

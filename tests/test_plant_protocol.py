@@ -1,0 +1,83 @@
+"""The Plant protocol: the vector env and evaluation take any plant, with the reward and the
+blow-up check in one place (plant.finish_transition)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from packcool_controller.evaluate import evaluate_policy, load_initial_conditions
+from packcool_controller.policies import make_policy
+from packcool_sim.lumped import LumpedPack
+from packcool_sim.plant import PlantParameters, Stepper, Transition, finish_transition
+from packcool_sim.vector_env import PackCoolingVectorEnv
+
+
+class ExplicitPack:
+    """A user's plant: the pack PDE by forward Euler on 11 nodes (sigma dt / dx << 1)."""
+
+    def __init__(self, params: PlantParameters, heat_gain: float = 1.0) -> None:
+        self.params = params
+        self.heat_gain = heat_gain
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.params.x
+
+    @property
+    def dx(self) -> float:
+        return self.params.dx
+
+    def initial_state(self, coefficients: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        basis = np.cos(np.pi * np.arange(coefficients.shape[-1])[:, None] * self.x[None])
+        u = coefficients @ basis
+        return u, np.full_like(u, self.params.inlet_temperature)
+
+    def advance(self, u: np.ndarray, w: np.ndarray, sigma: np.ndarray) -> Transition:
+        p, dx = self.params, self.dx
+        padded = np.concatenate([u[:, 1:2], u, u[:, -2:-1]], axis=1)
+        laplacian = (padded[:, :-2] - 2 * u + padded[:, 2:]) / dx**2
+        upstream = np.concatenate([np.full((len(w), 1), p.inlet_temperature), w[:, :-1]], axis=1)
+        with np.errstate(over="ignore", invalid="ignore"):
+            u_next = u + p.dt * (p.diffusion * laplacian + self.heat_gain * np.exp(p.heat_rate * u) + (w - u) / p.resistance)
+        w_next = w + p.dt * (-sigma[:, None] * (w - upstream) / dx + (u - w) / p.resistance)
+        return finish_transition(u_next, w_next, np.ones(len(u), dtype=bool), dx, p.blowup_limit)
+
+
+PARAMS = PlantParameters(nx=11, fourier_modes=4, episode_steps=300)
+
+
+def test_a_user_plant_runs_in_the_vector_env_and_evaluation(data_dir):
+    plant = ExplicitPack(PARAMS)
+    env = PackCoolingVectorEnv(3, plant=plant)
+    observation, _ = env.reset(seed=0)
+    assert observation.shape == (3, 22) and env.params is PARAMS
+    _, reward, terminated, _, _ = env.step_sigma(np.full(3, 0.5))
+    assert np.allclose(reward, -PARAMS.dx * np.sum(env.u ** 2, axis=1)) and not terminated.any()
+    coefficients = load_initial_conditions(data_dir / "ics_public.npz")[:5, :4]
+    pi = evaluate_policy(make_policy("pi", PARAMS), coefficients, PARAMS, plant=plant)
+    off = evaluate_policy(make_policy("constant", PARAMS, constant_sigma=0.0), coefficients, PARAMS, plant=plant)
+    assert pi.bounded.all() and pi.mean > off.mean
+
+
+def test_blow_up_ends_the_episode_with_a_finite_state_and_max_abs_temperature(data_dir):
+    runaway = ExplicitPack(dataclasses.replace(PARAMS, heat_rate=1.0), heat_gain=50.0)
+    coefficients = load_initial_conditions(data_dir / "ics_public.npz")[:3, :4]
+    result = evaluate_policy(make_policy("constant", PARAMS, constant_sigma=0.0), coefficients, PARAMS, plant=runaway)
+    assert not result.bounded.any() and np.all(np.isfinite(result.per_ic))
+    assert np.all(result.max_abs_temperature > 10.0)
+    transition = finish_transition(np.array([[np.nan, 1.0]]), np.array([[0.0, 2e3]]), np.array([True]), 0.5, 1000.0)
+    assert transition.terminated[0] and np.all(np.abs(transition.u) <= 1000.0)
+    assert transition.reward[0] == pytest.approx(-0.5 * (1000.0**2 + 1.0))
+
+
+def test_pde_and_lumped_plants_meet_the_protocol(data_dir):
+    coefficients = load_initial_conditions(data_dir / "ics_public.npz")[:2]
+    for plant in (Stepper(PlantParameters()), LumpedPack(PlantParameters())):
+        u, w = plant.initial_state(coefficients)
+        assert u.shape == (2, len(plant.x)) and w.shape == u.shape
+        step = plant.advance(u, w, np.array([0.0, 1.0]))
+        assert np.allclose(step.reward, -plant.dx * np.sum(step.u ** 2, axis=1))
+        result = evaluate_policy(make_policy("pi", plant.params), coefficients, plant.params, plant=plant)
+        assert result.bounded.all() and np.all(result.max_abs_temperature >= np.abs(u).max(axis=1))

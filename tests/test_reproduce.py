@@ -1,0 +1,24 @@
+"""scripts/reproduce.py's resumability: a run counts as finished only when trained the steps asked."""
+
+from __future__ import annotations
+
+import importlib.util
+
+from packcool_sim.plant import PlantParameters
+from packcool_trainer.config import TrainConfig
+from packcool_trainer.train import train
+from ros_util import REPO
+
+
+def test_a_run_finished_at_fewer_steps_is_not_finished(tmp_path):
+    spec = importlib.util.spec_from_file_location("reproduce", REPO / "scripts" / "reproduce.py")
+    reproduce = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(reproduce)
+    config = TrainConfig(algorithm="ppo", steps=128, out=str(tmp_path), horizon=128, n_envs=4, epochs=1,
+                         tensorboard=False, validation=False)
+    assert not reproduce.finished(tmp_path, 128)
+    train(config, PlantParameters(episode_steps=50), progress=False)
+    assert reproduce.finished(tmp_path, 128)
+    assert not reproduce.finished(tmp_path, 256)          # 3M asked of a 1M run: not done
+    (tmp_path / "final.pt").write_bytes(b"truncated")
+    assert not reproduce.finished(tmp_path, 128)
