@@ -10,7 +10,7 @@ PACKAGES := packcool_sim packcool_controller packcool_trainer packcool_bag
 MSG_SOURCES := $(wildcard packcool_msgs/msg/*.msg packcool_msgs/srv/*.srv) packcool_msgs/CMakeLists.txt packcool_msgs/package.xml
 SETUP_FILES := $(foreach p,$(PACKAGES),$(p)/setup.py $(p)/package.xml)
 
-.PHONY: setup run test bench clean
+.PHONY: setup run test lint bench bench-train clean
 
 setup: $(VENV)/.deps-stamp $(VENV)/.msgs-stamp $(VENV)/.packages-stamp
 
@@ -34,11 +34,19 @@ $(VENV)/.packages-stamp: $(VENV)/.deps-stamp $(SETUP_FILES)
 run: setup
 	$(VPY) run_system.py --policy hjbppo
 
-test: setup
+lint: setup
+	$(VPY) -m ruff check .
+
+test: lint
 	$(VPY) -m pytest tests
 
 bench: setup
 	$(VPY) benchmarks/bench_plant.py
+
+# Learner throughput beside Stable-Baselines3 (a benchmark-only extra, installed here only).
+bench-train: setup
+	$(VPY) -m pip install --quiet "stable-baselines3==2.9.2"
+	$(VPY) benchmarks/bench_train.py
 
 clean:
 	rm -rf $(VENV) build

@@ -366,7 +366,6 @@ class Stepper:
 
     ``step(u, w, sigma)`` takes (B, nx) arrays and a (B,) sigma and returns new (B, nx) arrays and
     the Newton iterations used per plant (negative: not converged within newton_max_iterations).
-    Preallocated buffers are reused when ``out`` is given.
     """
 
     def __init__(self, params: PlantParameters) -> None:
@@ -387,15 +386,13 @@ class Stepper:
     def initial_state(self, coefficients: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return initial_state(coefficients, self.params)
 
-    def step(self, u: np.ndarray, w: np.ndarray, sigma: np.ndarray,
-             out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        result = self.advance(u, w, sigma, out)
+    def step(self, u: np.ndarray, w: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        result = self.advance(u, w, sigma)
         if np.ndim(u) == 1:
             return result.u[0], result.w[0], result.newton_iterations
         return result.u, result.w, result.newton_iterations
 
-    def advance(self, u: np.ndarray, w: np.ndarray, sigma: np.ndarray,
-                out: tuple[np.ndarray, np.ndarray] | None = None) -> "Transition":
+    def advance(self, u: np.ndarray, w: np.ndarray, sigma: np.ndarray) -> "Transition":
         """One step of a (B, nx) or (nx,) batch with reward and blow-up checks fused into the kernel."""
         u = np.ascontiguousarray(u, dtype=np.float64)
         w = np.ascontiguousarray(w, dtype=np.float64)
@@ -407,10 +404,7 @@ class Stepper:
             raise ValueError(f"expected u and w of shape (B, {self.params.nx}), got {u.shape} and {w.shape}")
         if not np.all((sigma >= 0.0) & (sigma <= 1.0)):
             raise ValueError(f"sigma must lie in [0, 1], got {sigma[~((sigma >= 0) & (sigma <= 1))][:4]}")
-        if out is None or single:
-            u_out, w_out = np.empty_like(u), np.empty_like(w)
-        else:
-            u_out, w_out = out
+        u_out, w_out = np.empty_like(u), np.empty_like(w)
         batch = u.shape[0]
         iterations = np.empty(batch, dtype=np.int64)
         rewards = np.empty(batch)

@@ -12,7 +12,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, get_type_hints
 
-ALGORITHMS = ("ppo", "hjb-vi", "hjbppo")
+from packcool_controller.checkpoint import ALGORITHMS
 
 
 def option(default: Any, help: str, **extra: Any) -> Any:
