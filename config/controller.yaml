@@ -1,8 +1,12 @@
-# Controller node parameters (the plant it expects is in plant.yaml).
+# Controller node parameters. The controller takes the plant's grid, dt and [D, R, U, k] from the
+# states it receives and the policy's own grid and parameters from its checkpoint. plant.yaml, if
+# passed too, only supplies what states do not carry (heat_generation, inlet) and is checked
+# against the states (a warning names what differs). See docs/deploy.md.
 /**:
   ros__parameters:
     policy: hjbppo             # hjbppo, hjb-greedy, ppo, hjb-vi, constant, pi, bang-bang
-    checkpoint: ""             # empty: the shipped checkpoint of a learned policy
+    checkpoint: ""             # empty: the shipped checkpoint; must be of the policy's algorithm
+                               # (hjb-greedy takes any checkpoint's critic: hjbppo, hjb-vi or ppo)
     constant_sigma: 0.18
     kp: 1.0
     ki: 10.0

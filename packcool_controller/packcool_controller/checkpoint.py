@@ -23,6 +23,12 @@ FORMAT = "packcool-checkpoint"
 VERSION = 1
 ALGORITHMS = ("ppo", "hjb-vi", "hjbppo")
 PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
+# The checkpoint algorithms each learned policy runs. An actor policy runs its own algorithm's
+# networks only (an hjbppo file must not score as ppo). hjb-greedy needs only a critic, so it takes
+# any: the HJB-trained critics of hjbppo and hjb-vi are what it is for; a ppo critic (fitted to
+# returns, not to the HJB residual) is accepted but makes a poor switching function.
+POLICY_ALGORITHMS: dict[str, tuple[str, ...]] = {"hjbppo": ("hjbppo",), "ppo": ("ppo",), "hjb-vi": ("hjb-vi",),
+                                                 "hjb-greedy": ("hjbppo", "hjb-vi", "ppo")}
 
 
 class CheckpointError(RuntimeError):
@@ -89,7 +95,8 @@ def _require(condition: bool, path: Path, message: str) -> None:
         raise CheckpointError(f"{path}: {message}")
 
 
-def load_checkpoint(path: str | Path, expect_algorithm: str | None = None, need_actor: bool = False) -> Checkpoint:
+def load_checkpoint(path: str | Path, expect_algorithm: str | tuple[str, ...] | None = None,
+                    need_actor: bool = False) -> Checkpoint:
     """Load and validate; every failure is a CheckpointError with a one-line message."""
     path = Path(path)
     if not path.is_file():
@@ -104,7 +111,8 @@ def load_checkpoint(path: str | Path, expect_algorithm: str | None = None, need_
     algorithm = payload.get("algorithm")
     _require(algorithm in ALGORITHMS, path, f"unknown algorithm {algorithm!r}")
     if expect_algorithm is not None:
-        _require(algorithm == expect_algorithm, path, f"is a {algorithm} checkpoint, expected {expect_algorithm}")
+        expected = (expect_algorithm,) if isinstance(expect_algorithm, str) else tuple(expect_algorithm)
+        _require(algorithm in expected, path, f"is a {algorithm} checkpoint, expected {' or '.join(expected)}")
     try:
         plant = PlantParameters.from_dict(payload["plant"])
         network = payload["network"]
@@ -134,6 +142,21 @@ def load_checkpoint(path: str | Path, expect_algorithm: str | None = None, need_
                       action_std=float(payload.get("action_std", 0.0)),
                       reward_scale=float(payload.get("reward_scale", 1.0)),
                       extra=payload.get("extra") or {}, path=path)
+
+
+def check_algorithm(checkpoint: Checkpoint, policy: str) -> Checkpoint:
+    """The checkpoint itself if ``policy`` runs its algorithm (POLICY_ALGORITHMS), else a one-line CheckpointError."""
+    expected = POLICY_ALGORITHMS.get(policy)
+    if expected is None:
+        raise CheckpointError(f"policy {policy!r} takes no checkpoint")
+    _require(checkpoint.algorithm in expected, checkpoint.path or Path("<checkpoint>"),
+             f"is a {checkpoint.algorithm} checkpoint; policy {policy} runs {' or '.join(expected)} checkpoints only")
+    return checkpoint
+
+
+def load_for_policy(path: str | Path | None, policy: str) -> Checkpoint:
+    """The checkpoint for a learned policy (``path``, or the shipped one when None), refused if of another algorithm."""
+    return check_algorithm(load_checkpoint(path if path is not None else pretrained_path(policy)), policy)
 
 
 def pretrained_path(policy: str) -> Path:

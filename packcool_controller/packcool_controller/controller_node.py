@@ -1,9 +1,12 @@
 """Controller node: answers every PackState with a CoolingCommand from one policy.
 
 Subscribes ``state``, publishes ``cooling_command`` and ``/diagnostics``; listens on ``checkpoint``
-(CheckpointAnnouncement) to hot-reload a learned policy. Malformed states (wrong size, NaN) are
-rejected with a diagnostic and no command; a plant whose grid or parameters differ from the
-checkpoint's is warned about once.
+(CheckpointAnnouncement) to hot-reload a learned policy. The policy is built for the plant the
+states describe (grid, dt, [D, R, U, k]) and rebuilt when that changes; its own grid and
+parameters come from its checkpoint. The plant.* parameters (plant.yaml, optional) supply only
+what states do not carry (heat_generation, inlet) and are checked against the states. Malformed
+states (wrong size, NaN, no dt) are rejected with a diagnostic and no command; a state whose step
+does not move forward within its episode (a retransmit, a counter that went back) is not answered.
 
     python -m packcool_controller.controller_node --ros-args -r __ns:=/pack -p policy:=hjbppo
 """
@@ -19,8 +22,9 @@ from diagnostic_msgs.msg import DiagnosticArray
 from packcool_msgs.msg import CheckpointAnnouncement, CoolingCommand, PackState
 from rclpy.node import Node
 
-from packcool_controller.checkpoint import CheckpointError
-from packcool_controller.policies import POLICY_NAMES, make_policy, resampling_matrix
+from packcool_controller.checkpoint import POLICY_ALGORITHMS, CheckpointError, load_for_policy
+from packcool_controller.policies import POLICY_NAMES, Policy, ReportedPlant, make_policy, mismatch_warning
+from packcool_sim.plant import PlantConfigError, PlantParameters
 from packcool_sim.ros_common import (COMMAND_QOS, DIAGNOSTIC_ERROR, DIAGNOSTIC_OK, DIAGNOSTIC_WARN, DIAGNOSTICS_QOS,
                                      LATCHED_QOS, NODE_OPTIONS, STATE_QOS, NodeConfigError, declare, declare_plant_parameters,
                                      diagnostic_array, run_node)
@@ -31,58 +35,59 @@ class ControllerNode(Node):
 
     def __init__(self) -> None:
         super().__init__("controller", **NODE_OPTIONS)
-        self.params = declare_plant_parameters(self)
+        self.configured = declare_plant_parameters(self, stepper_limit=False)
         self.policy_name = declare(self, "policy", "hjbppo", f"one of {', '.join(POLICY_NAMES)}")
-        self.checkpoint = declare(self, "checkpoint", "", "checkpoint file; empty = the shipped one")
+        self.checkpoint_path = declare(self, "checkpoint", "", "checkpoint file; empty = the shipped one")
         self.constant_sigma = declare(self, "constant_sigma", 0.18, "sigma of the constant policy", (0.0, 1.0))
         self.kp = declare(self, "kp", 1.0, "PI proportional gain", (-1e6, 1e6))
         self.ki = declare(self, "ki", 10.0, "PI integral gain", (-1e6, 1e6))
         if self.policy_name not in POLICY_NAMES:
             raise NodeConfigError(f"parameter policy must be one of {POLICY_NAMES}, got {self.policy_name!r}")
-        self.policy = self._load(self.checkpoint or None)
+        self.loaded = None
+        if self.policy_name in POLICY_ALGORITHMS:
+            try:
+                self.loaded = load_for_policy(self.checkpoint_path or None, self.policy_name)
+            except CheckpointError as error:
+                raise NodeConfigError(str(error)) from None
+        try:   # built for the configured plant until the first state says which plant this is
+            self.policy = self._build(self.configured, None)
+        except ValueError as error:
+            raise NodeConfigError(str(error)) from None
+        self.plant: ReportedPlant | None = None
         self.command_publisher = self.create_publisher(CoolingCommand, "cooling_command", COMMAND_QOS)
         self.command = CoolingCommand()   # reused for every answer (fields overwritten)
-        self.resampled_grid: tuple | None = None
-        self.resampling = np.eye(self.params.nx)
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
         self.create_subscription(PackState, "state", self.on_state, STATE_QOS)
         self.create_subscription(CheckpointAnnouncement, "checkpoint", self.on_checkpoint, LATCHED_QOS)
         self.latencies: deque[float] = deque(maxlen=2000)
         self.answered = 0
         self.rejected = 0
+        self.rejected_reported = 0
+        self.ignored = 0
         self.reloads = 0
         self.last_problem = ""
-        self.mismatch_warned = False
-        self.current_episode = -1
+        self.reload_problem = ""
+        self.plant_note = "no state yet"
         self.last_answered: tuple[int, int] = (-1, -1)
         self.create_timer(1.0, self.publish_diagnostics)
         self.get_logger().info(f"controller ready: policy {self.policy_name}")
 
-    def _load(self, checkpoint: str | None):
-        try:
-            return make_policy(self.policy_name, self.params, checkpoint, constant_sigma=self.constant_sigma,
-                               kp=self.kp, ki=self.ki)
-        except (CheckpointError, ValueError) as error:
-            raise NodeConfigError(str(error)) from None
+    def _build(self, plant: PlantParameters, grid: np.ndarray | None) -> Policy:
+        return make_policy(self.policy_name, plant, self.loaded, grid=grid, constant_sigma=self.constant_sigma,
+                           kp=self.kp, ki=self.ki)
 
-    def _check_plant(self, message: PackState) -> None:
-        """Warn once if the plant differs from the one the checkpoint was trained on."""
-        checkpoint = getattr(self.policy, "checkpoint", None)
-        if checkpoint is None or self.mismatch_warned:
-            return
-        trained = checkpoint.plant
-        seen = np.asarray(message.plant_parameters)
-        expected = np.array([trained.diffusion, trained.resistance, trained.inlet_temperature, trained.heat_rate])
-        problems = []
-        if len(message.u) != trained.nx or abs(message.dx - trained.dx) > 1e-12:
-            problems.append(f"grid nx={len(message.u)} dx={message.dx:g} vs trained nx={trained.nx} dx={trained.dx:g}")
-        if abs(message.dt - trained.dt) > 1e-12:
-            problems.append(f"dt {message.dt:g} vs trained {trained.dt:g}")
-        if seen.shape == expected.shape and not np.allclose(seen, expected, rtol=1e-9, atol=1e-12):
-            problems.append(f"[D, R, U, k] = {seen.tolist()} vs trained {expected.tolist()}")
-        if problems:
-            self.mismatch_warned = True
-            self.get_logger().warn("plant differs from the checkpoint's: " + "; ".join(problems))
+    def _adopt(self, plant: ReportedPlant) -> str | None:
+        """Rebuild the policy for a plant seen for the first time; the reason if its description is invalid."""
+        try:
+            self.policy = self._build(plant.parameters_for(self.configured), plant.grid)
+        except (PlantConfigError, ValueError) as error:
+            return f"plant description: {error}"
+        self.plant = plant
+        warning = mismatch_warning(self.policy, plant, self.configured)
+        self.plant_note = "matches the checkpoint and plant.*" if warning is None else "differs (see the log)"
+        if warning is not None:
+            self.get_logger().warn(warning)
+        return None
 
     def _reject(self, reason: str) -> None:
         self.rejected += 1
@@ -93,27 +98,26 @@ class ControllerNode(Node):
         start = time.perf_counter()
         if message.terminated or message.truncated:
             return  # the episode is over: nothing to answer
-        if (message.episode, message.step) == self.last_answered:
-            return  # a retransmitted state we already answered
+        episode, step = self.last_answered
+        if message.episode == episode and message.step <= step:
+            self.ignored += 1       # a retransmit of an answered state, or a step counter that went back
+            if message.step < step:
+                self.last_problem = f"episode {episode}: step {message.step} after step {step} was answered; ignored"
+            return
         u = np.frombuffer(message.u, dtype=np.float64) if len(message.u) else np.zeros(0)
         w = np.frombuffer(message.w, dtype=np.float64) if len(message.w) else np.zeros(0)
-        if u.size < 2 or w.size != u.size:
-            return self._reject(f"u has {u.size} and w {w.size} nodes: need the same number, at least 2")
-        if not (np.all(np.isfinite(u)) and np.all(np.isfinite(w)) and np.isfinite(message.x0)
-                and np.isfinite(message.dx) and message.dx > 0):
-            return self._reject("state contains NaN or inf, or a grid spacing that is not > 0")
-        grid = (u.size, message.x0, message.dx)
-        if grid != (self.params.nx, 0.0, self.params.dx):
-            if grid != self.resampled_grid:
-                self.resampled_grid = grid
-                self.resampling = resampling_matrix(message.x0 + message.dx * np.arange(u.size), self.params.x)
-                self.get_logger().warn(f"plant grid has {u.size} nodes from x0={message.x0:g} with dx={message.dx:g}; "
-                                       f"resampling to the policy's {self.params.nx} nodes by linear interpolation")
-            u, w = self.resampling @ u, self.resampling @ w
-        self._check_plant(message)
-        if message.step == 0 or message.episode != self.current_episode:
+        if w.size != u.size:
+            return self._reject(f"u has {u.size} and w {w.size} nodes: need the same number")
+        if not (np.all(np.isfinite(u)) and np.all(np.isfinite(w))):
+            return self._reject("state contains NaN or inf")
+        plant = ReportedPlant(nx=u.size, x0=message.x0, dx=message.dx, dt=message.dt, name=message.plant,
+                              parameters=tuple(message.plant_parameters))
+        if plant != self.plant:
+            problem = plant.problem() or self._adopt(plant)
+            if problem is not None:
+                return self._reject(problem)
+        if message.episode != episode:
             self.policy.reset(1)
-            self.current_episode = message.episode
         sigma = float(np.asarray(self.policy(u[None], w[None])).reshape(-1)[0])
         if not np.isfinite(sigma):
             return self._reject("policy produced a non-finite sigma")
@@ -128,30 +132,41 @@ class ControllerNode(Node):
         self.latencies.append(time.perf_counter() - start)
 
     def on_checkpoint(self, message: CheckpointAnnouncement) -> None:
-        if self.policy_name in ("constant", "pi", "bang-bang"):
+        accepted = POLICY_ALGORITHMS.get(self.policy_name)
+        if accepted is None:
+            return
+        if message.algorithm not in accepted:
+            self.get_logger().warn(f"ignoring the {message.algorithm} checkpoint {message.path}: policy "
+                                   f"{self.policy_name} runs {' or '.join(accepted)} checkpoints only",
+                                   throttle_duration_sec=60.0)
             return
         try:
-            self.policy = make_policy(self.policy_name, self.params, message.path)
+            self.loaded = load_for_policy(message.path, self.policy_name)
+            self.policy = self._build(self.configured, None)
         except (CheckpointError, ValueError) as error:
-            self.last_problem = f"reload failed: {error}"
+            self.reload_problem = f"reload failed: {error}"
             self.get_logger().error(f"keeping the current policy: {error}")
             return
+        self.plant = None      # rebuilt for the plant (and warned about) at the next state
         self.reloads += 1
-        self.mismatch_warned = False
         self.get_logger().info(f"hot-reloaded {message.algorithm} checkpoint {message.path} ({message.timesteps} steps)")
 
     def publish_diagnostics(self) -> None:
+        """Level WARN while states are being rejected or arrive out of order, ERROR in the second of a failed reload."""
         latencies = np.asarray(self.latencies) * 1e3
-        level = DIAGNOSTIC_OK if not self.last_problem else DIAGNOSTIC_WARN
-        if self.last_problem.startswith("reload failed"):
-            level = DIAGNOSTIC_ERROR
+        rejected_now = self.rejected - self.rejected_reported
+        self.rejected_reported = self.rejected
+        problem = self.reload_problem or self.last_problem
+        if rejected_now:
+            problem = f"rejected {rejected_now} states in the last second: {self.last_problem}"
+        level = DIAGNOSTIC_ERROR if self.reload_problem else DIAGNOSTIC_WARN if problem else DIAGNOSTIC_OK
         values = {"policy": self.policy_name, "answered": self.answered, "rejected_states": self.rejected,
-                  "reloads": self.reloads,
+                  "ignored_states": self.ignored, "reloads": self.reloads, "plant": self.plant_note,
                   "latency_p50_ms": f"{np.percentile(latencies, 50):.3f}" if latencies.size else "nan",
                   "latency_p99_ms": f"{np.percentile(latencies, 99):.3f}" if latencies.size else "nan"}
         self.diagnostics_publisher.publish(diagnostic_array(self, self.get_fully_qualified_name(), level,
-                                                            self.last_problem or "ok", values))
-        self.last_problem = ""
+                                                            problem or "ok", values))
+        self.last_problem = self.reload_problem = ""
 
 
 def main(args: list[str] | None = None) -> None:

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-from dataclasses import dataclass
+from dataclasses import InitVar, dataclass
 from typing import Any
 
 import numba
@@ -55,8 +55,10 @@ class PlantParameters:
     newton_tolerance: float = 1e-12    # stop when max |update| <= tol * (1 + max |u|)
     newton_max_iterations: int = 25
     blowup_limit: float = 1.0e3        # |u| above this ends the episode as terminated
+    # False: a plant description that no Stepper integrates (the controller's view of a plant)
+    stepper_limit: InitVar[bool] = True
 
-    def __post_init__(self) -> None:
+    def __post_init__(self, stepper_limit: bool) -> None:
         def require(condition: bool, message: str) -> None:
             if not condition:
                 raise PlantConfigError(message)
@@ -86,10 +88,15 @@ class PlantParameters:
         require(self.newton_max_iterations >= 1,
                 f"plant parameter newton_max_iterations must be >= 1, got {self.newton_max_iterations}")
         require(self.blowup_limit > 0, f"plant parameter blowup_limit must be > 0, got {self.blowup_limit}")
+        if stepper_limit:
+            self.check_stepper_limit()
+
+    def check_stepper_limit(self) -> None:
+        """The characteristic stepper's limit sigma dt / dx <= 1 at sigma = 1 (a limit of this scheme, not of a plant)."""
         courant = 1.0 * self.dt / self.dx
-        require(courant <= 1.0 + 1e-12,
-                f"sigma dt / dx = {courant:.4g} > 1 at sigma = 1: the characteristic foot leaves its cell; "
-                f"use dt <= dx = {self.dx:.4g}")
+        if courant > 1.0 + 1e-12:
+            raise PlantConfigError(f"sigma dt / dx = {courant:.4g} > 1 at sigma = 1: the characteristic foot leaves "
+                                   f"its cell; use dt <= dx = {self.dx:.4g}")
 
     @property
     def dx(self) -> float:
@@ -112,7 +119,7 @@ class PlantParameters:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> "PlantParameters":
+    def from_dict(cls, values: dict[str, Any], stepper_limit: bool = True) -> "PlantParameters":
         """Build from a mapping; unknown keys are an error (a typo must not pass silently)."""
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(values) - known)
@@ -125,7 +132,7 @@ class PlantParameters:
                 if field.type == "float" and isinstance(value, int) and not isinstance(value, bool):
                     value = float(value)
                 coerced[field.name] = value
-        return cls(**coerced)
+        return cls(**coerced, stepper_limit=stepper_limit)
 
 
 # --------------------------------------------------------------------------------------------
@@ -370,6 +377,7 @@ class Stepper:
     """
 
     def __init__(self, params: PlantParameters) -> None:
+        params.check_stepper_limit()
         self.params = params
         self._scalars = (float(params.diffusion), float(params.resistance), float(params.inlet_temperature),
                          float(params.heat_rate), params.heat_generation == "linear", float(params.dt),

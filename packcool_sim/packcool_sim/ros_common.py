@@ -87,14 +87,15 @@ def declare(node: Node, name: str, default: object, description: str,
         raise NodeConfigError(f"parameter {name}: {error}".splitlines()[0]) from None
 
 
-def declare_plant_parameters(node: Node) -> PlantParameters:
-    """Declare plant.* (defaults: the paper's) and validate them together."""
+def declare_plant_parameters(node: Node, stepper_limit: bool = True) -> PlantParameters:
+    """Declare plant.* (defaults: the paper's) and validate them together; stepper_limit=False for a
+    node that integrates nothing (the controller), so that sigma dt / dx > 1 is allowed."""
     defaults = PlantParameters()
     values = {}
     for name, (description, value_range) in _PLANT_DESCRIPTORS.items():
         values[name] = declare(node, f"plant.{name}", getattr(defaults, name), description, value_range)
     try:
-        return PlantParameters.from_dict(values)
+        return PlantParameters.from_dict(values, stepper_limit=stepper_limit)
     except PlantConfigError as error:
         raise NodeConfigError(str(error)) from None
 

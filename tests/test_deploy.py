@@ -1,0 +1,399 @@
+"""Deploying the unchanged controller node on a plant packcool did not write (issue 14).
+
+The plant here is written from docs/plant-interface.md alone, independent of packcool_sim: explicit
+finite differences with upwind advection (not Crank-Nicolson and characteristics), 21 nodes, dt 0.02,
+D 0.02, R 1.5, U -4, linear heat generation 1.25 + k u with k 0.12 (hotter than packcool's exp(k u),
+about 1 + 0.1 u), 400-step episodes. Both extremes cost alike here: without cooling the pack heats up,
+with full cooling it is driven below the set point. (Pure k u heating has no source at the set point:
+any cooling then only hurts and sigma = 0 is optimal, no test of a controller.) Every policy runs in its own controller
+process over DDS, one episode in lockstep and one in realtime, and must beat sigma = 0 and sigma = 1
+from the same initial condition.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from packcool_msgs.msg import CoolingCommand, PackState
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+
+from packcool_controller.checkpoint import PRETRAINED_DIR, CheckpointError, load_checkpoint
+from packcool_controller.policies import POLICY_NAMES, HJBGreedyPolicy, ReportedPlant, make_policy
+from packcool_sim.plant import PlantParameters
+from packcool_sim.ros_common import COMMAND_QOS, DIAGNOSTICS_QOS, STATE_QOS
+from ros_util import REPO, Processes, spin_until
+
+LOCKSTEP_SEED, REALTIME_SEED = 12, 11
+REALTIME_SPEEDUP = 4.0       # 200 steps per wall second for dt = 0.02
+WATCHDOG = 1.0               # [wall s] no valid command for this long: the plant applies sigma = 1
+# The shipped hjb-vi critic's greedy law keeps sigma = 0 almost everywhere, on its own plant too (mean
+# sigma 0.009 over ics_public; -3929 there against -3991 for sigma = 0): it cannot beat sigma = 0 on
+# any plant, so it is held to "never worse than sigma = 0, better than sigma = 1".
+NO_BETTER_THAN_OFF = {"hjb-vi"}
+BOUND = 10.0
+
+
+# ------------------------------------------------------------------------------------------------
+# The plant: its own numerical core
+# ------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class UpwindPlant:
+    """u_t = D u_xx + q + k u + (w - u)/R, w_t = -sigma w_x + (u - w)/R, w(0) = U; forward Euler, upwind w_x."""
+
+    nx: int = 21
+    dt: float = 0.02
+    diffusion: float = 0.02
+    resistance: float = 1.5
+    inlet: float = -4.0
+    heat_rate: float = 0.12
+    heat_source: float = 1.25
+    steps: int = 400
+
+    @property
+    def dx(self) -> float:
+        return 1.0 / (self.nx - 1)
+
+    def initial(self, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """Five cosine modes with C_n ~ U(-2, 2); coolant at the inlet temperature."""
+        coefficients = np.random.default_rng(seed).uniform(-2.0, 2.0, 5)
+        x = np.linspace(0.0, 1.0, self.nx)
+        u = sum(c * np.cos(n * np.pi * x) for n, c in enumerate(coefficients))
+        return u, np.full(self.nx, self.inlet)
+
+    def step(self, u: np.ndarray, w: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+        ghost = np.concatenate([[u[1]], u, [u[-2]]])                    # u_x = 0 at both ends
+        laplacian = (ghost[:-2] - 2.0 * u + ghost[2:]) / self.dx**2
+        exchange = (w - u) / self.resistance
+        slope = (w - np.concatenate([[self.inlet], w[:-1]])) / self.dx
+        return (u + self.dt * (self.diffusion * laplacian + self.heat_source + self.heat_rate * u + exchange),
+                w + self.dt * (-sigma * slope - exchange))
+
+    def reward(self, u: np.ndarray) -> float:
+        return -self.dx * float(np.sum(u * u))
+
+    def constant_score(self, seed: int, sigma: float) -> float:
+        u, w = self.initial(seed)
+        total = 0.0
+        for _ in range(self.steps):
+            u, w = self.step(u, w, sigma)
+            total += self.reward(u)
+        return total
+
+    def described(self) -> PlantParameters:
+        """This plant as packcool's parameters describe it (for in-process comparisons only)."""
+        return PlantParameters(nx=self.nx, dt=self.dt, diffusion=self.diffusion, resistance=self.resistance,
+                               inlet_temperature=self.inlet, heat_rate=self.heat_rate, heat_generation="linear",
+                               fourier_modes=5, episode_steps=self.steps)
+
+
+# ------------------------------------------------------------------------------------------------
+# The plant's ROS shell, following docs/plant-interface.md
+# ------------------------------------------------------------------------------------------------
+
+@dataclass
+class Episode:
+    """What the plant saw in one episode."""
+
+    reward: float = 0.0
+    steps: int = 0
+    fail_safe_steps: int = 0
+    rejected: int = 0
+    max_abs_u: float = 0.0
+    answered: set[int] = field(default_factory=set)
+    done: bool = False
+
+
+class PlantNode(Node):
+    """Publishes PackState, steps on CoolingCommand: lockstep (the command for the current step) or
+    realtime (a timer applies the latest valid command); re-sends an unanswered state; watchdog."""
+
+    def __init__(self, namespace: str, plant: UpwindPlant) -> None:
+        super().__init__("upwind_plant", namespace=namespace)
+        self.plant = plant
+        self.state_publisher = self.create_publisher(PackState, "state", STATE_QOS)
+        self.command_subscription = self.create_subscription(CoolingCommand, "cooling_command", self.on_command,
+                                                             COMMAND_QOS)
+        self.create_timer(0.05, self.watch)
+        self.episode_number = -1
+        self.episode = Episode(done=True)
+        self.realtime, self.realtime_timer = False, None
+
+    def listened(self) -> bool:
+        """Matched both ways: nothing published before this is lost (the contract's start-up rule)."""
+        return self.state_publisher.get_subscription_count() > 0 and self.command_subscription.get_publisher_count() > 0
+
+    def start(self, seed: int, realtime: bool) -> Episode:
+        self.episode_number += 1
+        self.episode, self.realtime = Episode(), realtime
+        self.u, self.w = self.plant.initial(seed)
+        self.step, self.sigma, self.fail_safe = 0, 0.0, False
+        self.latest: tuple[int, float] | None = None          # realtime: (step, sigma) of the newest command
+        self.command_wall = self.step_wall = time.monotonic()
+        self.publish()
+        return self.episode
+
+    def publish(self) -> None:
+        truncated = self.step == self.plant.steps
+        message = PackState(episode=self.episode_number, step=self.step, t=self.step * self.plant.dt,
+                            dt=self.plant.dt, x0=0.0, dx=self.plant.dx, u=self.u.tolist(), w=self.w.tolist(),
+                            sigma=self.sigma, reward=self.plant.reward(self.u) if self.step else 0.0,
+                            truncated=truncated, fail_safe=self.fail_safe, plant="upwind-fd",
+                            plant_parameters=[self.plant.diffusion, self.plant.resistance, self.plant.inlet,
+                                              self.plant.heat_rate])
+        message.header.frame_id = "upwind-fd"
+        self.state_publisher.publish(message)
+        self.sent_wall = time.monotonic()
+        if truncated:
+            self.episode.done = True
+            if self.realtime_timer is not None:
+                self.destroy_timer(self.realtime_timer)
+                self.realtime_timer = None
+
+    def advance(self, sigma: float, fail_safe: bool) -> None:
+        self.sigma, self.fail_safe = sigma, fail_safe
+        self.u, self.w = self.plant.step(self.u, self.w, sigma)
+        self.step += 1
+        self.step_wall = time.monotonic()
+        self.episode.steps += 1
+        self.episode.reward += self.plant.reward(self.u)
+        self.episode.fail_safe_steps += int(fail_safe)
+        self.episode.max_abs_u = max(self.episode.max_abs_u, float(np.max(np.abs(self.u))))
+        self.publish()
+
+    def on_command(self, command: CoolingCommand) -> None:
+        if command.episode != self.episode_number:
+            return
+        if not (np.isfinite(command.sigma) and 0.0 <= command.sigma <= 1.0) or command.step > self.step:
+            self.episode.rejected += 1
+            return
+        self.episode.answered.add(command.step)
+        if self.episode.done:
+            return
+        self.command_wall = time.monotonic()
+        if not self.realtime:
+            if command.step == self.step:
+                self.advance(command.sigma, False)
+            return
+        if self.latest is None or command.step > self.latest[0]:
+            self.latest = (command.step, command.sigma)
+        if self.realtime_timer is None:        # the clock starts with the first command of the episode
+            self.realtime_timer = self.create_timer(self.plant.dt / REALTIME_SPEEDUP, self.tick)
+
+    def tick(self) -> None:
+        if time.monotonic() - self.command_wall > WATCHDOG:
+            return self.advance(1.0, True)
+        self.advance(self.latest[1], False)
+
+    def watch(self) -> None:
+        """Lockstep: re-send a state unanswered for 0.1 s, apply the fail-safe after WATCHDOG."""
+        if self.episode.done or self.realtime:
+            return
+        now = time.monotonic()
+        if now - self.step_wall > WATCHDOG:
+            self.advance(1.0, True)
+        elif now - self.sent_wall > 0.1:
+            self.publish()
+
+
+def run_until(executor: SingleThreadedExecutor, condition, timeout: float) -> bool:
+    """Spin the plant's executor until condition() holds or timeout wall seconds pass."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not condition():
+        executor.spin_once(timeout_sec=0.01)
+    return condition()
+
+
+def controller_command(namespace: str, *parameters: str) -> list[str]:
+    """The controller node exactly as a user starts it: no plant.yaml, the plant tells it everything."""
+    command = [sys.executable, "-m", "packcool_controller.controller_node", "--ros-args", "-r", f"__ns:={namespace}"]
+    for parameter in parameters:
+        command += ["-p", parameter]
+    return command
+
+
+@pytest.fixture(scope="module")
+def ros_context():
+    rclpy.init()
+    yield
+    rclpy.try_shutdown()
+
+
+@pytest.fixture(scope="module")
+def ros_node(ros_context):
+    node = rclpy.create_node("test_deploy")
+    yield node
+    node.destroy_node()
+
+
+@pytest.fixture
+def plant_node(ros_context, request):
+    """The foreign plant's node under /deploy_<name>, on an executor of its own."""
+    node = PlantNode("/deploy_" + request.node.name.split("[")[-1].rstrip("]").replace("-", "_"), UpwindPlant())
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    yield node, executor
+    executor.remove_node(node)
+    node.destroy_node()
+
+
+def one_line_count(log: str, fragment: str) -> int:
+    return sum(fragment in line for line in log.splitlines())
+
+
+@pytest.fixture
+def processes(tmp_path):
+    group = Processes(tmp_path)
+    yield group
+    group.stop_all()
+
+
+DEPLOYED = [name for name in POLICY_NAMES if name != "constant"] + ["constant"]
+
+
+@pytest.mark.parametrize("policy", DEPLOYED)
+def test_policy_on_a_foreign_plant_in_lockstep_and_realtime(policy, plant_node, processes):
+    node, executor = plant_node
+    plant = node.plant
+    processes.start("controller", controller_command(node.get_namespace(), f"policy:={policy}"))
+    assert run_until(executor, node.listened, 90), processes.log("controller")
+    episodes = {}
+    for mode, seed in (("lockstep", LOCKSTEP_SEED), ("realtime", REALTIME_SEED)):
+        episode = node.start(seed, realtime=mode == "realtime")
+        assert run_until(executor, lambda: episode.done, 60), (mode, episode.steps)
+        run_until(executor, lambda: len(episode.answered) == plant.steps, 5)
+        episodes[mode] = episode
+    log = processes.log("controller")
+    for mode, seed in (("lockstep", LOCKSTEP_SEED), ("realtime", REALTIME_SEED)):
+        episode = episodes[mode]
+        off, full = plant.constant_score(seed, 0.0), plant.constant_score(seed, 1.0)
+        print(f"{policy:10s} {mode:8s} {episode.reward:9.1f}   sigma=0 {off:9.1f}   sigma=1 {full:9.1f}")
+        assert episode.steps == plant.steps and episode.answered == set(range(plant.steps)), mode
+        assert episode.fail_safe_steps == 0 and episode.rejected == 0, mode
+        assert episode.max_abs_u < BOUND, mode
+        if policy in NO_BETTER_THAN_OFF:
+            assert episode.reward >= off - 1e-6 and episode.reward > full, (mode, episode.reward, off, full)
+        else:
+            assert episode.reward > max(off, full), (mode, episode.reward, off, full)
+    assert "Traceback" not in log and one_line_count(log, "differs from") == 1, log
+
+
+def test_lockstep_run_equals_the_policy_in_process(plant_node, processes):
+    """PI over DDS on the foreign plant reproduces PI with the plant's dt = 0.02 to round-off."""
+    node, executor = plant_node
+    plant = node.plant
+    processes.start("controller", controller_command(node.get_namespace(), "policy:=pi"))
+    assert run_until(executor, node.listened, 90), processes.log("controller")
+    episode = node.start(LOCKSTEP_SEED, realtime=False)
+    assert run_until(executor, lambda: episode.done, 60)
+    policy = make_policy("pi", plant.described())
+    u, w = plant.initial(LOCKSTEP_SEED)
+    policy.reset(1)
+    total = 0.0
+    for _ in range(plant.steps):
+        u, w = plant.step(u, w, float(policy(u[None], w[None])[0]))
+        total += plant.reward(u)
+    assert policy.dt == plant.dt and episode.fail_safe_steps == 0
+    assert episode.reward == pytest.approx(total, rel=1e-12)
+
+
+def test_controller_answers_each_step_once_and_warns_while_rejecting(ros_node, processes):
+    """A repeated or backward step is not answered; bad plant descriptions are rejected with diagnostics
+    at WARN; plant.yaml with sigma dt / dx = 2 (nx 101, dt 0.02) is no reason to refuse to start."""
+    namespace = "/deploy_edges"
+    commands: list[CoolingCommand] = []
+    diagnostics: list = []
+    ros_node.create_subscription(CoolingCommand, f"{namespace}/cooling_command", commands.append, COMMAND_QOS)
+    ros_node.create_subscription(DiagnosticArray, "/diagnostics",
+                                 lambda m: diagnostics.extend(s for s in m.status if namespace in s.name), DIAGNOSTICS_QOS)
+    publisher = ros_node.create_publisher(PackState, f"{namespace}/state", STATE_QOS)
+    processes.start("controller", controller_command(namespace, "policy:=hjb-greedy", "plant.dt:=0.02"))
+    assert spin_until(ros_node, lambda: publisher.get_subscription_count() > 0 and ros_node.count_publishers(
+        f"{namespace}/cooling_command") > 0, 90), processes.log("controller")
+    state = lambda episode, step, **changes: PackState(**({"episode": episode, "step": step, "dt": 0.02, "dx": 0.01,
+                                                           "u": [0.5] * 101, "w": [-4.0] * 101,
+                                                           "plant_parameters": [0.01, 2.0, -4.0, 0.1]} | changes))
+    for message in (state(0, 0), state(0, 1), state(0, 1), state(0, 0), state(0, 2), state(1, 0)):
+        publisher.publish(message)
+    assert spin_until(ros_node, lambda: len(commands) >= 4, 30)
+    spin_until(ros_node, lambda: False, 0.3)
+    assert [(c.episode, c.step) for c in commands] == [(0, 0), (0, 1), (0, 2), (1, 0)]
+    bad = (state(1, 1, dt=0.0), state(1, 2, plant_parameters=[1.0, 2.0, 3.0]), state(1, 3, u=[0.5] * 2, w=[0.5] * 2),
+           state(1, 4, plant_parameters=[0.01, -2.0, -4.0, 0.1]))
+    end = time.monotonic() + 2.5
+    while time.monotonic() < end:            # keep rejecting for two diagnostic periods
+        for message in bad:
+            publisher.publish(message)
+        spin_until(ros_node, lambda: False, 0.1)
+    assert len(commands) == 4
+    warned = [s for s in diagnostics if s.level == b"\x01" and "rejected" in s.message]
+    assert len(warned) >= 2, [(s.level, s.message) for s in diagnostics]
+    values = {kv.key: kv.value for kv in diagnostics[-1].values}
+    assert int(values["rejected_states"]) >= 4 and int(values["ignored_states"]) == 2
+    publisher.publish(state(1, 5))
+    assert spin_until(ros_node, lambda: len(commands) == 5 and commands[-1].step == 5, 10)
+    assert spin_until(ros_node, lambda: diagnostics and diagnostics[-1].level == b"\x00", 5)
+    log = processes.log("controller")
+    assert "Traceback" not in log and one_line_count(log, "differs from") == 1, log
+
+
+@pytest.mark.parametrize("policy,checkpoint,accepted", [
+    ("ppo", "hjbppo", False), ("hjbppo", "ppo", False), ("hjb-vi", "ppo", False), ("hjb-vi", "hjbppo", False),
+    ("hjb-greedy", "hjb-vi", True), ("hjb-greedy", "hjbppo", True),
+])
+def test_make_policy_takes_only_checkpoints_of_the_policys_algorithm(policy, checkpoint, accepted):
+    path = PRETRAINED_DIR / f"{checkpoint}.pt"
+    if accepted:
+        assert isinstance(make_policy(policy, PlantParameters(), path), HJBGreedyPolicy)
+        return
+    with pytest.raises(CheckpointError, match=f"is a {checkpoint} checkpoint; policy {policy} runs"):
+        make_policy(policy, PlantParameters(), path)
+
+
+def test_evaluate_refuses_a_checkpoint_of_another_algorithm_in_one_line():
+    policy, checkpoint = "ppo", "hjbppo"
+    path = PRETRAINED_DIR / f"{checkpoint}.pt"
+    result = subprocess.run([sys.executable, "-m", "packcool_controller.evaluate", "--policy", policy, "--checkpoint",
+                             str(path), "--ics", "tests/data/ics_public.npz"], cwd=REPO, capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert f"is a {checkpoint} checkpoint" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_controller_node_refuses_a_checkpoint_of_another_algorithm(processes):
+    process = processes.start("controller", controller_command(
+        "/deploy_refuse", "policy:=ppo", f"checkpoint:={PRETRAINED_DIR / 'hjbppo.pt'}"))
+    assert process.wait(timeout=90) == 2
+    log = processes.log("controller")
+    assert "is a hjbppo checkpoint; policy ppo runs ppo checkpoints only" in log and "Traceback" not in log
+
+
+def test_every_policy_runs_in_process_on_other_grids_and_parameters():
+    """make_policy for the controlled plant: any nx, dt (sigma dt / dx > 1 too), D, R, U, k; PI takes the
+    plant's dt; hjb-greedy's B W uses the plant's U: coolant resting at the plant's inlet temperature
+    has B W = 0, so no reason to pump (against the trained U = -5 it pumped, issue 14's sigma = 1)."""
+    for nx, dt in ((21, 0.02), (101, 0.02), (8, 0.01)):
+        reported = ReportedPlant(nx=nx, x0=0.0, dx=1.0 / (nx - 1), dt=dt, name="other",
+                                 parameters=(0.02, 1.5, -4.0, 0.12))
+        plant = reported.parameters_for(PlantParameters())
+        u, w = np.linspace(-1.0, 2.0, nx)[None], np.full((1, nx), -4.0)
+        for name in POLICY_NAMES:
+            sigma = make_policy(name, plant, grid=reported.grid)(u, w)
+            assert sigma.shape == (1,) and 0.0 <= sigma[0] <= 1.0, (name, nx)
+        assert make_policy("pi", plant).dt == dt
+    checkpoint = load_checkpoint(PRETRAINED_DIR / "hjbppo.pt")
+    warm = np.full((1, 21), -4.0)                       # coolant at the foreign plant's inlet temperature
+    u = np.zeros((1, 21))
+    own = HJBGreedyPolicy(checkpoint, plant=UpwindPlant().described())
+    against_trained_u = HJBGreedyPolicy(checkpoint, plant=UpwindPlant().described().replace(inlet_temperature=-5.0))
+    assert own.matrix is not None and own.matrix.shape == (101, 21)
+    assert float(own(u, warm)[0]) == 0.0 and float(against_trained_u(u, warm)[0]) == 1.0
