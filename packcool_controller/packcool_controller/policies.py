@@ -300,11 +300,13 @@ def mismatch_warning(policy: Policy, reported: ReportedPlant, configured: PlantP
     and what the policy does about it; None when nothing differs."""
     parts = []
     checkpoint = getattr(policy, "checkpoint", None)
-    if checkpoint is not None and (differences := plant_differences(reported, checkpoint.plant)):
-        parts.append(f"differs from the {checkpoint.algorithm} checkpoint's plant: " + ", ".join(differences))
+    from_checkpoint = plant_differences(reported, checkpoint.plant) if checkpoint is not None else []
+    if from_checkpoint:
+        parts.append(f"differs from the {checkpoint.algorithm} checkpoint's plant: " + ", ".join(from_checkpoint))
     if differences := plant_differences(reported, configured):
-        parts.append("differs from the plant.* parameters (plant.yaml or the defaults): " + ", ".join(differences)
-                     + "; the plant's own values are used")
+        listed = " in the same way" if differences == from_checkpoint else ": " + ", ".join(differences)
+        parts.append(f"differs from the plant.* parameters (plant.yaml or the defaults){listed}; "
+                     "the plant's own values are used")
     if not parts:
         return None
     adaptation = getattr(policy, "adaptation", "built for the plant's reported values")
