@@ -4,8 +4,8 @@
 
 Plants: the default; D, R, U and the heat-generation rate k at +-50%; the PDE on nx = 51 and 201
 (dt = 0.005 on 201 so that sigma dt / dx <= 1); the 8-cell lumped plant. States on another grid
-are resampled to the policy's 101 nodes by linear interpolation (``ResampledPolicy``), as the
-controller node does. Rewards are per 0.01 s of plant time, so every row is on the default's
+are resampled to the policy's 101 nodes by linear interpolation, as the controller node does
+(``make_policy(..., grid=...)``). Rewards are per 0.01 s of plant time, so every row is on the default's
 scale. Prints a markdown table: cumulative reward (mean over the ICs), max pack temperature, and
 how many episodes stayed bounded (no blow-up, |u| < 10 throughout).
 """
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 from packcool_controller.evaluate import evaluate_policy, load_initial_conditions
-from packcool_controller.policies import ResampledPolicy, make_policy
+from packcool_controller.policies import make_policy
 from packcool_sim.config import load_plant
 from packcool_sim.lumped import LumpedPack
 from packcool_sim.plant import Plant, PlantParameters, Stepper
@@ -40,13 +40,10 @@ def plants(default: PlantParameters) -> dict[str, Plant]:
     return variants
 
 
-def controller(name: str, plant: Plant, default: PlantParameters):
-    """The policy for the plant it controls: classical ones with that plant's dt, learned ones on their
-    own grid with the plant's states resampled to it."""
-    if name in ("pi", "bang-bang", "constant"):
-        return make_policy(name, plant.params)
-    policy = make_policy(name, default)
-    return policy if plant.params.nx == default.nx else ResampledPolicy(policy, plant.x, default.x)
+def controller(name: str, plant: Plant):
+    """The policy for the plant it controls: its dt and parameters, its grid (learned policies resample
+    its states onto their checkpoint's grid themselves)."""
+    return make_policy(name, plant.params, grid=plant.x)
 
 
 def main() -> None:
@@ -60,7 +57,7 @@ def main() -> None:
     for plant_name, plant in plants(default).items():
         report[plant_name] = {}
         for name in POLICIES:
-            policy = controller(name, plant, default)
+            policy = controller(name, plant)
             result = evaluate_policy(policy, coefficients, plant.params, plant=plant)
             total = result.per_ic * plant.params.dt / default.dt
             max_u = np.where(result.bounded, result.max_abs_temperature, np.inf)
