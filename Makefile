@@ -6,7 +6,7 @@
 PYTHON ?= python3
 VENV   := .venv
 VPY    := $(VENV)/bin/python
-PACKAGES := packcool_sim packcool_controller packcool_trainer packcool_bag
+PACKAGES := packcool_ros packcool_sim packcool_controller packcool_trainer packcool_bag
 MSG_SOURCES := $(wildcard packcool_msgs/msg/*.msg packcool_msgs/srv/*.srv) packcool_msgs/CMakeLists.txt packcool_msgs/package.xml
 SETUP_FILES := $(foreach p,$(PACKAGES),$(p)/setup.py $(p)/package.xml)
 

@@ -5,17 +5,21 @@
 
 Writes runs/<timestamp>-<policy>/: the bag (rosbag2 + MCAP), the configuration used, summary.json
 and the trajectory figure of each episode. Exit code 0 on success, 1 if a node failed, 2 on an
-invalid configuration. Ctrl-C stops everything cleanly and leaves a finalised bag.
+invalid configuration or checkpoint (one `error:` line). SIGINT (Ctrl-C), SIGTERM and SIGHUP stop
+everything cleanly: the bag is finalised and summary.json written. The nodes never outlive the
+launcher, even a SIGKILL of it (see docs/system.md). Any python3 works: the script re-executes
+itself with the project's .venv python.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
+import re
 import shutil
 import signal
-import subprocess
 import sys
 import time
 from datetime import datetime
@@ -23,10 +27,31 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parent
 DEFAULT_DOMAIN_ID = "42"
+NAMESPACE = re.compile(r"^(/[A-Za-z_][A-Za-z0-9_]*)+$")
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+def use_project_python() -> None:
+    """Re-execute with the venv that `make setup` made, unless this interpreter already has packcool and rclpy."""
+    if importlib.util.find_spec("rclpy") and importlib.util.find_spec("packcool_sim.config"):
+        return
+    venv_python = REPO / ".venv" / "bin" / "python"
+    if not venv_python.exists() or Path(sys.prefix).resolve() == venv_python.parent.parent.resolve():
+        print(f"error: packcool is not set up in {REPO}: run `make setup` there first", file=sys.stderr)
+        sys.exit(2)
+    os.execv(venv_python, [str(venv_python), str(Path(__file__).resolve()), *sys.argv[1:]])
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with one `error:` line (no usage block) for a bad option."""
+
+    def error(self, message: str) -> None:
+        print(f"error: {message} (see --help)", file=sys.stderr)
+        sys.exit(2)
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description="Run simulator + controller + recorder over ROS 2.")
+    parser = ArgumentParser(description="Run simulator + controller + recorder over ROS 2.")
     parser.add_argument("--policy", default="hjbppo",
                         choices=["hjbppo", "hjb-greedy", "ppo", "hjb-vi", "constant", "pi", "bang-bang"])
     parser.add_argument("--checkpoint", help="checkpoint for a learned policy (default: the shipped one)")
@@ -48,13 +73,23 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error("--episodes must be >= 1")
+    if args.train_steps < 1:
+        parser.error("--train-steps must be >= 1")
+    if args.rate is not None and not args.rate > 0:
+        parser.error(f"--rate must be > 0, got {args.rate}")
+    if not args.real_time_factor > 0:
+        parser.error(f"--real-time-factor must be > 0, got {args.real_time_factor}")
+    if not args.timeout >= 0:
+        parser.error(f"--timeout must be >= 0 (0 = never), got {args.timeout}")
     if not args.namespace.startswith("/"):
         args.namespace = "/" + args.namespace
+    if not NAMESPACE.match(args.namespace):
+        parser.error(f"--namespace {args.namespace!r} is not a ROS namespace (/name/name, letters, digits, _)")
     return args
 
 
 def fail_config(message: str) -> int:
-    print(f"configuration error: {message}", file=sys.stderr)
+    print(f"error: {message}", file=sys.stderr)
     return 2
 
 
@@ -90,44 +125,56 @@ def main(argv: list[str] | None = None) -> int:
     return SystemLauncher(args, params, run_dir).run()
 
 
+class Stopped(Exception):
+    """SIGINT, SIGTERM or SIGHUP reached the launcher: stop the run, keep what it has."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
 class SystemLauncher:
     """Starts the node processes, follows the episodes over ROS, writes the run folder, shuts down."""
 
     def __init__(self, args: argparse.Namespace, params, run_dir: Path) -> None:
+        from packcool_ros.processes import NodeProcesses
+
         self.args, self.params, self.run_dir = args, params, run_dir
-        self.processes: dict[str, subprocess.Popen] = {}
+        self.nodes = NodeProcesses(run_dir, cwd=REPO)
+        self.run_id = f"{run_dir.name}-{os.getpid()}"     # in every EpisodeSummary of this run's sim
         self.summaries: list = []
         self.trajectories: dict[int, dict[str, list]] = {}
+        self.reported: set[str] = set()                    # nodes whose failure was already printed
+        self.stopping = False
+
+    def on_signal(self, signum: int, _frame) -> None:
+        """The first stop signal ends following; later ones are noted while the shutdown runs."""
+        if self.stopping:
+            print(f"{signal.Signals(signum).name}: already shutting down", file=sys.stderr, flush=True)
+            return
+        self.stopping = True
+        raise Stopped(signum)
 
     def node_command(self, module: str, node_file: str | None, overrides: dict[str, object]) -> list[str]:
-        command = [sys.executable, "-m", module, "--ros-args", "-r", f"__ns:={self.args.namespace}",
-                   "--params-file", str(self.run_dir / "config" / "plant.yaml")]
-        if node_file and (self.run_dir / "config" / node_file).exists():
-            command += ["--params-file", str(self.run_dir / "config" / node_file)]
-        for name, value in overrides.items():
-            text = json.dumps(value) if not isinstance(value, str) else value
-            command += ["-p", f"{name}:={text}"]
-        return command
+        from packcool_ros.processes import node_command
 
-    def start(self, name: str, command: list[str]) -> None:
-        log = (self.run_dir / f"{name}.log").open("w")
-        self.processes[name] = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
+        return node_command(module, self.args.namespace, self.run_dir / "config", node_file, overrides)
 
     def launch(self, node, rclpy) -> None:
         """Start the recorder and the controller (or trainer), wait until they listen, then the sim."""
         args = self.args
         sim = {"episodes": 0 if args.train else args.episodes, "seed": args.seed, "mode": args.mode,
-               "plant_model": args.plant,
+               "plant_model": args.plant, "run_id": self.run_id,
                "real_time_factor": float(args.real_time_factor)}
-        if args.rate:
+        if args.rate is not None:
             sim["rate"] = float(args.rate)
         if args.train:
             sim["command_timeout"] = 300.0   # the trainer pauses to update; its lockstep is the safety here
         if not args.no_record:
-            self.start("recorder", self.node_command("packcool_bag.recorder_node", None,
-                                                     {"bag_path": str(self.run_dir / "bag")}))
+            self.nodes.start("recorder", self.node_command("packcool_bag.recorder_node", None,
+                                                           {"bag_path": str(self.run_dir / "bag")}))
         if args.train:
-            self.start("trainer", self.node_command("packcool_trainer.trainer_node", "trainer.yaml", {
+            self.nodes.start("trainer", self.node_command("packcool_trainer.trainer_node", "trainer.yaml", {
                 "algorithm": args.train, "steps": args.train_steps, "out": str(self.run_dir / "training")}))
         else:
             controller = {"policy": args.policy}
@@ -135,33 +182,40 @@ class SystemLauncher:
                 controller["constant_sigma"] = float(args.sigma)
             if args.checkpoint:
                 controller["checkpoint"] = str(Path(args.checkpoint).resolve())
-            self.start("controller", self.node_command("packcool_controller.controller_node", "controller.yaml",
-                                                       controller))
+            self.nodes.start("controller", self.node_command("packcool_controller.controller_node", "controller.yaml",
+                                                             controller))
         listeners = 2 + (0 if args.no_record else 1)      # this launcher, the controller/trainer, the recorder
         deadline = time.monotonic() + 120.0
         while node.count_subscribers(f"{args.namespace}/state") < listeners and time.monotonic() < deadline:
             rclpy.spin_once(node, timeout_sec=0.05)       # so that the bag holds the very first state
-            if self.failed_process() is not None:
+            if self.nodes.failed() is not None:
                 return
         sim["wait_for_subscribers"] = listeners
-        self.start("sim", self.node_command("packcool_sim.sim_node", "sim.yaml", sim))
+        self.nodes.start("sim", self.node_command("packcool_sim.sim_node", "sim.yaml", sim))
 
-    def failed_process(self) -> str | None:
-        for name, process in self.processes.items():
-            if process.poll() is not None:
-                return name
-        return None
+    def report_failure(self, name: str) -> int:
+        """Print a node's own `error:` line (else its exit code) once; 2 for a configuration error, else 1."""
+        process = self.nodes.running[name]
+        self.reported.add(name)
+        line = self.nodes.error_line(name)
+        if line is not None:
+            print(line if line.startswith("error:") else f"error: {line.partition(':')[2].strip()}", file=sys.stderr)
+        else:
+            print(f"error: node '{name}' exited with code {process.returncode}; see {self.run_dir / (name + '.log')}",
+                  file=sys.stderr)
+        return 2 if process.returncode == 2 else 1
 
     def follow(self) -> int:
         """Spin a listener until every episode has been summarised, a node dies or the user stops."""
         import numpy as np
         import rclpy
         from packcool_msgs.msg import EpisodeSummary, PackState
+        from rclpy.signals import SignalHandlerOptions
 
-        from packcool_sim.ros_common import LATCHED_QOS, STATE_QOS
+        from packcool_ros.ros_common import LATCHED_QOS, NODE_OPTIONS, STATE_QOS
 
-        rclpy.init()
-        node = rclpy.create_node("run_system", namespace=self.args.namespace)
+        rclpy.init(signal_handler_options=SignalHandlerOptions.NO)     # this launcher handles the signals
+        node = rclpy.create_node("run_system", namespace=self.args.namespace, **NODE_OPTIONS)
 
         def on_state(message: PackState) -> None:
             record = self.trajectories.setdefault(message.episode, {"u": [], "w": [], "sigma": [], "reward": []})
@@ -174,12 +228,15 @@ class SystemLauncher:
                 record["reward"].append(message.reward)
 
         def on_summary(message: EpisodeSummary) -> None:
+            if message.run_id != self.run_id:
+                return  # another run's sim on this domain and namespace
             if all(s.episode != message.episode for s in self.summaries):
                 self.summaries.append(message)
                 print(f"episode {message.episode} (seed {message.seed}): cumulative reward "
                       f"{message.cumulative_reward:.3f} over {message.steps} steps, "
                       f"u in [{message.u_min:.2f}, {message.u_max:.2f}], {message.rejected_commands} rejected commands, "
-                      f"{message.fail_safe_steps} fail-safe steps", flush=True)
+                      f"{message.fail_safe_steps} fail-safe steps, commanded by {', '.join(message.controllers) or '-'}",
+                      flush=True)
 
         node.create_subscription(PackState, "state", on_state, STATE_QOS)
         node.create_subscription(EpisodeSummary, "episode", on_summary, LATCHED_QOS)
@@ -193,22 +250,21 @@ class SystemLauncher:
                 if wanted is not None and len(self.summaries) >= wanted:
                     self._drain(node, rclpy)
                     break
-                dead = self.failed_process()
+                dead = self.nodes.failed()
                 if dead is not None:
-                    if self.args.train and dead == "trainer" and self.processes[dead].returncode == 0:
+                    if self.args.train and dead == "trainer" and self.nodes.running[dead].returncode == 0:
                         break
-                    print(f"node '{dead}' exited with code {self.processes[dead].returncode}; "
-                          f"see {self.run_dir / (dead + '.log')}", file=sys.stderr)
-                    code = 1
+                    code = self.report_failure(dead)
                     break
                 if self.args.timeout and time.monotonic() - start > self.args.timeout:
-                    print(f"timed out after {self.args.timeout} s", file=sys.stderr)
+                    print(f"error: timed out after {self.args.timeout} s", file=sys.stderr)
                     code = 1
                     break
-        except KeyboardInterrupt:
-            print("interrupted: shutting down", file=sys.stderr)
-            code = 130
+        except Stopped as stop:
+            print(f"{stop}: shutting down", file=sys.stderr, flush=True)
+            code = 128 + stop.signum
         finally:
+            self.stopping = True
             node.destroy_node()
             rclpy.try_shutdown()
         return code
@@ -225,20 +281,12 @@ class SystemLauncher:
     def shutdown(self) -> int:
         """SIGINT every node (recorder last, so it records to the end), wait, escalate if needed."""
         code = 0
-        order = [n for n in ("sim", "controller", "trainer", "recorder") if n in self.processes]
-        for name in order:
-            process = self.processes[name]
-            if process.poll() is None:
-                process.send_signal(signal.SIGINT)
-                try:
-                    process.wait(timeout=20)
-                except subprocess.TimeoutExpired:
-                    process.kill()
-                    process.wait()
-                    code = 1
-            if process.returncode not in (0, -signal.SIGINT):
-                print(f"node '{name}' exited with code {process.returncode}; see {self.run_dir / (name + '.log')}",
-                      file=sys.stderr)
+        for name, (returncode, killed) in self.nodes.stop_all(["sim", "controller", "trainer", "recorder"]).items():
+            if name in self.reported:
+                continue
+            if killed or returncode not in (0, -signal.SIGINT):
+                print(f"error: node '{name}' exited with code {returncode}{' (killed after 20 s)' if killed else ''}; "
+                      f"see {self.run_dir / (name + '.log')}", file=sys.stderr)
                 code = 1
         return code
 
@@ -255,7 +303,8 @@ class SystemLauncher:
                      "cumulative_reward": summary.cumulative_reward, "u_min": summary.u_min, "u_max": summary.u_max,
                      "u_mean": summary.u_mean, "sigma_mean": summary.sigma_mean,
                      "rejected_commands": summary.rejected_commands, "fail_safe_steps": summary.fail_safe_steps,
-                     "terminated": summary.terminated, "truncated": summary.truncated, "policy": summary.policy}
+                     "terminated": summary.terminated, "truncated": summary.truncated, "policy": summary.policy,
+                     "controllers": list(summary.controllers)}
             if record and len(record["u"]) == summary.steps + 1:
                 t = np.arange(summary.steps + 1) * self.params.dt
                 figure = trajectory_figure(t, self.params.x if len(record["u"][0]) == self.params.nx
@@ -285,7 +334,14 @@ class SystemLauncher:
             print(f"could not read the bag back for the figures: {error}", file=sys.stderr)
 
     def run(self) -> int:
-        code = self.follow()
+        for signum in STOP_SIGNALS:
+            signal.signal(signum, self.on_signal)
+        try:
+            code = self.follow()
+        except Stopped as stop:                 # a signal before the ROS listener was up
+            print(f"{stop}: shutting down", file=sys.stderr, flush=True)
+            code = 128 + stop.signum
+        self.stopping = True
         shutdown_code = self.shutdown()
         self.write_outputs()
         if not self.args.no_record:
@@ -295,4 +351,5 @@ class SystemLauncher:
 
 
 if __name__ == "__main__":
+    use_project_python()
     sys.exit(main())

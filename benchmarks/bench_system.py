@@ -15,48 +15,19 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+from packcool_ros.processes import NodeProcesses, node_command
 
 REPO = Path(__file__).resolve().parent.parent
 CONFIG = REPO / "config"
 
 
 def node(module: str, namespace: str, node_file: str | None, **parameters: object) -> list[str]:
-    command = [sys.executable, "-m", module, "--ros-args", "-r", f"__ns:={namespace}",
-               "--params-file", str(CONFIG / "plant.yaml")]
-    if node_file:
-        command += ["--params-file", str(CONFIG / node_file)]
-    for name, value in parameters.items():
-        command += ["-p", f"{name}:={value}"]
-    return command
-
-
-class Group:
-    """Node processes of one benchmark case, stopped with SIGINT at the end."""
-
-    def __init__(self, logs: Path) -> None:
-        self.logs, self.processes = logs, []
-
-    def start(self, name: str, command: list[str]) -> None:
-        log = (self.logs / f"{name}.log").open("w")
-        self.processes.append(subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, cwd=REPO))
-
-    def stop(self) -> None:
-        for process in self.processes:
-            if process.poll() is None:
-                process.send_signal(signal.SIGINT)
-        for process in self.processes:
-            try:
-                process.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                process.kill()
+    return node_command(module, namespace, CONFIG, node_file, parameters)
 
 
 def spin_for(executor, seconds: float, until=lambda: False) -> None:
@@ -73,7 +44,7 @@ class SimWatcher:
         from diagnostic_msgs.msg import DiagnosticArray
         from packcool_msgs.msg import EpisodeSummary
 
-        from packcool_sim.ros_common import DIAGNOSTICS_QOS, LATCHED_QOS
+        from packcool_ros.ros_common import DIAGNOSTICS_QOS, LATCHED_QOS
 
         self.namespace, self.ros_node = namespace, ros_node
         self.summaries: list[tuple[float, int]] = []            # (arrival, episode)
@@ -99,7 +70,7 @@ def lockstep(executor, ros_node, logs: Path, steps: int) -> dict[str, float]:
     namespace = "/bench_lockstep"
     episodes = max(2, int(np.ceil(steps / 1000)) + 1)
     watcher = SimWatcher(ros_node, namespace)
-    group = Group(logs)
+    group = NodeProcesses(logs, cwd=REPO)
     group.start("recorder", node("packcool_bag.recorder_node", namespace, None, bag_path=str(logs / "bag")))
     group.start("controller", node("packcool_controller.controller_node", namespace, "controller.yaml", policy="pi"))
     time.sleep(1.5)
@@ -107,7 +78,7 @@ def lockstep(executor, ros_node, logs: Path, steps: int) -> dict[str, float]:
     spin_for(executor, 600, until=lambda: len(watcher.summaries) >= episodes)
     first_diagnostics = len(watcher.diagnostics)
     spin_for(executor, 3.0, until=lambda: len(watcher.diagnostics) > first_diagnostics)
-    group.stop()
+    group.stop_all()
     watcher.close()
     (start, _), (end, _) = watcher.summaries[0], watcher.summaries[-1]    # episode 0 is warm-up
     measured = (episodes - 1) * 1000
@@ -120,7 +91,7 @@ def lockstep(executor, ros_node, logs: Path, steps: int) -> dict[str, float]:
 def realtime(executor, ros_node, logs: Path, rate: float, seconds: float) -> dict[str, float]:
     namespace = f"/bench_rt{int(rate)}"
     watcher = SimWatcher(ros_node, namespace)
-    group = Group(logs)
+    group = NodeProcesses(logs, cwd=REPO)
     group.start("controller_rt", node("packcool_controller.controller_node", namespace, "controller.yaml", policy="pi"))
     time.sleep(1.5)
     episodes = int(np.ceil(rate * (seconds + 10) / 1000)) + 1
@@ -129,7 +100,7 @@ def realtime(executor, ros_node, logs: Path, rate: float, seconds: float) -> dic
     spin_for(executor, 60, until=lambda: any(int(v["total_steps"]) > rate for _, v in watcher.diagnostics))
     begin = len(watcher.diagnostics) - 1
     spin_for(executor, seconds + 1.5, until=lambda: watcher.diagnostics[-1][0] - watcher.diagnostics[begin][0] >= seconds)
-    group.stop()
+    group.stop_all()
     watcher.close()
     (t0, v0), (t1, v1) = watcher.diagnostics[begin], watcher.diagnostics[-1]
     expected, done = rate * (t1 - t0), int(v1["total_steps"]) - int(v0["total_steps"])
@@ -151,7 +122,7 @@ def main() -> None:
 
     from rclpy.signals import SignalHandlerOptions
 
-    from packcool_sim.ros_common import NODE_OPTIONS
+    from packcool_ros.ros_common import NODE_OPTIONS
 
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)   # Ctrl-C: Python's KeyboardInterrupt
     ros_node = rclpy.create_node("bench_system", **NODE_OPTIONS)

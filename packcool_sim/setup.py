@@ -16,5 +16,5 @@ setup(
     maintainer_email="dev@packcool.org",
     description="Battery-pack cooling plant: PDE model, batched stepper, gymnasium envs, simulator node.",
     license="Apache-2.0",
-    entry_points={"console_scripts": []},
+    entry_points={"console_scripts": ["packcool-sim = packcool_sim.sim_node:main"]},
 )

@@ -7,11 +7,15 @@
   <maintainer email="dev@packcool.org">packcool developers</maintainer>
   <license>Apache-2.0</license>
 
-  <exec_depend>rclpy</exec_depend>
-  <exec_depend>std_msgs</exec_depend>
-  <exec_depend>diagnostic_msgs</exec_depend>
-  <exec_depend>rosgraph_msgs</exec_depend>
+  <exec_depend>packcool_ros</exec_depend>
+  <exec_depend>packcool_sim</exec_depend>
+  <exec_depend>packcool_controller</exec_depend>
   <exec_depend>packcool_msgs</exec_depend>
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-torch</exec_depend>
+  <exec_depend>python3-tqdm</exec_depend>
+  <exec_depend>python3-tensorboard</exec_depend>
   <test_depend>python3-pytest</test_depend>
 
   <export>

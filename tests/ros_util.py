@@ -1,61 +1,35 @@
-"""Helpers for tests that start real node processes."""
+"""Helpers for tests that start real node processes (the launcher's process helper, with test defaults)."""
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
+
+from packcool_ros.processes import NodeProcesses
+from packcool_ros.processes import node_command as shared_node_command
 
 REPO = Path(__file__).resolve().parent.parent
 CONFIG = REPO / "config"
 
 
 def node_command(module: str, namespace: str, *extra: str, node_file: str | None = None) -> list[str]:
-    command = [sys.executable, "-m", module, "--ros-args", "-r", f"__ns:={namespace}",
-               "--params-file", str(CONFIG / "plant.yaml")]
-    if node_file:
-        command += ["--params-file", str(CONFIG / node_file)]
-    for item in extra:
-        command += ["-p", item]
-    return command
+    """The node in ``namespace`` with config/plant.yaml, config/node_file and ``name:=value`` overrides."""
+    parameters = dict(item.split(":=", 1) for item in extra)
+    return shared_node_command(module, namespace, CONFIG, node_file, parameters)
 
 
-class Processes:
-    """Start node processes with logs in a folder; stop them all at the end."""
+class Processes(NodeProcesses):
+    """Node processes of one test, logs in its tmp folder, run from the repository root."""
 
     def __init__(self, folder: Path) -> None:
-        self.folder = folder
-        self.running: dict[str, subprocess.Popen] = {}
+        super().__init__(folder, cwd=REPO)
 
-    def start(self, name: str, command: list[str]) -> subprocess.Popen:
-        log = (self.folder / f"{name}.log").open("w")
-        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, cwd=REPO, env=dict(os.environ))
-        self.running[name] = process
-        return process
-
-    def log(self, name: str) -> str:
-        return (self.folder / f"{name}.log").read_text()
-
-    def stop(self, name: str, sig: int = signal.SIGINT, timeout: float = 20.0) -> int:
-        process = self.running[name]
-        if process.poll() is None:
-            process.send_signal(sig)
-            try:
-                process.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait()
-        return process.returncode
-
-    def stop_all(self) -> None:
-        for name in list(self.running):
-            self.stop(name)
+    def stop(self, name: str, sig: int = 2, timeout: float = 20.0) -> int:
+        return super().stop(name, sig, timeout)[0]
 
 
 def spin_until(node, condition, timeout: float, step: float = 0.05) -> bool:
+    """Spin ``node`` until ``condition()`` holds or ``timeout`` seconds pass; the final value of the condition."""
     import rclpy
 
     deadline = time.monotonic() + timeout

@@ -149,7 +149,7 @@ def test_play_publishes_the_recorded_states(tmp_path):
     import rclpy
     from packcool_msgs.msg import PackState
 
-    from packcool_sim.ros_common import STATE_QOS
+    from packcool_ros.ros_common import STATE_QOS
 
     write_bag(tmp_path / "bag", episodes=1, steps=100, retransmit=False)
     rclpy.init()

@@ -19,7 +19,7 @@ from packcool_bag.reader import read_episodes
 from packcool_controller.evaluate import evaluate_policy
 from packcool_controller.policies import PIPolicy
 from packcool_sim.plant import PlantParameters, sample_coefficients
-from packcool_sim.ros_common import COMMAND_QOS, DIAGNOSTICS_QOS, LATCHED_QOS, STATE_QOS
+from packcool_ros.ros_common import COMMAND_QOS, DIAGNOSTICS_QOS, LATCHED_QOS, STATE_QOS
 from ros_util import REPO, Processes, node_command, spin_until
 
 

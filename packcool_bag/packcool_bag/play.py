@@ -31,7 +31,7 @@ def play(path: Path, rate: float = 1.0, loop: bool = False, start: float = 0.0, 
     from rosgraph_msgs.msg import Clock
 
     from packcool_bag.recorder_node import TOPICS
-    from packcool_sim.ros_common import CLOCK_QOS, NODE_OPTIONS
+    from packcool_ros.ros_common import CLOCK_QOS, NODE_OPTIONS
 
     try:
         reader = AnyReader([path], default_typestore=packcool_typestore())

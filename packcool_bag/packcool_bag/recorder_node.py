@@ -1,11 +1,15 @@
-"""Recorder node: writes the packcool topics and /diagnostics to a rosbag2 folder with MCAP storage.
+"""Recorder node (the packcool-recorder command): writes the packcool topics and /diagnostics of one
+namespace to a rosbag2 folder with MCAP storage.
 
 Subscriptions are raw: the CDR bytes received are written unchanged (no re-serialisation). The
 open chunk is flushed to disk every ``flush_interval`` seconds (and whenever it passes 1 MiB), so
 a SIGKILL loses at most about that much; SIGINT / SIGTERM finalise the bag (MCAP summary and
 metadata.yaml with the offered QoS profiles). ``packcool-bag recover`` salvages a killed bag.
 
-    python -m packcool_bag.recorder_node --ros-args -r __ns:=/pack -p bag_path:=runs/x/bag
+    packcool-recorder --ros-args -r __ns:=/pack -p bag_path:=runs/x/bag
+
+Start it before the plant, or give the plant a way to wait for it (docs/plant-interface.md,
+"Start-up"): a volatile subscription gets nothing published before it matched.
 """
 
 from __future__ import annotations
@@ -24,8 +28,8 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosgraph_msgs.msg import Clock
 
 from packcool_bag.typestore import packcool_typestore
-from packcool_sim.ros_common import (CLOCK_QOS, COMMAND_QOS, DIAGNOSTICS_QOS, LATCHED_QOS, NODE_OPTIONS, STATE_QOS,
-                                     NodeConfigError, declare, run_node)
+from packcool_ros.ros_common import (CLOCK_QOS, COMMAND_QOS, COMMAND_SUBSCRIPTION_QOS, DIAGNOSTICS_QOS, LATCHED_QOS,
+                                     NODE_OPTIONS, STATE_QOS, NodeConfigError, declare, run_node)
 
 # relative topic name -> (message class, ROS type name, QoS the publishers offer)
 TOPICS = {
@@ -57,6 +61,8 @@ def bag_qos(profile: QoSProfile) -> Qos:
 
 
 class RecorderNode(Node):
+    """Raw subscriptions on the packcool topics, each message written to the bag as it arrives."""
+
     def __init__(self) -> None:
         super().__init__("recorder", **NODE_OPTIONS)
         default_path = Path("runs") / "bags" / datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -80,7 +86,9 @@ class RecorderNode(Node):
             connection = self.writer.add_connection(topic, type_name, typestore=typestore,
                                                     offered_qos_profiles=[bag_qos(qos)])
             self.counts[topic] = 0
-            self.create_subscription(message_class, name, self._writer_for(connection, topic), qos, raw=True)
+            # keep all on the step-rate topics: flow control, never a bounded history, decides what waits
+            subscription_qos = COMMAND_SUBSCRIPTION_QOS if qos is STATE_QOS else qos
+            self.create_subscription(message_class, name, self._writer_for(connection, topic), subscription_qos, raw=True)
         self.create_timer(self.flush_interval, self.flush)
         self.closed = False
         self.get_logger().info(f"recording {len(names)} topics to {self.bag_path}")

@@ -10,6 +10,7 @@ checkpoint's is warned about once.
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from collections import deque
@@ -21,9 +22,10 @@ from rclpy.node import Node
 
 from packcool_controller.checkpoint import CheckpointError
 from packcool_controller.policies import POLICY_NAMES, make_policy, resampling_matrix
-from packcool_sim.ros_common import (COMMAND_QOS, DIAGNOSTIC_ERROR, DIAGNOSTIC_OK, DIAGNOSTIC_WARN, DIAGNOSTICS_QOS,
-                                     LATCHED_QOS, NODE_OPTIONS, STATE_QOS, NodeConfigError, declare, declare_plant_parameters,
-                                     diagnostic_array, run_node)
+from packcool_ros.ros_common import (COMMAND_QOS, DIAGNOSTIC_ERROR, DIAGNOSTIC_OK, DIAGNOSTIC_WARN, DIAGNOSTICS_QOS,
+                                     LATCHED_QOS, NODE_OPTIONS, STATE_QOS, NodeConfigError, declare, diagnostic_array,
+                                     run_node)
+from packcool_sim.ros_plant import declare_plant_parameters
 
 
 class ControllerNode(Node):
@@ -41,7 +43,7 @@ class ControllerNode(Node):
             raise NodeConfigError(f"parameter policy must be one of {POLICY_NAMES}, got {self.policy_name!r}")
         self.policy = self._load(self.checkpoint or None)
         self.command_publisher = self.create_publisher(CoolingCommand, "cooling_command", COMMAND_QOS)
-        self.command = CoolingCommand()   # reused for every answer (fields overwritten)
+        self.command = CoolingCommand(controller_id=f"{self.get_fully_qualified_name()} pid {os.getpid()}")   # reused
         self.resampled_grid: tuple | None = None
         self.resampling = np.eye(self.params.nx)
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)

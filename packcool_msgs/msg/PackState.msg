@@ -4,14 +4,14 @@ uint32 episode              # episode counter of this simulator, from 0
 uint32 step                 # steps taken in this episode (0 = initial state); commands answer this
 float64 t                   # simulation time [s] (step * dt)
 float64 dt                  # simulator time step [s]
-float64 x0                  # position of the first grid node [m, normalised length]
-float64 dx                  # uniform node spacing [normalised length]; x_i = x0 + i * dx
-float64[] u                 # pack (battery) temperature at each node [deg C relative to set point]
-float64[] w                 # coolant temperature at each node [deg C relative to set point]
+float64 x0                  # position of the first grid node [normalised pack length, 0..1]
+float64 dx                  # uniform node spacing [normalised pack length]; x_i = x0 + i * dx
+float64[] u                 # pack (battery) temperature at each node [plant temperature unit]
+float64[] w                 # coolant temperature at each node [plant temperature unit]
 float64 sigma               # coolant speed applied during the last step [normalised, 0..1]
-float64 reward              # reward of the last step: -dx * sum(u^2) [deg C^2]
+float64 reward              # reward of the last step: -dx * sum(u^2) [temperature unit^2]
 bool terminated             # episode ended by a blow-up (non-finite or |u| above the limit)
 bool truncated              # episode ended by its step limit
 bool fail_safe              # the last step used the fail-safe sigma (no valid command in time)
 string plant                # plant model name, e.g. "pde" or "lumped"
-float64[] plant_parameters  # [D, R, U, heat_rate] of the plant [1/s, K s, deg C, 1/deg C]
+float64[] plant_parameters  # [D, R, U, k] of the plant, empty if they do not apply

@@ -4,7 +4,7 @@ string algorithm            # "ppo", "hjb-vi" or "hjbppo"
 uint64 timesteps            # environment steps collected so far
 uint32 update               # number of completed updates
 uint32 episodes             # completed episodes
-float64 mean_episode_reward # mean cumulative reward of recent episodes [deg C^2]
+float64 mean_episode_reward # mean cumulative reward of recent episodes [temperature unit^2]
 float64 policy_loss         # PPO clipped surrogate loss (NaN for hjb-vi)
 float64 value_loss          # total critic loss
 float64 hjb_residual_loss   # MSE_f, the HJB residual term

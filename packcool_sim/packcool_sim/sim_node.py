@@ -4,9 +4,11 @@ packcool_sim.lumped with ``plant_model: lumped``).
 Publishes ``state`` (PackState), ``episode`` (EpisodeSummary), ``/clock`` and ``/diagnostics``;
 subscribes ``cooling_command`` (CoolingCommand); serves ``reset`` (ResetEpisode).
 Modes: ``lockstep`` steps once per valid command for the current step; ``realtime`` steps on a
-timer at rate x real_time_factor with the latest valid command. In both, no valid command within
+timer at rate x real_time_factor with the latest valid command, one that answers a state of the
+current episode at most ``max_command_lag`` steps old. In both, no valid command within
 ``command_timeout`` wall seconds applies ``fail_safe_sigma`` (default 1.0, full cooling) and
-raises a WARN diagnostic until commands return.
+raises a WARN diagnostic until commands return. The first sender whose command is applied commands
+the plant; another sender is refused while that one is live (see docs/plant-interface.md).
 
     python -m packcool_sim.sim_node --ros-args -r __ns:=/pack --params-file config/plant.yaml --params-file config/sim.yaml
 """
@@ -28,9 +30,10 @@ from diagnostic_msgs.msg import DiagnosticArray
 
 from packcool_sim.lumped import LumpedPack, LumpedParameters
 from packcool_sim.plant import Stepper, sample_coefficients, transition
-from packcool_sim.ros_common import (CLOCK_QOS, COMMAND_QOS, DIAGNOSTIC_OK, DIAGNOSTIC_WARN, DIAGNOSTICS_QOS,
-                                     LATCHED_QOS, NODE_OPTIONS, STATE_QOS, NodeConfigError, declare, declare_plant_parameters,
+from packcool_ros.ros_common import (CLOCK_QOS, COMMAND_SUBSCRIPTION_QOS, DIAGNOSTIC_OK, DIAGNOSTIC_WARN,
+                                     DIAGNOSTICS_QOS, LATCHED_QOS, NODE_OPTIONS, STATE_QOS, NodeConfigError, declare,
                                      diagnostic_array, float_array, run_node)
+from packcool_sim.ros_plant import declare_plant_parameters
 
 MODES = ("lockstep", "realtime")
 
@@ -64,6 +67,9 @@ class SimNode(Node):
                                            (0.001, 3600.0))
         self.startup_grace = declare(self, "startup_grace", 30.0,
                                      "wall seconds the watchdog waits for the very first command", (0.0, 3600.0))
+        self.max_command_lag = declare(self, "max_command_lag", 5,
+                                       "realtime: steps a command's state may lag the current step", (0, 10**6))
+        self.run_id = declare(self, "run_id", "", "copied into every EpisodeSummary (run_system.py sets one per run)")
         plant_model = declare(self, "plant_model", "pde", "pde (the PDE stepper) or lumped (N cells, scipy ODEs)")
         cells = declare(self, "cells", 8, "lumped plant: number of cells", (2, 1000))
         conductance = declare(self, "conductance", 0.5, "lumped plant: cell-to-cell conductance [1/s]", (0.0, 1e6))
@@ -83,7 +89,8 @@ class SimNode(Node):
         self.episode_publisher = self.create_publisher(EpisodeSummary, "episode", LATCHED_QOS)
         self.clock_publisher = self.create_publisher(Clock, self.clock_topic, CLOCK_QOS)
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
-        self.create_subscription(CoolingCommand, "cooling_command", self.on_command, COMMAND_QOS)
+        self.command_subscription = self.create_subscription(CoolingCommand, "cooling_command", self.on_command,
+                                                             COMMAND_SUBSCRIPTION_QOS)
         self.create_service(ResetEpisode, "reset", self.on_reset)
         self.episode = -1
         self.total_steps = 0
@@ -100,10 +107,13 @@ class SimNode(Node):
         self.started_wall = time.monotonic()
         self.commands_seen = False
         self.latest_policy = ""
+        self.latest_command_step = -1        # realtime: the step the applied command answered
+        self.owner: str | None = None        # controller_id of the sender that commands the plant
+        self.last_reject_log = 0.0
         self.command_latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)   # lockstep: state -> command [s]
         self.wait_for_subscribers = declare(self, "wait_for_subscribers", 0,
-                                            "publish the first state once this many subscribers listen "
-                                            "(or after startup_grace), so that none misses it", (0, 1000))
+                                            "publish the first state once this many state subscribers and a "
+                                            "command publisher are matched (or after startup_grace)", (0, 1000))
         self.step = 0
         if self.wait_for_subscribers:
             self.finished = True                       # nothing steps before the first episode
@@ -123,7 +133,8 @@ class SimNode(Node):
 
     # ------------------------------------------------------------------ episodes
     def _start_when_listened(self) -> None:
-        listening = self.state_publisher.get_subscription_count() >= self.wait_for_subscribers
+        listening = (self.state_publisher.get_subscription_count() >= self.wait_for_subscribers
+                     and self.command_subscription.get_publisher_count() >= 1)
         if listening or time.monotonic() - self.started_wall > self.startup_grace:
             self.destroy_timer(self.start_timer)
             self.finished = False
@@ -146,6 +157,8 @@ class SimNode(Node):
         self.fail_safe_episode = 0
         self.last_sigma, self.last_reward, self.terminated, self.truncated = 0.0, 0.0, False, False
         self.last_fail_safe = False
+        self.episode_controllers: dict[str, None] = {}   # ordered set of "<controller_id> (<policy>)"
+        self.latest_command_step = -1
         self.publish_state()
 
     def _state_message(self) -> PackState:
@@ -208,35 +221,56 @@ class SimNode(Node):
         summary.sigma_mean = self.sigma_sum / max(self.step, 1)
         summary.rejected_commands, summary.fail_safe_steps = self.rejected_episode, self.fail_safe_episode
         summary.terminated, summary.truncated, summary.policy = self.terminated, self.truncated, self.latest_policy
+        summary.controllers, summary.run_id = list(self.episode_controllers), self.run_id
         self.episode_publisher.publish(summary)
         self.get_logger().info(f"episode {self.episode} ended after {self.step} steps: "
                                f"cumulative reward {self.cumulative_reward:.3f}")
 
     # ------------------------------------------------------------------ commands
     def reject(self, reason: str, message: CoolingCommand) -> None:
+        """Count a refused command; log at most once a second (a flood must stay cheap to refuse)."""
         self.rejected_total += 1
         self.rejected_episode += 1
-        self.get_logger().warn(f"rejected command (episode {message.episode}, step {message.step}, "
-                               f"sigma {message.sigma!r}): {reason}", throttle_duration_sec=1.0)
+        now = time.monotonic()
+        if now - self.last_reject_log >= 1.0:
+            self.last_reject_log = now
+            self.get_logger().warn(f"rejected command from {message.controller_id or 'an unnamed sender'} (episode "
+                                   f"{message.episode}, step {message.step}, sigma {message.sigma!r}): {reason}; "
+                                   f"{self.rejected_total} rejected so far")
 
     def on_command(self, message: CoolingCommand) -> None:
+        """Apply a valid command for the current state; refuse (and count) anything else."""
         sigma = message.sigma
-        if not math.isfinite(sigma):
-            return self.reject("sigma is not finite", message)
-        if not 0.0 <= sigma <= 1.0:
-            return self.reject("sigma outside [0, 1]", message)
-        if self.mode == "lockstep" and (message.episode != self.episode or message.step != self.step):
-            return self.reject(f"answers episode {message.episode} step {message.step}, "
-                               f"current is episode {self.episode} step {self.step}", message)
+        if not 0.0 <= sigma <= 1.0:                         # also false for NaN
+            return self.reject("sigma is not finite" if not math.isfinite(sigma) else "sigma outside [0, 1]", message)
+        if message.episode != self.episode:
+            return self.reject(f"answers episode {message.episode}, current is {self.episode}", message)
+        if self.mode == "lockstep":
+            if message.step != self.step:
+                return self.reject(f"answers step {message.step}, current is step {self.step}", message)
+        elif not max(self.step - self.max_command_lag, self.latest_command_step) <= message.step <= self.step:
+            return self.reject(f"answers step {message.step}, current is step {self.step} (realtime accepts steps "
+                               f"{max(self.step - self.max_command_lag, self.latest_command_step)}..{self.step})",
+                               message)
+        now = time.monotonic()
+        if message.controller_id != self.owner:
+            if self.owner is not None and now - self.last_command_wall <= self.command_timeout:
+                return self.reject(f"{self.owner or 'an unnamed sender'} commands this plant", message)
+            if self.owner is not None:
+                self.get_logger().warn(f"{message.controller_id or 'an unnamed sender'} takes over from "
+                                       f"{self.owner or 'an unnamed sender'} (silent for {self.command_timeout} s)")
+            self.owner = message.controller_id
+        self.episode_controllers[f"{message.controller_id} ({message.policy})"] = None
         self.latest_policy = message.policy
         self.latest_sigma = sigma
+        self.latest_command_step = message.step
         self.commands_seen = True
-        self.last_command_wall = time.monotonic()
+        self.last_command_wall = now
         if self.fail_safe_active:
             self.fail_safe_active = False
             self.get_logger().info("valid commands again: leaving fail-safe")
         if self.mode == "lockstep":
-            self.command_latencies.append(time.monotonic() - self.state_published_wall)
+            self.command_latencies.append(now - self.state_published_wall)
             self.advance(sigma, fail_safe=False)
 
     def _trip_watchdog(self) -> None:
@@ -315,6 +349,7 @@ class SimNode(Node):
         if self.finished:
             text = "finished"
         values = {"mode": self.mode, "episode": self.episode, "step": self.step, "total_steps": self.total_steps,
+                  "commanded_by": self.owner if self.owner is not None else "-",
                   "rejected_commands": self.rejected_total, "fail_safe_steps": self.fail_safe_total,
                   "late_steps": self.late_steps, "missed_steps": self.missed_steps, "fail_safe_active": self.fail_safe_active}
         if self.command_latencies:

@@ -19,7 +19,7 @@ from packcool_msgs.srv import ResetEpisode
 from rclpy.node import Node
 
 from packcool_sim.plant import PlantParameters
-from packcool_sim.ros_common import COMMAND_QOS, STATE_QOS
+from packcool_ros.ros_common import COMMAND_QOS, STATE_QOS
 
 
 class RolloutError(RuntimeError):

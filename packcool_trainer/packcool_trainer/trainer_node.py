@@ -19,7 +19,8 @@ from packcool_msgs.msg import CheckpointAnnouncement, TrainingStats
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
-from packcool_sim.ros_common import LATCHED_QOS, NODE_OPTIONS, STATE_QOS, NodeConfigError, declare, declare_plant_parameters
+from packcool_ros.ros_common import LATCHED_QOS, NODE_OPTIONS, STATE_QOS, NodeConfigError, declare, prepare_node
+from packcool_sim.ros_plant import declare_plant_parameters
 from packcool_trainer.config import TrainConfig
 from packcool_trainer.ros_source import RolloutError, RosRolloutSource
 from packcool_trainer.train import ALGORITHM_CLASSES, Trainer
@@ -94,10 +95,12 @@ class TrainerNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
+    code = prepare_node(sys.modules[__name__], args if args is not None else sys.argv)
+    if code is not None:
+        sys.exit(code)
     import torch
 
     torch.set_num_threads(1)
-    rclpy.init(args=args if args is not None else sys.argv)
     node = None
     code = 0
     try:

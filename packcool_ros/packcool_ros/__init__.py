@@ -1,0 +1,1 @@
+"""Shared ROS 2 pieces of the packcool nodes: QoS, parameters, diagnostics, the node runner, node processes."""

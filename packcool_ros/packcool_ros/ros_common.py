@@ -1,0 +1,255 @@
+"""Shared pieces of the ROS shells: QoS profiles, parameters, diagnostics, the node runner and --help.
+
+Only the nodes import this module; the numerical core never imports rclpy.
+"""
+
+from __future__ import annotations
+
+import array
+import ast
+import ctypes
+import inspect
+import os
+import signal
+import sys
+from dataclasses import dataclass
+from types import ModuleType
+from typing import Callable, Iterable
+
+import numpy as np
+import rclpy
+import yaml
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from packcool_ros.processes import PARENT_PID_ENV
+
+# Lockstep control must not lose a state or a command, and the recorder must not lose either when
+# it falls behind on a loaded machine: reliable, with 2000 messages (2 s at 1 kHz) of history. At
+# depth 50 a starved recorder lost 30% of a run's states under full CPU load.
+STATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2000, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+COMMAND_QOS = STATE_QOS
+# What the sim and the recorder subscribe commands with: keep all, so that a flood from another
+# publisher is throttled by reliable flow control instead of pushing the controller's commands out
+# of a bounded history (with keep last 2000, a 5k/s flood lost commands and tripped the watchdog).
+COMMAND_SUBSCRIPTION_QOS = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
+                                      durability=DurabilityPolicy.VOLATILE)
+# Episode summaries and checkpoint announcements are rare and matter to late joiners (recorder, CLI).
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# /clock: only the newest value matters (the rosbag2 / ros2 convention).
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
+                       durability=DurabilityPolicy.VOLATILE)
+DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.VOLATILE)
+
+# Parameters come from the YAML files and the command line at start-up; the nodes do not support
+# changing them at run time, so the parameter and type-description services stay off. Each service
+# is one more entity in every executor wait, and the lockstep loop waits twice per step.
+NODE_OPTIONS = {"start_parameter_services": False,
+                "parameter_overrides": [Parameter("start_type_description_service", value=False)]}
+
+
+class NodeConfigError(ValueError):
+    """A node parameter is invalid: the node prints one `error:` line and exits with code 2."""
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """One declared parameter as --help lists it."""
+
+    name: str
+    default: object
+    description: str
+    value_range: tuple[float, float] | None = None
+
+
+def descriptor(description: str, value_range: tuple[float, float] | None, default: object) -> ParameterDescriptor:
+    """A ParameterDescriptor with an enforced integer or floating-point range."""
+    result = ParameterDescriptor(description=description)
+    if value_range is not None and isinstance(default, bool):
+        return result
+    if value_range is not None and isinstance(default, int):
+        result.integer_range = [IntegerRange(from_value=int(value_range[0]), to_value=int(value_range[1]), step=1)]
+    elif value_range is not None and isinstance(default, float):
+        result.floating_point_range = [FloatingPointRange(from_value=float(value_range[0]),
+                                                          to_value=float(value_range[1]), step=0.0)]
+    return result
+
+
+def declare(node: Node, name: str, default: object, description: str,
+            value_range: tuple[float, float] | None = None) -> object:
+    """Declare one parameter (range enforced by rclpy) and return its value; errors -> NodeConfigError."""
+    try:
+        value = node.declare_parameter(name, default, descriptor(description, value_range, default)).value
+    except Exception as error:  # rclpy raises several exception types for bad overrides
+        raise NodeConfigError(f"parameter {name}: {error}".splitlines()[0]) from None
+    given = _command_line_overrides().get(name)
+    if given is not None and not _same_value(value, given[1]):
+        # rcl drops a -p value whose type differs from the same parameter's in a --params-file
+        raise NodeConfigError(f"parameter {name}: {given[0]!r} is not a valid {type(default).__name__} value")
+    return value
+
+
+_COMMAND_LINE: list[str] = []
+
+
+def _command_line_overrides() -> dict[str, tuple[str, object]]:
+    """-p NAME:=VALUE items of the node's --ros-args: name -> (text, value as rcl parses it, YAML)."""
+    overrides, in_ros_args = {}, False
+    items = iter(_COMMAND_LINE)
+    for item in items:
+        if item == "--ros-args":
+            in_ros_args = True
+        elif item == "--":
+            in_ros_args = False
+        elif in_ros_args and item in ("-p", "--param"):
+            name, _, text = next(items, "").partition(":=")
+            try:
+                overrides[name] = (text, yaml.safe_load(text))
+            except yaml.YAMLError:
+                overrides[name] = (text, text)
+    return overrides
+
+
+def _same_value(value: object, given: object) -> bool:
+    if isinstance(value, bool) or isinstance(given, bool):
+        return value is given
+    if isinstance(value, (int, float)) and isinstance(given, (int, float)):
+        return float(value) == float(given)
+    if isinstance(value, (list, tuple)) and isinstance(given, list):
+        return len(value) == len(given) and all(_same_value(a, b) for a, b in zip(value, given))
+    return value == given or isinstance(value, str)
+
+
+def float_array(values: np.ndarray) -> array.array:
+    """numpy float64 -> array('d') in one copy (what rosidl float64[] fields hold)."""
+    result = array.array("d")
+    result.frombytes(np.ascontiguousarray(values, dtype=np.float64).tobytes())
+    return result
+
+
+def diagnostic_array(node: Node, name: str, level: int, message: str, values: dict[str, object]) -> DiagnosticArray:
+    """One DiagnosticStatus named ``name`` with key/value pairs, stamped now."""
+    status = DiagnosticStatus(level=bytes([level]), name=name, message=message, hardware_id=node.get_fully_qualified_name(),
+                              values=[KeyValue(key=str(k), value=str(v)) for k, v in values.items()])
+    result = DiagnosticArray(status=[status])
+    result.header.stamp = node.get_clock().now().to_msg()
+    return result
+
+
+DIAGNOSTIC_OK, DIAGNOSTIC_WARN, DIAGNOSTIC_ERROR = 0, 1, 2
+
+
+
+
+def wants_help(argv: list[str]) -> bool:
+    """-h or --help among the node's own arguments (before --ros-args)."""
+    own = argv[1:argv.index("--ros-args")] if "--ros-args" in argv else argv[1:]
+    return "-h" in own or "--help" in own
+
+
+def node_help(module: ModuleType) -> str:
+    """Usage (the module docstring) and the parameters the module declares, read from its source."""
+    rows: list[tuple[int, ParameterSpec]] = []
+    for call in ast.walk(ast.parse(inspect.getsource(module))):
+        if not isinstance(call, ast.Call) or not isinstance(call.func, ast.Name):
+            continue
+        if call.func.id == "declare" and len(call.args) >= 4:
+            values = [_value(argument, module) for argument in call.args[1:5]]
+            rows.append((call.lineno, ParameterSpec(*values[:3], values[3] if len(values) > 3 else None)))
+        else:
+            helper = getattr(module, call.func.id, None)
+            specs = getattr(sys.modules.get(getattr(helper, "__module__", ""), None), "HELP_PARAMETERS", None)
+            if callable(specs):
+                rows.extend((call.lineno, spec) for spec in specs())
+    lines = [(module.__doc__ or "").strip(), "",
+             "Parameters (--ros-args -p NAME:=VALUE or --params-file FILE; defaults shown):"]
+    for _, spec in sorted(rows, key=lambda row: row[0]):
+        value_range = f" [{spec.value_range[0]}, {spec.value_range[1]}]" if spec.value_range else ""
+        lines.append(f"  {spec.name} = {spec.default!r}: {spec.description}{value_range}")
+    return "\n".join(lines)
+
+
+class _Source(str):
+    """An argument that is computed at start-up: --help shows its source text."""
+
+    def __repr__(self) -> str:
+        return str(self)
+
+
+def _value(node: ast.expr, module: ModuleType) -> object:
+    """A declare() argument's value: a literal, or an expression of the module's globals, else its source."""
+    try:
+        return eval(compile(ast.Expression(node), "<declare>", "eval"), dict(vars(module)))
+    except Exception:  # an expression of the node's own state (self.params.dt): shown as written
+        return _Source(ast.unparse(node))
+
+
+PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent() -> None:
+    """Started by a packcool launcher: receive SIGTERM (a clean shutdown) when it dies, even by SIGKILL."""
+    parent = os.environ.get(PARENT_PID_ENV)
+    if not parent:
+        return
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    if os.getppid() != int(parent):          # it died before the signal was armed
+        raise SystemExit(1)
+
+
+def prepare_node(module: ModuleType, argv: list[str]) -> int | None:
+    """--help, the parent-death signal, rclpy.init; an exit code where the node must not start."""
+    if wants_help(argv):
+        print(node_help(module))
+        return 0
+    die_with_parent()
+    _COMMAND_LINE[:] = argv
+    try:
+        rclpy.init(args=argv)
+    except Exception as error:       # RCLError: a malformed --params-file or remapping
+        print(f"error: {str(error).splitlines()[0]}", file=sys.stderr, flush=True)
+        return 2
+    return None
+
+
+def warn_root_namespace(node: Node) -> None:
+    """A node started without a namespace sits on /state, /cooling_command: say so once."""
+    if node.get_namespace() == "/":
+        node.get_logger().warn("no namespace given: topics are /state, /cooling_command, /episode; run_system.py "
+                               "uses /pack (add --ros-args -r __ns:=/pack)")
+
+
+def run_node(factory: Callable[[], Node], args: Iterable[str] | None = None) -> int:
+    """--help or: init, build, spin until SIGINT/SIGTERM, shut down cleanly. Exit 2 on a configuration error."""
+    argv = list(args) if args is not None else sys.argv
+    code = prepare_node(sys.modules[factory.__module__], argv)
+    if code is not None:
+        return code
+    node = None
+    try:
+        node = factory()
+        warn_root_namespace(node)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except NodeConfigError as error:
+        print(f"error: {error}", file=sys.stderr, flush=True)
+        code = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            close = getattr(node, "close", None)
+            if close is not None:
+                close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code or 0
