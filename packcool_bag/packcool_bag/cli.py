@@ -1,8 +1,8 @@
 """packcool-bag: read, summarise and salvage packcool bags without a running ROS graph.
 
-    packcool-bag info BAG            topics, types, counts, duration, episodes, policies
+    packcool-bag info BAG            topics, types, counts, duration, episodes (partial ones counted), policies
     packcool-bag summary BAG         per episode: reward recomputed from the states vs recorded, u and sigma
-                                     statistics, fail-safe steps
+                                     statistics, fail-safe steps, who commanded it; partial episodes flagged
     packcool-bag plot BAG [--out DIR] [--format png|pdf]
                                      the paper's trajectory figure per episode
     packcool-bag export BAG OUT.csv|OUT.parquet
@@ -13,7 +13,8 @@
                                      publish the bag's messages on their topics, with /clock
     packcool-bag recover BAG OUT     salvage a bag whose writer was killed into the new bag OUT
 
-Errors (not a bag, a truncated bag, no packcool topics) print one line and exit with 1.
+Errors (not a bag, a truncated, empty or random file, no packcool topics) print one `error:` line
+and exit with 1.
 """
 
 from __future__ import annotations
@@ -24,47 +25,70 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from rosbags.highlevel import AnyReader
-from rosbags.rosbag2 import ReaderError
 
-from packcool_bag.reader import BagError, read_episodes
+from packcool_bag.reader import BagError, open_bag, read_episodes
 from packcool_bag.recover import recover
-from packcool_bag.typestore import packcool_typestore
+
+SUMMARY_TYPE = "packcool_msgs/msg/EpisodeSummary"
+COMMAND_TYPE = "packcool_msgs/msg/CoolingCommand"
 
 
 def bag_info(path: Path) -> dict:
-    if not path.exists():
-        raise BagError(f"{path}: no such file or folder")
-    try:
-        with AnyReader([path], default_typestore=packcool_typestore()) as reader:
-            topics = {c.topic: {"type": c.msgtype, "messages": c.msgcount} for c in reader.connections}
-            duration = (reader.end_time - reader.start_time) * 1e-9 if reader.message_count else 0.0
-            policies: set[str] = set()
-            episodes: set[tuple[str, int]] = set()
-            summaries = [c for c in reader.connections if c.msgtype == "packcool_msgs/msg/EpisodeSummary"]
-            for connection, _, raw in reader.messages(connections=summaries) if summaries else ():   # [] means all
-                message = reader.deserialize(raw, connection.msgtype)
-                policies.add(message.policy)
-                episodes.add((connection.topic, int(message.episode)))
-            commands = [c for c in reader.connections if c.msgtype == "packcool_msgs/msg/CoolingCommand"]
-            for connection, _, raw in reader.messages(connections=commands) if commands else ():
-                policies.add(reader.deserialize(raw, connection.msgtype).policy)
-                break
-    except (ReaderError, OSError, ValueError, KeyError) as error:
-        raise BagError(f"{path}: not a readable rosbag2 bag ({error}); a killed recording needs "
-                       f"`packcool-bag recover`") from None
+    """Topics, duration, policies, and the episodes: those in the states (as summary lists them) and those summarised."""
+    with open_bag(path) as reader:
+        topics = {c.topic: {"type": c.msgtype, "messages": c.msgcount} for c in reader.connections}
+        duration = (reader.end_time - reader.start_time) * 1e-9 if reader.message_count else 0.0
+        policies: set[str] = set()
+        summarised: set[tuple[str, int]] = set()
+        summaries = [c for c in reader.connections if c.msgtype == SUMMARY_TYPE]
+        for connection, _, raw in reader.messages(connections=summaries) if summaries else ():   # [] means all
+            message = reader.deserialize(raw, connection.msgtype)
+            policies.add(message.policy)
+            summarised.add((connection.topic, int(message.episode)))
+        commands = [c for c in reader.connections if c.msgtype == COMMAND_TYPE]
+        for connection, _, raw in reader.messages(connections=commands) if commands else ():
+            policies.add(reader.deserialize(raw, connection.msgtype).policy)
+            break
     if not any(t["type"].startswith("packcool_msgs/") for t in topics.values()):
         raise BagError(f"{path}: no packcool topics in the bag")
-    return {"bag": str(path), "duration_s": duration, "topics": topics, "episodes_summarised": len(episodes),
+    episodes = list(read_episodes(path)) if any(t["type"] == "packcool_msgs/msg/PackState"
+                                                 for t in topics.values()) else []
+    return {"bag": str(path), "duration_s": duration, "topics": topics, "episodes": len(episodes),
+            "partial_episodes": sum(e.partial for e in episodes), "episodes_summarised": len(summarised),
             "policies": sorted(p for p in policies if p)}
 
 
+def commanders(path: Path) -> dict[tuple[str, int], dict[str, list[str]]]:
+    """Per (namespace, episode): the senders the sim applied (its EpisodeSummary) and every sender in the bag."""
+    result: dict[tuple[str, int], dict[str, list[str]]] = {}
+    with open_bag(path) as reader:
+        wanted = [c for c in reader.connections if c.msgtype in (SUMMARY_TYPE, COMMAND_TYPE)]
+        for connection, _, raw in reader.messages(connections=wanted) if wanted else ():
+            message = reader.deserialize(raw, connection.msgtype)
+            namespace = connection.topic.rpartition("/")[0]
+            entry = result.setdefault((namespace, int(message.episode)), {"applied": [], "senders": []})
+            if connection.msgtype == SUMMARY_TYPE:
+                entry["applied"] = list(message.controllers)
+            else:
+                sender = f"{getattr(message, 'controller_id', '')} ({message.policy})"
+                if sender not in entry["senders"]:
+                    entry["senders"].append(sender)
+    return result
+
+
 def bag_summary(path: Path) -> list[dict]:
+    """One row per episode of every state topic, partial ones included and flagged."""
     rows = []
-    for episode in read_episodes(path):
+    episodes = list(read_episodes(path))
+    who = commanders(path) if episodes else {}
+    for episode in episodes:
         recomputed = episode.recomputed_reward
+        commanded = who.get((episode.topic.rpartition("/")[0], episode.episode), {"applied": [], "senders": []})
         rows.append({
             "topic": episode.topic, "episode": episode.episode, "steps": episode.steps,
+            "first_step": int(episode.step[0]), "last_step": int(episode.step[-1]),
+            "missing_steps": episode.missing_steps, "partial": episode.partial,
+            "controllers": commanded["applied"], "senders": commanded["senders"],
             "cumulative_reward": episode.cumulative_reward, "recomputed_reward": float(recomputed.sum()),
             "rewards_match": bool(np.allclose(recomputed, episode.reward, rtol=1e-9, atol=1e-12)),
             "u_min": float(episode.u.min()), "u_max": float(episode.u.max()), "u_mean": float(episode.u.mean()),
@@ -102,7 +126,7 @@ def export_bag(path: Path, out: Path) -> int:
         steps = episode.steps + 1
         nan = np.array([np.nan])
         parts = {"topic": np.full(steps, episode.topic), "episode": np.full(steps, episode.episode),
-                 "step": np.arange(steps), "t": episode.t, "sigma": np.concatenate([nan, episode.sigma]),
+                 "step": episode.step, "t": episode.t, "sigma": np.concatenate([nan, episode.sigma]),
                  "reward": np.concatenate([nan, episode.reward])}
         parts.update({f"u_{i}": episode.u[:, i] for i in range(episode.u.shape[1])})
         parts.update({f"w_{i}": episode.w[:, i] for i in range(episode.w.shape[1])})
@@ -172,7 +196,9 @@ def main(argv: list[str] | None = None) -> int:
                 print(json.dumps(info))
             else:
                 print(f"bag: {info['bag']}\nduration: {info['duration_s']:.3f} s\n"
-                      f"episodes summarised: {info['episodes_summarised']}\npolicies: {', '.join(info['policies']) or '-'}")
+                      f"episodes: {info['episodes']} ({info['partial_episodes']} partial), "
+                      f"{info['episodes_summarised']} summarised by the plant\n"
+                      f"policies: {', '.join(info['policies']) or '-'}")
                 for topic, entry in sorted(info["topics"].items()):
                     print(f"  {topic:40s} {entry['type']:40s} {entry['messages']:>9d}")
         elif args.command == "summary":
@@ -181,12 +207,14 @@ def main(argv: list[str] | None = None) -> int:
                 print(json.dumps(rows))
             else:
                 print("topic                episode  steps  cumulative  recomputed  match   u min   u max  sigma mean  "
-                      "fail-safe (trips)  ended")
+                      "fail-safe (trips)  ended      partial              commanded by")
                 for r in rows:
+                    partial = (f"steps {r['first_step']}..{r['last_step']}, {r['missing_steps']} missing"
+                               if r["partial"] else "no")
                     print(f"{r['topic']:20s} {r['episode']:7d} {r['steps']:6d} {r['cumulative_reward']:11.3f} "
                           f"{r['recomputed_reward']:11.3f}  {'yes' if r['rewards_match'] else 'NO':5s} {r['u_min']:7.2f} "
                           f"{r['u_max']:7.2f} {r['sigma_mean']:11.3f} {r['fail_safe_steps']:10d} ({r['watchdog_trips']:3d})   "
-                          f"{r['ended']}")
+                          f"{r['ended']:10s} {partial:20s} {', '.join(r['controllers'] or r['senders']) or '-'}")
         elif args.command == "plot":
             for written in plot_bag(args.bag, args.out or args.bag.parent / "plots", args.format):
                 print(written)

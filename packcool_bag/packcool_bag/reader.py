@@ -5,34 +5,70 @@
         print(episode.episode, episode.u.shape, episode.cumulative_reward)
 
 Retransmitted states (lockstep re-sends an unanswered state) are dropped: an episode keeps the
-first message of each step.
+first message of each step. An episode whose first or last steps, or some in between, are not in
+the bag (a recorder started late or stopped early) is kept and marked ``partial``.
 """
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
 from rosbags.highlevel import AnyReader
-from rosbags.rosbag2 import ReaderError
 
 from packcool_bag.typestore import packcool_typestore
 
 STATE_TYPE = "packcool_msgs/msg/PackState"
+RECOVER_HINT = "a bag whose recording was killed or cut can be salvaged with `packcool-bag recover BAG OUT`"
 
 
 class BagError(ValueError):
     """A path that is not a readable packcool bag; the message is one line."""
 
 
+def _reason(error: Exception) -> str:
+    text = str(error).splitlines()[0] if str(error) else ""
+    return f"{type(error).__name__}: {text}" if text else type(error).__name__
+
+
+@contextmanager
+def open_bag(path: str | Path) -> Iterator[AnyReader]:
+    """An open AnyReader on a bag folder or .mcap file; anything unreadable, then or while reading -> BagError."""
+    path = Path(path)
+    if not path.exists():
+        raise BagError(f"{path}: no such file or folder")
+    try:
+        reader = AnyReader([path], default_typestore=packcool_typestore())
+        reader.open()
+    except Exception as error:  # rosbags and mcap raise many types on damaged files (AnyReaderError, struct, EOF)
+        raise BagError(f"{path}: not a readable rosbag2 bag ({_reason(error)}); {RECOVER_HINT}") from None
+    try:
+        yield reader
+    except BagError:
+        raise
+    except Exception as error:  # a file cut after its index was written: the data ends early
+        raise BagError(f"{path}: unreadable message data ({_reason(error)}); {RECOVER_HINT}") from None
+    finally:
+        try:
+            reader.close()
+        except Exception:  # closing a damaged file must not hide the first error
+            pass
+
+
 @dataclass
 class Episode:
-    """One episode of one plant: fields at steps 0..T, sigma and reward of steps 1..T."""
+    """One episode of one plant: the recorded states in step order; sigma and reward of each after the first.
+
+    A complete episode holds steps 0..T; a partial one (``partial``) starts later, ends without a
+    terminal state, or misses steps in between (``missing_steps``).
+    """
 
     topic: str
     episode: int
+    step: np.ndarray       # (T + 1,) step number of each recorded state
     t: np.ndarray          # (T + 1,) time in the episode [s]
     x: np.ndarray          # (nx,) grid
     u: np.ndarray          # (T + 1, nx) pack temperature
@@ -45,7 +81,18 @@ class Episode:
 
     @property
     def steps(self) -> int:
+        """Steps (transitions) recorded after the first state."""
         return len(self.sigma)
+
+    @property
+    def missing_steps(self) -> int:
+        """Steps between the first and last recorded state that are not in the bag."""
+        return int(self.step[-1] - self.step[0] + 1 - len(self.step))
+
+    @property
+    def partial(self) -> bool:
+        """Not the whole episode: a late start, a gap, or no terminal state."""
+        return bool(self.step[0] != 0 or self.missing_steps or not (self.terminated or self.truncated))
 
     @property
     def cumulative_reward(self) -> float:
@@ -59,46 +106,31 @@ class Episode:
 
 
 def read_episodes(bag: str | Path, topic: str | None = None) -> Iterator[Episode]:
-    """Episodes of every PackState topic in the bag (or of ``topic``), in the order they end."""
+    """Episodes of every PackState topic in the bag (or of ``topic``), in the order they end; partial ones last."""
     path = Path(bag)
-    if not path.exists():
-        raise BagError(f"{path}: no such file or folder")
-    try:
-        reader = AnyReader([path], default_typestore=packcool_typestore())
-        reader.open()
-    except (ReaderError, OSError, ValueError, KeyError) as error:
-        raise BagError(f"{path}: not a readable rosbag2 bag ({error})") from None
-    try:
+    with open_bag(path) as reader:
         connections = [c for c in reader.connections if c.msgtype == STATE_TYPE and (topic is None or c.topic == topic)]
         if not connections:
             raise BagError(f"{path}: no {STATE_TYPE} topic{'' if topic is None else ' ' + topic} in the bag")
-        open_episodes: dict[tuple[str, int], dict[str, list]] = {}
-        try:
-            for connection, _, raw in reader.messages(connections=connections):
-                message = reader.deserialize(raw, connection.msgtype)
-                key = (connection.topic, int(message.episode))
-                record = open_episodes.setdefault(key, {"messages": [], "x0": message.x0, "dx": message.dx})
-                if message.step != len(record["messages"]):
-                    continue                                    # a retransmission or a gap
-                record["messages"].append(message)
-                if message.terminated or message.truncated:
-                    yield _episode(connection.topic, key[1], open_episodes.pop(key))
-        except (ReaderError, AssertionError, IndexError, ValueError) as error:
-            raise BagError(f"{path}: unreadable message data ({error}); try `packcool-bag recover`") from None
-        for (name, number), record in open_episodes.items():       # episodes cut off by the end of the bag
-            if len(record["messages"]) > 1:
-                yield _episode(name, number, record)
-    finally:
-        reader.close()
+        open_episodes: dict[tuple[str, int], dict[int, object]] = {}
+        for connection, _, raw in reader.messages(connections=connections):
+            message = reader.deserialize(raw, connection.msgtype)
+            key = (connection.topic, int(message.episode))
+            states = open_episodes.setdefault(key, {})
+            states.setdefault(int(message.step), message)          # a retransmission keeps the first
+            if message.terminated or message.truncated:
+                yield _episode(connection.topic, key[1], open_episodes.pop(key))
+        for (name, number), states in open_episodes.items():       # cut off by the end of the bag
+            yield _episode(name, number, states)
 
 
-def _episode(topic: str, number: int, record: dict) -> Episode:
-    messages = record["messages"]
+def _episode(topic: str, number: int, states: dict[int, object]) -> Episode:
+    messages = [states[step] for step in sorted(states)]
     u = np.stack([np.asarray(m.u, dtype=np.float64) for m in messages])
     w = np.stack([np.asarray(m.w, dtype=np.float64) for m in messages])
-    nx = u.shape[1]
-    return Episode(topic=topic, episode=number, t=np.array([m.t for m in messages]),
-                   x=record["x0"] + record["dx"] * np.arange(nx), u=u, w=w,
+    first = messages[0]
+    return Episode(topic=topic, episode=number, step=np.array([m.step for m in messages]),
+                   t=np.array([m.t for m in messages]), x=first.x0 + first.dx * np.arange(u.shape[1]), u=u, w=w,
                    sigma=np.array([m.sigma for m in messages[1:]]), reward=np.array([m.reward for m in messages[1:]]),
-                   fail_safe=np.array([bool(m.fail_safe) for m in messages[1:]]),
+                   fail_safe=np.array([bool(m.fail_safe) for m in messages[1:]], dtype=bool),
                    terminated=bool(messages[-1].terminated), truncated=bool(messages[-1].truncated))

@@ -1,0 +1,366 @@
+"""Fault injection: signals to the launcher, stray runs, a flooding process, realtime step checks, damaged
+bags x every packcool-bag command, bad options and parameters (one `error:` line each), --help of the nodes."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from packcool_msgs.msg import CoolingCommand, EpisodeSummary, PackState
+from rclpy.duration import Duration
+
+from packcool_bag.cli import main as bag_main
+from packcool_bag.reader import read_episodes
+from packcool_bag.recover import recover
+from packcool_controller.evaluate import evaluate_policy
+from packcool_controller.policies import PIPolicy
+from packcool_ros.ros_common import COMMAND_SUBSCRIPTION_QOS, DIAGNOSTICS_QOS, LATCHED_QOS, STATE_QOS
+from packcool_sim.plant import PlantParameters, sample_coefficients
+from ros_util import REPO, Processes, node_command, spin_until
+from test_bag import write_bag
+
+FLOOD_RATE = 6000.0      # commands per second asked of the flooding process
+MIN_FLOOD_RATE = 5000.0  # what it must reach for the test to count
+
+
+@pytest.fixture(scope="module")
+def ros_node():
+    rclpy.init()
+    node = rclpy.create_node("test_faults")
+    yield node
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+
+@pytest.fixture
+def processes(tmp_path):
+    group = Processes(tmp_path)
+    yield group
+    group.stop_all()
+
+
+def one_error_line(result: subprocess.CompletedProcess) -> str:
+    """The single stderr line of a refused command, checked to be one `error:` line and no traceback."""
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:"), result.stdout + result.stderr
+    return lines[0]
+
+
+def children(pid: int) -> list[int]:
+    """Direct children of ``pid``, from /proc."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            with contextlib.suppress(OSError, IndexError):
+                if int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                    found.append(int(entry.name))
+    return found
+
+
+def alive(pid: int) -> bool:
+    """Running (a zombie waiting for init to reap it counts as gone)."""
+    try:
+        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def wait_until(condition, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.05)         # polling a process table, not standing in for a message
+    return condition()
+
+
+# ---------------------------------------------------------------------------------------------- point 1
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGKILL],
+                         ids=["SIGINT", "SIGTERM", "SIGHUP", "SIGKILL"])
+def test_launcher_signals_leave_no_node_and_keep_the_record(ros_node, tmp_path, sig):
+    namespace = f"/sig{sig.value}"
+    states: list[PackState] = []
+    subscription = ros_node.create_subscription(PackState, f"{namespace}/state", states.append, STATE_QOS)
+    launcher = subprocess.Popen([sys.executable, "run_system.py", "--policy", "pi", "--episodes", "100",
+                                 "--namespace", namespace, "--out", str(tmp_path)], cwd=REPO,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert spin_until(ros_node, lambda: any(s.step >= 50 for s in states), 120), "the run never started"
+        nodes = children(launcher.pid)
+        assert len(nodes) == 3
+        launcher.send_signal(sig)
+        out, err = launcher.communicate(timeout=90)
+    finally:
+        ros_node.destroy_subscription(subscription)
+        if launcher.poll() is None:
+            launcher.kill()
+    assert wait_until(lambda: not any(alive(pid) for pid in nodes), 30), "a node outlived the launcher"
+    (run_dir,) = tmp_path.iterdir()
+    assert (run_dir / "bag" / "metadata.yaml").exists()           # finalised, even after a SIGKILL
+    assert "Traceback" not in err
+    if sig == signal.SIGKILL:
+        assert launcher.returncode == -signal.SIGKILL
+        return
+    assert launcher.returncode == 128 + sig.value
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert all(e["steps"] == 1000 for e in summary["episodes"])
+
+
+def test_a_run_never_reports_another_runs_episodes(ros_node, tmp_path):
+    """30 latched summaries of an orphaned sim on the same namespace: the new run reports only its own."""
+    namespace = "/stray"
+    publisher = ros_node.create_publisher(EpisodeSummary, f"{namespace}/episode", LATCHED_QOS)
+    for episode in range(30):
+        publisher.publish(EpisodeSummary(episode=episode, steps=1000, cumulative_reward=-1.0, run_id="orphan"))
+    result = subprocess.run([sys.executable, "run_system.py", "--policy", "pi", "--episodes", "1", "--no-record",
+                             "--namespace", namespace, "--out", str(tmp_path), "--timeout", "120"], cwd=REPO,
+                            capture_output=True, text=True, timeout=180)
+    ros_node.destroy_publisher(publisher)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert result.stdout.count("episode ") == 1
+    (run_dir,) = tmp_path.iterdir()
+    (episode,) = json.loads((run_dir / "summary.json").read_text())["episodes"]
+    assert episode["steps"] == 1000 and episode["cumulative_reward"] != -1.0
+    assert len(episode["controllers"]) == 1 and episode["controllers"][0].endswith("(pi)")
+
+
+# ---------------------------------------------------------------------------------------------- point 3
+def test_a_flood_changes_nothing_and_is_counted_exactly(ros_node, processes, tmp_path):
+    """Stale-step and invalid commands at >= 5k/s from another process during a lockstep PI run."""
+    namespace = "/flood"
+    summaries: list[EpisodeSummary] = []
+    states: list[PackState] = []
+    diagnostics: list[dict[str, str]] = []
+
+    def on_diagnostics(message: DiagnosticArray) -> None:
+        diagnostics.extend({kv.key: kv.value for kv in s.values} for s in message.status if s.name == f"{namespace}/sim")
+
+    subscriptions = [ros_node.create_subscription(EpisodeSummary, f"{namespace}/episode", summaries.append, LATCHED_QOS),
+                     ros_node.create_subscription(PackState, f"{namespace}/state", states.append, STATE_QOS),
+                     ros_node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, DIAGNOSTICS_QOS)]
+    bag = tmp_path / "bag"
+    processes.start("recorder", node_command("packcool_bag.recorder_node", namespace, f"bag_path:={bag}"))
+    processes.start("controller", node_command("packcool_controller.controller_node", namespace, "policy:=pi",
+                                               node_file="controller.yaml"))
+    flooder = subprocess.Popen([sys.executable, str(Path(__file__).with_name("ros_flood.py")), namespace,
+                                str(FLOOD_RATE), "2.0", "2"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        processes.start("sim", node_command("packcool_sim.sim_node", namespace, "episodes:=3", "seed:=3",
+                                            "wait_for_subscribers:=3", node_file="sim.yaml"))
+        assert flooder.stdout.readline().strip() == "READY"
+        assert spin_until(ros_node, lambda: any(s.step >= 1 for s in states), 120)
+        flooder.stdin.write("go\n")
+        flooder.stdin.flush()
+        report_line = []
+        while flooder.poll() is None or not report_line:      # spin (the sim keeps publishing) until the report
+            rclpy.spin_once(ros_node, timeout_sec=0.05)
+            if flooder.poll() is not None:
+                report_line = flooder.stdout.read().strip().splitlines()
+        report = json.loads(report_line[-1])
+    finally:
+        if flooder.poll() is None:
+            flooder.kill()
+    rate = report["sent"] / report["seconds"]
+    print(f"flood: {report['sent']} commands in {report['seconds']:.2f} s = {rate:.0f}/s")
+    assert report["acknowledged"] and rate >= MIN_FLOOD_RATE
+    assert spin_until(ros_node, lambda: len(summaries) >= 3, 240)
+    assert spin_until(ros_node, lambda: diagnostics and int(diagnostics[-1]["rejected_commands"]) >= report["sent"], 20)
+    assert int(diagnostics[-1]["rejected_commands"]) == report["sent"]          # exact
+    params = PlantParameters()
+    coefficients = np.stack([sample_coefficients(np.random.default_rng(s), params) for s in (3, 4, 5)])
+    expected = evaluate_policy(PIPolicy(params.dt), coefficients, params).per_ic
+    assert [s.cumulative_reward for s in summaries] == pytest.approx(expected.tolist(), rel=1e-9)
+    assert all(s.fail_safe_steps == 0 for s in summaries)
+    assert sum(s.rejected_commands for s in summaries) <= report["sent"]
+    processes.stop("recorder")
+    for subscription in subscriptions:
+        ros_node.destroy_subscription(subscription)
+    from rosbags.highlevel import AnyReader
+
+    from packcool_bag.typestore import packcool_typestore
+
+    controller, flood = [], 0
+    with AnyReader([bag], default_typestore=packcool_typestore()) as reader:
+        commands = [c for c in reader.connections if c.topic == f"{namespace}/cooling_command"]
+        for connection, _, raw in reader.messages(connections=commands):
+            message = reader.deserialize(raw, connection.msgtype)
+            if message.controller_id == "flooder":
+                flood += 1
+            else:
+                controller.append((message.episode, message.step))
+    assert controller == [(e, s) for e in range(3) for s in range(1000)]          # every command of the controller
+    assert flood == report["sent"]
+
+
+# ---------------------------------------------------------------------------------------------- point 2
+def test_realtime_applies_only_commands_for_the_current_state_from_its_controller(ros_node, processes):
+    """Wrong episode, future, old and second-sender commands in realtime: none changes a step."""
+    namespace = "/rtcheck"
+    intruder = ros_node.create_publisher(CoolingCommand, f"{namespace}/cooling_command", COMMAND_SUBSCRIPTION_QOS)
+    sent = [0]
+    states: list[PackState] = []
+    diagnostics: list[dict[str, str]] = []
+
+    def on_state(message: PackState) -> None:
+        states.append(message)
+        if message.terminated or message.truncated or message.step < 20:
+            return
+        for episode, step, controller_id in ((message.episode + 1, message.step, "/rtcheck/controller"),
+                                             (message.episode, message.step + 3, "/rtcheck/controller"),
+                                             (message.episode, message.step - 15, "/rtcheck/controller"),
+                                             (message.episode, message.step, "intruder")):
+            intruder.publish(CoolingCommand(episode=episode, step=step, sigma=1.0, policy="x",
+                                            controller_id=controller_id))
+            sent[0] += 1
+
+    def on_diagnostics(message: DiagnosticArray) -> None:
+        diagnostics.extend({kv.key: kv.value for kv in s.values} for s in message.status if s.name == f"{namespace}/sim")
+
+    subscriptions = [ros_node.create_subscription(PackState, f"{namespace}/state", on_state, STATE_QOS),
+                     ros_node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, DIAGNOSTICS_QOS)]
+    processes.start("controller", node_command("packcool_controller.controller_node", namespace, "policy:=constant",
+                                               "constant_sigma:=0.25"))
+    processes.start("sim", node_command("packcool_sim.sim_node", namespace, "mode:=realtime", "rate:=100.0",
+                                        "episodes:=1", "plant.episode_steps:=300", "wait_for_subscribers:=2",
+                                        node_file="sim.yaml"))
+    assert spin_until(ros_node, lambda: any(s.truncated or s.terminated for s in states), 120)
+    assert intruder.wait_for_all_acked(Duration(seconds=30))
+    assert spin_until(ros_node, lambda: diagnostics and int(diagnostics[-1]["rejected_commands"]) >= sent[0], 20)
+    for subscription in subscriptions:
+        ros_node.destroy_subscription(subscription)
+    ros_node.destroy_publisher(intruder)
+    assert sent[0] > 500 and int(diagnostics[-1]["rejected_commands"]) == sent[0]
+    applied = [s.sigma for s in states if s.step > 0 and not s.fail_safe]
+    assert len(applied) > 250 and set(applied) == {0.25}                        # sigma 1.0 never applied
+
+
+# ---------------------------------------------------------------------------------------------- point 4
+@pytest.fixture(scope="module")
+def bad_bags(tmp_path_factory) -> dict[str, Path]:
+    """A good bag, its .mcap cut at 10/50/90 % next to the intact metadata.yaml, an empty and a random .mcap."""
+    folder = tmp_path_factory.mktemp("bags")
+    write_bag(folder / "good", episodes=3, steps=300, retransmit=False)
+    (mcap,) = (folder / "good").glob("*.mcap")
+    data = mcap.read_bytes()
+    bags = {}
+    for percent in (10, 50, 90):
+        bag = folder / f"cut{percent}"
+        bag.mkdir()
+        (bag / mcap.name).write_bytes(data[: len(data) * percent // 100])
+        shutil.copy(folder / "good" / "metadata.yaml", bag)
+        bags[bag.name] = bag
+    (folder / "empty.mcap").write_bytes(b"")
+    (folder / "random.mcap").write_bytes(np.random.default_rng(0).bytes(50_000))
+    return bags | {"empty": folder / "empty.mcap", "random": folder / "random.mcap", "good": folder / "good"}
+
+
+COMMANDS = {"info": lambda bag, out: ["info", str(bag)], "summary": lambda bag, out: ["summary", str(bag)],
+            "plot": lambda bag, out: ["plot", str(bag), "--out", str(out / "plots")],
+            "export": lambda bag, out: ["export", str(bag), str(out / "table.csv")],
+            "compare": lambda bag, out: ["compare", str(out.parent / "good"), str(bag), "--out", str(out / "c.png")],
+            "play": lambda bag, out: ["play", str(bag), "--wait", "0"]}
+
+
+@pytest.mark.parametrize("command", list(COMMANDS))
+@pytest.mark.parametrize("kind", ["cut10", "cut50", "cut90", "empty", "random"])
+def test_every_bag_command_refuses_a_damaged_file_with_one_line(bad_bags, tmp_path, command, kind):
+    bag = bad_bags[kind]
+    out = bad_bags["good"].parent / f"out_{command}_{kind}"
+    out.mkdir()
+    errors, output = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stderr(errors), contextlib.redirect_stdout(output):
+        code = bag_main(COMMANDS[command](bag, out))
+    lines = errors.getvalue().strip().splitlines()
+    assert code == 1 and len(lines) == 1 and lines[0].startswith("error:") and str(bag) in lines[0]
+
+
+def test_damaged_file_refused_by_the_command_itself_without_a_traceback(bad_bags):
+    result = subprocess.run([sys.executable, "-m", "packcool_bag", "summary", str(bad_bags["cut50"])],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 1 and "recover" in one_error_line(result)
+
+
+@pytest.mark.parametrize("kind", ["cut10", "cut50", "cut90"])
+def test_recover_salvages_the_truncated_bags(bad_bags, tmp_path, kind):
+    result = recover(bad_bags[kind], tmp_path / "recovered")
+    episodes = list(read_episodes(tmp_path / "recovered"))
+    assert result.messages > 0 and sum(e.steps + 1 for e in episodes) == result.messages
+    assert [e.step[0] for e in episodes] == [0] * len(episodes)
+    assert all(not e.partial for e in episodes[:-1])          # only the episode at the cut can be partial
+
+
+# ---------------------------------------------------------------------------------------------- points 6, 7, 9
+def run_system(*arguments: str, python: str = sys.executable, script: Path = REPO / "run_system.py",
+               timeout: float = 180) -> subprocess.CompletedProcess:
+    return subprocess.run([python, str(script), *arguments], cwd=REPO, capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.parametrize("arguments,expected", [
+    (["--rate", "0"], "--rate"), (["--timeout", "-1"], "--timeout"), (["--namespace", "bad//ns"], "namespace"),
+    (["--real-time-factor", "0"], "--real-time-factor"), (["--train", "ppo", "--train-steps", "0"], "--train-steps"),
+    (["--episodes", "0"], "--episodes"), (["--policy", "nope"], "--policy")])
+def test_run_system_refuses_bad_options_with_one_line(arguments, expected):
+    result = run_system(*arguments)
+    assert result.returncode == 2 and expected in one_error_line(result)
+
+
+def test_run_system_reports_a_failing_nodes_reason_once_and_exits_2(tmp_path):
+    checkpoint = tmp_path / "broken.pt"
+    checkpoint.write_bytes(b"not a checkpoint")
+    result = run_system("--policy", "hjbppo", "--checkpoint", str(checkpoint), "--no-record", "--out", str(tmp_path))
+    assert result.returncode == 2 and str(checkpoint) in one_error_line(result)
+
+
+def test_run_system_works_with_any_python3_and_says_what_to_run_without_set_up(tmp_path):
+    system_python = shutil.which("python3", path="/usr/bin:/usr/local/bin:/bin")
+    assert system_python is not None
+    config = tmp_path / "config"
+    config.mkdir()
+    (config / "plant.yaml").write_text("/**:\n  ros__parameters:\n    plant:\n      nx: 101\n      dt: 0.5\n")
+    result = run_system("--config", str(config), python=system_python)     # needs packcool_sim.config: the venv's
+    assert result.returncode == 2 and "sigma dt / dx" in one_error_line(result)
+    shutil.copy(REPO / "run_system.py", tmp_path / "run_system.py")
+    result = run_system(python=system_python, script=tmp_path / "run_system.py")
+    assert result.returncode == 2 and "make setup" in one_error_line(result)
+
+
+@pytest.mark.parametrize("parameters", [["-p", "plant.nx:=abc"], ["-p", "fail_safe_sigma:=3.0"], ["-p", "mode:=fast"],
+                                        ["--params-file", "MALFORMED"]])
+def test_a_node_refuses_bad_parameters_with_one_line(tmp_path, parameters):
+    malformed = tmp_path / "malformed.yaml"
+    malformed.write_text("/**:\n  ros__parameters:\n    plant: [1, 2\n")
+    parameters = [str(malformed) if item == "MALFORMED" else item for item in parameters]
+    result = subprocess.run([sys.executable, "-m", "packcool_sim.sim_node", "--ros-args", "-r", "__ns:=/badparams",
+                             "--params-file", str(REPO / "config" / "plant.yaml"), *parameters],
+                            capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert result.returncode == 2
+    one_error_line(result)
+
+
+# ---------------------------------------------------------------------------------------------- issue 13.5
+@pytest.mark.parametrize("command,parameter", [("packcool-sim", "fail_safe_sigma"), ("packcool-controller", "policy"),
+                                               ("packcool-trainer", "algorithm"), ("packcool-recorder", "bag_path")])
+def test_every_node_command_prints_help_and_starts_nothing(tmp_path, command, parameter):
+    executable = Path(sys.executable).with_name(command)
+    for invocation in ([str(executable), "--help"],
+                       [sys.executable, "-m", {"packcool-sim": "packcool_sim.sim_node",
+                                               "packcool-controller": "packcool_controller.controller_node",
+                                               "packcool-trainer": "packcool_trainer.trainer_node",
+                                               "packcool-recorder": "packcool_bag.recorder_node"}[command], "-h"]):
+        result = subprocess.run(invocation, capture_output=True, text=True, timeout=60, cwd=tmp_path)
+        assert result.returncode == 0 and result.stderr == "", result.stderr
+        assert result.stdout.startswith(("Simulator", "Controller", "Trainer", "Recorder"))
+        assert "Parameters" in result.stdout and f"  {parameter} = " in result.stdout
+        assert ("plant.nx = 101" in result.stdout) == (command != "packcool-recorder")
+    assert list(tmp_path.iterdir()) == []                      # no bag, no runs folder, nothing written
