@@ -2,8 +2,8 @@
 
     python tests/ros_flood.py NAMESPACE RATE SECONDS MATCHES
 
-Waits until its publisher matches MATCHES subscriptions, prints READY, waits for a line on stdin,
-then publishes for SECONDS at RATE per second, alternating stale-step commands with a valid sigma
+Prints READY, waits for a line on stdin, creates its publisher and waits until it matches MATCHES
+subscriptions (it joins a running system, as a stray process would), then publishes for SECONDS at RATE per second, alternating stale-step commands with a valid sigma
 (episode 0 step 0) and invalid sigma values (NaN, 7, -1) for episode 0. Keep-all and reliable, so
 that every command sent reaches every subscriber; it waits for their acknowledgements and prints
 {"sent": N, "seconds": S}.
@@ -27,11 +27,11 @@ SIGMAS = (1.0, float("nan"), 1.0, 7.0, 1.0, -1.0)
 def main(namespace: str, rate: float, seconds: float, matches: int) -> None:
     rclpy.init()
     node = rclpy.create_node("flooder", **NODE_OPTIONS)
+    print("READY", flush=True)
+    sys.stdin.readline()
     publisher = node.create_publisher(CoolingCommand, f"{namespace}/cooling_command", COMMAND_SUBSCRIPTION_QOS)
     while publisher.get_subscription_count() < matches:
         rclpy.spin_once(node, timeout_sec=0.05)
-    print("READY", flush=True)
-    sys.stdin.readline()
     messages = [CoolingCommand(episode=0, step=0, sigma=sigma, policy="flood", controller_id="flooder")
                 for sigma in SIGMAS]
     sent, start = 0, time.perf_counter()

@@ -32,6 +32,7 @@ from test_bag import write_bag
 
 FLOOD_RATE = 6000.0      # commands per second asked of the flooding process
 MIN_FLOOD_RATE = 5000.0  # what it must reach for the test to count
+EPISODES = 5             # of the flooded lockstep run: long enough to outlast the flood
 
 
 @pytest.fixture(scope="module")
@@ -137,7 +138,7 @@ def test_a_run_never_reports_another_runs_episodes(ros_node, tmp_path):
 
 # ---------------------------------------------------------------------------------------------- point 3
 def test_a_flood_changes_nothing_and_is_counted_exactly(ros_node, processes, tmp_path):
-    """Stale-step and invalid commands at >= 5k/s from another process during a lockstep PI run."""
+    """Stale-step and invalid commands at >= 5k/s from another process joining a lockstep PI run."""
     namespace = "/flood"
     summaries: list[EpisodeSummary] = []
     states: list[PackState] = []
@@ -156,11 +157,11 @@ def test_a_flood_changes_nothing_and_is_counted_exactly(ros_node, processes, tmp
     flooder = subprocess.Popen([sys.executable, str(Path(__file__).with_name("ros_flood.py")), namespace,
                                 str(FLOOD_RATE), "2.0", "2"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
-        processes.start("sim", node_command("packcool_sim.sim_node", namespace, "episodes:=3", "seed:=3",
-                                            "wait_for_subscribers:=3", node_file="sim.yaml"))
         assert flooder.stdout.readline().strip() == "READY"
+        processes.start("sim", node_command("packcool_sim.sim_node", namespace, f"episodes:={EPISODES}", "seed:=3",
+                                            "wait_for_subscribers:=3", node_file="sim.yaml"))
         assert spin_until(ros_node, lambda: any(s.step >= 1 for s in states), 120)
-        flooder.stdin.write("go\n")
+        flooder.stdin.write("go\n")       # it joins the running system: its publisher appears now
         flooder.stdin.flush()
         report_line = []
         while flooder.poll() is None or not report_line:      # spin (the sim keeps publishing) until the report
@@ -174,11 +175,11 @@ def test_a_flood_changes_nothing_and_is_counted_exactly(ros_node, processes, tmp
     rate = report["sent"] / report["seconds"]
     print(f"flood: {report['sent']} commands in {report['seconds']:.2f} s = {rate:.0f}/s")
     assert report["acknowledged"] and rate >= MIN_FLOOD_RATE
-    assert spin_until(ros_node, lambda: len(summaries) >= 3, 240)
+    assert spin_until(ros_node, lambda: len(summaries) >= EPISODES, 240)
     assert spin_until(ros_node, lambda: diagnostics and int(diagnostics[-1]["rejected_commands"]) >= report["sent"], 20)
     assert int(diagnostics[-1]["rejected_commands"]) == report["sent"]          # exact
     params = PlantParameters()
-    coefficients = np.stack([sample_coefficients(np.random.default_rng(s), params) for s in (3, 4, 5)])
+    coefficients = np.stack([sample_coefficients(np.random.default_rng(3 + k), params) for k in range(EPISODES)])
     expected = evaluate_policy(PIPolicy(params.dt), coefficients, params).per_ic
     assert [s.cumulative_reward for s in summaries] == pytest.approx(expected.tolist(), rel=1e-9)
     assert all(s.fail_safe_steps == 0 for s in summaries)
@@ -199,7 +200,7 @@ def test_a_flood_changes_nothing_and_is_counted_exactly(ros_node, processes, tmp
                 flood += 1
             else:
                 controller.append((message.episode, message.step))
-    assert controller == [(e, s) for e in range(3) for s in range(1000)]          # every command of the controller
+    assert controller == [(e, s) for e in range(EPISODES) for s in range(1000)]          # every command of the controller
     assert flood == report["sent"]
 
 
@@ -250,7 +251,7 @@ def test_realtime_applies_only_commands_for_the_current_state_from_its_controlle
 def bad_bags(tmp_path_factory) -> dict[str, Path]:
     """A good bag, its .mcap cut at 10/50/90 % next to the intact metadata.yaml, an empty and a random .mcap."""
     folder = tmp_path_factory.mktemp("bags")
-    write_bag(folder / "good", episodes=3, steps=300, retransmit=False)
+    write_bag(folder / "good", episodes=10, steps=300, retransmit=False)    # chunks of 100: 30 in the file
     (mcap,) = (folder / "good").glob("*.mcap")
     data = mcap.read_bytes()
     bags = {}

@@ -29,7 +29,7 @@ from rosgraph_msgs.msg import Clock
 
 from packcool_bag.typestore import packcool_typestore
 from packcool_ros.ros_common import (CLOCK_QOS, COMMAND_QOS, COMMAND_SUBSCRIPTION_QOS, DIAGNOSTICS_QOS, LATCHED_QOS,
-                                     NODE_OPTIONS, STATE_QOS, NodeConfigError, declare, run_node)
+                                     NODE_OPTIONS, STATE_QOS, NodeConfigError, declare, drain, run_node)
 
 # relative topic name -> (message class, ROS type name, QoS the publishers offer)
 TOPICS = {
@@ -79,6 +79,7 @@ class RecorderNode(Node):
         self.writer.open()
         typestore = packcool_typestore()
         self.counts: dict[str, int] = {}
+        self.drains: dict[str, object] = {}       # topic -> its subscription, whose backlog each callback writes
         self.pending = False
         for name in names:
             message_class, type_name, qos = TOPICS[name]
@@ -88,15 +89,21 @@ class RecorderNode(Node):
             self.counts[topic] = 0
             # keep all on the step-rate topics: flow control, never a bounded history, decides what waits
             subscription_qos = COMMAND_SUBSCRIPTION_QOS if qos is STATE_QOS else qos
-            self.create_subscription(message_class, name, self._writer_for(connection, topic), subscription_qos, raw=True)
+            write = self._writer_for(connection, topic)
+            subscription = self.create_subscription(message_class, name, write, subscription_qos, raw=True)
+            self.drains[topic] = subscription
         self.create_timer(self.flush_interval, self.flush)
         self.closed = False
         self.get_logger().info(f"recording {len(names)} topics to {self.bag_path}")
 
     def _writer_for(self, connection, topic: str):
-        def write(data: bytes) -> None:
+        def write_one(data: bytes) -> None:
             self.writer.write(connection, time.time_ns(), data)
             self.counts[topic] += 1
+
+        def write(data: bytes) -> None:
+            write_one(data)
+            drain(self.drains[topic], write_one)
             self.pending = True
         return write
 

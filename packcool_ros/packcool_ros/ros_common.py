@@ -13,6 +13,7 @@ import os
 import signal
 import sys
 from dataclasses import dataclass
+from pathlib import Path
 from types import ModuleType
 from typing import Callable, Iterable
 
@@ -25,6 +26,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.subscription import Subscription
 
 from packcool_ros.processes import PARENT_PID_ENV
 
@@ -127,6 +129,21 @@ def _same_value(value: object, given: object) -> bool:
     return value == given or isinstance(value, str)
 
 
+def drain(subscription: Subscription, handle: Callable[[object], None], limit: int = 1000) -> None:
+    """Handle what else is queued on ``subscription`` now, up to ``limit`` messages.
+
+    The executor takes one message per subscription per wait, and each wait costs more than
+    refusing a bad command: under a flood, the controller's command would queue behind thousands.
+    Called from the subscription's own callback, this takes the backlog at the cost of the take.
+    """
+    for _ in range(limit):
+        with subscription.handle:
+            taken = subscription.handle.take_message(subscription.msg_type, subscription.raw)
+        if taken is None:
+            return
+        handle(taken[0])
+
+
 def float_array(values: np.ndarray) -> array.array:
     """numpy float64 -> array('d') in one copy (what rosidl float64[] fields hold)."""
     result = array.array("d")
@@ -212,11 +229,33 @@ def prepare_node(module: ModuleType, argv: list[str]) -> int | None:
         return 0
     die_with_parent()
     _COMMAND_LINE[:] = argv
+    problem = _parameter_file_problem(argv)
+    if problem:                      # rcl would log its own error line first, then raise
+        print(f"error: {problem}", file=sys.stderr, flush=True)
+        return 2
     try:
         rclpy.init(args=argv)
     except Exception as error:       # RCLError: a malformed --params-file or remapping
         print(f"error: {str(error).splitlines()[0]}", file=sys.stderr, flush=True)
         return 2
+    return None
+
+
+def _parameter_file_problem(argv: list[str]) -> str | None:
+    """Why one of the --params-file files cannot be read as a ROS parameter file, if it cannot."""
+    for option, path in zip(argv, argv[1:]):
+        if option != "--params-file":
+            continue
+        try:
+            document = yaml.safe_load(Path(path).read_text())
+        except OSError as error:
+            return f"parameter file {path}: {error.strerror}"
+        except yaml.YAMLError as error:
+            mark = getattr(error, "problem_mark", None)
+            return f"parameter file {path}: not valid YAML" + (f" (line {mark.line + 1})" if mark else "")
+        if not isinstance(document, dict) or not all(isinstance(block, dict) and "ros__parameters" in block
+                                                     for block in document.values()):
+            return f"parameter file {path}: expected NODE_NAME: ros__parameters: NAME: VALUE"
     return None
 
 

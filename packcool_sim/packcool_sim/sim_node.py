@@ -32,7 +32,7 @@ from packcool_sim.lumped import LumpedPack, LumpedParameters
 from packcool_sim.plant import Stepper, sample_coefficients, transition
 from packcool_ros.ros_common import (CLOCK_QOS, COMMAND_SUBSCRIPTION_QOS, DIAGNOSTIC_OK, DIAGNOSTIC_WARN,
                                      DIAGNOSTICS_QOS, LATCHED_QOS, NODE_OPTIONS, STATE_QOS, NodeConfigError, declare,
-                                     diagnostic_array, float_array, run_node)
+                                     diagnostic_array, drain, float_array, run_node)
 from packcool_sim.ros_plant import declare_plant_parameters
 
 MODES = ("lockstep", "realtime")
@@ -89,7 +89,7 @@ class SimNode(Node):
         self.episode_publisher = self.create_publisher(EpisodeSummary, "episode", LATCHED_QOS)
         self.clock_publisher = self.create_publisher(Clock, self.clock_topic, CLOCK_QOS)
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
-        self.command_subscription = self.create_subscription(CoolingCommand, "cooling_command", self.on_command,
+        self.command_subscription = self.create_subscription(CoolingCommand, "cooling_command", self.on_commands,
                                                              COMMAND_SUBSCRIPTION_QOS)
         self.create_service(ResetEpisode, "reset", self.on_reset)
         self.episode = -1
@@ -237,6 +237,11 @@ class SimNode(Node):
             self.get_logger().warn(f"rejected command from {message.controller_id or 'an unnamed sender'} (episode "
                                    f"{message.episode}, step {message.step}, sigma {message.sigma!r}): {reason}; "
                                    f"{self.rejected_total} rejected so far")
+
+    def on_commands(self, message: CoolingCommand) -> None:
+        """This command and every one queued behind it (a flood must not delay the controller's)."""
+        self.on_command(message)
+        drain(self.command_subscription, self.on_command)
 
     def on_command(self, message: CoolingCommand) -> None:
         """Apply a valid command for the current state; refuse (and count) anything else."""
