@@ -241,7 +241,8 @@ def test_realtime_applies_only_commands_for_the_current_state_from_its_controlle
     for subscription in subscriptions:
         ros_node.destroy_subscription(subscription)
     ros_node.destroy_publisher(intruder)
-    assert sent[0] > 500 and int(diagnostics[-1]["rejected_commands"]) == sent[0]
+    # every stray command refused (the controller's own may be too, if later than max_command_lag steps)
+    assert sent[0] > 500 and int(diagnostics[-1]["rejected_commands"]) >= sent[0]
     applied = [s.sigma for s in states if s.step > 0 and not s.fail_safe]
     assert len(applied) > 250 and set(applied) == {0.25}                        # sigma 1.0 never applied
 

@@ -310,6 +310,8 @@ class SimNode(Node):
         MAX_CATCH_UP steps behind, the backlog is dropped (``missed_steps``) and the clock re-based.
         """
         now = time.monotonic()
+        if self.finished:
+            return
         if self._in_startup_grace():
             self.realtime_origin, self.realtime_steps = now, 0
             return
