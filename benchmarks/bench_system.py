@@ -73,8 +73,8 @@ def lockstep(executor, ros_node, logs: Path, steps: int) -> dict[str, float]:
     group = NodeProcesses(logs, cwd=REPO)
     group.start("recorder", node("packcool_bag.recorder_node", namespace, None, bag_path=str(logs / "bag")))
     group.start("controller", node("packcool_controller.controller_node", namespace, "controller.yaml", policy="pi"))
-    time.sleep(1.5)
-    group.start("sim", node("packcool_sim.sim_node", namespace, "sim.yaml", mode="lockstep", episodes=episodes))
+    group.start("sim", node("packcool_sim.sim_node", namespace, "sim.yaml", mode="lockstep", episodes=episodes,
+                            wait_for_subscribers=2))
     spin_for(executor, 600, until=lambda: len(watcher.summaries) >= episodes)
     first_diagnostics = len(watcher.diagnostics)
     spin_for(executor, 3.0, until=lambda: len(watcher.diagnostics) > first_diagnostics)
@@ -93,10 +93,9 @@ def realtime(executor, ros_node, logs: Path, rate: float, seconds: float) -> dic
     watcher = SimWatcher(ros_node, namespace)
     group = NodeProcesses(logs, cwd=REPO)
     group.start("controller_rt", node("packcool_controller.controller_node", namespace, "controller.yaml", policy="pi"))
-    time.sleep(1.5)
     episodes = int(np.ceil(rate * (seconds + 10) / 1000)) + 1
     group.start("sim_rt", node("packcool_sim.sim_node", namespace, "sim.yaml", mode="realtime", rate=float(rate),
-                               episodes=episodes))
+                               episodes=episodes, wait_for_subscribers=1))
     spin_for(executor, 60, until=lambda: any(int(v["total_steps"]) > rate for _, v in watcher.diagnostics))
     begin = len(watcher.diagnostics) - 1
     spin_for(executor, seconds + 1.5, until=lambda: watcher.diagnostics[-1][0] - watcher.diagnostics[begin][0] >= seconds)

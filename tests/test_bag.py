@@ -187,3 +187,63 @@ def test_bag_without_packcool_topics_is_refused(tmp_path):
         result = subprocess.run([sys.executable, "-m", "packcool_bag", command, str(tmp_path / "other")],
                                 capture_output=True, text=True)
         assert result.returncode == 1 and result.stderr.count("\n") == 1 and "packcool" in result.stderr
+
+
+def test_partial_episodes_are_listed_flagged_and_counted_alike_by_info_and_summary(tmp_path):
+    """A recorder that joined late (no step 0..4) and a recording cut before the end: both listed, flagged."""
+    store = packcool_typestore()
+    write_bag(tmp_path / "full", episodes=3, steps=20, retransmit=False)
+    from rosbags.rosbag2 import Reader
+    with Reader(tmp_path / "full") as reader:
+        records = [(c, t, raw, store.deserialize_cdr(raw, c.msgtype)) for c, t, raw in reader.messages()]
+    writer = Writer(tmp_path / "partial", version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    connection = writer.add_connection("/pack/state", "packcool_msgs/msg/PackState", typestore=store)
+    for _, stamp, raw, message in records:
+        late_start = message.episode == 0 and message.step < 5
+        gap = message.episode == 1 and message.step == 7
+        cut = message.episode == 2 and message.step > 12
+        if not (late_start or gap or cut):
+            writer.write(connection, stamp, raw)
+    writer.close()
+    rows = {r["episode"]: r for r in bag_summary(tmp_path / "partial")}
+    assert sorted(rows) == [0, 1, 2] and all(r["partial"] for r in rows.values())
+    assert (rows[0]["first_step"], rows[0]["last_step"], rows[0]["steps"], rows[0]["ended"]) == (5, 20, 15, "truncated")
+    assert rows[1]["missing_steps"] == 1 and rows[1]["ended"] == "truncated"
+    assert (rows[2]["last_step"], rows[2]["ended"]) == (12, "cut off")
+    assert all(r["rewards_match"] for r in rows.values())
+    info = bag_info(tmp_path / "partial")
+    assert (info["episodes"], info["partial_episodes"]) == (3, 3)
+    assert [r["partial"] for r in bag_summary(tmp_path / "full")] == [False] * 3
+
+
+def test_summary_names_who_commanded_each_episode(tmp_path, capsys):
+    store = packcool_typestore()
+    write_bag(tmp_path / "bag", episodes=1, steps=5, retransmit=False)
+    from rosbags.rosbag2 import Reader
+    with Reader(tmp_path / "bag") as reader:
+        records = [(c.topic, t, raw) for c, t, raw in reader.messages()]
+    writer = Writer(tmp_path / "commanded", version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    states = writer.add_connection("/pack/state", "packcool_msgs/msg/PackState", typestore=store)
+    commands = writer.add_connection("/pack/cooling_command", "packcool_msgs/msg/CoolingCommand", typestore=store)
+    summaries = writer.add_connection("/pack/episode", "packcool_msgs/msg/EpisodeSummary", typestore=store)
+    Command, Summary = store.types["packcool_msgs/msg/CoolingCommand"], store.types["packcool_msgs/msg/EpisodeSummary"]
+    Header, Time = store.types["std_msgs/msg/Header"], store.types["builtin_interfaces/msg/Time"]
+    header = Header(stamp=Time(sec=0, nanosec=0), frame_id="")
+    for _, stamp, raw in records:
+        writer.write(states, stamp, raw)
+        for sender in ("/pack/controller pid 7", "stray"):
+            command = Command(header=header, episode=0, step=0, sigma=0.5, policy="pi", controller_id=sender)
+            writer.write(commands, stamp, store.serialize_cdr(command, Command.__msgtype__))
+    summary = Summary(header=header, episode=0, seed=0, coefficients=np.zeros(2), steps=5, cumulative_reward=-1.0,
+                      u_min=0.0, u_max=0.0, u_mean=0.0, sigma_mean=0.5, rejected_commands=6, fail_safe_steps=0,
+                      terminated=False, truncated=True, policy="pi", controllers=["/pack/controller pid 7 (pi)"],
+                      run_id="r")
+    writer.write(summaries, records[-1][1] + 1, store.serialize_cdr(summary, Summary.__msgtype__))
+    writer.close()
+    (row,) = bag_summary(tmp_path / "commanded")
+    assert row["controllers"] == ["/pack/controller pid 7 (pi)"]
+    assert row["senders"] == ["/pack/controller pid 7 (pi)", "stray (pi)"]
+    assert main(["summary", str(tmp_path / "commanded")]) == 0
+    assert "/pack/controller pid 7 (pi)" in capsys.readouterr().out
