@@ -234,9 +234,9 @@ class SystemLauncher:
                 self.summaries.append(message)
                 print(f"episode {message.episode} (seed {message.seed}): cumulative reward "
                       f"{message.cumulative_reward:.3f} over {message.steps} steps, "
-                      f"u in [{message.u_min:.2f}, {message.u_max:.2f}], {message.rejected_commands} rejected commands, "
-                      f"{message.fail_safe_steps} fail-safe steps, commanded by {', '.join(message.controllers) or '-'}",
-                      flush=True)
+                      f"u in [{message.u_min:.2f}, {message.u_max:.2f}], {message.rejected_commands} rejected "
+                      f"commands, {message.fail_safe_steps} fail-safe steps, "
+                      f"commanded by {', '.join(message.controllers) or '-'}", flush=True)
 
         node.create_subscription(PackState, "state", on_state, STATE_QOS)
         node.create_subscription(EpisodeSummary, "episode", on_summary, LATCHED_QOS)

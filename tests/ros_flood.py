@@ -3,8 +3,9 @@
     python tests/ros_flood.py NAMESPACE RATE SECONDS MATCHES
 
 Prints READY, waits for a line on stdin, creates its publisher and waits until it matches MATCHES
-subscriptions (it joins a running system, as a stray process would), then publishes for SECONDS at RATE per second, alternating stale-step commands with a valid sigma
-(episode 0 step 0) and invalid sigma values (NaN, 7, -1) for episode 0. Keep-all and reliable, so
+subscriptions (it joins a running system, as a stray process would), then publishes for SECONDS at
+RATE per second, alternating stale-step commands with a valid sigma (episode 0 step 0) and invalid
+sigma values (NaN, 7, -1) for episode 0. Keep-all and reliable, so
 that every command sent reaches every subscriber; it waits for their acknowledgements and prints
 {"sent": N, "seconds": S}.
 """

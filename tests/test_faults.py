@@ -145,9 +145,11 @@ def test_a_flood_changes_nothing_and_is_counted_exactly(ros_node, processes, tmp
     diagnostics: list[dict[str, str]] = []
 
     def on_diagnostics(message: DiagnosticArray) -> None:
-        diagnostics.extend({kv.key: kv.value for kv in s.values} for s in message.status if s.name == f"{namespace}/sim")
+        diagnostics.extend({kv.key: kv.value for kv in s.values}
+                           for s in message.status if s.name == f"{namespace}/sim")
 
-    subscriptions = [ros_node.create_subscription(EpisodeSummary, f"{namespace}/episode", summaries.append, LATCHED_QOS),
+    subscriptions = [ros_node.create_subscription(EpisodeSummary, f"{namespace}/episode", summaries.append,
+                                                  LATCHED_QOS),
                      ros_node.create_subscription(PackState, f"{namespace}/state", states.append, STATE_QOS),
                      ros_node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, DIAGNOSTICS_QOS)]
     bag = tmp_path / "bag"
@@ -200,7 +202,7 @@ def test_a_flood_changes_nothing_and_is_counted_exactly(ros_node, processes, tmp
                 flood += 1
             else:
                 controller.append((message.episode, message.step))
-    assert controller == [(e, s) for e in range(EPISODES) for s in range(1000)]          # every command of the controller
+    assert controller == [(e, s) for e in range(EPISODES) for s in range(1000)]     # every command of the controller
     assert flood == report["sent"]
 
 
@@ -226,7 +228,8 @@ def test_realtime_applies_only_commands_for_the_current_state_from_its_controlle
             sent[0] += 1
 
     def on_diagnostics(message: DiagnosticArray) -> None:
-        diagnostics.extend({kv.key: kv.value for kv in s.values} for s in message.status if s.name == f"{namespace}/sim")
+        diagnostics.extend({kv.key: kv.value for kv in s.values}
+                           for s in message.status if s.name == f"{namespace}/sim")
 
     subscriptions = [ros_node.create_subscription(PackState, f"{namespace}/state", on_state, STATE_QOS),
                      ros_node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, DIAGNOSTICS_QOS)]

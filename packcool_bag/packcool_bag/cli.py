@@ -34,7 +34,7 @@ COMMAND_TYPE = "packcool_msgs/msg/CoolingCommand"
 
 
 def bag_info(path: Path) -> dict:
-    """Topics, duration, policies, and the episodes: those in the states (as summary lists them) and those summarised."""
+    """Topics, duration, policies; episodes from the states (as summary lists them) and those summarised."""
     with open_bag(path) as reader:
         topics = {c.topic: {"type": c.msgtype, "messages": c.msgcount} for c in reader.connections}
         duration = (reader.end_time - reader.start_time) * 1e-9 if reader.message_count else 0.0

@@ -36,9 +36,10 @@ from packcool_ros.processes import PARENT_PID_ENV
 STATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2000, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)
 COMMAND_QOS = STATE_QOS
-# What the sim and the recorder subscribe commands with: keep all, so that a flood from another
-# publisher is throttled by reliable flow control instead of pushing the controller's commands out
-# of a bounded history (with keep last 2000, a 5k/s flood lost commands and tripped the watchdog).
+# What the sim and the recorder subscribe the step-rate topics with: keep all, so that a flood from
+# another publisher is throttled by reliable flow control instead of pushing the controller's
+# commands out of a bounded history. With it and drain() below, a 20k/s flood changed nothing
+# (docs/system.md); without drain(), a 6k/s flood delayed the controller's commands past the watchdog.
 COMMAND_SUBSCRIPTION_QOS = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
                                       durability=DurabilityPolicy.VOLATILE)
 # Episode summaries and checkpoint announcements are rare and matter to late joiners (recorder, CLI).
@@ -120,6 +121,7 @@ def _command_line_overrides() -> dict[str, tuple[str, object]]:
 
 
 def _same_value(value: object, given: object) -> bool:
+    """Whether the declared value is the one given on the command line (ints and floats compare as numbers)."""
     if isinstance(value, bool) or isinstance(given, bool):
         return value is given
     if isinstance(value, (int, float)) and isinstance(given, (int, float)):
@@ -153,7 +155,8 @@ def float_array(values: np.ndarray) -> array.array:
 
 def diagnostic_array(node: Node, name: str, level: int, message: str, values: dict[str, object]) -> DiagnosticArray:
     """One DiagnosticStatus named ``name`` with key/value pairs, stamped now."""
-    status = DiagnosticStatus(level=bytes([level]), name=name, message=message, hardware_id=node.get_fully_qualified_name(),
+    status = DiagnosticStatus(level=bytes([level]), name=name, message=message,
+                              hardware_id=node.get_fully_qualified_name(),
                               values=[KeyValue(key=str(k), value=str(v)) for k, v in values.items()])
     result = DiagnosticArray(status=[status])
     result.header.stamp = node.get_clock().now().to_msg()
