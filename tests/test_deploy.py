@@ -29,7 +29,7 @@ from rclpy.node import Node
 from packcool_controller.checkpoint import PRETRAINED_DIR, CheckpointError, load_checkpoint
 from packcool_controller.policies import POLICY_NAMES, HJBGreedyPolicy, ReportedPlant, make_policy
 from packcool_sim.plant import PlantParameters
-from packcool_sim.ros_common import COMMAND_QOS, DIAGNOSTICS_QOS, STATE_QOS
+from packcool_ros.ros_common import COMMAND_QOS, DIAGNOSTICS_QOS, STATE_QOS
 from ros_util import REPO, Processes, spin_until
 
 LOCKSTEP_SEED, REALTIME_SEED = 12, 11

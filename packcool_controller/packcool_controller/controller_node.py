@@ -13,6 +13,7 @@ does not move forward within its episode (a retransmit, a counter that went back
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from collections import deque
@@ -24,10 +25,11 @@ from rclpy.node import Node
 
 from packcool_controller.checkpoint import POLICY_ALGORITHMS, CheckpointError, load_for_policy
 from packcool_controller.policies import POLICY_NAMES, Policy, ReportedPlant, make_policy, mismatch_warning
+from packcool_ros.ros_common import (COMMAND_QOS, DIAGNOSTIC_ERROR, DIAGNOSTIC_OK, DIAGNOSTIC_WARN, DIAGNOSTICS_QOS,
+                                     LATCHED_QOS, NODE_OPTIONS, STATE_QOS, NodeConfigError, declare, diagnostic_array,
+                                     run_node)
 from packcool_sim.plant import PlantConfigError, PlantParameters
-from packcool_sim.ros_common import (COMMAND_QOS, DIAGNOSTIC_ERROR, DIAGNOSTIC_OK, DIAGNOSTIC_WARN, DIAGNOSTICS_QOS,
-                                     LATCHED_QOS, NODE_OPTIONS, STATE_QOS, NodeConfigError, declare, declare_plant_parameters,
-                                     diagnostic_array, run_node)
+from packcool_sim.ros_plant import declare_plant_parameters
 
 
 class ControllerNode(Node):
@@ -55,7 +57,7 @@ class ControllerNode(Node):
             raise NodeConfigError(str(error)) from None
         self.plant: ReportedPlant | None = None
         self.command_publisher = self.create_publisher(CoolingCommand, "cooling_command", COMMAND_QOS)
-        self.command = CoolingCommand()   # reused for every answer (fields overwritten)
+        self.command = CoolingCommand(controller_id=f"{self.get_fully_qualified_name()} pid {os.getpid()}")   # reused
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
         self.create_subscription(PackState, "state", self.on_state, STATE_QOS)
         self.create_subscription(CheckpointAnnouncement, "checkpoint", self.on_checkpoint, LATCHED_QOS)

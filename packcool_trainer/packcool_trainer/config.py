@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, get_type_hints
+from typing import Any, NamedTuple, get_type_hints
 
 from packcool_controller.checkpoint import ALGORITHMS
 
@@ -139,6 +139,21 @@ def config_fields() -> list[tuple[dataclasses.Field, type]]:
     """(field, resolved type) of every TrainConfig option, in declaration order."""
     hints = get_type_hints(TrainConfig)
     return [(f, hints[f.name]) for f in dataclasses.fields(TrainConfig)]
+
+
+class OptionHelp(NamedTuple):
+    """One option as a node's --help lists it (the fields packcool_ros.ros_common.node_help reads)."""
+
+    name: str
+    default: object
+    description: str
+    value_range: tuple[float, float] | None = None
+
+
+def HELP_PARAMETERS() -> list[OptionHelp]:  # noqa: N802  (the name node_help looks for)
+    """The trainer node's parameters from TrainConfig, for ``packcool-trainer --help``."""
+    return [OptionHelp(item.name, item.default if item.default is not dataclasses.MISSING else item.default_factory(),
+                       item.metadata["help"]) for item, _ in config_fields()]
 
 
 def flag(name: str) -> str:

@@ -15,12 +15,12 @@ from typing import Any
 
 import numpy as np
 import rclpy
-from packcool_sim.plant import PlantParameters
-from packcool_sim.ros_common import COMMAND_QOS, STATE_QOS
-from rclpy.node import Node
-
 from packcool_msgs.msg import CoolingCommand, PackState
 from packcool_msgs.srv import ResetEpisode
+from rclpy.node import Node
+
+from packcool_ros.ros_common import COMMAND_QOS, STATE_QOS
+from packcool_sim.plant import PlantParameters
 
 
 class RolloutError(RuntimeError):

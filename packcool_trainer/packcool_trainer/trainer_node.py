@@ -17,19 +17,13 @@ import sys
 from pathlib import Path
 
 import rclpy
-from packcool_controller.checkpoint import CheckpointError
-from packcool_sim.ros_common import (
-    LATCHED_QOS,
-    NODE_OPTIONS,
-    STATE_QOS,
-    NodeConfigError,
-    declare,
-    declare_plant_parameters,
-)
+from packcool_msgs.msg import CheckpointAnnouncement, TrainingStats
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
-from packcool_msgs.msg import CheckpointAnnouncement, TrainingStats
+from packcool_controller.checkpoint import CheckpointError
+from packcool_ros.ros_common import LATCHED_QOS, NODE_OPTIONS, STATE_QOS, NodeConfigError, declare, prepare_node
+from packcool_sim.ros_plant import declare_plant_parameters
 from packcool_trainer.config import TrainConfig, config_fields
 from packcool_trainer.ros_source import RolloutError, RosRolloutSource
 from packcool_trainer.train import train
@@ -95,7 +89,9 @@ class TrainerNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    rclpy.init(args=args if args is not None else sys.argv)
+    code = prepare_node(sys.modules[__name__], args if args is not None else sys.argv)
+    if code is not None:
+        sys.exit(code)
     node = None
     code = 0
     try:
