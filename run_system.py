@@ -28,7 +28,7 @@ DEFAULT_DOMAIN_ID = "42"
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description="Run simulator + controller + recorder over ROS 2.")
     parser.add_argument("--policy", default="hjbppo",
-                        choices=["hjbppo", "hjb-greedy", "ppo", "hjb-vi", "constant", "pi", "bang-bang"])
+                        choices=["hjbppo", "hjb-greedy", "ppo", "hjb-vi", "constant", "pi", "bang-bang", "mpc"])
     parser.add_argument("--checkpoint", help="checkpoint for a learned policy (default: the shipped one)")
     parser.add_argument("--episodes", type=int, default=1, help="episodes to run (default 1)")
     parser.add_argument("--seed", type=int, default=0, help="episode k starts from the IC drawn with seed + k")
@@ -43,6 +43,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--plant", choices=["pde", "lumped"], default="pde",
                         help="pde: the packcool PDE stepper; lumped: N cells in a coolant loop (scipy ODEs)")
     parser.add_argument("--sigma", type=float, help="the constant policy's sigma (default from controller.yaml)")
+    parser.add_argument("--mpc-horizon", type=int, help="mpc: steps planned ahead (default from controller.yaml)")
+    parser.add_argument("--mpc-replan-interval", type=int, help="mpc: steps between re-plans")
     parser.add_argument("--out", type=Path, default=REPO / "runs", help="parent folder of the run folder")
     parser.add_argument("--timeout", type=float, default=0.0, help="give up after this many wall seconds (0 = never)")
     args = parser.parse_args(argv)
@@ -133,6 +135,9 @@ class SystemLauncher:
             controller = {"policy": args.policy}
             if args.sigma is not None:
                 controller["constant_sigma"] = float(args.sigma)
+            for option in ("mpc_horizon", "mpc_replan_interval"):
+                if getattr(args, option) is not None:
+                    controller[option] = getattr(args, option)
             if args.checkpoint:
                 controller["checkpoint"] = str(Path(args.checkpoint).resolve())
             self.start("controller", self.node_command("packcool_controller.controller_node", "controller.yaml",

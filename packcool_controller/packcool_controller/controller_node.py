@@ -37,6 +37,11 @@ class ControllerNode(Node):
         self.constant_sigma = declare(self, "constant_sigma", 0.18, "sigma of the constant policy", (0.0, 1.0))
         self.kp = declare(self, "kp", 1.0, "PI proportional gain", (-1e6, 1e6))
         self.ki = declare(self, "ki", 10.0, "PI integral gain", (-1e6, 1e6))
+        self.mpc_options = {"horizon": declare(self, "mpc_horizon", 200, "mpc: steps planned ahead", (1, 100000)),
+                            "replan_interval": declare(self, "mpc_replan_interval", 10, "mpc: steps between re-plans",
+                                                       (1, 100000)),
+                            "iterations": declare(self, "mpc_iterations", 30, "mpc: L-BFGS-B iterations per re-plan",
+                                                  (1, 100000))}
         if self.policy_name not in POLICY_NAMES:
             raise NodeConfigError(f"parameter policy must be one of {POLICY_NAMES}, got {self.policy_name!r}")
         self.policy = self._load(self.checkpoint or None)
@@ -61,7 +66,7 @@ class ControllerNode(Node):
     def _load(self, checkpoint: str | None):
         try:
             return make_policy(self.policy_name, self.params, checkpoint, constant_sigma=self.constant_sigma,
-                               kp=self.kp, ki=self.ki)
+                               kp=self.kp, ki=self.ki, mpc_options=self.mpc_options)
         except (CheckpointError, ValueError) as error:
             raise NodeConfigError(str(error)) from None
 
@@ -128,7 +133,7 @@ class ControllerNode(Node):
         self.latencies.append(time.perf_counter() - start)
 
     def on_checkpoint(self, message: CheckpointAnnouncement) -> None:
-        if self.policy_name in ("constant", "pi", "bang-bang"):
+        if self.policy_name in ("constant", "pi", "bang-bang", "mpc"):
             return
         try:
             self.policy = make_policy(self.policy_name, self.params, message.path)

@@ -3,7 +3,10 @@
     python -m packcool_controller.evaluate --policy pi --ics tests/data/ics_public.npz [--json]
 
 Prints mean, std and per-IC cumulative reward (reward -dx sum u^2 per step); with --json the last
-line is {"policy", "mean", "std", "per_ic"}.
+line is {"policy", "mean", "std", "per_ic"}. Given the open-loop optimum (``--optimal`` computes it
+or reads it from the cache of packcool_controller.optimal, ``--optimal-file`` reads that module's
+--json output) it also reports the optimality gap, cost / optimal cost - 1 (0 is optimal), of the
+mean and per IC; the JSON then has "optimal_mean", "gap" and "per_ic_gap".
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -56,14 +60,17 @@ def load_initial_conditions(path: str | Path) -> np.ndarray:
     """Fourier coefficients C of shape (N, modes) from an .npz with key 'C'."""
     path = Path(path)
     try:
-        with np.load(path) as data:
-            if "C" not in data:
-                raise ValueError(f"{path}: no key 'C' (Fourier coefficients) in the file")
-            coefficients = np.asarray(data["C"], dtype=np.float64)
+        data = np.load(path)
     except FileNotFoundError:
         raise ValueError(f"{path}: initial-condition file not found") from None
-    except (OSError, EOFError) as error:
-        raise ValueError(f"{path}: not a readable .npz file: {error}") from None
+    except (OSError, EOFError, ValueError) as error:    # numpy says ValueError ("pickled data") for garbage
+        raise ValueError(f"{path}: not a readable .npz file: {str(error).splitlines()[0][:120]}") from None
+    if not isinstance(data, np.lib.npyio.NpzFile):
+        raise ValueError(f"{path}: not an .npz archive (expected key 'C' with the Fourier coefficients)")
+    with data:
+        if "C" not in data:
+            raise ValueError(f"{path}: no key 'C' (Fourier coefficients) in the file")
+        coefficients = np.asarray(data["C"], dtype=np.float64)
     if coefficients.ndim != 2 or not np.all(np.isfinite(coefficients)):
         raise ValueError(f"{path}: 'C' must be a finite (N, modes) array, got shape {coefficients.shape}")
     return coefficients
@@ -112,23 +119,56 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sigma", type=float, default=0.18, help="sigma of the constant policy")
     parser.add_argument("--kp", type=float, default=1.0)
     parser.add_argument("--ki", type=float, default=10.0)
+    parser.add_argument("--horizon", type=int, default=200, help="mpc: steps planned ahead")
+    parser.add_argument("--replan-interval", type=int, default=10, help="mpc: steps between re-plans")
+    parser.add_argument("--mpc-iterations", type=int, default=30, help="mpc: L-BFGS-B iterations per re-plan")
+    optimum = parser.add_mutually_exclusive_group()
+    optimum.add_argument("--optimal", action="store_true", help="compute (or read cached) the optimum: adds the gap")
+    optimum.add_argument("--optimal-file", help="the --json output of packcool_controller.optimal: adds the gap")
     parser.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     args = parser.parse_args(argv)
     try:
         params = load_plant(args.config)
         coefficients = load_initial_conditions(args.ics)
-        policy = make_policy(args.policy, params, args.checkpoint, constant_sigma=args.sigma, kp=args.kp, ki=args.ki)
+        optimal = optimal_rewards(args, coefficients, params)
+        mpc_options = {"horizon": args.horizon, "replan_interval": args.replan_interval,
+                       "iterations": args.mpc_iterations}
+        policy = make_policy(args.policy, params, args.checkpoint, constant_sigma=args.sigma, kp=args.kp, ki=args.ki,
+                             mpc_options=mpc_options)
+        start = time.perf_counter()
         result = evaluate_policy(policy, coefficients, params)
+        seconds = time.perf_counter() - start
     except (ConfigError, CheckpointError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    print(f"policy {args.policy}: {result.mean:.2f} +- {result.std:.2f} over {len(result.per_ic)} ICs")
+    gaps = None if optimal is None else result.per_ic / optimal - 1.0
+    gap = None if optimal is None else float(result.mean / np.mean(optimal) - 1.0)
+    print(f"policy {args.policy}: {result.mean:.2f} +- {result.std:.2f} over {len(result.per_ic)} ICs"
+          + ("" if gap is None else f", optimality gap {100 * gap:+.2f}% (optimum {np.mean(optimal):.2f})"))
     for index, value in enumerate(result.per_ic):
-        print(f"  ic {index:3d}: {value:10.2f}")
+        print(f"  ic {index:3d}: {value:10.2f}" + ("" if gaps is None else f"   gap {100 * gaps[index]:+7.2f}%"))
+    if args.policy == "mpc":
+        per_step = seconds / (params.episode_steps * len(coefficients))
+        print(f"mpc compute: {1e3 * per_step:.2f} ms per control step per plant on average "
+              f"(a re-plan of one plant: {1e3 * np.mean(policy.planning_seconds) / len(coefficients):.1f} ms)")
     if args.json:
-        print(json.dumps({"policy": args.policy, "mean": result.mean, "std": result.std,
-                          "per_ic": [float(v) for v in result.per_ic]}))
+        report = {"policy": args.policy, "mean": result.mean, "std": result.std,
+                  "per_ic": [float(v) for v in result.per_ic]}
+        if optimal is not None:
+            report.update(optimal_mean=float(np.mean(optimal)), gap=gap, per_ic_gap=[float(g) for g in gaps])
+        print(json.dumps(report))
     return 0
+
+
+def optimal_rewards(args: argparse.Namespace, coefficients: np.ndarray, params: PlantParameters) -> np.ndarray | None:
+    """Per-IC optimal cumulative reward from --optimal-file, or computed/cached with --optimal, else None."""
+    from packcool_controller.optimal import load_optimum, optimal_control
+
+    if args.optimal_file:
+        return load_optimum(args.optimal_file, len(coefficients), params.inlet)
+    if args.optimal:
+        return optimal_control(coefficients, params).per_ic
+    return None
 
 
 if __name__ == "__main__":

@@ -225,15 +225,27 @@ def segment_means(sigma: np.ndarray, segment_steps: int) -> np.ndarray:
     return padded.reshape(*sigma.shape[:-1], count, segment_steps).mean(axis=-1)
 
 
+def differentiable_model(params: PlantParameters) -> PlantParameters:
+    """The plant whose cost the optimiser differentiates: the reference inlet row in place of the exact one.
+
+    The exact inlet sets w(0) = U as soon as sigma > 0, so the cost jumps at sigma = 0, exactly the
+    bound where most of an optimal schedule sits; L-BFGS-B then stops there (on ics_public: -735.7
+    instead of -724.6). The reference row is continuous in sigma and otherwise the same plant, so
+    schedules are optimised on it and always scored on the plant itself.
+    """
+    return params.replace(inlet="reference") if params.inlet == "exact" else params
+
+
 def optimise_schedule(u0: np.ndarray, w0: np.ndarray, initial_sigma: np.ndarray, params: PlantParameters,
                       segment_steps: int = 10, max_iterations: int = 500, discount: float = 1.0,
                       tolerance: float = 1e-10) -> tuple[np.ndarray, float]:
-    """L-BFGS-B over piecewise-constant sigma for one plant state; returns (per-step schedule, cost)."""
+    """L-BFGS-B over piecewise-constant sigma for one plant state; returns (per-step schedule, cost on params)."""
     steps = initial_sigma.shape[-1]
+    model = differentiable_model(params)
     u0, w0 = np.asarray(u0, dtype=np.float64)[None], np.asarray(w0, dtype=np.float64)[None]
 
     def cost_and_gradient(segments: np.ndarray) -> tuple[float, np.ndarray]:
-        result = rollout(u0, w0, expand(np.clip(segments, 0.0, 1.0), segment_steps, steps)[None], params, discount)
+        result = rollout(u0, w0, expand(np.clip(segments, 0.0, 1.0), segment_steps, steps)[None], model, discount)
         padded = np.zeros(len(segments) * segment_steps)
         padded[:steps] = result.grad_sigma[0]
         return float(result.cost[0]), padded.reshape(len(segments), segment_steps).sum(axis=1)
@@ -241,9 +253,14 @@ def optimise_schedule(u0: np.ndarray, w0: np.ndarray, initial_sigma: np.ndarray,
     start = np.clip(segment_means(np.asarray(initial_sigma, dtype=np.float64), segment_steps), 0.0, 1.0)
     solution = minimize(cost_and_gradient, start, jac=True, method="L-BFGS-B", bounds=[(0.0, 1.0)] * len(start),
                         options={"maxiter": max_iterations, "ftol": tolerance, "gtol": 1e-9, "maxcor": 20})
-    segments = np.clip(solution.x, 0.0, 1.0)
-    sigma = expand(segments, segment_steps, steps)
-    return sigma, float(rollout(u0, w0, sigma[None], params, discount, gradient=False).cost[0])
+    sigma = expand(np.clip(solution.x, 0.0, 1.0), segment_steps, steps)
+    return sigma, schedule_cost(u0[0], w0[0], sigma, params, discount)
+
+
+def schedule_cost(u0: np.ndarray, w0: np.ndarray, sigma: np.ndarray, params: PlantParameters,
+                  discount: float = 1.0) -> float:
+    """Cost of one schedule from one state on the plant itself (forward pass only)."""
+    return float(rollout(u0[None], w0[None], sigma[None], params, discount, gradient=False).cost[0])
 
 
 def closed_loop_schedules(coefficients: np.ndarray, params: PlantParameters,
@@ -303,7 +320,7 @@ def optimise_initial_condition(coefficients: np.ndarray, params: PlantParameters
     u0, w0 = initial_state(coefficients, params)
     starts = [np.full(params.episode_steps, options.constant_start)]
     starts += [schedule[0] for schedule in closed_loop_schedules(coefficients[None], params, START_GAINS)]
-    best_sigma, best_cost = None, np.inf
+    best_sigma, best_cost = starts[0], schedule_cost(u0, w0, starts[0], params)
     for start in starts:
         sigma, cost = optimise_schedule(u0, w0, start, params, options.segment_steps, options.max_iterations)
         if cost < best_cost:
@@ -348,8 +365,8 @@ def optimal_control(coefficients: np.ndarray, params: PlantParameters, options: 
     return OptimalResult(per_ic, sigma)
 
 
-def load_optimum(path: str | Path, count: int | None = None) -> np.ndarray:
-    """Per-IC optimal cumulative rewards from a --json output file of this module (or its 'per_ic' list)."""
+def load_optimum(path: str | Path, count: int | None = None, inlet: str | None = None) -> np.ndarray:
+    """Per-IC optimal cumulative rewards from the --json output of this module (its last line)."""
     path = Path(path)
     try:
         text = path.read_text().strip()
@@ -364,6 +381,8 @@ def load_optimum(path: str | Path, count: int | None = None) -> np.ndarray:
     values = document.get("per_ic") if isinstance(document, dict) else None
     if not isinstance(values, list) or not values or not all(isinstance(v, (int, float)) for v in values):
         raise ValueError(f"{path}: no numeric 'per_ic' list in the optimum file")
+    if inlet is not None and document.get("inlet", inlet) != inlet:
+        raise ValueError(f"{path}: optimum computed with the {document['inlet']} inlet, the plant has the {inlet} inlet")
     per_ic = np.asarray(values, dtype=np.float64)
     if count is not None and len(per_ic) != count:
         raise ValueError(f"{path}: optimum has {len(per_ic)} ICs, the IC file has {count}")

@@ -16,7 +16,7 @@ from packcool_controller.checkpoint import Checkpoint, CheckpointError, load_che
 from packcool_controller.networks import Critic
 from packcool_sim.plant import PlantParameters, coolant_gradient
 
-POLICY_NAMES = ("hjbppo", "hjb-greedy", "ppo", "hjb-vi", "constant", "pi", "bang-bang")
+POLICY_NAMES = ("hjbppo", "hjb-greedy", "ppo", "hjb-vi", "constant", "pi", "bang-bang", "mpc")
 
 
 class Policy(Protocol):
@@ -157,14 +157,20 @@ class ResampledPolicy:
 
 
 def make_policy(name: str, params: PlantParameters, checkpoint: str | Path | None = None,
-                constant_sigma: float = 0.18, kp: float = 1.0, ki: float = 10.0) -> Policy:
-    """Build a controller by name; learned ones load ``checkpoint`` or the shipped one."""
+                constant_sigma: float = 0.18, kp: float = 1.0, ki: float = 10.0,
+                mpc_options: dict | None = None) -> Policy:
+    """Build a controller by name; learned ones load ``checkpoint`` or the shipped one; mpc takes
+    MPCPolicy's keyword arguments (horizon, replan_interval, ...) from ``mpc_options``."""
     if name == "constant":
         return ConstantPolicy(constant_sigma)
     if name == "pi":
         return PIPolicy(params.dt, kp=kp, ki=ki)
     if name == "bang-bang":
         return BangBangPolicy()
+    if name == "mpc":
+        from packcool_controller.mpc import MPCPolicy
+
+        return MPCPolicy(params, **(mpc_options or {}))
     if name in ("hjbppo", "ppo", "hjb-vi", "hjb-greedy"):
         loaded = load_checkpoint(checkpoint if checkpoint is not None else pretrained_path(name))
         if name == "hjb-greedy" or (name == "hjb-vi" and loaded.actor is None):

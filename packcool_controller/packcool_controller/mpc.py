@@ -1,0 +1,89 @@
+"""Receding-horizon model-predictive control with the optimiser of packcool_controller.optimal.
+
+Every ``replan_interval`` steps each plant's schedule over the next ``horizon`` steps is re-optimised
+from the measured state (L-BFGS-B over piecewise-constant segments, exact adjoint gradient of the
+plant's own stepper), started from the better (on the model) of two schedules: the previous plan
+shifted by the steps already applied, and the PI controller's response over the horizon (the
+model rolled forward under PI from the measured state and PI's running integral). The problem is
+non-convex (a flush of the pipe is a basin of its own); the feedback start keeps every plan at least
+as good as PI over the horizon, the warm start keeps consecutive plans consistent. In between
+re-plans the plan is played open loop. The model is the plant the policy is built for, so on
+another plant (robustness runs, the controller node's plant.* parameters) it plans with that one.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from packcool_controller.optimal import optimise_schedule, rollout
+from packcool_controller.policies import PIPolicy
+from packcool_sim.plant import PlantParameters, Stepper
+
+
+class MPCPolicy:
+    """Batched receding-horizon controller: reset(batch_size), then __call__(u, w) -> sigma once per step."""
+
+    name = "mpc"
+
+    def __init__(self, params: PlantParameters, horizon: int = 200, replan_interval: int = 10,
+                 segment_steps: int = 10, iterations: int = 30, initial_sigma: float = 0.18) -> None:
+        for label, value in (("horizon", horizon), ("replan_interval", replan_interval),
+                             ("segment_steps", segment_steps), ("iterations", iterations)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"MPC {label} must be an integer >= 1, got {value!r}")
+        if replan_interval > horizon:
+            raise ValueError(f"MPC replan_interval ({replan_interval}) must not exceed the horizon ({horizon})")
+        if not 0.0 <= initial_sigma <= 1.0:
+            raise ValueError(f"MPC initial_sigma must lie in [0, 1], got {initial_sigma}")
+        self.params, self.stepper = params, Stepper(params)
+        self.feedback = PIPolicy(params.dt)
+        self.horizon, self.replan_interval = int(horizon), int(replan_interval)
+        self.segment_steps, self.iterations, self.initial_sigma = int(segment_steps), int(iterations), float(initial_sigma)
+        self.plans = np.zeros((0, self.horizon))
+        self.since_plan, self.first_plan = 0, True
+        self.planning_seconds: list[float] = []
+
+    def reset(self, batch_size: int) -> None:
+        self.plans = np.full((batch_size, self.horizon), self.initial_sigma)
+        self.since_plan = self.replan_interval
+        self.first_plan = True
+        self.feedback.reset(batch_size)
+
+    def _feedback_plan(self, u: np.ndarray, w: np.ndarray, integral: np.ndarray) -> np.ndarray:
+        """sigma(t) of PI over the horizon on the model, from (u, w) and PI's current integral."""
+        controller = PIPolicy(self.params.dt, self.feedback.kp, self.feedback.ki)
+        controller.integral = integral.copy()
+        plan = np.empty((len(u), self.horizon))
+        for step in range(self.horizon):
+            plan[:, step] = controller(u, w)
+            u, w, _ = self.stepper.step(u, w, plan[:, step])
+        return plan
+
+    def _replan(self, u: np.ndarray, w: np.ndarray, integral: np.ndarray) -> None:
+        """Re-optimise each plan from (u, w), started from the better of the shifted plan and PI's response."""
+        start = time.perf_counter()
+        shift = 0 if self.first_plan else self.since_plan
+        shifted = np.concatenate([self.plans[:, shift:], np.repeat(self.plans[:, -1:], shift, axis=1)], axis=1)
+        feedback = self._feedback_plan(u, w, integral)
+        for index in range(len(u)):
+            starts = np.stack([shifted[index], feedback[index]])
+            costs = rollout(np.repeat(u[index][None], 2, axis=0), np.repeat(w[index][None], 2, axis=0), starts,
+                            self.params, gradient=False).cost
+            self.plans[index], _ = optimise_schedule(u[index], w[index], starts[int(np.argmin(costs))], self.params,
+                                                     self.segment_steps, self.iterations)
+        self.since_plan, self.first_plan = 0, False
+        self.planning_seconds.append(time.perf_counter() - start)
+
+    def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+        u, w = np.atleast_2d(np.asarray(u, dtype=np.float64)), np.atleast_2d(np.asarray(w, dtype=np.float64))
+        if self.plans.shape[0] != u.shape[0]:
+            self.reset(u.shape[0])
+        integral = self.feedback.integral.copy()
+        self.feedback(u, w)                      # PI's integral follows the plant, for the feedback start
+        if self.since_plan >= self.replan_interval:
+            self._replan(u, w, integral)
+        sigma = self.plans[:, self.since_plan].copy()
+        self.since_plan += 1
+        return sigma

@@ -1,0 +1,128 @@
+"""The optimality reference and MPC: adjoint gradients, optimiser, MPC against PI, CLIs and bad input."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from packcool_controller import evaluate, optimal
+from packcool_controller.evaluate import evaluate_policy, load_initial_conditions
+from packcool_controller.mpc import MPCPolicy
+from packcool_controller.optimal import OptimalOptions, optimal_control, rollout
+from packcool_controller.policies import PIPolicy, make_policy
+from packcool_sim.plant import PlantParameters, initial_state
+
+
+@pytest.fixture(scope="module")
+def public_ics(data_dir):
+    return load_initial_conditions(data_dir / "ics_public.npz")
+
+
+def central_difference(function, x: np.ndarray, index: tuple, step: float = 1e-6) -> np.ndarray:
+    plus, minus = x.copy(), x.copy()
+    plus[index] += step
+    minus[index] -= step
+    return (function(plus) - function(minus)) / (2 * step)
+
+
+@pytest.mark.parametrize("inlet", ["exact", "reference"])
+def test_adjoint_gradient_matches_finite_differences(public_ics, inlet):
+    params = PlantParameters(inlet=inlet)
+    u0, w0 = initial_state(public_ics[:2], params)
+    sigma = np.random.default_rng(0).uniform(0.2, 0.8, (2, 40))   # away from the exact inlet's kink at 0
+    exact = rollout(u0, w0, sigma, params, discount=0.99)
+    for step in (0, 17, 39):
+        numeric = central_difference(lambda s: rollout(u0, w0, s, params, 0.99, gradient=False).cost, sigma,
+                                     (slice(None), step))
+        np.testing.assert_allclose(exact.grad_sigma[:, step], numeric, rtol=1e-5, atol=1e-7)
+    for node in (0, 50, 100):
+        numeric_u = central_difference(lambda u: rollout(u, w0, sigma, params, 0.99, gradient=False).cost, u0,
+                                       (slice(None), node))
+        numeric_w = central_difference(lambda w: rollout(u0, w, sigma, params, 0.99, gradient=False).cost, w0,
+                                       (slice(None), node))
+        np.testing.assert_allclose(exact.costate[:, node], numeric_u, rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(exact.costate[:, params.nx + node], numeric_w, rtol=1e-5, atol=1e-7)
+
+
+def test_rollout_cost_is_minus_the_evaluated_reward(public_ics):
+    params = PlantParameters(episode_steps=200)
+    u0, w0 = initial_state(public_ics[:3], params)
+    scored = evaluate_policy(make_policy("constant", params, constant_sigma=0.3), public_ics[:3], params)
+    np.testing.assert_allclose(-rollout(u0, w0, np.full((3, 200), 0.3), params, gradient=False).cost,
+                               scored.per_ic, rtol=1e-12)
+
+
+def test_optimum_beats_pi_and_is_cached(public_ics, tmp_path):
+    params = PlantParameters(episode_steps=200)
+    options = OptimalOptions(max_iterations=100, polish_iterations=50)
+    first = optimal_control(public_ics[:2], params, options, tmp_path, progress=False)
+    assert len(list(tmp_path.glob("*.npz"))) == 2
+    second = optimal_control(public_ics[:2], params, options, tmp_path, progress=False)
+    np.testing.assert_array_equal(first.per_ic, second.per_ic)
+    pi = evaluate_policy(PIPolicy(params.dt), public_ics[:2], params)
+    assert np.all(first.per_ic >= pi.per_ic - 1e-9 * np.abs(pi.per_ic)) and first.mean > pi.mean
+    u0, w0 = initial_state(public_ics[:2], params)
+    np.testing.assert_allclose(-rollout(u0, w0, first.sigma, params, gradient=False).cost, first.per_ic, rtol=1e-12)
+
+
+def test_mpc_beats_pi_on_three_initial_conditions(public_ics):
+    params = PlantParameters(episode_steps=300)
+    pi = evaluate_policy(PIPolicy(params.dt), public_ics[:3], params)
+    mpc = evaluate_policy(MPCPolicy(params, horizon=100, replan_interval=10, iterations=10), public_ics[:3], params)
+    assert mpc.mean > pi.mean
+    assert np.all(mpc.per_ic >= pi.per_ic - 1e-6 * np.abs(pi.per_ic))
+
+
+def test_mpc_rejects_bad_options():
+    params = PlantParameters()
+    for options, fragment in [({"horizon": 0}, "horizon"), ({"replan_interval": 300}, "must not exceed"),
+                              ({"iterations": 2.5}, "iterations"), ({"initial_sigma": 2.0}, "initial_sigma")]:
+        with pytest.raises(ValueError, match=fragment):
+            make_policy("mpc", params, mpc_options=options)
+
+
+def bad_ics_files(tmp_path):
+    (tmp_path / "garbage.npz").write_bytes(b"not a zip file at all")
+    np.savez(tmp_path / "no_key.npz", X=np.zeros((2, 10)))
+    np.savez(tmp_path / "nan.npz", C=np.full((2, 10), np.nan))
+    return [tmp_path / "missing.npz", tmp_path / "garbage.npz", tmp_path / "no_key.npz", tmp_path / "nan.npz"]
+
+
+def test_optimal_cli_bad_ics_give_one_error_line(tmp_path, capsys):
+    for path in bad_ics_files(tmp_path):
+        assert optimal.main(["--ics", str(path), "--no-cache"]) == 2
+        captured = capsys.readouterr()
+        lines = captured.err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error:") and str(path.name) in lines[0]
+        assert captured.out == ""
+
+
+def test_optimal_cli_json_and_evaluate_gap(public_ics, tmp_path, capsys):
+    np.savez(tmp_path / "two.npz", C=public_ics[:2])
+    config = tmp_path / "plant.yaml"
+    config.write_text("/**:\n  ros__parameters:\n    plant:\n      episode_steps: 100\n")
+    arguments = ["--ics", str(tmp_path / "two.npz"), "--config", str(config), "--json"]
+    assert optimal.main(arguments + ["--cache-dir", str(tmp_path / "cache"), "--max-iterations", "50"]) == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    report = json.loads(line)
+    assert len(report["per_ic"]) == 2 and np.isclose(report["mean"], np.mean(report["per_ic"]))
+    (tmp_path / "optimum.json").write_text(line)
+    assert evaluate.main(["--policy", "pi", "--optimal-file", str(tmp_path / "optimum.json")] + arguments) == 0
+    scored = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert np.isclose(scored["gap"], scored["mean"] / report["mean"] - 1.0) and scored["gap"] >= 0.0
+    assert np.allclose(scored["per_ic_gap"], np.array(scored["per_ic"]) / np.array(report["per_ic"]) - 1.0)
+
+
+def test_evaluate_bad_optimum_file_gives_one_error_line(public_ics, tmp_path, capsys):
+    np.savez(tmp_path / "two.npz", C=public_ics[:2])
+    (tmp_path / "three.json").write_text(json.dumps({"inlet": "exact", "mean": -1.0, "per_ic": [-1.0, -2.0, -3.0]}))
+    (tmp_path / "reference.json").write_text(json.dumps({"inlet": "reference", "mean": -1.0, "per_ic": [-1.0, -2.0]}))
+    (tmp_path / "text.json").write_text("hello")
+    for name, fragment in [("missing.json", "not found"), ("three.json", "has 3 ICs"),
+                           ("reference.json", "reference inlet"), ("text.json", "not a JSON optimum")]:
+        code = evaluate.main(["--policy", "pi", "--ics", str(tmp_path / "two.npz"),
+                              "--optimal-file", str(tmp_path / name)])
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(lines) == 1 and fragment in lines[0]
