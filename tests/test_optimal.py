@@ -126,3 +126,13 @@ def test_evaluate_bad_optimum_file_gives_one_error_line(public_ics, tmp_path, ca
                               "--optimal-file", str(tmp_path / name)])
         lines = capsys.readouterr().err.strip().splitlines()
         assert code == 2 and len(lines) == 1 and fragment in lines[0]
+
+
+def test_costate_path_is_the_gradient_of_the_cost_to_go(public_ics):
+    params, discount, t = PlantParameters(), 0.99, 20
+    u0, w0 = initial_state(public_ics[:1], params)
+    sigma = np.random.default_rng(2).uniform(0.1, 0.9, (1, 60))
+    whole = rollout(u0, w0, sigma, params, discount, costate_path=True)
+    tail = rollout(whole.u[:, t], whole.w[:, t], sigma[:, t:], params, discount)
+    np.testing.assert_allclose(whole.costates[:, t] / discount**t, tail.costate, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(whole.costate, rollout(u0, w0, sigma, params, discount).costate, rtol=1e-12)

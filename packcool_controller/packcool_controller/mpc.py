@@ -87,3 +87,37 @@ class MPCPolicy:
         sigma = self.plans[:, self.since_plan].copy()
         self.since_plan += 1
         return sigma
+
+
+class LookaheadPolicy:
+    """The cheapest model-predictive law: each step, hold sigma = 0 and sigma = 1 for ``hold`` steps on the
+    model and apply the one with the better discounted return (plus gamma^hold V at the end, V a critic).
+
+    No optimiser and no plan; what it costs is 2 x hold model steps per plant and control step.
+    """
+
+    name = "lookahead"
+
+    def __init__(self, params: PlantParameters, hold: int = 30, gamma: float = 0.99, critic=None,
+                 reward_scale: float = 0.01) -> None:
+        if isinstance(hold, bool) or not isinstance(hold, (int, np.integer)) or hold < 1:
+            raise ValueError(f"lookahead hold must be an integer >= 1, got {hold!r}")
+        self.params, self.hold, self.gamma = params, int(hold), float(gamma)
+        self.critic, self.reward_scale = critic, float(reward_scale)
+
+    def reset(self, batch_size: int) -> None:
+        pass
+
+    def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+        u, w = np.atleast_2d(np.asarray(u, dtype=np.float64)), np.atleast_2d(np.asarray(w, dtype=np.float64))
+        batch = len(u)
+        sigma = np.repeat(np.array([0.0, 1.0]), batch)[:, None] * np.ones((1, self.hold))
+        branch = rollout(np.tile(u, (2, 1)), np.tile(w, (2, 1)), sigma, self.params, self.gamma, gradient=False)
+        value = -branch.cost
+        if self.critic is not None:
+            import torch
+
+            with torch.no_grad():
+                end = torch.from_numpy(np.concatenate([branch.u[:, -1], branch.w[:, -1]], axis=1))
+                value = value + self.gamma ** self.hold * self.critic(end).numpy() / self.reward_scale
+        return (value[batch:] > value[:batch]).astype(np.float64)

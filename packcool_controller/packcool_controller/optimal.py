@@ -140,12 +140,20 @@ def _forward_one(sigma, us, ws, weights, D, R, U, k, linear, dt, dx, exact, tol,
 
 
 @numba.njit(cache=True, nogil=True)
-def _backward_one(sigma, us, ws, weights, grad_sigma, costate, D, R, U, k, linear, dt, dx, exact):
-    """Adjoint pass of one plant: d cost / d sigma[t] into grad_sigma, d cost / d (u0, w0) into costate."""
+def _backward_one(sigma, us, ws, weights, grad_sigma, costates, D, R, U, k, linear, dt, dx, exact):
+    """Adjoint pass of one plant: d cost / d sigma[t] into grad_sigma, d cost / d (u_t, w_t) into costates[t].
+
+    costates has T+1 rows (the whole costate path) or one row (only t = 0 is kept).
+    """
     n = us.shape[1]
+    whole_path = costates.shape[0] > 1
     buffers = np.zeros((4, n))
     gu, gw, gu_previous, gw_previous = buffers[0], buffers[1], buffers[2], buffers[3]
     for t in range(sigma.shape[0] - 1, -1, -1):
+        if whole_path:                      # the cost from state t+1 on excludes step t's own cost
+            for i in range(n):
+                costates[t + 1, i] = gu[i]
+                costates[t + 1, n + i] = gw[i]
         for i in range(n):
             gu[i] += 2.0 * weights[t] * dx * us[t + 1, i]
         grad_sigma[t] = _adjoint_step(us[t], ws[t], us[t + 1], sigma[t], gu, gw, gu_previous, gw_previous,
@@ -153,18 +161,18 @@ def _backward_one(sigma, us, ws, weights, grad_sigma, costate, D, R, U, k, linea
         gu, gu_previous = gu_previous, gu
         gw, gw_previous = gw_previous, gw
     for i in range(n):
-        costate[i] = gu[i]
-        costate[n + i] = gw[i]
+        costates[0, i] = gu[i]
+        costates[0, n + i] = gw[i]
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
-def _cost_gradient_batch(sigma, us, ws, weights, costs, converged, grad_sigma, costate,
+def _cost_gradient_batch(sigma, us, ws, weights, costs, converged, grad_sigma, costates,
                          D, R, U, k, linear, dt, dx, exact, tol, max_iter, with_gradient):
     for p in numba.prange(sigma.shape[0]):
         costs[p], converged[p] = _forward_one(sigma[p], us[p], ws[p], weights, D, R, U, k, linear, dt, dx, exact,
                                               tol, max_iter)
         if with_gradient:
-            _backward_one(sigma[p], us[p], ws[p], weights, grad_sigma[p], costate[p], D, R, U, k, linear, dt, dx,
+            _backward_one(sigma[p], us[p], ws[p], weights, grad_sigma[p], costates[p], D, R, U, k, linear, dt, dx,
                           exact)
 
 
@@ -174,10 +182,15 @@ class Rollout:
 
     cost: np.ndarray          # (B,) sum_t weight_t dx |u(t+1)|^2 (minus the weighted cumulative reward)
     grad_sigma: np.ndarray    # (B, T) d cost / d sigma[t]
-    costate: np.ndarray       # (B, 2 nx) d cost / d concat(u0, w0)
+    costates: np.ndarray      # (B, T+1 or 1, 2 nx) d cost / d concat(u_t, w_t) (row 0: the initial state)
     u: np.ndarray             # (B, T+1, nx)
     w: np.ndarray             # (B, T+1, nx)
     converged: np.ndarray     # (B,) every Newton solve converged
+
+    @property
+    def costate(self) -> np.ndarray:
+        """(B, 2 nx) d cost / d concat(u0, w0): minus the value gradient at the initial state."""
+        return self.costates[:, 0]
 
 
 def plant_scalars(params: PlantParameters) -> tuple:
@@ -186,8 +199,9 @@ def plant_scalars(params: PlantParameters) -> tuple:
 
 
 def rollout(u0: np.ndarray, w0: np.ndarray, sigma: np.ndarray, params: PlantParameters,
-            discount: float = 1.0, gradient: bool = True) -> Rollout:
-    """Forward pass (and adjoint pass) of (B, nx) states under (B, T) schedules with cost weights discount^t."""
+            discount: float = 1.0, gradient: bool = True, costate_path: bool = False) -> Rollout:
+    """Forward pass (and adjoint pass) of (B, nx) states under (B, T) schedules with cost weights discount^t;
+    ``costate_path`` keeps the costate at every step, not only at t = 0."""
     u0, w0 = np.atleast_2d(np.asarray(u0, dtype=np.float64)), np.atleast_2d(np.asarray(w0, dtype=np.float64))
     sigma = np.ascontiguousarray(np.atleast_2d(np.asarray(sigma, dtype=np.float64)))
     batch, steps = sigma.shape
@@ -201,11 +215,11 @@ def rollout(u0: np.ndarray, w0: np.ndarray, sigma: np.ndarray, params: PlantPara
     weights = discount ** np.arange(steps, dtype=np.float64)
     costs, converged = np.empty(batch), np.empty(batch, dtype=np.bool_)
     grad_sigma = np.zeros((batch, steps))
-    costate = np.zeros((batch, 2 * params.nx))
+    costates = np.zeros((batch, steps + 1 if costate_path else 1, 2 * params.nx))
     D, R, U, k, linear, dt, dx, exact, tol, max_iter = plant_scalars(params)
-    _cost_gradient_batch(sigma, us, ws, weights, costs, converged, grad_sigma, costate,
+    _cost_gradient_batch(sigma, us, ws, weights, costs, converged, grad_sigma, costates,
                          D, R, U, k, linear, dt, dx, exact, tol, max_iter, gradient)
-    return Rollout(costs, grad_sigma, costate, us, ws, converged)
+    return Rollout(costs, grad_sigma, costates, us, ws, converged)
 
 
 # --------------------------------------------------------------------------------------------
