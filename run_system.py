@@ -125,6 +125,8 @@ class SystemLauncher:
             sim["rate"] = float(args.rate)
         if args.train:
             sim["command_timeout"] = 300.0   # the trainer pauses to update; its lockstep is the safety here
+        elif args.policy == "mpc" and args.mode == "lockstep":
+            sim["command_timeout"] = 10.0    # a re-plan takes 0.1-0.5 s on a loaded 2-core machine
         if not args.no_record:
             self.start("recorder", self.node_command("packcool_bag.recorder_node", None,
                                                      {"bag_path": str(self.run_dir / "bag")}))

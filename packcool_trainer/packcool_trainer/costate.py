@@ -30,22 +30,29 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from packcool_controller.checkpoint import save_checkpoint
+from packcool_controller.checkpoint import load_checkpoint, save_checkpoint
 from packcool_controller.networks import Critic, default_normalisation
 from packcool_controller.optimal import optimise_schedule, rollout, schedule_cost
-from packcool_controller.policies import PIPolicy
+from packcool_controller.policies import PIPolicy, greedy_sigma
 from packcool_sim.config import load_plant
-from packcool_sim.plant import PlantParameters, Stepper, initial_state, sample_coefficients
+from packcool_sim.plant import PlantParameters, Stepper, coolant_gradient, initial_state, sample_coefficients
 
 GAMMA = 0.99            # the trainer's discount per step (TrainConfig.gamma)
 REWARD_SCALE = 0.01     # the trainer's critic units (TrainConfig.reward_scale)
 
 
-def sample_start(rng: np.random.Generator, params: PlantParameters, stepper: Stepper) -> tuple[np.ndarray, np.ndarray]:
-    """A random IC advanced by up to 600 steps of PI or of random sigma in {0, 1} held 5-100 steps."""
+def sample_start(rng: np.random.Generator, params: PlantParameters, stepper: Stepper,
+                 behaviour: Critic | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A random IC advanced by up to 600 steps of PI or of random sigma in {0, 1} held 5-100 steps, or
+    (half of the time, when a behaviour critic is given) of that critic's greedy law: the states the
+    greedy law visits, where a critic fitted on optimal trajectories alone is wrong (DAgger-like)."""
     u, w = initial_state(sample_coefficients(rng, params)[None], params)
     steps = int(rng.integers(0, 600))
-    if rng.random() < 0.5:
+    if behaviour is not None and rng.random() < 0.5:
+        for _ in range(steps):
+            observation = torch.from_numpy(np.concatenate([u, w], axis=1))
+            u, w, _ = stepper.step(u, w, greedy_sigma(behaviour, observation, params).detach().numpy())
+    elif rng.random() < 0.5:
         controller = PIPolicy(params.dt)
         controller.reset(1)
         for _ in range(steps):
@@ -97,19 +104,20 @@ def solve_trajectory(u0: np.ndarray, w0: np.ndarray, params: PlantParameters, ho
 
 
 def generate(out: Path, trajectories: int, seed: int, params: PlantParameters, horizon: int = 600, keep: int = 200,
-             stride: int = 4, iterations: int = 80) -> None:
+             stride: int = 4, iterations: int = 80, behaviour: Path | None = None) -> None:
     """Solve ``trajectories`` problems, one file each under out/data (existing files are kept: resumable)."""
     from tqdm import tqdm
 
     data = out / "data"
     data.mkdir(parents=True, exist_ok=True)
     stepper = Stepper(params)
+    critic = load_checkpoint(behaviour).critic if behaviour is not None else None
     for index in tqdm(range(trajectories), desc="costate", unit="trajectory", file=sys.stderr):
         path = data / f"trajectory-{seed}-{index:05d}.npz"
         if path.is_file():
             continue
         rng = np.random.default_rng([seed, index])
-        u0, w0 = sample_start(rng, params, stepper)
+        u0, w0 = sample_start(rng, params, stepper, critic)
         sample = solve_trajectory(u0, w0, params, horizon, keep, stride, iterations, stepper)
         temporary = path.with_suffix(".tmp.npz")
         np.savez(temporary, **sample)
@@ -130,11 +138,16 @@ def load_data(out: Path) -> dict[str, torch.Tensor]:
 
 
 def fit(out: Path, checkpoint: Path, params: PlantParameters, epochs: int = 300, gradient_weight: float = 1.0,
-        residual_weight: float = 0.0, seed: int = 0, batch_size: int = 256) -> dict[str, float]:
-    """Sobolev fit (value + gradient, optional HJB residual) of a fresh Critic; writes the checkpoint."""
+        residual_weight: float = 0.0, seed: int = 0, batch_size: int = 256, switch_weight: float = 1.0) -> dict[str, float]:
+    """Sobolev fit (value + gradient + switching function, optional HJB residual) of a fresh Critic.
+
+    The switching term fits grad_W V . B W, the one projection of the gradient the greedy law reads:
+    a gradient accurate to 7% in the mean can still get its sign wrong a quarter of the time.
+    """
     from packcool_trainer.hjb import hjb_losses
 
     torch.manual_seed(seed)
+    torch.set_num_threads(1)        # small batches: threads only contend
     data = load_data(out)
     count = len(data["value"])
     generator = torch.Generator().manual_seed(seed)
@@ -142,25 +155,30 @@ def fit(out: Path, checkpoint: Path, params: PlantParameters, epochs: int = 300,
     validation, training = order[: count // 10], order[count // 10:]
     centre, scale = default_normalisation(params)
     critic = Critic(2 * params.nx, [64, 64], centre, scale)
+    nx = params.nx
+    data["switch"] = (data["gradient"][:, nx:] * coolant_gradient(data["observation"][:, nx:], params)).sum(dim=-1)
     value_scale = data["value"][training].var()
     gradient_scale = data["gradient"][training].square().mean()
+    switch_scale = data["switch"][training].square().mean()
     optimizer = torch.optim.Adam(critic.parameters(), lr=1e-3)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, epochs)
 
-    def losses(rows: torch.Tensor, graph: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    def losses(rows: torch.Tensor, graph: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         observation = data["observation"][rows].clone().requires_grad_(True)
         value = critic(observation)
         (gradient,) = torch.autograd.grad(value.sum(), observation, create_graph=graph)
         value_loss = (value - data["value"][rows]).square().mean() / value_scale
         gradient_loss = (gradient - data["gradient"][rows]).square().mean() / gradient_scale
-        return value_loss, gradient_loss
+        switch = (gradient[:, nx:] * coolant_gradient(observation[:, nx:].detach(), params)).sum(dim=-1)
+        switch_loss = (switch - data["switch"][rows]).square().mean() / switch_scale
+        return value_loss, gradient_loss, switch_loss
 
     start = time.time()
     for epoch in range(epochs):
         permutation = training[torch.randperm(len(training), generator=generator)]
         for batch in permutation.split(batch_size):
-            value_loss, gradient_loss = losses(batch, True)
-            loss = value_loss + gradient_weight * gradient_loss
+            value_loss, gradient_loss, switch_loss = losses(batch, True)
+            loss = value_loss + gradient_weight * gradient_loss + switch_weight * switch_loss
             if residual_weight > 0.0:
                 residual = hjb_losses(critic, data["observation"][batch], data["reward"][batch], params, GAMMA,
                                       residual_scale=100.0)
@@ -170,13 +188,15 @@ def fit(out: Path, checkpoint: Path, params: PlantParameters, epochs: int = 300,
             optimizer.step()
         schedule.step()
         if epoch % 25 == 0 or epoch == epochs - 1:
-            value_loss, gradient_loss = losses(validation, False)
+            value_loss, gradient_loss, switch_loss = losses(validation, False)
             print(f"epoch {epoch:4d}: validation value {value_loss.item():.4f} gradient {gradient_loss.item():.4f} "
+                  f"switch {switch_loss.item():.4f} "
                   f"({time.time() - start:.0f} s)", file=sys.stderr, flush=True)
-    value_loss, gradient_loss = losses(validation, False)
+    value_loss, gradient_loss, switch_loss = losses(validation, False)
     report = {"states": count, "validation_value_nmse": value_loss.item(),
-              "validation_gradient_nmse": gradient_loss.item(), "epochs": epochs,
-              "gradient_weight": gradient_weight, "residual_weight": residual_weight, "seconds": time.time() - start}
+              "validation_gradient_nmse": gradient_loss.item(), "validation_switch_nmse": switch_loss.item(),
+              "epochs": epochs, "gradient_weight": gradient_weight, "switch_weight": switch_weight,
+              "residual_weight": residual_weight, "seconds": time.time() - start}
     save_checkpoint(checkpoint, algorithm="hjb-vi", plant=params, critic=critic, actor=None, steps=0, seed=seed,
                     action_std=0.0, reward_scale=REWARD_SCALE, extra={"costate_fit": report})
     return report
@@ -191,18 +211,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--horizon", type=int, default=600, help="generate: steps of each discounted problem")
     parser.add_argument("--iterations", type=int, default=80, help="generate: L-BFGS-B iterations per start")
+    parser.add_argument("--behaviour", type=Path, help="generate: also start from states this critic's greedy law visits")
     parser.add_argument("--checkpoint", type=Path, help="fit: checkpoint to write (default out/critic.pt)")
     parser.add_argument("--epochs", type=int, default=300)
     parser.add_argument("--gradient-weight", type=float, default=1.0)
+    parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--switch-weight", type=float, default=1.0, help="weight of the switching-function error")
     parser.add_argument("--residual-weight", type=float, default=0.0, help="weight of the HJB residual (0: data only)")
     args = parser.parse_args(argv)
     try:
         params = load_plant(args.config)
         if args.command == "generate":
-            generate(args.out, args.trajectories, args.seed, params, args.horizon, iterations=args.iterations)
+            generate(args.out, args.trajectories, args.seed, params, args.horizon, iterations=args.iterations,
+                     behaviour=args.behaviour)
         else:
             report = fit(args.out, args.checkpoint or args.out / "critic.pt", params, args.epochs,
-                         args.gradient_weight, args.residual_weight, args.seed)
+                         args.gradient_weight, args.residual_weight, args.seed, args.batch_size, args.switch_weight)
             print(json.dumps(report))
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
