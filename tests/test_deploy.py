@@ -264,7 +264,9 @@ DEPLOYED = [name for name in POLICY_NAMES if name != "constant"] + ["constant"]
 def test_policy_on_a_foreign_plant_in_lockstep_and_realtime(policy, plant_node, processes):
     node, executor = plant_node
     plant = node.plant
-    processes.start("controller", controller_command(node.get_namespace(), f"policy:={policy}"))
+    # mpc re-plans within this plant's 0.5 s watchdog and 50 Hz realtime budget on a loaded 2-core machine
+    light = ["mpc_horizon:=50", "mpc_iterations:=10"] if policy == "mpc" else []
+    processes.start("controller", controller_command(node.get_namespace(), f"policy:={policy}", *light))
     assert run_until(executor, node.listened, 90), processes.log("controller")
     episodes = {}
     for mode, seed in (("lockstep", LOCKSTEP_SEED), ("realtime", REALTIME_SEED)):

@@ -43,6 +43,11 @@ class ControllerNode(Node):
         self.constant_sigma = declare(self, "constant_sigma", 0.18, "sigma of the constant policy", (0.0, 1.0))
         self.kp = declare(self, "kp", 1.0, "PI proportional gain", (-1e6, 1e6))
         self.ki = declare(self, "ki", 10.0, "PI integral gain", (-1e6, 1e6))
+        self.mpc_options = {"horizon": declare(self, "mpc_horizon", 200, "mpc: steps planned ahead", (1, 100000)),
+                            "replan_interval": declare(self, "mpc_replan_interval", 10, "mpc: steps between re-plans",
+                                                       (1, 100000)),
+                            "iterations": declare(self, "mpc_iterations", 30, "mpc: L-BFGS-B iterations per re-plan",
+                                                  (1, 100000))}
         if self.policy_name not in POLICY_NAMES:
             raise NodeConfigError(f"parameter policy must be one of {POLICY_NAMES}, got {self.policy_name!r}")
         self.loaded = None
@@ -76,7 +81,7 @@ class ControllerNode(Node):
 
     def _build(self, plant: PlantParameters, grid: np.ndarray | None) -> Policy:
         return make_policy(self.policy_name, plant, self.loaded, grid=grid, constant_sigma=self.constant_sigma,
-                           kp=self.kp, ki=self.ki)
+                           kp=self.kp, ki=self.ki, mpc_options=self.mpc_options)
 
     def _adopt(self, plant: ReportedPlant) -> str | None:
         """Rebuild the policy for a plant seen for the first time; the reason if its description is invalid."""

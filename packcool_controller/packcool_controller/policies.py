@@ -19,7 +19,7 @@ from packcool_controller.checkpoint import POLICY_ALGORITHMS, Checkpoint, Checkp
 from packcool_controller.networks import Critic
 from packcool_sim.plant import PlantParameters, coolant_gradient
 
-POLICY_NAMES = ("hjbppo", "hjb-greedy", "ppo", "hjb-vi", "constant", "pi", "bang-bang")
+POLICY_NAMES = ("hjbppo", "hjb-greedy", "ppo", "hjb-vi", "constant", "pi", "bang-bang", "mpc")
 
 
 class Policy(Protocol):
@@ -195,13 +195,14 @@ class HJBGreedyPolicy:
 
 def make_policy(name: str, plant: PlantParameters, checkpoint: str | Path | Checkpoint | None = None, *,
                 grid: np.ndarray | None = None, constant_sigma: float = 0.18, kp: float = 1.0,
-                ki: float = 10.0) -> Policy:
+                ki: float = 10.0, mpc_options: dict | None = None) -> Policy:
     """Build the controller ``name`` for the plant it controls.
 
     ``plant``: the controlled plant (its nx, dt, D, R, U, k); ``grid``: its states' node positions
     (default plant.x). Learned policies take ``checkpoint`` (a path, a loaded Checkpoint, or None for
     the shipped one), refused when of another algorithm (checkpoint.POLICY_ALGORITHMS), and map the
-    plant's states onto the checkpoint's grid themselves.
+    plant's states onto the checkpoint's grid themselves; mpc models ``plant`` and takes MPCPolicy's
+    keyword arguments (horizon, replan_interval, ...) from ``mpc_options``.
     """
     if name == "constant":
         return ConstantPolicy(constant_sigma)
@@ -209,6 +210,10 @@ def make_policy(name: str, plant: PlantParameters, checkpoint: str | Path | Chec
         return PIPolicy(plant.dt, kp=kp, ki=ki)
     if name == "bang-bang":
         return BangBangPolicy()
+    if name == "mpc":
+        from packcool_controller.mpc import MPCPolicy
+
+        return MPCPolicy(plant, **(mpc_options or {}))
     if name in POLICY_ALGORITHMS:
         if isinstance(checkpoint, Checkpoint):
             loaded = check_algorithm(checkpoint, name)
