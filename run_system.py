@@ -51,9 +51,11 @@ class ArgumentParser(argparse.ArgumentParser):
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    from packcool_controller.names import ALGORITHMS, POLICY_NAMES
+
     parser = ArgumentParser(description="Run simulator + controller + recorder over ROS 2.")
     parser.add_argument("--policy", default="hjbppo",
-                        choices=["hjbppo", "hjb-greedy", "ppo", "hjb-vi", "constant", "pi", "bang-bang", "mpc"])
+                        choices=POLICY_NAMES)
     parser.add_argument("--checkpoint", help="checkpoint for a learned policy (default: the shipped one)")
     parser.add_argument("--episodes", type=int, default=1, help="episodes to run (default 1)")
     parser.add_argument("--seed", type=int, default=0, help="episode k starts from the IC drawn with seed + k")
@@ -61,7 +63,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--rate", type=float, help="realtime: steps per second at real-time factor 1 (default 1/dt)")
     parser.add_argument("--real-time-factor", type=float, default=1.0)
     parser.add_argument("--no-record", action="store_true", help="do not start the recorder")
-    parser.add_argument("--train", choices=["ppo", "hjb-vi", "hjbppo"], help="run the trainer node instead of a controller")
+    parser.add_argument("--train", choices=ALGORITHMS, help="run the trainer node instead of a controller")
     parser.add_argument("--train-steps", type=int, default=20480, help="with --train: timesteps to train")
     parser.add_argument("--train-out", type=Path, help="with --train: the trainer's folder (default RUN/training)")
     parser.add_argument("--resume", action="store_true", help="with --train: continue from TRAIN_OUT/checkpoint.pt")

@@ -91,7 +91,8 @@ def main() -> None:
     print()
     print("| measure | packcool | dense baseline (paper's method) | speed-up |")
     print("|---|---|---|---|")
-    print(f"| single-plant step (stepper call) | {single * 1e6:.1f} us | {dense_time * 1e6:.0f} us | {dense_time / single:.0f}x |")
+    print(f"| single-plant step (stepper call) | {single * 1e6:.1f} us | {dense_time * 1e6:.0f} us "
+          f"| {dense_time / single:.0f}x |")
     print(f"| single-plant gymnasium env.step | {env_time * 1e6:.1f} us | - | {dense_time / env_time:.0f}x |")
     for batch, (rate, iterations) in batched.items():
         print(f"| batched env-steps/s, B = {batch} | {rate:,.0f} /s | {1 / dense_time:,.0f} /s | "

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from packcool_ros.processes import NodeProcesses, node_command
 
 REPO = Path(__file__).resolve().parent.parent
@@ -118,7 +119,6 @@ def main() -> None:
     os.environ.setdefault("ROS_DOMAIN_ID", "43")
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     import rclpy
-
     from rclpy.signals import SignalHandlerOptions
 
     from packcool_ros.ros_common import NODE_OPTIONS

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import torch
+
 from packcool_sim.config import load_plant
 from packcool_trainer.config import TrainConfig
 from packcool_trainer.train import train

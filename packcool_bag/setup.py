@@ -16,5 +16,6 @@ setup(
     maintainer_email="dev@packcool.org",
     description="MCAP recorder node and bag tools.",
     license="Apache-2.0",
-    entry_points={"console_scripts": ["packcool-bag = packcool_bag.cli:main", "packcool-recorder = packcool_bag.recorder_node:main"]},
+    entry_points={"console_scripts": ["packcool-bag = packcool_bag.cli:main",
+                                      "packcool-recorder = packcool_bag.recorder_node:main"]},
 )

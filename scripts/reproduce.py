@@ -33,8 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
+from packcool_controller.names import ALGORITHMS
+
 REPO = Path(__file__).resolve().parent.parent
-ALGORITHMS = ("ppo", "hjb-vi", "hjbppo")
 LABELS = {"ppo": "PPO", "hjb-vi": "HJB value iteration", "hjbppo": "HJBPPO"}
 
 
@@ -156,7 +157,10 @@ def figures(out: Path, seeds: int) -> None:
                 docs / "validation_curves.png")
 
     ics = load_initial_conditions(REPO / "tests" / "data" / "ics_public.npz")
-    score = lambda name, checkpoint: evaluate_policy(make_policy(name, params, checkpoint), ics, params).mean
+
+    def score(name: str, checkpoint: Path) -> float:
+        return evaluate_policy(make_policy(name, params, checkpoint), ics, params).mean
+
     report: dict[str, dict] = {"validation_references": references}
     for algorithm in ALGORITHMS:
         final = {s: score(algorithm, run_dir(out, algorithm, s) / "final.pt") for s in finished_runs[algorithm]}
@@ -185,7 +189,10 @@ def validation_references(params) -> dict[str, float]:
     from packcool_controller.policies import make_policy
 
     validation = validation_coefficients(params)
-    score = lambda name: evaluate_policy(make_policy(name, params), validation, params).mean
+
+    def score(name: str) -> float:
+        return evaluate_policy(make_policy(name, params), validation, params).mean
+
     return {"PI": score("pi"), "bang-bang": score("bang-bang"), "best constant": score("constant")}
 
 
@@ -249,7 +256,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, help="runs folder (default runs/reproduce, or runs/pretrained for --recipe shipped)")
     parser.add_argument("--recipe", choices=("paper", "shipped"), default="paper")
     parser.add_argument("--figures-only", action="store_true")
-    parser.add_argument("--ship", action="store_true", help="copy the best seed (held-out validation ICs) to packcool_controller/pretrained")
+    parser.add_argument("--ship", action="store_true",
+                        help="copy the best seed (held-out validation ICs) to packcool_controller/pretrained")
     args = parser.parse_args()
     shipped = args.recipe == "shipped"
     out = args.out or REPO / "runs" / ("pretrained" if shipped else "reproduce")

@@ -18,6 +18,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+
 from packcool_controller.evaluate import evaluate_policy, load_initial_conditions
 from packcool_controller.policies import make_policy
 from packcool_sim.config import load_plant

@@ -16,7 +16,6 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,12 +24,12 @@ from diagnostic_msgs.msg import DiagnosticArray
 from packcool_msgs.msg import CoolingCommand, PackState
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from ros_util import REPO, Processes, spin_until
 
 from packcool_controller.checkpoint import PRETRAINED_DIR, CheckpointError, load_checkpoint
 from packcool_controller.policies import POLICY_NAMES, HJBGreedyPolicy, ReportedPlant, make_policy
-from packcool_sim.plant import PlantParameters
 from packcool_ros.ros_common import COMMAND_QOS, DIAGNOSTICS_QOS, STATE_QOS
-from ros_util import REPO, Processes, spin_until
+from packcool_sim.plant import PlantParameters
 
 LOCKSTEP_SEED, REALTIME_SEED = 12, 11
 REALTIME_SPEEDUP = 4.0       # 200 steps per wall second for dt = 0.02
@@ -321,9 +320,11 @@ def test_controller_answers_each_step_once_and_warns_while_rejecting(ros_node, p
     processes.start("controller", controller_command(namespace, "policy:=hjb-greedy", "plant.dt:=0.02"))
     assert spin_until(ros_node, lambda: publisher.get_subscription_count() > 0 and ros_node.count_publishers(
         f"{namespace}/cooling_command") > 0, 90), processes.log("controller")
-    state = lambda episode, step, **changes: PackState(**({"episode": episode, "step": step, "dt": 0.02, "dx": 0.01,
-                                                           "u": [0.5] * 101, "w": [-4.0] * 101,
-                                                           "plant_parameters": [0.01, 2.0, -4.0, 0.1]} | changes))
+
+    def state(episode: int, step: int, **changes) -> PackState:
+        return PackState(**({"episode": episode, "step": step, "dt": 0.02, "dx": 0.01, "u": [0.5] * 101,
+                             "w": [-4.0] * 101, "plant_parameters": [0.01, 2.0, -4.0, 0.1]} | changes))
+
     for message in (state(0, 0), state(0, 1), state(0, 1), state(0, 0), state(0, 2), state(1, 0)):
         publisher.publish(message)
     assert spin_until(ros_node, lambda: len(commands) >= 4, 30)

@@ -19,6 +19,8 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from packcool_msgs.msg import CoolingCommand, EpisodeSummary, PackState
 from rclpy.duration import Duration
+from ros_util import REPO, Processes, node_command, spin_until
+from test_bag import write_bag
 
 from packcool_bag.cli import main as bag_main
 from packcool_bag.reader import read_episodes
@@ -27,8 +29,6 @@ from packcool_controller.evaluate import evaluate_policy
 from packcool_controller.policies import PIPolicy
 from packcool_ros.ros_common import COMMAND_SUBSCRIPTION_QOS, DIAGNOSTICS_QOS, LATCHED_QOS, STATE_QOS
 from packcool_sim.plant import PlantParameters, sample_coefficients
-from ros_util import REPO, Processes, node_command, spin_until
-from test_bag import write_bag
 
 FLOOD_RATE = 6000.0      # commands per second asked of the flooding process
 MIN_FLOOD_RATE = 5000.0  # what it must reach for the test to count

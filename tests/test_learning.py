@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from torch import nn
+
 from packcool_controller.checkpoint import load_checkpoint
 from packcool_controller.evaluate import evaluate_policy, load_initial_conditions
 from packcool_controller.mlp_math import FlatMLP
@@ -16,7 +18,6 @@ from packcool_trainer.hjb import HJBLoss, greedy_actions, physics_terms
 from packcool_trainer.ppo import actor_loss_and_mean_gradient, clipped_surrogate, gaussian_log_prob
 from packcool_trainer.rollout import RolloutBuffer, RolloutSamples, generalized_advantage_estimate, minibatches
 from packcool_trainer.train import Trainer, train
-from torch import nn
 
 
 def test_gae_hand_computed():

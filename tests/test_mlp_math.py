@@ -9,6 +9,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from torch import nn
+
 from packcool_controller.mlp_math import FlatMLP
 from packcool_controller.networks import Actor, Critic, default_normalisation
 from packcool_sim.plant import PlantParameters
@@ -17,7 +19,6 @@ from packcool_trainer.config import TrainConfig
 from packcool_trainer.hjb import HJBLoss, anchor_state, physics_terms
 from packcool_trainer.ppo import actor_loss_and_mean_gradient, gaussian_log_prob
 from packcool_trainer.rollout import RolloutSamples
-from torch import nn
 
 PARAMS = PlantParameters(nx=11, fourier_modes=4)
 

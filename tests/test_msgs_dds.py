@@ -11,7 +11,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rclpy
-
 from packcool_msgs.msg import CheckpointAnnouncement, CoolingCommand, EpisodeSummary, PackState, TrainingStats
 from packcool_msgs.srv import ResetEpisode
 

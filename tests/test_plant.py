@@ -6,8 +6,16 @@ import numpy as np
 import pytest
 
 from packcool_sim.config import ConfigError, load_plant, read_parameters
-from packcool_sim.plant import (PlantConfigError, PlantParameters, Stepper, dynamics, initial_state, laplacian,
-                                reward, transition)
+from packcool_sim.plant import (
+    PlantConfigError,
+    PlantParameters,
+    Stepper,
+    dynamics,
+    initial_state,
+    laplacian,
+    reward,
+    transition,
+)
 
 # Documented difference between the exact inlet (default) and the authors' inlet row over 300 steps,
 # max abs over the 4 ICs and the stored steps of the trimmed file (README, "Inlet"): sequence -> (u, w).

@@ -7,6 +7,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+
 from packcool_controller.evaluate import evaluate_policy, load_initial_conditions
 from packcool_controller.policies import make_policy
 from packcool_sim.lumped import LumpedPack

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import importlib.util
 
+from ros_util import REPO
+
 from packcool_sim.plant import PlantParameters
 from packcool_trainer.config import TrainConfig
 from packcool_trainer.train import train
-from ros_util import REPO
 
 
 def test_a_run_finished_at_fewer_steps_is_not_finished(tmp_path):

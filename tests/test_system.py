@@ -7,20 +7,19 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from packcool_msgs.msg import CoolingCommand, EpisodeSummary, PackState
+from ros_util import REPO, Processes, node_command, spin_until
 
 from packcool_bag.reader import read_episodes
 from packcool_controller.evaluate import evaluate_policy
 from packcool_controller.policies import PIPolicy
-from packcool_sim.plant import PlantParameters, sample_coefficients
 from packcool_ros.ros_common import COMMAND_QOS, DIAGNOSTICS_QOS, LATCHED_QOS, STATE_QOS
-from ros_util import REPO, Processes, node_command, spin_until
+from packcool_sim.plant import PlantParameters, sample_coefficients
 
 
 @pytest.fixture(scope="module")
@@ -248,7 +247,7 @@ def test_several_sims_side_by_side_and_trainer_sees_every_transition_once(ros_no
         processes.start(f"sim{ns[1:]}", node_command("packcool_sim.sim_node", ns, "command_timeout:=300.0",
                                                      f"clock_topic:={ns}/clock", node_file="sim.yaml"))
     # the test's own listeners must be matched before the trainer starts the episodes, or they miss the first states
-    assert spin_until(ros_node, lambda: all(l.subscriptions[0].get_publisher_count() > 0 for l in listeners), 60)
+    assert spin_until(ros_node, lambda: all(each.subscriptions[0].get_publisher_count() > 0 for each in listeners), 60)
     time.sleep(1.0)
     out = tmp_path / "training"
     trainer = processes.start("trainer", node_command(

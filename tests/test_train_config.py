@@ -10,11 +10,12 @@ import sys
 
 import pytest
 import torch
+from ros_util import REPO
+
 from packcool_sim.plant import PlantParameters
 from packcool_trainer.config import TrainConfig, add_config_arguments, config_fields, config_from_arguments, flag
 from packcool_trainer.rollout import minibatches
 from packcool_trainer.train import Trainer, main
-from ros_util import REPO
 
 
 def changed_values() -> dict[str, object]:
@@ -29,7 +30,7 @@ def changed_values() -> dict[str, object]:
         elif kind is bool:
             values[item.name] = not default
         elif kind is int:
-            values[item.name] = default + 2 if item.name not in ("horizon", "n_envs") else {"horizon": 512, "n_envs": 4}[item.name]
+            values[item.name] = {"horizon": 512, "n_envs": 4}.get(item.name, default + 2)
         elif kind is float:
             values[item.name] = round(default * 0.5 + 0.01, 6) if item.name not in ("gamma", "gae_lambda") else 0.9
         elif kind is str:

@@ -8,8 +8,9 @@ import json
 import subprocess
 import sys
 
-from packcool_controller.checkpoint import load_checkpoint
 from ros_util import REPO
+
+from packcool_controller.checkpoint import load_checkpoint
 
 
 def run_system(*arguments: str, timeout: float = 400.0) -> subprocess.CompletedProcess:

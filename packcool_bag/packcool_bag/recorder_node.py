@@ -28,8 +28,19 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosgraph_msgs.msg import Clock
 
 from packcool_bag.typestore import packcool_typestore
-from packcool_ros.ros_common import (CLOCK_QOS, COMMAND_QOS, COMMAND_SUBSCRIPTION_QOS, DIAGNOSTICS_QOS, LATCHED_QOS,
-                                     NODE_OPTIONS, STATE_QOS, NodeConfigError, declare, drain, run_node)
+from packcool_ros.ros_common import (
+    CLOCK_QOS,
+    COMMAND_QOS,
+    COMMAND_SUBSCRIPTION_QOS,
+    DIAGNOSTICS_QOS,
+    LATCHED_QOS,
+    NODE_OPTIONS,
+    STATE_QOS,
+    NodeConfigError,
+    declare,
+    drain,
+    run_node,
+)
 
 # relative topic name -> (message class, ROS type name, QoS the publishers offer)
 TOPICS = {

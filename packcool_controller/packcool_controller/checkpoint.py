@@ -16,12 +16,12 @@ from typing import Any
 
 import torch
 
+from packcool_controller.names import ALGORITHMS
 from packcool_controller.networks import Actor, Critic
 from packcool_sim.plant import PlantConfigError, PlantParameters
 
 FORMAT = "packcool-checkpoint"
 VERSION = 1
-ALGORITHMS = ("ppo", "hjb-vi", "hjbppo")
 PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
 # The checkpoint algorithms each learned policy runs. An actor policy runs its own algorithm's
 # networks only (an hjbppo file must not score as ppo). hjb-greedy needs only a critic, so it takes
@@ -95,8 +95,7 @@ def _require(condition: bool, path: Path, message: str) -> None:
         raise CheckpointError(f"{path}: {message}")
 
 
-def load_checkpoint(path: str | Path, expect_algorithm: str | tuple[str, ...] | None = None,
-                    need_actor: bool = False) -> Checkpoint:
+def load_checkpoint(path: str | Path, expect_algorithm: str | tuple[str, ...] | None = None) -> Checkpoint:
     """Load and validate; every failure is a CheckpointError with a one-line message."""
     path = Path(path)
     if not path.is_file():
@@ -131,7 +130,6 @@ def load_checkpoint(path: str | Path, expect_algorithm: str | tuple[str, ...] | 
     except (KeyError, TypeError, ValueError, RuntimeError, PlantConfigError) as error:
         first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
         raise CheckpointError(f"{path}: checkpoint does not fit its own network description: {first[:200]}") from None
-    _require(not need_actor or actor is not None, path, f"{algorithm} checkpoint has no actor network")
     for module in (critic, actor):
         if module is not None:
             module.eval()

@@ -25,9 +25,20 @@ from rclpy.node import Node
 
 from packcool_controller.checkpoint import POLICY_ALGORITHMS, CheckpointError, load_for_policy
 from packcool_controller.policies import POLICY_NAMES, Policy, ReportedPlant, make_policy, mismatch_warning
-from packcool_ros.ros_common import (COMMAND_QOS, DIAGNOSTIC_ERROR, DIAGNOSTIC_OK, DIAGNOSTIC_WARN, DIAGNOSTICS_QOS,
-                                     LATCHED_QOS, NODE_OPTIONS, STATE_QOS, NodeConfigError, declare, diagnostic_array,
-                                     run_node)
+from packcool_ros.ros_common import (
+    COMMAND_QOS,
+    DIAGNOSTIC_ERROR,
+    DIAGNOSTIC_OK,
+    DIAGNOSTIC_WARN,
+    DIAGNOSTICS_QOS,
+    LATCHED_QOS,
+    NODE_OPTIONS,
+    STATE_QOS,
+    NodeConfigError,
+    declare,
+    diagnostic_array,
+    run_node,
+)
 from packcool_sim.plant import PlantConfigError, PlantParameters
 from packcool_sim.ros_plant import declare_plant_parameters
 

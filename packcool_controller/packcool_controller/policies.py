@@ -15,11 +15,16 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from packcool_controller.checkpoint import POLICY_ALGORITHMS, Checkpoint, CheckpointError, check_algorithm, load_for_policy
+from packcool_controller.checkpoint import (
+    POLICY_ALGORITHMS,
+    Checkpoint,
+    CheckpointError,
+    check_algorithm,
+    load_for_policy,
+)
+from packcool_controller.names import POLICY_NAMES
 from packcool_controller.networks import Critic
 from packcool_sim.plant import PlantParameters, coolant_gradient
-
-POLICY_NAMES = ("hjbppo", "hjb-greedy", "ppo", "hjb-vi", "constant", "pi", "bang-bang", "mpc")
 
 
 class Policy(Protocol):

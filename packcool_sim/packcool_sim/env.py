@@ -45,7 +45,8 @@ class PackCoolingEnv(gym.Env):
         self.render_mode = render_mode
         self.stepper = Stepper(self.params)
         nx = self.params.nx
-        self.observation_space = spaces.Box(-self.params.blowup_limit, self.params.blowup_limit, shape=(2 * nx,), dtype=np.float64)
+        self.observation_space = spaces.Box(-self.params.blowup_limit, self.params.blowup_limit,
+                                                   shape=(2 * nx,), dtype=np.float64)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self._u = np.zeros(nx)
         self._w = np.full(nx, self.params.inlet_temperature)

@@ -99,7 +99,8 @@ def validation_curves_figure(curves: dict[str, tuple[np.ndarray, np.ndarray]], r
     axis = figure.subplots()
     for name, (timesteps, scores) in curves.items():
         scores = np.atleast_2d(np.asarray(scores, dtype=float))
-        line, = axis.plot(timesteps, scores.mean(axis=0), label=f"{name} ({scores.shape[0]} seed{'s' if scores.shape[0] != 1 else ''})")
+        seeds = f"{scores.shape[0]} seed{'s' if scores.shape[0] != 1 else ''}"
+        line, = axis.plot(timesteps, scores.mean(axis=0), label=f"{name} ({seeds})")
         axis.fill_between(timesteps, scores.min(axis=0), scores.max(axis=0), color=line.get_color(), alpha=0.2)
     for (name, value), style in zip(references.items(), ["--", ":", "-.", (0, (5, 5))]):
         axis.axhline(value, color="0.3", linestyle=style, linewidth=1.0, label=f"{name} ({value:.0f})")

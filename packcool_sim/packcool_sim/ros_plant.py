@@ -6,7 +6,6 @@ Used by every node that needs the plant description; the declaring itself is pac
 from __future__ import annotations
 
 from packcool_ros.ros_common import NodeConfigError, ParameterSpec, declare
-
 from packcool_sim.plant import PlantConfigError, PlantParameters
 
 # name -> (description, range) of every plant parameter; the defaults are PlantParameters()'s (the paper's).

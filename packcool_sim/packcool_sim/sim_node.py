@@ -21,18 +21,30 @@ import time
 from collections import deque
 
 import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
 from packcool_msgs.msg import CoolingCommand, EpisodeSummary, PackState
 from packcool_msgs.srv import ResetEpisode
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
-from diagnostic_msgs.msg import DiagnosticArray
-
+from packcool_ros.ros_common import (
+    CLOCK_QOS,
+    COMMAND_SUBSCRIPTION_QOS,
+    DIAGNOSTIC_OK,
+    DIAGNOSTIC_WARN,
+    DIAGNOSTICS_QOS,
+    LATCHED_QOS,
+    NODE_OPTIONS,
+    STATE_QOS,
+    NodeConfigError,
+    declare,
+    diagnostic_array,
+    drain,
+    float_array,
+    run_node,
+)
 from packcool_sim.lumped import LumpedPack, LumpedParameters
 from packcool_sim.plant import Stepper, sample_coefficients, transition
-from packcool_ros.ros_common import (CLOCK_QOS, COMMAND_SUBSCRIPTION_QOS, DIAGNOSTIC_OK, DIAGNOSTIC_WARN,
-                                     DIAGNOSTICS_QOS, LATCHED_QOS, NODE_OPTIONS, STATE_QOS, NodeConfigError, declare,
-                                     diagnostic_array, drain, float_array, run_node)
 from packcool_sim.ros_plant import declare_plant_parameters
 
 MODES = ("lockstep", "realtime")

@@ -36,7 +36,8 @@ class PackCoolingVectorEnv(VectorEnv):
         self.params = plant.params
         self.num_envs = int(num_envs)
         nx = self.params.nx
-        self.single_observation_space = spaces.Box(-self.params.blowup_limit, self.params.blowup_limit, shape=(2 * nx,), dtype=np.float64)
+        self.single_observation_space = spaces.Box(-self.params.blowup_limit, self.params.blowup_limit,
+                                                   shape=(2 * nx,), dtype=np.float64)
         self.single_action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)

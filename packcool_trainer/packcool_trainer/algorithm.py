@@ -14,10 +14,10 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
+
 from packcool_controller.mlp_math import FlatMLP
 from packcool_controller.networks import Actor, Critic
 from packcool_sim.plant import PlantParameters
-
 from packcool_trainer.config import TrainConfig
 from packcool_trainer.rollout import RolloutBuffer, RolloutSamples, minibatches
 

@@ -12,7 +12,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple, get_type_hints
 
-from packcool_controller.checkpoint import ALGORITHMS
+from packcool_controller.names import ALGORITHMS
 
 
 def option(default: Any, help: str, **extra: Any) -> Any:

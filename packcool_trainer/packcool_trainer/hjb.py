@@ -27,9 +27,9 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+
 from packcool_controller.mlp_math import FlatMLP
 from packcool_sim.plant import PlantParameters, coolant_gradient, dynamics
-
 from packcool_trainer.algorithm import Algorithm
 from packcool_trainer.rollout import RolloutSamples
 

@@ -101,7 +101,8 @@ class RosRolloutSource:
         for index, publisher in enumerate(self.publishers):
             state = self.current[index]
             command = CoolingCommand()
-            command.episode, command.step, command.sigma, command.policy = state.episode, state.step, float(sigma[index]), self.policy_name
+            command.episode, command.step = state.episode, state.step
+            command.sigma, command.policy = float(sigma[index]), self.policy_name
             publisher.publish(command)
         results = [self._take(i, self.current[i].episode, self.current[i].step + 1) for i in range(self.num_envs)]
         for index, message in enumerate(results):

@@ -26,6 +26,8 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
+from tqdm import tqdm
+
 from packcool_controller.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from packcool_controller.evaluate import evaluate_policy, validation_coefficients
 from packcool_controller.networks import Actor, Critic, default_normalisation
@@ -34,8 +36,6 @@ from packcool_sim.config import ConfigError, load_plant
 from packcool_sim.env import action_to_sigma
 from packcool_sim.plant import PlantParameters
 from packcool_sim.vector_env import PackCoolingVectorEnv
-from tqdm import tqdm
-
 from packcool_trainer.algorithm import Algorithm
 from packcool_trainer.config import TrainConfig, add_config_arguments, config_from_arguments
 from packcool_trainer.hjb import physics_terms

@@ -61,7 +61,8 @@ class TrainerNode(Node):
         message = TrainingStats()
         message.header.stamp = self.get_clock().now().to_msg()
         message.algorithm = self.config.algorithm
-        message.timesteps, message.update, message.episodes = int(stats["timesteps"]), int(stats["update"]), int(stats["episodes"])
+        message.timesteps, message.update = int(stats["timesteps"]), int(stats["update"])
+        message.episodes = int(stats["episodes"])
         nan = float("nan")
         message.mean_episode_reward = float(stats.get("mean_episode_reward", nan))
         message.policy_loss, message.value_loss = float(stats.get("policy_loss", nan)), float(stats.get("value_loss", nan))

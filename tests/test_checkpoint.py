@@ -1,0 +1,81 @@
+"""The one checkpoint format: round trip, damaged and mismatched files, the shipped files."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from packcool_controller.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from packcool_controller.evaluate import evaluate_policy
+from packcool_controller.networks import Actor, Critic, default_normalisation
+from packcool_controller.policies import make_policy
+from packcool_sim.plant import PlantParameters
+
+
+def make_networks(params: PlantParameters):
+    torch.manual_seed(0)
+    centre, scale = default_normalisation(params)
+    return Actor(2 * params.nx, [64, 64], centre, scale), Critic(2 * params.nx, [64, 64], centre, scale)
+
+
+def test_checkpoint_round_trip(tmp_path):
+    params = PlantParameters()
+    actor, critic = make_networks(params)
+    path = save_checkpoint(tmp_path / "c.pt", algorithm="hjbppo", plant=params, critic=critic, actor=actor,
+                           steps=123, seed=4, action_std=0.3, reward_scale=0.01, extra={"note": "x"})
+    raw = torch.load(path, weights_only=True)
+    assert raw["grid"] == {"nx": 101, "x0": 0.0, "dx": 0.01} and raw["network"]["hidden"] == [64, 64]
+    loaded = load_checkpoint(path)
+    assert loaded.algorithm == "hjbppo" and loaded.plant == params and loaded.steps == 123 and loaded.seed == 4
+    observation = torch.randn(5, 202, dtype=torch.float64)
+    assert torch.equal(loaded.critic(observation), critic(observation))
+    assert torch.equal(loaded.actor(observation), actor(observation))
+    assert torch.equal(loaded.critic.centre, critic.centre)
+
+
+def test_corrupt_truncated_and_mismatched_files_give_one_line_errors(tmp_path):
+    params = PlantParameters()
+    actor, critic = make_networks(params)
+    good = save_checkpoint(tmp_path / "good.pt", algorithm="ppo", plant=params, critic=critic, actor=actor,
+                           steps=1, seed=0, action_std=0.3, reward_scale=0.01)
+    data = good.read_bytes()
+    (tmp_path / "truncated.pt").write_bytes(data[: len(data) // 2])
+    (tmp_path / "garbage.pt").write_bytes(np.random.default_rng(0).bytes(5000))
+    torch.save({"hello": 1}, tmp_path / "foreign.pt")
+    payload = torch.load(good, weights_only=True)
+    payload["network"]["obs_dim"] = 100
+    torch.save(payload, tmp_path / "mismatch.pt")
+    for name, fragment in [("truncated.pt", "corrupt or truncated"), ("garbage.pt", "corrupt or truncated"),
+                           ("foreign.pt", "not a packcool checkpoint"), ("mismatch.pt", "does not match"),
+                           ("missing.pt", "not found")]:
+        with pytest.raises(CheckpointError, match=fragment) as error:
+            load_checkpoint(tmp_path / name)
+        assert "\n" not in str(error.value)
+    with pytest.raises(CheckpointError, match="expected hjbppo"):
+        load_checkpoint(good, expect_algorithm="hjbppo")
+    result = subprocess.run([sys.executable, "-m", "packcool_controller.evaluate", "--policy", "ppo", "--checkpoint",
+                             str(tmp_path / "truncated.pt"), "--ics", "tests/data/ics_public.npz"],
+                            capture_output=True, text=True)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and "corrupt or truncated" in result.stderr
+
+
+def test_shipped_checkpoints_are_trained_1m_steps_and_hjbppo_beats_bang_bang(data_dir):
+    """Issue 4's quality bar on the shipped files: >= 1M training steps each; HJBPPO's actor beats
+    bang-bang on ics_public (both scored here, nothing hard-coded)."""
+    from packcool_controller.checkpoint import pretrained_path
+    from packcool_controller.evaluate import load_initial_conditions
+
+    for name in ("ppo", "hjb-vi", "hjbppo"):
+        assert load_checkpoint(pretrained_path(name)).steps >= 1_000_000, name
+    params = PlantParameters()
+    ics = load_initial_conditions(data_dir / "ics_public.npz")
+
+    def score(name: str) -> float:
+        return evaluate_policy(make_policy(name, params), ics, params).mean
+
+    assert score("hjbppo") > score("bang-bang")

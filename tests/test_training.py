@@ -1,0 +1,89 @@
+"""The training loop: bit-identical resume, schedules over the run, checkpoints that load as policies."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from packcool_controller.evaluate import evaluate_policy, validation_coefficients
+from packcool_controller.policies import ActorPolicy, HJBGreedyPolicy, make_policy
+from packcool_sim.plant import PlantParameters, sample_coefficients
+from packcool_trainer.config import TrainConfig
+from packcool_trainer.train import train
+
+
+def test_resume_is_bit_identical(tmp_path):
+    """A 256-step run resumed to 512 equals a straight 512-step run (fixed learning rates here: an
+    annealed schedule spans the --steps of the run, which this extension changes)."""
+    params = PlantParameters(episode_steps=100)
+    config = TrainConfig(algorithm="hjbppo", seed=3, steps=512, out=str(tmp_path / "straight"), horizon=128, n_envs=4,
+                         epochs=2, minibatch_size=32, checkpoint_interval=2, anneal_lr=False, tensorboard=False)
+    straight = train(config, params, progress=False)
+    resumed_config = dataclasses.replace(config, out=str(tmp_path / "resumed"))
+    train(dataclasses.replace(resumed_config, steps=256), params, progress=False)
+    resumed = train(resumed_config, params, resume=True, progress=False)
+    for a, b in zip(straight.algorithm.actor.parameters(), resumed.algorithm.actor.parameters()):
+        assert torch.equal(a, b)
+    for a, b in zip(straight.algorithm.critic.parameters(), resumed.algorithm.critic.parameters()):
+        assert torch.equal(a, b)
+    straight_rows = (tmp_path / "straight" / "progress.csv").read_text().splitlines()
+    resumed_rows = (tmp_path / "resumed" / "progress.csv").read_text().splitlines()
+
+    def strip(rows: list[str]) -> list[str]:
+        return [",".join(r.split(",")[:-2]) for r in rows]      # drop the timing columns
+
+    assert strip(straight_rows) == strip(resumed_rows) and len(straight_rows) == 5
+    validation = (tmp_path / "straight" / "validation.csv").read_text()
+    assert validation == (tmp_path / "resumed" / "validation.csv").read_text()
+    scores = [float(row["validation_reward"]) for row in csv.DictReader(validation.splitlines())]
+    assert len(scores) == 2                       # one per checkpoint (updates 2 and 4)
+    best = evaluate_policy(make_policy("hjbppo", params, tmp_path / "resumed" / "best.pt"),
+                           validation_coefficients(params), params).mean
+    assert best == pytest.approx(max(scores), abs=1e-6)
+
+
+def test_learning_rates_anneal_linearly_over_the_run(tmp_path):
+    params = PlantParameters(episode_steps=100)
+    config = TrainConfig(algorithm="ppo", steps=512, out=str(tmp_path), horizon=128, n_envs=4, epochs=1,
+                         minibatch_size=64, checkpoint_interval=10, tensorboard=False, validation=False)
+    trainer = train(config, params, progress=False)
+    # the 4th and last update ran after 384 of 512 steps: lr = (1 - 384/512) x the configured rate
+    assert trainer.algorithm.learning_rate("actor") == pytest.approx(0.25 * config.actor_lr)
+    assert trainer.algorithm.learning_rate("critic") == pytest.approx(0.25 * config.critic_lr)
+    fractions = [float(row["learning_rate_fraction"]) for row in csv.DictReader((tmp_path / "progress.csv").open())]
+    assert fractions == pytest.approx([1.0, 0.75, 0.5, 0.25])
+
+
+def test_greedy_probability_decays_to_zero_over_its_fraction_of_the_run(tmp_path):
+    """HJBPPO with greedy_decay_fraction 0.5: P(greedy) = 0.5 (1 - progress / 0.5), 0 from half-way on."""
+    params = PlantParameters(episode_steps=100)
+    config = TrainConfig(algorithm="hjbppo", steps=1024, out=str(tmp_path), horizon=256, n_envs=4, epochs=1,
+                         minibatch_size=64, checkpoint_interval=10, greedy_decay_fraction=0.5, tensorboard=False,
+                         validation=False)
+    assert [config.greedy_probability_at(p) for p in (0.0, 0.25, 0.5, 0.9)] == pytest.approx([0.5, 0.25, 0.0, 0.0])
+    assert TrainConfig().greedy_probability_at(0.9) == 0.5           # the paper's fixed probability by default
+    train(config, params, progress=False)
+    greedy = [float(row["greedy_fraction"]) for row in csv.DictReader((tmp_path / "progress.csv").open())]
+    assert greedy[0] == pytest.approx(0.5, abs=0.1) and greedy[1] == pytest.approx(0.25, abs=0.1)
+    assert greedy[2:] == [0.0, 0.0]
+    with pytest.raises(ValueError, match="greedy_decay_fraction"):
+        TrainConfig(greedy_decay_fraction=-0.1).validate()
+
+
+@pytest.mark.parametrize("algorithm", ["ppo", "hjbppo", "hjb-vi"])
+def test_trained_checkpoints_load_as_policies(tmp_path, algorithm):
+    params = PlantParameters(episode_steps=50)
+    config = TrainConfig(algorithm=algorithm, steps=128, out=str(tmp_path), horizon=128, n_envs=4, epochs=1,
+                         minibatch_size=64, tensorboard=False)
+    train(config, params, progress=False)
+    policy = make_policy(algorithm if algorithm != "hjb-vi" else "hjb-vi", params, tmp_path / "final.pt")
+    assert isinstance(policy, HJBGreedyPolicy if algorithm == "hjb-vi" else ActorPolicy)
+    greedy = make_policy("hjb-greedy", params, tmp_path / "final.pt")
+    coefficients = sample_coefficients(np.random.default_rng(0), params, 3)
+    for controller in (policy, greedy):
+        result = evaluate_policy(controller, coefficients, params)
+        assert np.all(np.isfinite(result.per_ic))
