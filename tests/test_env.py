@@ -102,3 +102,13 @@ def test_vector_env_spaces_and_coefficients_option():
     assert np.allclose(observations[:, :101], initial_state(coefficients, vector.params)[0])
     with pytest.raises(ValueError, match="shape"):
         vector.reset(options={"coefficients": coefficients[:2]})
+
+
+def test_make_vec_returns_the_batched_vector_env():
+    """The gymnasium way to the batched env: its vector entry point, not N wrapped single envs."""
+    env = gym.make_vec("PackCooling-v0", num_envs=3, vectorization_mode="vector_entry_point")
+    assert isinstance(env, PackCoolingVectorEnv) and env.num_envs == 3
+    observation, _ = env.reset(seed=0)
+    assert observation.shape == (3, 2 * env.params.nx)
+    again = gym.make_vec("PackCooling-v0", num_envs=3, vectorization_mode="vector_entry_point")
+    assert np.array_equal(again.reset(seed=0)[0], observation)
