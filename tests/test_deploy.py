@@ -3,41 +3,39 @@
 The plant here is written from docs/plant-interface.md alone, independent of packcool_sim: explicit
 finite differences with upwind advection (not Crank-Nicolson and characteristics), 21 nodes, dt 0.02,
 D 0.02, R 1.5, U -4, linear heat generation 1.25 + k u with k 0.12 (hotter than packcool's exp(k u),
-about 1 + 0.1 u), 400-step episodes. Both extremes cost alike here: without cooling the pack heats up,
-with full cooling it is driven below the set point. (Pure k u heating has no source at the set point:
-any cooling then only hurts and sigma = 0 is optimal, no test of a controller.) Every policy runs in its own controller
-process over DDS, one episode in lockstep and one in realtime, and must beat sigma = 0 and sigma = 1
-from the same initial condition.
+about 1 + 0.1 u), 400-step episodes. Both extremes cost alike here: without cooling the pack heats
+up, with full cooling it is driven below the set point. (Pure k u heating has no source at the set
+point: any cooling only hurts, sigma = 0 is optimal, and no controller is tested.) Every policy runs
+in its own controller process over DDS, one episode in lockstep and one in realtime, and must beat
+sigma = 0 and sigma = 1 from the same initial condition.
 """
-
 from __future__ import annotations
 
 import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from packcool_msgs.msg import CoolingCommand, PackState
+from packcool_msgs.msg import CheckpointAnnouncement, CoolingCommand, PackState
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 
 from packcool_controller.checkpoint import PRETRAINED_DIR, CheckpointError, load_checkpoint
 from packcool_controller.policies import POLICY_NAMES, HJBGreedyPolicy, ReportedPlant, make_policy
 from packcool_sim.plant import PlantParameters
-from packcool_sim.ros_common import COMMAND_QOS, DIAGNOSTICS_QOS, STATE_QOS
+from packcool_sim.ros_common import COMMAND_QOS, DIAGNOSTICS_QOS, LATCHED_QOS, STATE_QOS
 from ros_util import REPO, Processes, spin_until
 
 LOCKSTEP_SEED, REALTIME_SEED = 12, 11
 REALTIME_SPEEDUP = 4.0       # 200 steps per wall second for dt = 0.02
 WATCHDOG = 1.0               # [wall s] no valid command for this long: the plant applies sigma = 1
 # The shipped hjb-vi critic's greedy law keeps sigma = 0 almost everywhere, on its own plant too (mean
-# sigma 0.009 over ics_public; -3929 there against -3991 for sigma = 0): it cannot beat sigma = 0 on
-# any plant, so it is held to "never worse than sigma = 0, better than sigma = 1".
+# sigma 0.009 on the first five ics_public ICs; -3929 on all 20 against -3991 for sigma = 0): it cannot
+# beat sigma = 0 on any plant, so it is held to "never worse than sigma = 0, better than sigma = 1".
 NO_BETTER_THAN_OFF = {"hjb-vi"}
 BOUND = 10.0
 
@@ -257,10 +255,7 @@ def processes(tmp_path):
     group.stop_all()
 
 
-DEPLOYED = [name for name in POLICY_NAMES if name != "constant"] + ["constant"]
-
-
-@pytest.mark.parametrize("policy", DEPLOYED)
+@pytest.mark.parametrize("policy", POLICY_NAMES)
 def test_policy_on_a_foreign_plant_in_lockstep_and_realtime(policy, plant_node, processes):
     node, executor = plant_node
     plant = node.plant
@@ -308,15 +303,17 @@ def test_lockstep_run_equals_the_policy_in_process(plant_node, processes):
 
 def test_controller_answers_each_step_once_and_warns_while_rejecting(ros_node, processes):
     """A repeated or backward step is not answered; bad plant descriptions are rejected with diagnostics
-    at WARN; plant.yaml with sigma dt / dx = 2 (nx 101, dt 0.02) is no reason to refuse to start."""
+    at WARN; plant.yaml with sigma dt / dx = 2 (nx 101, dt 0.02) is no reason to refuse to start; a hot
+    reload takes the policy's algorithm only."""
     namespace = "/deploy_edges"
     commands: list[CoolingCommand] = []
     diagnostics: list = []
     ros_node.create_subscription(CoolingCommand, f"{namespace}/cooling_command", commands.append, COMMAND_QOS)
-    ros_node.create_subscription(DiagnosticArray, "/diagnostics",
-                                 lambda m: diagnostics.extend(s for s in m.status if namespace in s.name), DIAGNOSTICS_QOS)
+    ros_node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: diagnostics.extend(
+        s for s in m.status if namespace in s.name), DIAGNOSTICS_QOS)
     publisher = ros_node.create_publisher(PackState, f"{namespace}/state", STATE_QOS)
-    processes.start("controller", controller_command(namespace, "policy:=hjb-greedy", "plant.dt:=0.02"))
+    announcements = ros_node.create_publisher(CheckpointAnnouncement, f"{namespace}/checkpoint", LATCHED_QOS)
+    processes.start("controller", controller_command(namespace, "policy:=hjb-vi", "plant.dt:=0.02"))
     assert spin_until(ros_node, lambda: publisher.get_subscription_count() > 0 and ros_node.count_publishers(
         f"{namespace}/cooling_command") > 0, 90), processes.log("controller")
     state = lambda episode, step, **changes: PackState(**({"episode": episode, "step": step, "dt": 0.02, "dx": 0.01,
@@ -342,8 +339,12 @@ def test_controller_answers_each_step_once_and_warns_while_rejecting(ros_node, p
     publisher.publish(state(1, 5))
     assert spin_until(ros_node, lambda: len(commands) == 5 and commands[-1].step == 5, 10)
     assert spin_until(ros_node, lambda: diagnostics and diagnostics[-1].level == b"\x00", 5)
+    assert one_line_count(processes.log("controller"), "differs from") == 1
+    for algorithm in ("hjbppo", "hjb-vi"):       # hot reload: another algorithm's checkpoint is ignored
+        announcements.publish(CheckpointAnnouncement(path=str(PRETRAINED_DIR / f"{algorithm}.pt"), algorithm=algorithm))
+    assert spin_until(ros_node, lambda: {kv.key: kv.value for kv in diagnostics[-1].values}["reloads"] == "1", 10)
     log = processes.log("controller")
-    assert "Traceback" not in log and one_line_count(log, "differs from") == 1, log
+    assert "ignoring the hjbppo checkpoint" in log and "Traceback" not in log, log
 
 
 @pytest.mark.parametrize("policy,checkpoint,accepted", [

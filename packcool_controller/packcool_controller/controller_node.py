@@ -57,7 +57,7 @@ class ControllerNode(Node):
         self.command_publisher = self.create_publisher(CoolingCommand, "cooling_command", COMMAND_QOS)
         self.command = CoolingCommand()   # reused for every answer (fields overwritten)
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
-        self.create_subscription(PackState, "state", self.on_state, STATE_QOS)
+        state_topic = self.create_subscription(PackState, "state", self.on_state, STATE_QOS).topic_name
         self.create_subscription(CheckpointAnnouncement, "checkpoint", self.on_checkpoint, LATCHED_QOS)
         self.latencies: deque[float] = deque(maxlen=2000)
         self.answered = 0
@@ -65,12 +65,14 @@ class ControllerNode(Node):
         self.rejected_reported = 0
         self.ignored = 0
         self.reloads = 0
-        self.last_problem = ""
-        self.reload_problem = ""
+        self.reject_reason = ""       # the latest rejected state's reason
+        self.order_problem = ""       # a step counter that went back, in this diagnostic period
+        self.reload_problem = ""      # a failed hot reload, in this diagnostic period
         self.plant_note = "no state yet"
         self.last_answered: tuple[int, int] = (-1, -1)
         self.create_timer(1.0, self.publish_diagnostics)
-        self.get_logger().info(f"controller ready: policy {self.policy_name}")
+        self.get_logger().info(f"controller ready: policy {self.policy_name}, answering the states on {state_topic} "
+                               f"with commands on {self.command_publisher.topic_name}")
 
     def _build(self, plant: PlantParameters, grid: np.ndarray | None) -> Policy:
         return make_policy(self.policy_name, plant, self.loaded, grid=grid, constant_sigma=self.constant_sigma,
@@ -91,7 +93,7 @@ class ControllerNode(Node):
 
     def _reject(self, reason: str) -> None:
         self.rejected += 1
-        self.last_problem = reason
+        self.reject_reason = reason
         self.get_logger().warn(f"rejected state: {reason}", throttle_duration_sec=1.0)
 
     def on_state(self, message: PackState) -> None:
@@ -102,7 +104,7 @@ class ControllerNode(Node):
         if message.episode == episode and message.step <= step:
             self.ignored += 1       # a retransmit of an answered state, or a step counter that went back
             if message.step < step:
-                self.last_problem = f"episode {episode}: step {message.step} after step {step} was answered; ignored"
+                self.order_problem = f"episode {episode}: step {message.step} after step {step} was answered; ignored"
             return
         u = np.frombuffer(message.u, dtype=np.float64) if len(message.u) else np.zeros(0)
         w = np.frombuffer(message.w, dtype=np.float64) if len(message.w) else np.zeros(0)
@@ -149,16 +151,16 @@ class ControllerNode(Node):
             return
         self.plant = None      # rebuilt for the plant (and warned about) at the next state
         self.reloads += 1
-        self.get_logger().info(f"hot-reloaded {message.algorithm} checkpoint {message.path} ({message.timesteps} steps)")
+        self.get_logger().info(f"hot-reloaded {message.algorithm} checkpoint {message.path} "
+                               f"({message.timesteps} steps)")
 
     def publish_diagnostics(self) -> None:
         """Level WARN while states are being rejected or arrive out of order, ERROR in the second of a failed reload."""
         latencies = np.asarray(self.latencies) * 1e3
         rejected_now = self.rejected - self.rejected_reported
         self.rejected_reported = self.rejected
-        problem = self.reload_problem or self.last_problem
-        if rejected_now:
-            problem = f"rejected {rejected_now} states in the last second: {self.last_problem}"
+        rejected = f"rejected {rejected_now} states in the last second: {self.reject_reason}" if rejected_now else ""
+        problem = "; ".join(text for text in (self.reload_problem, rejected, self.order_problem) if text)
         level = DIAGNOSTIC_ERROR if self.reload_problem else DIAGNOSTIC_WARN if problem else DIAGNOSTIC_OK
         values = {"policy": self.policy_name, "answered": self.answered, "rejected_states": self.rejected,
                   "ignored_states": self.ignored, "reloads": self.reloads, "plant": self.plant_note,
@@ -166,7 +168,7 @@ class ControllerNode(Node):
                   "latency_p99_ms": f"{np.percentile(latencies, 99):.3f}" if latencies.size else "nan"}
         self.diagnostics_publisher.publish(diagnostic_array(self, self.get_fully_qualified_name(), level,
                                                             problem or "ok", values))
-        self.last_problem = self.reload_problem = ""
+        self.order_problem = self.reload_problem = ""
 
 
 def main(args: list[str] | None = None) -> None:

@@ -15,7 +15,8 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from packcool_controller.checkpoint import POLICY_ALGORITHMS, Checkpoint, CheckpointError, check_algorithm, load_for_policy
+from packcool_controller.checkpoint import (POLICY_ALGORITHMS, Checkpoint, CheckpointError, check_algorithm,
+                                            load_for_policy)
 from packcool_controller.networks import Critic
 from packcool_sim.plant import PlantParameters, coolant_gradient
 
@@ -182,8 +183,8 @@ class HJBGreedyPolicy:
         if len(grid) != self.plant.nx:
             raise ValueError(f"grid has {len(grid)} nodes, the plant {self.plant.nx}")
         self.matrix = grid_map(grid, checkpoint.plant.x)
-        self.adaptation = (f"{_grid_note(self.matrix, len(grid), checkpoint)} for V; B W is the upwind w_x on "
-                           f"the plant's {self.plant.nx} nodes with the plant's inlet U = {self.plant.inlet_temperature:g}")
+        self.adaptation = (f"{_grid_note(self.matrix, len(grid), checkpoint)} for V; B W is the upwind w_x on the "
+                           f"plant's {self.plant.nx} nodes with the plant's inlet U = {self.plant.inlet_temperature:g}")
 
     def reset(self, batch_size: int) -> None:
         pass
@@ -276,7 +277,8 @@ class ReportedPlant:
         values = configured.to_dict() | {"nx": self.nx, "dt": self.dt,
                                          "fourier_modes": min(configured.fourier_modes, self.nx)}
         if self.parameters:
-            values.update(zip(("diffusion", "resistance", "inlet_temperature", "heat_rate"), map(float, self.parameters)))
+            names = ("diffusion", "resistance", "inlet_temperature", "heat_rate")
+            values.update(zip(names, map(float, self.parameters)))
         return PlantParameters.from_dict(values, stepper_limit=False)
 
 

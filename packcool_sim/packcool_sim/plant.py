@@ -92,7 +92,7 @@ class PlantParameters:
             self.check_stepper_limit()
 
     def check_stepper_limit(self) -> None:
-        """The characteristic stepper's limit sigma dt / dx <= 1 at sigma = 1 (a limit of this scheme, not of a plant)."""
+        """The characteristic stepper's limit sigma dt / dx <= 1 at sigma = 1, a limit of the scheme, not the plant."""
         courant = 1.0 * self.dt / self.dx
         if courant > 1.0 + 1e-12:
             raise PlantConfigError(f"sigma dt / dx = {courant:.4g} > 1 at sigma = 1: the characteristic foot leaves "
