@@ -134,6 +134,7 @@ def greedy_sigma(critic: Critic, observation: torch.Tensor, params: PlantParamet
 
 
 def _grid_note(matrix: torch.Tensor | None, source_nodes: int, checkpoint: Checkpoint) -> str:
+    """How states reach the checkpoint's grid, for the mismatch warning."""
     if matrix is None:
         return f"states on the checkpoint's own {checkpoint.plant.nx} nodes"
     return (f"states resampled from the plant's {source_nodes} nodes to the checkpoint's {checkpoint.plant.nx} "
