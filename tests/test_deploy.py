@@ -33,6 +33,7 @@ from ros_util import REPO, Processes, spin_until
 LOCKSTEP_SEED, REALTIME_SEED = 12, 11
 REALTIME_SPEEDUP = 4.0       # 200 steps per wall second for dt = 0.02
 WATCHDOG = 1.0               # [wall s] no valid command for this long: the plant applies sigma = 1
+STALL = 0.1                  # [wall s] a longer gap between the plant's own timer calls is its own stall
 # The shipped hjb-vi critic's greedy law keeps sigma = 0 almost everywhere, on its own plant too (mean
 # sigma 0.009 on the first five ics_public ICs; -3929 on all 20 against -3991 for sigma = 0): it cannot
 # beat sigma = 0 on any plant, so it is held to "never worse than sigma = 0, better than sigma = 1".
@@ -104,7 +105,7 @@ class Episode:
 
     reward: float = 0.0
     steps: int = 0
-    fail_safe_steps: int = 0
+    fail_safe_steps: list[int] = field(default_factory=list)
     rejected: int = 0
     max_abs_u: float = 0.0
     answered: set[int] = field(default_factory=set)
@@ -113,7 +114,12 @@ class Episode:
 
 class PlantNode(Node):
     """Publishes PackState, steps on CoolingCommand: lockstep (the command for the current step) or
-    realtime (a timer applies the latest valid command); re-sends an unanswered state; watchdog."""
+    realtime (a timer applies the latest valid command); re-sends an unanswered state; watchdog.
+
+    The watchdog counts the time the plant waited while it was running: a stall of this process
+    (more than STALL between its own timer calls) is not the controller's lateness. Like packcool's
+    sim (startup_grace) it waits for the run's first command without a limit.
+    """
 
     def __init__(self, namespace: str, plant: UpwindPlant) -> None:
         super().__init__("upwind_plant", namespace=namespace)
@@ -123,6 +129,7 @@ class PlantNode(Node):
                                                              COMMAND_QOS)
         self.create_timer(0.05, self.watch)
         self.episode_number = -1
+        self.commanded = False
         self.episode = Episode(done=True)
         self.realtime, self.realtime_timer = False, None
 
@@ -136,7 +143,7 @@ class PlantNode(Node):
         self.u, self.w = self.plant.initial(seed)
         self.step, self.sigma, self.fail_safe = 0, 0.0, False
         self.latest: tuple[int, float] | None = None          # realtime: (step, sigma) of the newest command
-        self.command_wall = self.step_wall = time.monotonic()
+        self.waited, self.checked_wall = 0.0, time.monotonic()
         self.publish()
         return self.episode
 
@@ -160,11 +167,13 @@ class PlantNode(Node):
     def advance(self, sigma: float, fail_safe: bool) -> None:
         self.sigma, self.fail_safe = sigma, fail_safe
         self.u, self.w = self.plant.step(self.u, self.w, sigma)
+        if fail_safe:
+            self.episode.fail_safe_steps.append(self.step)
         self.step += 1
-        self.step_wall = time.monotonic()
+        if not self.realtime:
+            self.waited = 0.0          # lockstep: now waiting for the new state's command
         self.episode.steps += 1
         self.episode.reward += self.plant.reward(self.u)
-        self.episode.fail_safe_steps += int(fail_safe)
         self.episode.max_abs_u = max(self.episode.max_abs_u, float(np.max(np.abs(self.u))))
         self.publish()
 
@@ -177,7 +186,7 @@ class PlantNode(Node):
         self.episode.answered.add(command.step)
         if self.episode.done:
             return
-        self.command_wall = time.monotonic()
+        self.commanded, self.waited = True, 0.0
         if not self.realtime:
             if command.step == self.step:
                 self.advance(command.sigma, False)
@@ -187,8 +196,15 @@ class PlantNode(Node):
         if self.realtime_timer is None:        # the clock starts with the first command of the episode
             self.realtime_timer = self.create_timer(self.plant.dt / REALTIME_SPEEDUP, self.tick)
 
+    def count_wait(self) -> None:
+        """Add the wall time since the last call to the wait for a command, unless this process stalled."""
+        now = time.monotonic()
+        gap, self.checked_wall = now - self.checked_wall, now
+        self.waited += gap if gap <= STALL else 0.0
+
     def tick(self) -> None:
-        if time.monotonic() - self.command_wall > WATCHDOG:
+        self.count_wait()
+        if self.waited > WATCHDOG:
             return self.advance(1.0, True)
         self.advance(self.latest[1], False)
 
@@ -196,10 +212,10 @@ class PlantNode(Node):
         """Lockstep: re-send a state unanswered for 0.1 s, apply the fail-safe after WATCHDOG."""
         if self.episode.done or self.realtime:
             return
-        now = time.monotonic()
-        if now - self.step_wall > WATCHDOG:
+        self.count_wait()
+        if self.commanded and self.waited > WATCHDOG:
             self.advance(1.0, True)
-        elif now - self.sent_wall > 0.1:
+        elif time.monotonic() - self.sent_wall > 0.1:
             self.publish()
 
 
@@ -273,7 +289,7 @@ def test_policy_on_a_foreign_plant_in_lockstep_and_realtime(policy, plant_node, 
         off, full = plant.constant_score(seed, 0.0), plant.constant_score(seed, 1.0)
         print(f"{policy:10s} {mode:8s} {episode.reward:9.1f}   sigma=0 {off:9.1f}   sigma=1 {full:9.1f}")
         assert episode.steps == plant.steps and episode.answered == set(range(plant.steps)), mode
-        assert episode.fail_safe_steps == 0 and episode.rejected == 0, mode
+        assert episode.fail_safe_steps == [] and episode.rejected == 0, (mode, episode.fail_safe_steps)
         assert episode.max_abs_u < BOUND, mode
         if policy in NO_BETTER_THAN_OFF:
             assert episode.reward >= off - 1e-6 and episode.reward > full, (mode, episode.reward, off, full)
@@ -297,7 +313,7 @@ def test_lockstep_run_equals_the_policy_in_process(plant_node, processes):
     for _ in range(plant.steps):
         u, w = plant.step(u, w, float(policy(u[None], w[None])[0]))
         total += plant.reward(u)
-    assert policy.dt == plant.dt and episode.fail_safe_steps == 0
+    assert policy.dt == plant.dt and episode.fail_safe_steps == []
     assert episode.reward == pytest.approx(total, rel=1e-12)
 
 
