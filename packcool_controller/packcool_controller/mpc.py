@@ -13,6 +13,7 @@ another plant (robustness runs, the controller node's plant.* parameters) it pla
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -37,10 +38,14 @@ class MPCPolicy:
             raise ValueError(f"MPC replan_interval ({replan_interval}) must not exceed the horizon ({horizon})")
         if not 0.0 <= initial_sigma <= 1.0:
             raise ValueError(f"MPC initial_sigma must lie in [0, 1], got {initial_sigma}")
-        self.params, self.stepper = params, Stepper(params)
+        # the model: the characteristic stepper, sub-stepped where the plant's sigma dt / dx > 1 at sigma = 1
+        self.substeps = max(1, math.ceil(params.dt / params.dx - 1e-9))
+        self.params = params.replace(dt=params.dt / self.substeps) if self.substeps > 1 else params
+        self.stepper = Stepper(self.params)
         self.feedback = PIPolicy(params.dt)
-        self.horizon, self.replan_interval = int(horizon), int(replan_interval)
-        self.segment_steps, self.iterations, self.initial_sigma = int(segment_steps), int(iterations), float(initial_sigma)
+        self.horizon, self.replan_interval = int(horizon) * self.substeps, int(replan_interval) * self.substeps
+        self.segment_steps = int(segment_steps) * self.substeps
+        self.iterations, self.initial_sigma = int(iterations), float(initial_sigma)
         self.plans = np.zeros((0, self.horizon))
         self.since_plan, self.first_plan = 0, True
         self.planning_seconds: list[float] = []
@@ -94,7 +99,7 @@ class MPCPolicy:
         if self.since_plan >= self.replan_interval:
             self._replan(u, w, integral)
         sigma = self.plans[:, self.since_plan].copy()
-        self.since_plan += 1
+        self.since_plan += self.substeps
         return sigma
 
 

@@ -138,6 +138,7 @@ def greedy_sigma(critic: Critic, observation: torch.Tensor, params: PlantParamet
 
 
 def _grid_note(matrix: torch.Tensor | None, source_nodes: int, checkpoint: Checkpoint) -> str:
+    """How states reach the checkpoint's grid, for the mismatch warning."""
     if matrix is None:
         return f"states on the checkpoint's own {checkpoint.plant.nx} nodes"
     return (f"states resampled from the plant's {source_nodes} nodes to the checkpoint's {checkpoint.plant.nx} "
@@ -187,8 +188,8 @@ class HJBGreedyPolicy:
         if len(grid) != self.plant.nx:
             raise ValueError(f"grid has {len(grid)} nodes, the plant {self.plant.nx}")
         self.matrix = grid_map(grid, checkpoint.plant.x)
-        self.adaptation = (f"{_grid_note(self.matrix, len(grid), checkpoint)} for V; B W is the upwind w_x on "
-                           f"the plant's {self.plant.nx} nodes with the plant's inlet U = {self.plant.inlet_temperature:g}")
+        self.adaptation = (f"{_grid_note(self.matrix, len(grid), checkpoint)} for V; B W is the upwind w_x on the "
+                           f"plant's {self.plant.nx} nodes with the plant's inlet U = {self.plant.inlet_temperature:g}")
 
     def reset(self, batch_size: int) -> None:
         pass
@@ -272,7 +273,8 @@ class ReportedPlant:
         values = configured.to_dict() | {"nx": self.nx, "dt": self.dt,
                                          "fourier_modes": min(configured.fourier_modes, self.nx)}
         if self.parameters:
-            values.update(zip(("diffusion", "resistance", "inlet_temperature", "heat_rate"), map(float, self.parameters)))
+            names = ("diffusion", "resistance", "inlet_temperature", "heat_rate")
+            values.update(zip(names, map(float, self.parameters)))
         return PlantParameters.from_dict(values, stepper_limit=False)
 
 
