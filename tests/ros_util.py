@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import time
 from pathlib import Path
 
@@ -24,7 +25,8 @@ class Processes(NodeProcesses):
     def __init__(self, folder: Path) -> None:
         super().__init__(folder, cwd=REPO)
 
-    def stop(self, name: str, sig: int = 2, timeout: float = 20.0) -> int:
+    def stop(self, name: str, sig: int = signal.SIGINT, timeout: float = 20.0) -> int:
+        """Signal one node and wait (SIGKILL after ``timeout``); its exit code."""
         return super().stop(name, sig, timeout)[0]
 
 

@@ -19,9 +19,9 @@ ERROR_PREFIXES = ("error:", "configuration error:")
 
 
 def node_command(module: str, namespace: str, config: Path, node_file: str | None = None,
-                 parameters: dict[str, object] | None = None, python: str = sys.executable) -> list[str]:
+                 parameters: dict[str, object] | None = None) -> list[str]:
     """``python -m module --ros-args`` in ``namespace`` with config/plant.yaml, config/node_file and -p overrides."""
-    command = [python, "-m", module, "--ros-args", "-r", f"__ns:={namespace}",
+    command = [sys.executable, "-m", module, "--ros-args", "-r", f"__ns:={namespace}",
                "--params-file", str(config / "plant.yaml")]
     if node_file and (config / node_file).exists():
         command += ["--params-file", str(config / node_file)]
