@@ -9,6 +9,7 @@ that tests can prove nothing was duplicated or skipped.
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,7 @@ class RosRolloutSource:
         self.node, self.namespaces, self.params, self.timeout = node, namespaces, params, timeout
         self.num_envs = len(namespaces)
         self.policy_name = policy_name
+        self.controller_id = f"{node.get_fully_qualified_name()} pid {os.getpid()}"   # who commands, in summaries
         self.inbox: list[dict[tuple[int, int], PackState]] = [{} for _ in namespaces]
         self.current: list[PackState | None] = [None] * self.num_envs
         self.log: list[tuple[int, int, int]] = []        # (sim index, episode, step) of every state taken
@@ -100,7 +102,7 @@ class RosRolloutSource:
     def step_sigma(self, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         for index, publisher in enumerate(self.publishers):
             state = self.current[index]
-            command = CoolingCommand()
+            command = CoolingCommand(controller_id=self.controller_id)
             command.episode, command.step = state.episode, state.step
             command.sigma, command.policy = float(sigma[index]), self.policy_name
             publisher.publish(command)
