@@ -46,6 +46,16 @@ def test_resume_is_bit_identical(tmp_path):
     assert best == pytest.approx(max(scores), abs=1e-6)
 
 
+def test_run_files_are_written_with_one_mode(tmp_path):
+    params = PlantParameters(episode_steps=50)
+    config = TrainConfig(algorithm="ppo", steps=128, out=str(tmp_path), horizon=128, n_envs=4, epochs=1,
+                         checkpoint_interval=1, tensorboard=False)
+    train(config, params, progress=False)
+    modes = {name: (tmp_path / name).stat().st_mode & 0o777 for name in ("checkpoint.pt", "final.pt", "best.pt",
+                                                                         "progress.csv")}
+    assert len(set(modes.values())) == 1, modes
+
+
 def test_learning_rates_anneal_linearly_over_the_run(tmp_path):
     params = PlantParameters(episode_steps=100)
     config = TrainConfig(algorithm="ppo", steps=512, out=str(tmp_path), horizon=128, n_envs=4, epochs=1,

@@ -78,6 +78,7 @@ def save_checkpoint(path: str | Path, *, algorithm: str, plant: PlantParameters,
     buffer = io.BytesIO()
     torch.save(payload, buffer)
     descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.fchmod(descriptor, 0o666 & ~_umask())       # mkstemp makes 0600; a checkpoint is an ordinary file
     try:
         with os.fdopen(descriptor, "wb") as handle:
             handle.write(buffer.getvalue())
@@ -88,6 +89,12 @@ def save_checkpoint(path: str | Path, *, algorithm: str, plant: PlantParameters,
         Path(temporary).unlink(missing_ok=True)
         raise
     return path
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def _require(condition: bool, path: Path, message: str) -> None:
