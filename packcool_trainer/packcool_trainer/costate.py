@@ -138,7 +138,8 @@ def load_data(out: Path) -> dict[str, torch.Tensor]:
 
 
 def fit(out: Path, checkpoint: Path, params: PlantParameters, epochs: int = 300, gradient_weight: float = 1.0,
-        residual_weight: float = 0.0, seed: int = 0, batch_size: int = 256, switch_weight: float = 1.0) -> dict[str, float]:
+        residual_weight: float = 0.0, seed: int = 0, batch_size: int = 256, switch_weight: float = 1.0,
+        initial: Path | None = None) -> dict[str, float]:
     """Sobolev fit (value + gradient + switching function, optional HJB residual) of a fresh Critic.
 
     The switching term fits grad_W V . B W, the one projection of the gradient the greedy law reads:
@@ -154,7 +155,8 @@ def fit(out: Path, checkpoint: Path, params: PlantParameters, epochs: int = 300,
     order = torch.randperm(count, generator=generator)
     validation, training = order[: count // 10], order[count // 10:]
     centre, scale = default_normalisation(params)
-    critic = Critic(2 * params.nx, [64, 64], centre, scale)
+    critic = Critic(2 * params.nx, [64, 64], centre, scale) if initial is None else load_checkpoint(initial).critic
+    critic.train()
     nx = params.nx
     data["switch"] = (data["gradient"][:, nx:] * coolant_gradient(data["observation"][:, nx:], params)).sum(dim=-1)
     value_scale = data["value"][training].var()
@@ -193,7 +195,8 @@ def fit(out: Path, checkpoint: Path, params: PlantParameters, epochs: int = 300,
                   f"switch {switch_loss.item():.4f} "
                   f"({time.time() - start:.0f} s)", file=sys.stderr, flush=True)
     value_loss, gradient_loss, switch_loss = losses(validation, False)
-    report = {"states": count, "validation_value_nmse": value_loss.item(),
+    report = {"states": count, "initial": str(initial) if initial else None,
+              "validation_value_nmse": value_loss.item(),
               "validation_gradient_nmse": gradient_loss.item(), "validation_switch_nmse": switch_loss.item(),
               "epochs": epochs, "gradient_weight": gradient_weight, "switch_weight": switch_weight,
               "residual_weight": residual_weight, "seconds": time.time() - start}
@@ -217,6 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--gradient-weight", type=float, default=1.0)
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--switch-weight", type=float, default=1.0, help="weight of the switching-function error")
+    parser.add_argument("--initial", type=Path, help="fit: start from this checkpoint's critic (fine-tune)")
     parser.add_argument("--residual-weight", type=float, default=0.0, help="weight of the HJB residual (0: data only)")
     args = parser.parse_args(argv)
     try:
@@ -226,7 +230,8 @@ def main(argv: list[str] | None = None) -> int:
                      behaviour=args.behaviour)
         else:
             report = fit(args.out, args.checkpoint or args.out / "critic.pt", params, args.epochs,
-                         args.gradient_weight, args.residual_weight, args.seed, args.batch_size, args.switch_weight)
+                         args.gradient_weight, args.residual_weight, args.seed, args.batch_size, args.switch_weight,
+                         args.initial)
             print(json.dumps(report))
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
