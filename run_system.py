@@ -187,7 +187,9 @@ class SystemLauncher:
                 "algorithm": args.train, "steps": args.train_steps, "out": str(self.training_dir.resolve()),
                 "resume": bool(args.resume)}))
         else:
-            controller = {"policy": args.policy}
+            # the controller listens for states only once the recorder hears its commands: the wait for state
+            # subscribers below then also means that no command of the first steps is lost to the bag
+            controller = {"policy": args.policy, "wait_for_command_subscribers": 0 if args.no_record else 1}
             if args.sigma is not None:
                 controller["constant_sigma"] = float(args.sigma)
             for option in ("mpc_horizon", "mpc_replan_interval"):

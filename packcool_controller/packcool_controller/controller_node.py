@@ -75,7 +75,15 @@ class ControllerNode(Node):
         self.command_publisher = self.create_publisher(CoolingCommand, "cooling_command", COMMAND_QOS)
         self.command = CoolingCommand(controller_id=f"{self.get_fully_qualified_name()} pid {os.getpid()}")   # reused
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
-        state_topic = self.create_subscription(PackState, "state", self.on_state, STATE_QOS).topic_name
+        self.wait_for_command_subscribers = declare(
+            self, "wait_for_command_subscribers", 0, "listen for states only once this many subscribers (a "
+            "recorder) are matched to the commands, so that none misses the first ones", (0, 1000))
+        self.listen_timer = None
+        if self.wait_for_command_subscribers:
+            self.listen_timer = self.create_timer(0.02, self._listen_when_heard)
+            state_topic = f"{self.get_namespace().rstrip('/')}/state (once its commands are heard)"
+        else:
+            state_topic = self.create_subscription(PackState, "state", self.on_state, STATE_QOS).topic_name
         self.create_subscription(CheckpointAnnouncement, "checkpoint", self.on_checkpoint, LATCHED_QOS)
         self.latencies: deque[float] = deque(maxlen=2000)
         self.answered = 0
@@ -91,6 +99,13 @@ class ControllerNode(Node):
         self.create_timer(1.0, self.publish_diagnostics)
         self.get_logger().info(f"controller ready: policy {self.policy_name}, answering the states on {state_topic} "
                                f"with commands on {self.command_publisher.topic_name}")
+
+    def _listen_when_heard(self) -> None:
+        """Subscribe to states once the command subscribers are matched (the contract's start-up rule)."""
+        if self.command_publisher.get_subscription_count() >= self.wait_for_command_subscribers:
+            self.destroy_timer(self.listen_timer)
+            self.listen_timer = None
+            self.create_subscription(PackState, "state", self.on_state, STATE_QOS)
 
     def _build(self, plant: PlantParameters, grid: np.ndarray | None) -> Policy:
         return make_policy(self.policy_name, plant, self.loaded, grid=grid, constant_sigma=self.constant_sigma,
