@@ -21,3 +21,25 @@ os.environ.pop("ROS_LOCALHOST_ONLY", None)
 @pytest.fixture(scope="session")
 def data_dir() -> Path:
     return DATA
+
+
+@pytest.fixture(scope="module")
+def ros_node():
+    """One rclpy node per test module, for the tests' own publishers and listeners."""
+    import rclpy
+
+    rclpy.init()
+    node = rclpy.create_node("packcool_test")
+    yield node
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+
+@pytest.fixture
+def processes(tmp_path):
+    """Node processes of one test, logs in its tmp folder, all stopped at the end."""
+    from ros_util import Processes
+
+    group = Processes(tmp_path)
+    yield group
+    group.stop_all()

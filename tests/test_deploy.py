@@ -23,7 +23,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from packcool_msgs.msg import CheckpointAnnouncement, CoolingCommand, PackState
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
-from ros_util import REPO, Processes, spin_until
+from ros_util import REPO, spin_until
 
 from packcool_controller.checkpoint import PRETRAINED_DIR, CheckpointError, load_checkpoint
 from packcool_controller.policies import POLICY_NAMES, HJBGreedyPolicy, ReportedPlant, make_policy
@@ -262,13 +262,6 @@ def plant_node(ros_context, request):
 
 def one_line_count(log: str, fragment: str) -> int:
     return sum(fragment in line for line in log.splitlines())
-
-
-@pytest.fixture
-def processes(tmp_path):
-    group = Processes(tmp_path)
-    yield group
-    group.stop_all()
 
 
 @pytest.mark.parametrize("policy", POLICY_NAMES)

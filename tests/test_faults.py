@@ -19,7 +19,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from packcool_msgs.msg import CoolingCommand, EpisodeSummary, PackState
 from rclpy.duration import Duration
-from ros_util import REPO, Processes, node_command, spin_until
+from ros_util import REPO, node_command, spin_until
 from test_bag import write_bag
 
 from packcool_bag.cli import main as bag_main
@@ -33,22 +33,6 @@ from packcool_sim.plant import PlantParameters, sample_coefficients
 FLOOD_RATE = 6000.0      # commands per second asked of the flooding process
 MIN_FLOOD_RATE = 5000.0  # what it must reach for the test to count
 EPISODES = 5             # of the flooded lockstep run: long enough to outlast the flood
-
-
-@pytest.fixture(scope="module")
-def ros_node():
-    rclpy.init()
-    node = rclpy.create_node("test_faults")
-    yield node
-    node.destroy_node()
-    rclpy.try_shutdown()
-
-
-@pytest.fixture
-def processes(tmp_path):
-    group = Processes(tmp_path)
-    yield group
-    group.stop_all()
 
 
 def one_error_line(result: subprocess.CompletedProcess) -> str:

@@ -13,29 +13,13 @@ import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from packcool_msgs.msg import CoolingCommand, EpisodeSummary, PackState
-from ros_util import REPO, Processes, node_command, spin_until
+from ros_util import REPO, node_command, spin_until
 
 from packcool_bag.reader import read_episodes
 from packcool_controller.evaluate import evaluate_policy
 from packcool_controller.policies import PIPolicy
 from packcool_ros.ros_common import COMMAND_QOS, DIAGNOSTICS_QOS, LATCHED_QOS, STATE_QOS
 from packcool_sim.plant import PlantParameters, sample_coefficients
-
-
-@pytest.fixture(scope="module")
-def ros_node():
-    rclpy.init()
-    node = rclpy.create_node("test_system")
-    yield node
-    node.destroy_node()
-    rclpy.try_shutdown()
-
-
-@pytest.fixture
-def processes(tmp_path):
-    group = Processes(tmp_path)
-    yield group
-    group.stop_all()
 
 
 class Listener:
