@@ -109,9 +109,8 @@ def load_checkpoint(path: str | Path, expect_algorithm: str | tuple[str, ...] | 
         raise CheckpointError(f"{path}: checkpoint file not found")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # torch raises many types for corrupt or truncated files
-        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        raise CheckpointError(f"{path}: not a readable checkpoint (corrupt or truncated?): {reason[:200]}") from None
+    except Exception as error:  # torch raises many types for corrupt or truncated files; its text misleads here
+        raise CheckpointError(f"{path}: not a readable checkpoint (corrupt or truncated?; {type(error).__name__})") from None
     _require(isinstance(payload, dict) and payload.get("format") == FORMAT, path, "not a packcool checkpoint")
     _require(payload.get("version") == VERSION, path, f"checkpoint version {payload.get('version')} is not {VERSION}")
     algorithm = payload.get("algorithm")

@@ -92,8 +92,10 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.horizon % self.n_envs:
             raise ValueError(f"horizon {self.horizon} must be a multiple of n_envs {self.n_envs}")
-        if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1):
-            raise ValueError("gamma must be in (0, 1] and gae_lambda in [0, 1]")
+        if not 0 < self.gamma <= 1:
+            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
+        if not 0 <= self.gae_lambda <= 1:
+            raise ValueError(f"gae_lambda must be in [0, 1], got {self.gae_lambda}")
         if not 0.0 <= self.greedy_probability <= 1.0:
             raise ValueError(f"greedy_probability must lie in [0, 1], got {self.greedy_probability}")
         if not 0.0 <= self.greedy_decay_fraction <= 1.0:
@@ -164,7 +166,7 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     """One flag per TrainConfig field, its help from the field's help text and default."""
     for item, kind in config_fields():
         default = item.default if item.default is not dataclasses.MISSING else item.default_factory()
-        text = f"{item.metadata['help']} (default: {default})"
+        text = item.metadata["help"]
         if kind is bool:
             parser.add_argument(flag(item.name), dest=item.name, action=argparse.BooleanOptionalAction,
                                 default=default, help=text)

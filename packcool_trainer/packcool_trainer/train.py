@@ -334,6 +334,8 @@ def train(config: TrainConfig, params: PlantParameters, source: Any | None = Non
     resumed = resume and checkpoint_path.exists()
     if resumed:
         trainer.restore(checkpoint_path)
+        print(f"resuming {checkpoint_path} at update {trainer.update_index} ({trainer.timesteps} of {config.steps} steps)",
+              file=sys.stderr)
     validator = Validator(config.algorithm, params, out_dir, trainer.update_index if resumed else None) \
         if config.validation else None
     (out_dir / "config.json").write_text(json.dumps({"train": config.to_dict(), "plant": params.to_dict()}, indent=2))
@@ -371,7 +373,8 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     add_config_arguments(parser)
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt if present")
-    parser.add_argument("--plant", "--config", dest="plant", help="plant file or config folder (default config/plant.yaml)")
+    parser.add_argument("--plant", "--config", dest="plant",
+                        help="plant file or config folder (default: config/plant.yaml when not given)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     try:
