@@ -132,6 +132,7 @@ class PlantNode(Node):
         self.commanded = False
         self.episode = Episode(done=True)
         self.realtime, self.realtime_timer = False, None
+        self.lose_commands = 0            # drop this many commands, as if they had been published before matching
 
     def listened(self) -> bool:
         """Matched both ways: nothing published before this is lost (the contract's start-up rule)."""
@@ -178,6 +179,9 @@ class PlantNode(Node):
         self.publish()
 
     def on_command(self, command: CoolingCommand) -> None:
+        if self.lose_commands > 0:
+            self.lose_commands -= 1
+            return
         if command.episode != self.episode_number:
             return
         if not (np.isfinite(command.sigma) and 0.0 <= command.sigma <= 1.0) or command.step > self.step:
@@ -312,8 +316,20 @@ def test_lockstep_run_equals_the_policy_in_process(plant_node, processes):
     assert episode.reward == pytest.approx(total, rel=1e-12)
 
 
+def test_a_lost_answer_is_sent_again_on_the_plants_retransmit(plant_node, processes):
+    """The first answers lost (what discovery does when the controller's publisher matches the plant's
+    subscription after the first state): the plant's re-sends get them, with no fail-safe step."""
+    node, executor = plant_node
+    processes.start("controller", controller_command(node.get_namespace(), "policy:=pi"))
+    assert run_until(executor, node.listened, 90), processes.log("controller")
+    node.lose_commands = 3
+    episode = node.start(LOCKSTEP_SEED, realtime=False)
+    assert run_until(executor, lambda: episode.done, 60), episode.steps
+    assert node.lose_commands == 0 and episode.fail_safe_steps == [] and episode.rejected == 0
+
+
 def test_controller_answers_each_step_once_and_warns_while_rejecting(ros_node, processes):
-    """A repeated or backward step is not answered; bad plant descriptions are rejected with diagnostics
+    """A repeated state gets the same command again (no new decision), a backward step none; bad plant descriptions are rejected with diagnostics
     at WARN; plant.yaml with sigma dt / dx = 2 (nx 101, dt 0.02) is no reason to refuse to start; a hot
     reload takes the policy's algorithm only."""
     namespace = "/deploy_edges"
@@ -334,9 +350,10 @@ def test_controller_answers_each_step_once_and_warns_while_rejecting(ros_node, p
 
     for message in (state(0, 0), state(0, 1), state(0, 1), state(0, 0), state(0, 2), state(1, 0)):
         publisher.publish(message)
-    assert spin_until(ros_node, lambda: len(commands) >= 4, 30)
+    assert spin_until(ros_node, lambda: len(commands) >= 5, 30)
     spin_until(ros_node, lambda: False, 0.3)
-    assert [(c.episode, c.step) for c in commands] == [(0, 0), (0, 1), (0, 2), (1, 0)]
+    assert [(c.episode, c.step) for c in commands] == [(0, 0), (0, 1), (0, 1), (0, 2), (1, 0)]
+    assert commands[2].sigma == commands[1].sigma
     bad = (state(1, 1, dt=0.0), state(1, 2, plant_parameters=[1.0, 2.0, 3.0]), state(1, 3, u=[0.5] * 2, w=[0.5] * 2),
            state(1, 4, plant_parameters=[0.01, -2.0, -4.0, 0.1]))
     end = time.monotonic() + 2.5
@@ -344,13 +361,14 @@ def test_controller_answers_each_step_once_and_warns_while_rejecting(ros_node, p
         for message in bad:
             publisher.publish(message)
         spin_until(ros_node, lambda: False, 0.1)
-    assert len(commands) == 4
+    assert len(commands) == 5
     warned = [s for s in diagnostics if s.level == b"\x01" and "rejected" in s.message]
     assert len(warned) >= 2, [(s.level, s.message) for s in diagnostics]
     values = {kv.key: kv.value for kv in diagnostics[-1].values}
-    assert int(values["rejected_states"]) >= 4 and int(values["ignored_states"]) == 2
+    assert int(values["rejected_states"]) >= 4 and int(values["ignored_states"]) == 1
+    assert int(values["resent_commands"]) == 1
     publisher.publish(state(1, 5))
-    assert spin_until(ros_node, lambda: len(commands) == 5 and commands[-1].step == 5, 10)
+    assert spin_until(ros_node, lambda: len(commands) == 6 and commands[-1].step == 5, 10)
     assert spin_until(ros_node, lambda: diagnostics and diagnostics[-1].level == b"\x00", 5)
     assert one_line_count(processes.log("controller"), "differs from") == 1
     for algorithm in ("hjbppo", "hjb-vi"):       # hot reload: another algorithm's checkpoint is ignored

@@ -5,8 +5,10 @@ Subscribes ``state``, publishes ``cooling_command`` and ``/diagnostics``; listen
 states describe (grid, dt, [D, R, U, k]) and rebuilt when that changes; its own grid and
 parameters come from its checkpoint. The plant.* parameters (plant.yaml, optional) supply only
 what states do not carry (heat_generation, inlet) and are checked against the states. Malformed
-states (wrong size, NaN, no dt) are rejected with a diagnostic and no command; a state whose step
-does not move forward within its episode (a retransmit, a counter that went back) is not answered.
+states (wrong size, NaN, no dt) are rejected with a diagnostic and no command. Each state gets one
+decision: a retransmit of the state just answered gets the same command again (the plant re-sends
+because it did not hear it: at start-up, discovery matches the two directions at different times),
+and a step counter that went back within its episode is not answered.
 
     python -m packcool_controller.controller_node --ros-args -r __ns:=/pack -p policy:=hjbppo
 """
@@ -90,6 +92,7 @@ class ControllerNode(Node):
         self.rejected = 0
         self.rejected_reported = 0
         self.ignored = 0
+        self.resent = 0
         self.reloads = 0
         self.reject_reason = ""       # the latest rejected state's reason
         self.order_problem = ""       # a step counter that went back, in this diagnostic period
@@ -134,10 +137,13 @@ class ControllerNode(Node):
         if message.terminated or message.truncated:
             return  # the episode is over: nothing to answer
         episode, step = self.last_answered
-        if message.episode == episode and message.step <= step:
-            self.ignored += 1       # a retransmit of an answered state, or a step counter that went back
-            if message.step < step:
-                self.order_problem = f"episode {episode}: step {message.step} after step {step} was answered; ignored"
+        if message.episode == episode and message.step == step:
+            self.resent += 1        # the plant did not hear the answer: the same command again, no new decision
+            self.command_publisher.publish(self.command)
+            return
+        if message.episode == episode and message.step < step:
+            self.ignored += 1
+            self.order_problem = f"episode {episode}: step {message.step} after step {step} was answered; ignored"
             return
         u = np.frombuffer(message.u, dtype=np.float64) if len(message.u) else np.zeros(0)
         w = np.frombuffer(message.w, dtype=np.float64) if len(message.w) else np.zeros(0)
@@ -196,7 +202,8 @@ class ControllerNode(Node):
         problem = "; ".join(text for text in (self.reload_problem, rejected, self.order_problem) if text)
         level = DIAGNOSTIC_ERROR if self.reload_problem else DIAGNOSTIC_WARN if problem else DIAGNOSTIC_OK
         values = {"policy": self.policy_name, "answered": self.answered, "rejected_states": self.rejected,
-                  "ignored_states": self.ignored, "reloads": self.reloads, "plant": self.plant_note,
+                  "ignored_states": self.ignored, "resent_commands": self.resent, "reloads": self.reloads,
+                  "plant": self.plant_note,
                   "latency_p50_ms": f"{np.percentile(latencies, 50):.3f}" if latencies.size else "nan",
                   "latency_p99_ms": f"{np.percentile(latencies, 99):.3f}" if latencies.size else "nan"}
         self.diagnostics_publisher.publish(diagnostic_array(self, self.get_fully_qualified_name(), level,

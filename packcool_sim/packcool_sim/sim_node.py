@@ -121,6 +121,8 @@ class SimNode(Node):
         self.latest_policy = ""
         self.latest_command_step = -1        # realtime: the step the applied command answered
         self.owner: str | None = None        # controller_id of the sender that commands the plant
+        self.applied: tuple | None = None    # (episode, step, controller_id, sigma) of the last applied command
+        self.duplicate_commands = 0          # the applied command again: its sender answered a retransmit
         self.last_reject_log = 0.0
         self.command_latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)   # lockstep: state -> command [s]
         self.wait_for_subscribers = declare(self, "wait_for_subscribers", 0,
@@ -260,6 +262,9 @@ class SimNode(Node):
     def on_command(self, message: CoolingCommand) -> None:
         """Apply a valid command for the current state; refuse (and count) anything else."""
         sigma = message.sigma
+        if (message.episode, message.step, message.controller_id, sigma) == self.applied:
+            self.duplicate_commands += 1    # the state was re-sent while its answer was on the way: not an error
+            return
         if not 0.0 <= sigma <= 1.0:                         # also false for NaN
             return self.reject("sigma is not finite" if not math.isfinite(sigma) else "sigma outside [0, 1]", message)
         if message.episode != self.episode:
@@ -283,6 +288,7 @@ class SimNode(Node):
         self.latest_policy = message.policy
         self.latest_sigma = sigma
         self.latest_command_step = message.step
+        self.applied = (message.episode, message.step, message.controller_id, sigma)
         self.commands_seen = True
         self.last_command_wall = now
         if self.fail_safe_active:
@@ -374,7 +380,8 @@ class SimNode(Node):
             text = "finished"
         values = {"mode": self.mode, "episode": self.episode, "step": self.step, "total_steps": self.total_steps,
                   "commanded_by": self.owner if self.owner is not None else "-",
-                  "rejected_commands": self.rejected_total, "fail_safe_steps": self.fail_safe_total,
+                  "rejected_commands": self.rejected_total, "duplicate_commands": self.duplicate_commands,
+                  "fail_safe_steps": self.fail_safe_total,
                   "late_steps": self.late_steps, "missed_steps": self.missed_steps, "fail_safe_active": self.fail_safe_active}
         if self.command_latencies:
             latency_ms = 1e3 * np.asarray(self.command_latencies)
