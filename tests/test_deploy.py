@@ -329,9 +329,9 @@ def test_a_lost_answer_is_sent_again_on_the_plants_retransmit(plant_node, proces
 
 
 def test_controller_answers_each_step_once_and_warns_while_rejecting(ros_node, processes):
-    """A repeated state gets the same command again (no new decision), a backward step none; bad plant descriptions are rejected with diagnostics
-    at WARN; plant.yaml with sigma dt / dx = 2 (nx 101, dt 0.02) is no reason to refuse to start; a hot
-    reload takes the policy's algorithm only."""
+    """A repeated state gets the same command again (no new decision), a backward step none; bad plant
+    descriptions are rejected with diagnostics at WARN; plant.yaml with sigma dt / dx = 2 (nx 101,
+    dt 0.02) is no reason to refuse to start; a hot reload takes the policy's algorithm only."""
     namespace = "/deploy_edges"
     commands: list[CoolingCommand] = []
     diagnostics: list = []

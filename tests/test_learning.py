@@ -42,6 +42,34 @@ def test_rollout_buffer_minibatches_cover_the_horizon_once():
     assert sorted(seen.tolist()) == sorted([0, 0, 1, -1, 2, -2, 3, -3])
 
 
+def test_minibatches_normalise_advantages_per_minibatch_and_stack_the_anchor_last():
+    """The epoch-at-once normalisation equals normalising each minibatch alone (a short last one too);
+    HJB minibatches carry observations, drift and (0, B W) stacked, the anchor observation last."""
+    buffer = RolloutBuffer(5, 2, 6)
+    generator = np.random.default_rng(0)
+    for t in range(5):
+        buffer.add(generator.normal(size=(2, 6)), generator.normal(size=2), np.zeros(2), np.ones(2),
+                   np.zeros(2), np.zeros(2, bool))
+    buffer.advantages = generator.normal(size=(5, 2)) * 3.0 + 1.0
+    buffer.tangents = generator.normal(size=(2, 5, 2, 6))
+    anchor = torch.arange(6, dtype=torch.float64)
+    samples = buffer.samples(anchor=anchor)
+    plain = list(minibatches(samples, 4, torch.Generator().manual_seed(3)))
+    batches = list(minibatches(samples, 4, torch.Generator().manual_seed(3), normalise_advantages=True))
+    assert [len(batch.actions) for batch in batches] == [4, 4, 2]
+    for raw, batch in zip(plain, batches):
+        expected = (raw.advantages - raw.advantages.mean()) / (raw.advantages.std() + 1e-8)
+        torch.testing.assert_close(batch.advantages, expected, rtol=0, atol=1e-12)
+        inputs = batch.critic_inputs
+        assert inputs.shape == (3, len(batch.actions) + 1, 6) and inputs.is_contiguous()
+        assert torch.equal(inputs[0, -1], anchor) and not inputs[1:, -1].any()
+        assert torch.equal(inputs[0, :-1], batch.observations)
+        rows = [int(np.flatnonzero((samples.observations == row).all(dim=1))[0]) for row in batch.observations]
+        torch.testing.assert_close(inputs[1:, :-1], samples.critic_inputs[1:, rows], rtol=0, atol=0)
+        torch.testing.assert_close(inputs[1:, :-1], torch.from_numpy(buffer.tangents.reshape(2, 10, 6))[:, rows],
+                                   rtol=0, atol=0)
+
+
 def test_ppo_clipped_loss_hand_computed():
     ratio = torch.tensor([1.5, 0.5, 1.1], dtype=torch.float64)
     advantages = torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64)

@@ -71,11 +71,11 @@ def test_value_directional_derivatives_and_their_gradients_match_autograd(hidden
 def test_all_directions_at_one_state_give_the_input_gradient_and_accumulate():
     fast, reference = networks()
     x = states(1)
-    unit = torch.eye(x.shape[1], dtype=torch.float64)[None]
+    unit = torch.eye(x.shape[1], dtype=torch.float64)[:, None]          # D directions at one state
     y, gradient, cache = fast.forward(x, unit)
     xr = x.clone().requires_grad_(True)
     (expected,) = torch.autograd.grad(reference(xr).sum(), xr, create_graph=True)
-    torch.testing.assert_close(gradient[0], expected[0].detach(), rtol=0, atol=1e-12)
+    torch.testing.assert_close(gradient[:, 0], expected[0].detach(), rtol=0, atol=1e-12)
     before = fast.backward(*fast.forward(x)[2:], torch.ones(1, dtype=torch.float64)).clone()
     total = fast.backward(cache, 2.0 * y, 2.0 * gradient, accumulate=True)
     loss = reference(x).sum() + reference(xr).square().sum() + expected.square().sum()
@@ -140,12 +140,12 @@ def test_ppo_actor_gradient_matches_autograd(penalty):
     actions[:4] = 2.5                                      # some samples far out (clipped ratios, saturated means)
     log_probs = gaussian_log_prob(actions, old_mean, std) + 0.3 * torch.randn(32, generator=generator, dtype=torch.float64)
     advantages = torch.randn(32, generator=generator, dtype=torch.float64)
-    batch = RolloutSamples(observation, actions, log_probs, torch.zeros(32), advantages, torch.zeros(32), None)
+    normalised = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    batch = RolloutSamples(observation, actions, log_probs, torch.zeros(32), normalised, torch.zeros(32), None)
     mean, _, cache = fast.forward(observation)
     loss, d_mean, _ = actor_loss_and_mean_gradient(mean, batch, std, 0.2, penalty)
     grad = fast.backward(cache, d_mean)
     mean_reference = reference(observation).squeeze(-1)
-    normalised = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
     ratio = torch.exp(gaussian_log_prob(actions, mean_reference, std) - log_probs)
     expected_loss = -torch.min(ratio * normalised, torch.clamp(ratio, 0.8, 1.2) * normalised).mean()
     expected_loss = expected_loss + penalty * torch.relu(mean_reference.abs() - 1.0 - std).square().mean()

@@ -7,6 +7,7 @@ out layer by layer:
 - ``forward(x, tangents)``: y = net(x) and, for each direction m, the directional derivative
   dy/dx . m (a forward-mode JVP). With m = (0, B W) this is the greedy law's switching function
   grad_W V . B W, with m = the plant drift it is grad V . f, the terms of the HJB residual.
+  Values and tangents travel stacked, (K + 1, B, D), one matrix product per layer.
 - ``backward(cache, dy, dtangents)``: the gradient of sum(dy * y) + sum(dtangents * ydot) with
   respect to the flat parameters (reverse mode through the forward and tangent passes), so the
   HJB loss, which depends on input gradients, needs no double backward.
@@ -49,6 +50,8 @@ class FlatMLP:
                 grad_store.append(self.grad[offset:offset + size].view(parameter.shape))
                 offset += size
         self.centre, self.scale = module.centre.to(dtype), module.scale.to(dtype)
+        self.scale_squared = self.scale.square()       # raw units of a gradient from input units: / scale^2
+        self._one = torch.ones((), dtype=dtype)
         self.read_from_module()
 
     def read_from_module(self) -> None:
@@ -73,70 +76,105 @@ class FlatMLP:
         """
         return (observation - self.centre) / self.scale, (tangents / self.scale if tangents is not None else None)
 
+    def stack(self, observation: torch.Tensor, tangents: torch.Tensor | None = None, normalised: bool = False
+              ) -> torch.Tensor:
+        """(K + 1, B, D) in input units: row 0 the observations (B, D), rows 1..K the tangents (K, B, D)."""
+        if not normalised:
+            observation, tangents = self.normalise(observation, tangents)
+        return observation[None] if tangents is None else torch.cat([observation[None], tangents])
+
     def forward(self, observation: torch.Tensor, tangents: torch.Tensor | None = None, normalised: bool = False
                 ) -> tuple[torch.Tensor, torch.Tensor | None, tuple]:
-        """(y (B,), directional derivatives (K, T) or None, cache) at observations (B, D).
+        """(y (B,), directional derivatives (K, B) or None, cache) at observations (B, D).
 
-        ``tangents`` (K, T, D) are directions in raw observation units, T = B (one per row), or
-        B = 1 and any T (all directions at the one observation, e.g. unit vectors for grad y).
+        ``tangents`` (K, B, D) are directions in raw observation units (input units if ``normalised``),
+        one per row and direction; K unit vectors at B = 1 observation give the input gradient.
         """
-        h, t = (observation, tangents) if normalised else self.normalise(observation, tangents)
-        cache: list[tuple] = []
+        if tangents is None:
+            value, cache = self._values(observation if normalised else self.normalise(observation)[0])
+            return value, None, cache
+        outputs, cache = self.forward_stacked(self.stack(observation, tangents, normalised))
+        return outputs[0], outputs[1:], cache
+
+    def _values(self, hidden: torch.Tensor) -> tuple[torch.Tensor, tuple]:
+        """(y (B,), cache) at inputs (B, D) in input units: the plain forward pass."""
+        cache = []
+        for weight, bias in zip(self.weights[:-1], self.biases[:-1]):
+            following = torch.tanh(functional.linear(hidden, weight, bias))
+            cache.append((hidden, None, None, following))     # (the slope is computed in backward, if at all)
+            hidden = following
+        cache.append((hidden, None, None, None))
+        return functional.linear(hidden, self.weights[-1], self.biases[-1]).squeeze(-1), tuple(cache)
+
+    def forward_stacked(self, stacked: torch.Tensor) -> tuple[torch.Tensor, tuple]:
+        """(outputs (K + 1, B), cache) for stacked inputs (K + 1, B, D) in input units (see ``stack``).
+
+        Values and tangents go through each layer in one matrix product: row 0 gets the bias and the
+        tanh, rows 1..K the tanh's slope (the chain rule of a JVP). Training calls this directly on
+        minibatches stacked once per epoch, which saves the per-minibatch concatenation.
+        """
+        if stacked.shape[0] == 1:
+            value, cache = self._values(stacked[0])
+            return value[None], cache
+        hidden, cache = stacked, []
         last = len(self.weights) - 1
         for index, (weight, bias) in enumerate(zip(self.weights, self.biases)):
-            pre = functional.linear(h, weight, bias)
-            pre_tangent = functional.linear(t, weight) if t is not None else None
+            pre = functional.linear(hidden, weight)
+            pre[0].add_(bias)                              # the bias on the value row only
             if index == last:
-                cache.append((h, t, None, None))
-                y = pre.squeeze(-1)
-                return y, (pre_tangent.squeeze(-1) if t is not None else None), tuple(cache)
-            h_next = torch.tanh(pre)
-            t_next = (1.0 - h_next * h_next) * pre_tangent if t is not None else None
-            cache.append((h, t, h_next, pre_tangent))
-            h, t = h_next, t_next
+                cache.append((hidden, None, None, None))
+                return pre.squeeze(-1), tuple(cache)
+            value = torch.tanh(pre[0])
+            slope = torch.addcmul(self._one, value, value, value=-1.0)
+            following = pre * slope
+            following[0] = value
+            cache.append((hidden, pre, slope, value))
+            hidden = following
         raise RuntimeError("network has no layers")
 
-    def input_gradient(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(y (B,), dy/dx (B, D)) in raw observation units: one forward and one reverse pass."""
-        y, _, cache = self.forward(observation)
-        gradient = self.weights[-1].expand(observation.shape[0], -1)
+    def input_gradient(self, observation: torch.Tensor, normalised: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """(y (B,), dy/dx (B, D)): one forward and one reverse pass; in raw units, or input units if ``normalised``."""
+        value, cache = self._values(observation if normalised else self.normalise(observation)[0])
+        gradient = self.weights[-1]
         for index in range(len(self.weights) - 2, -1, -1):
-            h_out = cache[index][2]
-            gradient = (gradient * (1.0 - h_out * h_out)) @ self.weights[index]
-        return y, gradient / self.scale
+            value = cache[index][3]
+            gradient = torch.matmul(torch.addcmul(gradient, gradient * value, value, value=-1.0), self.weights[index])
+        return value, gradient if normalised else gradient / self.scale
 
     def backward(self, cache: tuple, dy: torch.Tensor, dtangents: torch.Tensor | None = None,
                  accumulate: bool = False) -> torch.Tensor:
         """d/dparameters [sum(dy y) + sum(dtangents ydot)] into ``self.grad`` (added if ``accumulate``).
 
-        dy is (B,), dtangents (K, T) matching the forward call's tangents.
+        dy is (B,), dtangents (K, B) matching the forward call's tangents.
         """
-        gy = dy.unsqueeze(-1)
-        gt = dtangents.unsqueeze(-1) if dtangents is not None else None
+        return self.backward_stacked(cache, dy[None] if dtangents is None else torch.cat([dy[None], dtangents]),
+                                     accumulate)
+
+    def backward_stacked(self, cache: tuple, doutputs: torch.Tensor, accumulate: bool = False) -> torch.Tensor:
+        """d/dparameters sum(doutputs * outputs) into ``self.grad`` for ``forward_stacked``'s outputs (K + 1, B).
+
+        Through a hidden layer, with h = tanh(p0) and slope s = 1 - h^2: the value row gets
+        s (g0 - 2 h sum_k p_k g_k) (the slope's own dependence on p0), each tangent row s g_k.
+        """
+        tangents = cache[0][0].dim() == 3
+        upstream = doutputs.unsqueeze(-1) if tangents else doutputs[0].unsqueeze(-1)
         for index in range(len(self.weights) - 1, -1, -1):
-            h_in, t_in, h_out, pre_tangent = cache[index]
-            weight = self.weights[index]
-            if h_out is not None:                       # hidden layer: through tanh and its tangent
-                slope = 1.0 - h_out * h_out
-                if gt is not None:
-                    curvature = (pre_tangent * gt).sum(dim=0)
-                    if curvature.shape[0] != gy.shape[0]:   # many tangents at one observation
-                        curvature = curvature.sum(dim=0, keepdim=True)
-                    gy = slope * (gy - 2.0 * h_out * curvature)
-                    gt = gt * slope
-                else:
-                    gy = slope * gy
+            hidden, pre, slope, value = cache[index]
+            if pre is not None:                          # hidden layer with tangents
+                curvature = (pre[1:] * upstream[1:]).sum(dim=0)
+                upstream[0].addcmul_(value, curvature, value=-2.0)
+                upstream.mul_(slope)
+            elif value is not None:                      # hidden layer, values only
+                upstream.mul_(torch.addcmul(self._one, value, value, value=-1.0))
             grad_weight, grad_bias = self._grad_weights[index], self._grad_biases[index]
+            rows, inputs = upstream.reshape(-1, upstream.shape[-1]), hidden.reshape(-1, hidden.shape[-1])
+            value_rows = upstream[0] if tangents else upstream
             if accumulate:
-                grad_weight.addmm_(gy.T, h_in)
-                grad_bias.add_(gy.sum(dim=0))
+                grad_weight.addmm_(rows.T, inputs)
+                grad_bias.add_(value_rows.sum(dim=0))
             else:
-                torch.mm(gy.T, h_in, out=grad_weight)
-                torch.sum(gy, dim=0, out=grad_bias)
-            if gt is not None:
-                grad_weight.addmm_(gt.reshape(-1, gt.shape[-1]).T, t_in.reshape(-1, t_in.shape[-1]))
+                torch.mm(rows.T, inputs, out=grad_weight)
+                torch.sum(value_rows, dim=0, out=grad_bias)
             if index > 0:
-                gy = gy @ weight
-                if gt is not None:
-                    gt = gt @ weight
+                upstream = torch.matmul(upstream, self.weights[index])
         return self.grad

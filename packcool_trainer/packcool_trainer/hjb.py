@@ -14,7 +14,8 @@ Choices where the paper is inconsistent (also listed in the README):
   inlet value), the single source of the plant model.
 - Computation: grad V . f and grad_W V . B W are directional derivatives of the critic, computed
   with the critic in one forward pass with tangents, and the loss gradient in closed form
-  (packcool_controller.mlp_math): no double backward through autograd.
+  (packcool_controller.mlp_math): no double backward through autograd. Minibatches arrive with
+  observations, tangents and the anchor row stacked (rollout.minibatches), one block per pass.
 - Reward scale: L is the observed step reward times ``reward_scale``, the same scale the critic
   sees in GAE for PPO advantages (one network, one scale).
 - Anchor (eqs. HJBInitLoss, HJBNeumannLoss): the paper's state u = 0, w = -R, where u_t = 0
@@ -61,12 +62,17 @@ def anchor_state(params: PlantParameters, dtype: torch.dtype = torch.float64) ->
                       torch.full((params.nx,), params.equilibrium_coolant_temperature, dtype=dtype)])[None]
 
 
-def greedy_actions(critic: FlatMLP, observation: torch.Tensor, params: PlantParameters
-                   ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(V, a) with the greedy action a = +1 where grad_W V . B W < 0, else -1 (eq. OptimalControlExperiment)."""
+def greedy_actions(critic: FlatMLP, observation: torch.Tensor, params: PlantParameters,
+                   inputs: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(V, a) with the greedy action a = +1 where grad_W V . B W < 0, else -1 (eq. OptimalControlExperiment).
+
+    ``inputs``: the observations already in the critic's input units (collection shares them with the actor).
+    """
     nx = params.nx
-    direction = coolant_direction(observation[..., nx:], params)
-    value, switch, _ = critic.forward(observation, direction[None])
+    direction = coolant_direction(observation[..., nx:], params) / critic.scale
+    if inputs is None:
+        inputs = critic.normalise(observation)[0]
+    value, switch, _ = critic.forward(inputs, direction[None], normalised=True)
     return value, torch.where(switch[0] < 0.0, 1.0, -1.0).to(observation.dtype)
 
 
@@ -84,6 +90,22 @@ class HJBLoss:
                  return_weight: float = 0.0, dtype: torch.dtype = torch.float64) -> None:
         self.params, self.gamma, self.residual_scale, self.return_weight = params, gamma, residual_scale, return_weight
         self.anchor = anchor_state(params, dtype)
+        # d J / d (V, grad V . c, switch) at the anchor row = (2 V, 1, 0) = offset + scale * outputs
+        self._anchor_offset = torch.tensor([0.0, 1.0, 0.0], dtype=dtype)
+        self._anchor_scale = torch.tensor([2.0, 0.0, 0.0], dtype=dtype)
+
+    def anchor_input(self, critic: FlatMLP) -> torch.Tensor:
+        """The anchor observation (D,) in the critic's input units (the last row of every minibatch)."""
+        return critic.normalise(self.anchor)[0][0]
+
+    def stack(self, critic: FlatMLP, observations: torch.Tensor, tangents: torch.Tensor, normalised: bool = False
+              ) -> torch.Tensor:
+        """``stacked``'s inputs (3, M + 1, D) for observations (M, D) and tangents (M, 2, D) = (drift, (0, B W))."""
+        observations, tangents = (observations, tangents) if normalised else critic.normalise(observations, tangents)
+        inputs = torch.cat([observations[None], tangents.transpose(0, 1)])
+        block = torch.cat([inputs, torch.zeros(3, 1, inputs.shape[-1], dtype=inputs.dtype)], dim=1)
+        block[0, -1] = self.anchor_input(critic)
+        return block
 
     def __call__(self, critic: FlatMLP, observations: torch.Tensor, scaled_rewards: torch.Tensor,
                  tangents: torch.Tensor, returns: torch.Tensor | None = None, normalised: bool = False
@@ -92,42 +114,48 @@ class HJBLoss:
 
         With ``normalised`` the observations and tangents are in the critic's input units already.
         """
-        batch = observations.shape[0]
-        _, anchor_gradient = critic.input_gradient(self.anchor)
-        anchor, anchor_tangents = critic.normalise(self.anchor, torch.stack([2.0 * anchor_gradient,
-                                                                             torch.zeros_like(anchor_gradient)]))
-        if not normalised:
-            observations, tangents = critic.normalise(observations, tangents)
-        inputs = torch.cat([observations, anchor])
-        directions = torch.cat([tangents.transpose(0, 1), anchor_tangents], dim=1)
-        value, derivatives, cache = critic.forward(inputs, directions, normalised=True)
-        value_batch, drift_term, switch = value[:batch], derivatives[0, :batch], derivatives[1, :batch]
-        hamiltonian = drift_term + torch.relu(-switch)                        # sup over sigma in [0, 1]
-        residual = (self.gamma - 1.0) * value_batch + scaled_rewards + self.gamma * self.params.dt * hamiltonian
+        return self.stacked(critic, self.stack(critic, observations, tangents, normalised), scaled_rewards, returns)
+
+    def stacked(self, critic: FlatMLP, inputs: torch.Tensor, scaled_rewards: torch.Tensor,
+                returns: torch.Tensor | None = None) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """(losses, d J / d parameters) for stacked inputs (3, M + 1, D) in input units, the anchor last
+        (``stack``, or the trainer's minibatches); the anchor's first tangent is set here."""
+        batch = inputs.shape[1] - 1
+        _, anchor_gradient = critic.input_gradient(inputs[0, batch:], normalised=True)
+        # c = 2 grad_x V(anchor) in input units: grad_x = grad_z / scale and tangents are m / scale
+        torch.div(anchor_gradient, critic.scale_squared, out=inputs[1, batch:]).mul_(2.0)
+        outputs, cache = critic.forward_stacked(inputs)          # V, grad V . drift, grad_W V . B W
+        (value, drift_term, switch), anchor = outputs[:, :batch].unbind(), outputs[:, batch]
+        cooling = torch.relu(-switch)                                         # sup over sigma in [0, 1]
+        hamiltonian = drift_term + cooling
+        residual = torch.add(scaled_rewards, value, alpha=self.gamma - 1.0).add_(hamiltonian,
+                                                                                 alpha=self.gamma * self.params.dt)
         scale2 = self.residual_scale ** 2
-        mse_f = scale2 * residual.square().mean()
-        mse_u = value[batch].square()
-        mse_n = 0.5 * derivatives[0, batch]                                  # grad V . 2 grad V / 2
-        d_residual = 2.0 * scale2 * residual / batch                          # chain rule to V and the derivatives
-        d_hamiltonian = self.gamma * self.params.dt * d_residual
-        d_batch = (self.gamma - 1.0) * d_residual
+        d_residual = residual * (2.0 * scale2 / batch)                        # chain rule to V and the derivatives
+        d_outputs = torch.empty_like(outputs)
+        (d_value, d_drift_term, d_switch), d_anchor = d_outputs[:, :batch].unbind(), d_outputs[:, batch]
+        torch.mul(d_residual, self.gamma - 1.0, out=d_value)
         if self.return_weight > 0.0 and returns is not None:   # optional regression on the GAE returns
-            d_batch = d_batch + self.return_weight * (value_batch - returns) / batch
-        d_value = torch.cat([d_batch, (2.0 * value[batch])[None]])
-        one = torch.ones(1, dtype=value.dtype)
-        d_derivatives = torch.stack([torch.cat([d_hamiltonian, one]),
-                                     torch.cat([-d_hamiltonian * (switch < 0.0), 0.0 * one])])
+            d_value.add_(value - returns, alpha=self.return_weight / batch)
+        torch.mul(d_residual, self.gamma * self.params.dt, out=d_drift_term)
+        torch.mul(d_drift_term, torch.sign(cooling), out=d_switch).neg_()
+        # anchor: MSE_u = V^2 -> 2 V; MSE_n = (grad V . c) / 2 with c = 2 grad V -> 1 on the first tangent
+        torch.addcmul(self._anchor_offset, anchor, self._anchor_scale, out=d_anchor)
+        mse_f = scale2 * residual.square().mean()
+        mse_u, mse_n = anchor[0].square(), 0.5 * anchor[1]
         losses = {"total": mse_f + mse_u + mse_n, "mse_f": mse_f, "mse_u": mse_u, "mse_n": mse_n,
                   "hjb_residual": residual.abs().mean()}
-        return losses, critic.backward(cache, d_value, d_derivatives)
+        return losses, critic.backward_stacked(cache, d_outputs)
 
 
 class HJBCriticMixin:
     """The critic step shared by HJB value iteration and HJBPPO (Algorithm 1 steps 3-4, Algorithm 2 steps 7-8)."""
 
+    def minibatch_anchor(self: Algorithm) -> torch.Tensor:
+        return self.hjb_loss.anchor_input(self.critic_net)
+
     def hjb_critic_step(self: Algorithm, batch: RolloutSamples) -> dict[str, torch.Tensor]:
-        losses, grad = self.hjb_loss(self.critic_net, batch.observations, batch.rewards, batch.tangents,
-                                     batch.returns, normalised=True)
+        losses, grad = self.hjb_loss.stacked(self.critic_net, batch.critic_inputs, batch.rewards, batch.returns)
         self.optimise("critic", grad)
         return {"value_loss": losses["total"], "mse_f": losses["mse_f"], "mse_u": losses["mse_u"],
                 "mse_n": losses["mse_n"], "hjb_residual": losses["hjb_residual"]}

@@ -43,14 +43,15 @@ class HJBPPO(HJBCriticMixin, PPO):
 
     def act(self, observation: torch.Tensor, std: float) -> Actions:
         """Algorithm 3: i ~ {0, 1}; i = 0 -> greedy action, else a sample of the policy."""
-        mean, _, _ = self.actor_net.forward(observation)
-        sample = mean + std * torch.randn(mean.shape, generator=self.generator, dtype=mean.dtype)
+        inputs = self.critic_net.normalise(observation)[0]          # one normalisation for both networks
+        mean, _, _ = self.actor_net.forward(inputs, normalised=True)
+        sample = torch.add(mean, torch.randn(mean.shape, generator=self.generator, dtype=mean.dtype), alpha=std)
         use_greedy = torch.rand(mean.shape, generator=self.generator, dtype=mean.dtype) < self.greedy_probability
         if self.greedy_probability > 0.0:       # one critic pass gives V and the greedy action
-            value, greedy_action = greedy_actions(self.critic_net, observation, self.params)
+            value, greedy_action = greedy_actions(self.critic_net, observation, self.params, inputs)
             action = torch.where(use_greedy, greedy_action, sample)
         else:
-            value, _, _ = self.critic_net.forward(observation)
+            value, _, _ = self.critic_net.forward(inputs, normalised=True)
             action = sample
         log_prob = gaussian_log_prob(action, mean, std)
         return Actions(action.numpy(), log_prob.numpy(), use_greedy.numpy(), value.numpy())

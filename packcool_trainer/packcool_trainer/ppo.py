@@ -33,9 +33,9 @@ def clipped_surrogate(ratio: torch.Tensor, advantages: torch.Tensor, clip: float
     inside the clip range), and is zero where the clipped term is selected.
     """
     unclipped = ratio * advantages
-    clipped = torch.clamp(ratio, 1.0 - clip, 1.0 + clip) * advantages
+    clipped = torch.clamp(ratio, 1.0 - clip, 1.0 + clip).mul_(advantages)
     loss = -torch.minimum(unclipped, clipped).mean()
-    d_ratio = -(advantages * (unclipped <= clipped)) / ratio.numel()
+    d_ratio = torch.where(unclipped <= clipped, advantages, 0.0).mul_(-1.0 / ratio.numel())
     return loss, d_ratio
 
 
@@ -43,21 +43,23 @@ def actor_loss_and_mean_gradient(mean: torch.Tensor, batch: RolloutSamples, std:
                                  mean_bound_penalty: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(loss, d loss / d mu, clip fraction) of the clipped surrogate (+ the optional mean-bound penalty).
 
-    Advantages are normalised per minibatch. The penalty mean_bound_penalty x mean(relu(|mu| - 1 -
-    s)^2) pulls back a mean past which every sample of N(mu, s) clips to the same sigma.
+    ``batch.advantages`` arrive normalised per minibatch (``rollout.minibatches``, as SB3's
+    normalize_advantage). The penalty mean_bound_penalty x mean(relu(|mu| - 1 - s)^2) pulls back a
+    mean past which every sample of N(mu, s) clips to the same sigma.
     """
     advantages = batch.advantages
-    if advantages.numel() > 1:
-        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-    log_prob = gaussian_log_prob(batch.actions, mean, std)
-    ratio = torch.exp(log_prob - batch.log_probs)
+    z = torch.sub(batch.actions, mean).mul_(1.0 / std)                   # (a - mu) / s
+    # log N(a; mu, s) - log_prob_old = -z^2 / 2 - log s - log(2 pi) / 2 - log_prob_old
+    log_ratio = torch.addcmul(torch.rsub(batch.log_probs, -math.log(std) - 0.5 * math.log(2.0 * math.pi)), z, z,
+                              value=-0.5)
+    ratio = torch.exp(log_ratio)
     loss, d_ratio = clipped_surrogate(ratio, advantages, clip)
-    d_mean = d_ratio * ratio * (batch.actions - mean) / (std * std)       # d ratio / d mu = ratio (a - mu) / s^2
+    d_mean = d_ratio.mul_(ratio).mul_(z).mul_(1.0 / std)                 # d ratio / d mu = ratio (a - mu) / s^2
     if mean_bound_penalty > 0.0:
         excess = torch.relu(mean.abs() - 1.0 - std)
         loss = loss + mean_bound_penalty * excess.square().mean()
         d_mean = d_mean + mean_bound_penalty * 2.0 * excess * torch.sign(mean) / mean.numel()
-    clip_fraction = ((ratio - 1.0).abs() > clip).to(mean.dtype).mean()
+    clip_fraction = (ratio - 1.0).abs_().gt_(clip).mean()                # gt_ in place: 1.0 where clipped
     return loss, d_mean, clip_fraction
 
 
@@ -68,9 +70,10 @@ class PPO(Algorithm):
 
     def act(self, observation: torch.Tensor, std: float) -> Actions:
         """a ~ N(mu(s), std) per plant, its log-probability, and V(s)."""
-        mean, _, _ = self.actor_net.forward(observation)
-        action = mean + std * torch.randn(mean.shape, generator=self.generator, dtype=mean.dtype)
-        value, _, _ = self.critic_net.forward(observation)
+        inputs = self.critic_net.normalise(observation)[0]          # one normalisation for both networks
+        mean, _, _ = self.actor_net.forward(inputs, normalised=True)
+        action = torch.add(mean, torch.randn(mean.shape, generator=self.generator, dtype=mean.dtype), alpha=std)
+        value, _, _ = self.critic_net.forward(inputs, normalised=True)
         return Actions(action.numpy(), gaussian_log_prob(action, mean, std).numpy(),
                        torch.zeros(mean.shape, dtype=torch.bool).numpy(), value.numpy())
 

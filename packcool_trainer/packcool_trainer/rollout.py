@@ -37,7 +37,9 @@ class RolloutSamples(NamedTuple):
     rewards: torch.Tensor           # (M,) scaled rewards
     advantages: torch.Tensor        # (M,)
     returns: torch.Tensor           # (M,) advantages + values
-    tangents: torch.Tensor | None   # (M, 2, 2 nx): plant drift f(s, sigma = 0) and (0, B W); HJB losses only
+    # HJB losses only: (3, M + 1, 2 nx) the observations, the plant drift f(s, sigma = 0) and (0, B W)
+    # stacked for the critic's one pass; row M is the anchor state (its tangents set by the loss)
+    critic_inputs: torch.Tensor | None = None
 
 
 class RolloutBuffer:
@@ -53,7 +55,7 @@ class RolloutBuffer:
         self.next_values = np.zeros((n_steps, n_envs))
         self.episode_ends = np.zeros((n_steps, n_envs))
         self.greedy = np.zeros((n_steps, n_envs), dtype=bool)  # action came from the HJB-greedy law
-        self.tangents: np.ndarray | None = None                # (n_steps, n_envs, 2, obs_dim), HJB only
+        self.tangents: np.ndarray | None = None                # (2, n_steps, n_envs, obs_dim), HJB only
         self.advantages = np.zeros((n_steps, n_envs))
         self.returns = np.zeros((n_steps, n_envs))
         self.position = 0
@@ -75,35 +77,94 @@ class RolloutBuffer:
     def compute_physics(self, terms) -> None:
         """Fill the HJB tangents from a function obs -> (drift, (0, B W)); they do not depend on the networks."""
         drift, coolant_direction = terms(self.observations)
-        self.tangents = np.stack([drift, coolant_direction], axis=-2)
+        self.tangents = np.stack([drift, coolant_direction])
 
     def compute_advantages(self, gamma: float, lam: float) -> None:
         self.advantages, self.returns = generalized_advantage_estimate(
             self.rewards, self.values, self.next_values, self.episode_ends, gamma, lam)
 
-    def samples(self, dtype: torch.dtype = torch.float64, normalise: Callable | None = None) -> RolloutSamples:
+    def samples(self, dtype: torch.dtype = torch.float64, normalise: Callable | None = None,
+                anchor: torch.Tensor | None = None) -> RolloutSamples:
         """The whole horizon flattened to torch tensors of ``dtype``; ``normalise(obs, tangents)`` maps
-        observations and tangents to network input units once, so that minibatches need not."""
+        observations and tangents to network input units once, so that minibatches need not.
+        With HJB tangents, ``critic_inputs`` is (3, N + 1, D): observations, drift and (0, B W), and
+        a last column holding the ``anchor`` observation (input units) with zero tangents."""
         total = self.n_steps * self.n_envs
 
         def tensor(array: np.ndarray, *shape: int) -> torch.Tensor:
-            return torch.from_numpy(array.reshape(total, *shape)).to(dtype)
+            return torch.from_numpy(array.reshape(*shape)).to(dtype)
 
-        observations = tensor(self.observations, self.obs_dim)
-        tangents = tensor(self.tangents, 2, self.obs_dim) if self.tangents is not None else None
+        observations = tensor(self.observations, total, self.obs_dim)
+        tangents = tensor(self.tangents, 2, total, self.obs_dim) if self.tangents is not None else None
         if normalise is not None:
             observations, tangents = normalise(observations, tangents)
-        return RolloutSamples(observations=observations, actions=tensor(self.actions), log_probs=tensor(self.log_probs),
-                              rewards=tensor(self.rewards), advantages=tensor(self.advantages),
-                              returns=tensor(self.returns), tangents=tangents)
+        critic_inputs = None
+        if tangents is not None:
+            if anchor is None:
+                raise ValueError("HJB samples need the anchor observation")
+            critic_inputs = torch.zeros(3, total + 1, self.obs_dim, dtype=dtype)
+            critic_inputs[0, :total], critic_inputs[1:, :total], critic_inputs[0, total] = observations, tangents, anchor
+            observations = critic_inputs[0, :total]
+        return RolloutSamples(observations=observations, actions=tensor(self.actions, total),
+                              log_probs=tensor(self.log_probs, total), rewards=tensor(self.rewards, total),
+                              advantages=tensor(self.advantages, total), returns=tensor(self.returns, total),
+                              critic_inputs=critic_inputs)
 
     def reset(self) -> None:
         self.position = 0
 
 
-def minibatches(samples: RolloutSamples, batch_size: int, generator: torch.Generator) -> Iterator[RolloutSamples]:
-    """One epoch of shuffled minibatches: one permutation gather per field, then slices (views)."""
-    order = torch.randperm(samples.observations.shape[0], generator=generator)
-    shuffled = RolloutSamples(*(field[order] if field is not None else None for field in samples))
-    for start in range(0, order.numel(), batch_size):
-        yield RolloutSamples(*(field[start:start + batch_size] if field is not None else None for field in shuffled))
+def minibatches(samples: RolloutSamples, batch_size: int, generator: torch.Generator,
+                normalise_advantages: bool = False) -> Iterator[RolloutSamples]:
+    """One epoch of shuffled minibatches: one permutation gather per field, then slices (views).
+
+    With ``critic_inputs`` (HJB), each minibatch's stacked inputs (3, m + 1, D) end with the anchor
+    column, gathered for the whole epoch in one operation so that the loss needs no concatenation;
+    ``observations`` is then a view of that block. ``normalise_advantages``: each minibatch's
+    advantages (A - mean) / (std + 1e-8) over that minibatch (SB3's normalize_advantage; not for a
+    minibatch of one), for the whole epoch in a few operations.
+    """
+    total = samples.observations.shape[0]
+    order = torch.randperm(total, generator=generator)
+    fields = [field[order] if field is not None and name not in ("observations", "critic_inputs") else None
+              for name, field in zip(RolloutSamples._fields, samples)]
+    if normalise_advantages:
+        index = RolloutSamples._fields.index("advantages")
+        fields[index] = _normalised_per_minibatch(fields[index], batch_size)
+    blocks = _anchored_blocks(samples.critic_inputs, order, batch_size) if samples.critic_inputs is not None else None
+    if blocks is None:
+        fields[0] = samples.observations[order]
+    for number, start in enumerate(range(0, total, batch_size)):
+        batch = [field[start:start + batch_size] if field is not None else None for field in fields]
+        if blocks is not None:
+            batch[0], batch[-1] = blocks[number][0, :-1], blocks[number]
+        yield RolloutSamples(*batch)
+
+
+def _anchored_blocks(critic_inputs: torch.Tensor, order: torch.Tensor, batch_size: int) -> list[torch.Tensor]:
+    """``critic_inputs`` (K + 1, N + 1, D) cut in ``order`` into contiguous (K + 1, m + 1, D) blocks, each
+    ending with the anchor column (index N): one gather from the rows of the flattened inputs."""
+    depth, columns, width = critic_inputs.shape
+    total = columns - 1
+    offsets = columns * torch.arange(depth)[:, None]            # row of (k, n) in the flattened inputs: k (N + 1) + n
+    starts = range(0, total, batch_size)
+    columns_of = [torch.cat([order[start:start + batch_size], torch.tensor([total])]) for start in starts]
+    index = torch.cat([(column[None] + offsets).reshape(-1) for column in columns_of])
+    gathered = critic_inputs.reshape(depth * columns, width)[index]
+    return [part.view(depth, -1, width) for part in gathered.split([depth * column.numel() for column in columns_of])]
+
+
+def _normalised_per_minibatch(advantages: torch.Tensor, batch_size: int) -> torch.Tensor:
+    """(A - mean) / (std + 1e-8) within each consecutive run of batch_size entries (the last may be shorter)."""
+    full = advantages.shape[0] // batch_size * batch_size
+    parts = []
+    if full:
+        runs = advantages[:full].view(-1, batch_size)
+        std, mean = torch.std_mean(runs, dim=1, keepdim=True) if batch_size > 1 else (None, None)
+        parts.append(((runs - mean) / (std + 1e-8)).view(-1) if batch_size > 1 else runs.view(-1))
+    rest = advantages[full:]
+    if rest.numel() > 1:
+        std, mean = torch.std_mean(rest)
+        rest = (rest - mean) / (std + 1e-8)
+    parts.append(rest)
+    return torch.cat(parts)
