@@ -185,14 +185,17 @@ def test_a_flood_changes_nothing_and_is_counted_exactly(ros_node, processes, tmp
             if message.controller_id == "flooder":
                 flood += 1
             else:
-                controller.append((message.episode, message.step))
-    # every command of the controller, with no gap: the flood pushed none out. Commands sent before the
-    # recorder's subscription matched the controller's publisher are the start-up race of docs/system.md
-    # (seen only at load average 12-14 on 2 cores: the first 1 and 24 commands), not the flood's doing.
+                controller.append((message.episode, message.step, message.sigma))
+    # every command of the controller, with no gap: the flood pushed none out. A state the sim re-sent while
+    # its answer waited behind the flood gets that answer again (same step and sigma): drop such repeats.
+    # Commands sent before the recorder's subscription matched the controller's publisher are the start-up
+    # race of docs/system.md (seen only at load average 12-14 on 2 cores: the first 1 and 24), not the flood's.
+    answers = [command for index, command in enumerate(controller) if index == 0 or command != controller[index - 1]]
     expected_commands = [(e, s) for e in range(EPISODES) for s in range(1000)]
-    lost_at_start = len(expected_commands) - len(controller)
-    print(f"recorder: {len(controller)} controller commands, {lost_at_start} sent before it matched")
-    assert controller == expected_commands[lost_at_start:]
+    lost_at_start = len(expected_commands) - len(answers)
+    print(f"recorder: {len(answers)} controller answers (+{len(controller) - len(answers)} re-sent), "
+          f"{lost_at_start} sent before it matched")
+    assert [(episode, step) for episode, step, _ in answers] == expected_commands[lost_at_start:]
     assert flood == report["sent"]
 
 

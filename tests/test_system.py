@@ -66,10 +66,19 @@ def test_run_system_episode_matches_in_process_evaluation(tmp_path):
     assert (run_dir / "config" / "plant.yaml").exists()
     assert "cumulative reward" in result.stdout and "bag:" in result.stdout
 
-    from rosbags.rosbag2 import Reader
-    with Reader(run_dir / "bag") as reader:
+    from rosbags.highlevel import AnyReader
+
+    from packcool_bag.typestore import packcool_typestore
+    with AnyReader([run_dir / "bag"], default_typestore=packcool_typestore()) as reader:
         topics = {c.topic: c.msgcount for c in reader.connections}
-    assert topics["/pack/state"] >= 2002 and topics["/pack/cooling_command"] == 2000 and topics["/pack/episode"] == 2
+        connections = [c for c in reader.connections if c.topic == "/pack/cooling_command"]
+        commands = [(m.episode, m.step, m.sigma) for m in (reader.deserialize(raw, c.msgtype) for c, _, raw in
+                                                           reader.messages(connections=connections))]
+    assert topics["/pack/state"] >= 2002 and topics["/pack/episode"] == 2
+    # one answer per step, in order; a state re-sent while its answer was on the way (a loaded machine) gets
+    # the same answer again, which the sim drops: the bag records both
+    answers = [command for index, command in enumerate(commands) if index == 0 or command != commands[index - 1]]
+    assert [(episode, step) for episode, step, _ in answers] == [(e, s) for e in range(2) for s in range(1000)]
     episodes = list(read_episodes(run_dir / "bag"))
     assert [e.episode for e in episodes] == [0, 1] and all(e.steps == 1000 and e.truncated for e in episodes)
     assert [e.cumulative_reward for e in episodes] == pytest.approx(expected.tolist(), rel=1e-9)

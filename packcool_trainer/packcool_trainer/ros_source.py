@@ -39,6 +39,7 @@ class RosRolloutSource:
         self.current: list[PackState | None] = [None] * self.num_envs
         self.log: list[tuple[int, int, int]] = []        # (sim index, episode, step) of every state taken
         self.publishers = []
+        self.sent: list[CoolingCommand | None] = [None] * len(namespaces)   # the last command to each sim
         self.clients = []
         for index, namespace in enumerate(namespaces):
             node.create_subscription(PackState, f"{namespace}/state", self._receiver(index), STATE_QOS)
@@ -47,6 +48,10 @@ class RosRolloutSource:
 
     def _receiver(self, index: int):
         def receive(message: PackState) -> None:
+            sent = self.sent[index]
+            if sent is not None and (message.episode, message.step) == (sent.episode, sent.step):
+                self.publishers[index].publish(sent)   # a re-send: the sim did not hear the command, so again
+                return
             self.inbox[index][(message.episode, message.step)] = message
         return receive
 
@@ -106,6 +111,7 @@ class RosRolloutSource:
             command.episode, command.step = state.episode, state.step
             command.sigma, command.policy = float(sigma[index]), self.policy_name
             publisher.publish(command)
+            self.sent[index] = command
         results = [self._take(i, self.current[i].episode, self.current[i].step + 1) for i in range(self.num_envs)]
         for index, message in enumerate(results):
             if message.fail_safe or abs(message.sigma - float(sigma[index])) > 1e-12:
