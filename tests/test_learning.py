@@ -70,6 +70,31 @@ def test_minibatches_normalise_advantages_per_minibatch_and_stack_the_anchor_las
                                    rtol=0, atol=0)
 
 
+def test_greedy_imitation_adds_the_regression_on_greedy_actions_and_its_gradient():
+    """HJBPPO's optional greedy_imitation_weight: loss + w mean(greedy (mu - a)^2); d/dmu matches autograd."""
+    from packcool_trainer.config import TrainConfig
+    from packcool_trainer.train import build_algorithm
+
+    params = PlantParameters(nx=11, fourier_modes=4)
+    plain = build_algorithm(TrainConfig(algorithm="hjbppo", dtype="float64"), params)
+    imitating = build_algorithm(TrainConfig(algorithm="hjbppo", dtype="float64", greedy_imitation_weight=2.0), params)
+    generator = torch.Generator().manual_seed(4)
+    mean = torch.randn(16, generator=generator, dtype=torch.float64)
+    greedy = (torch.rand(16, generator=generator) < 0.5).double()
+    actions = torch.where(greedy > 0, torch.sign(torch.randn(16, generator=generator, dtype=torch.float64)),
+                          mean + 0.3 * torch.randn(16, generator=generator, dtype=torch.float64))
+    batch = RolloutSamples(torch.zeros(16, 22), actions, torch.randn(16, generator=generator, dtype=torch.float64),
+                           torch.zeros(16), torch.randn(16, generator=generator, dtype=torch.float64), torch.zeros(16),
+                           greedy)
+    base_loss, base_gradient, _ = plain.actor_loss(mean, batch, 0.3)
+    loss, gradient, _ = imitating.actor_loss(mean, batch, 0.3)
+    leaf = mean.clone().requires_grad_(True)
+    extra = 2.0 * (greedy * (leaf - actions)).square().mean()
+    (expected,) = torch.autograd.grad(extra, leaf)
+    assert float(loss - base_loss) == pytest.approx(float(extra), rel=1e-12)
+    torch.testing.assert_close(gradient - base_gradient, expected, rtol=0, atol=1e-12)
+
+
 def test_ppo_clipped_loss_hand_computed():
     ratio = torch.tensor([1.5, 0.5, 1.1], dtype=torch.float64)
     advantages = torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64)

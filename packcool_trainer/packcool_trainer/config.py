@@ -62,6 +62,8 @@ class TrainConfig:
                                                "run; 0 keeps the paper's fixed probability")
     mean_bound_penalty: float = option(0.0, "actor loss + this x mean(relu(|mu| - 1 - s)^2): pulls back a mean "
                                             "past which every sample clips alike; 0: off (paper)")
+    greedy_imitation_weight: float = option(0.0, "HJBPPO: actor loss + this x mean(greedy (mu - a_greedy)^2): the "
+                                                 "actor also learns the HJB-greedy law's actions (not in the paper)")
     max_grad_norm: float = option(0.5, "gradient-norm clip (CleanRL / SB3 default); our choice")
     anneal_lr: bool = option(True, "learning rates decay linearly to 0 over the run (CleanRL's anneal_lr)")
     critic_return_weight: float = option(0.0, "HJB critics: weight of an extra regression on the GAE returns "
@@ -100,7 +102,8 @@ class TrainConfig:
             raise ValueError(f"greedy_probability must lie in [0, 1], got {self.greedy_probability}")
         if not 0.0 <= self.greedy_decay_fraction <= 1.0:
             raise ValueError(f"greedy_decay_fraction must lie in [0, 1], got {self.greedy_decay_fraction}")
-        nonnegative = ("mean_bound_penalty", "critic_return_weight", "std_decrement", "residual_scale")
+        nonnegative = ("mean_bound_penalty", "critic_return_weight", "std_decrement", "residual_scale",
+                       "greedy_imitation_weight")
         for name in nonnegative:
             if getattr(self, name) < 0.0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")

@@ -8,7 +8,8 @@ Gaussian N(mu, s) at collection time, so PPO's ratio treats it like any other sa
 
 Options, off by default: ``greedy_decay_fraction`` lets P(greedy) fall to 0 early in the run,
 ``critic_return_weight`` adds return regression to the critic's J, and ``mean_bound_penalty``
-bounds the actor mean; the shipped HJBPPO uses all three (README).
+bounds the actor mean; the shipped HJBPPO uses all three (README). ``greedy_imitation_weight``
+adds a regression of the actor mean on the greedy actions taken (an experiment, docs/findings.md).
 
 The update, top to bottom: advantages by GAE from the HJB-trained critic; then for each epoch and
 minibatch, (1) the clipped surrogate step on the actor (Algorithm 2 steps 4-6), (2) one step on
@@ -55,6 +56,18 @@ class HJBPPO(HJBCriticMixin, PPO):
             action = sample
         log_prob = gaussian_log_prob(action, mean, std)
         return Actions(action.numpy(), log_prob.numpy(), use_greedy.numpy(), value.numpy())
+
+    def actor_loss(self, mean: torch.Tensor, batch: RolloutSamples, std: float
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The clipped surrogate, + greedy_imitation_weight x mean(greedy (mu - a)^2) if set (not in the
+        paper: the actor learns the greedy law's actions where they were taken, not only their advantage)."""
+        loss, d_mean, clip_fraction = super().actor_loss(mean, batch, std)
+        weight = self.config.greedy_imitation_weight
+        if weight > 0.0:
+            error = (mean - batch.actions).mul_(batch.greedy)
+            loss = loss + weight * error.square().mean()
+            d_mean = d_mean.add_(error, alpha=2.0 * weight / mean.numel())
+        return loss, d_mean, clip_fraction
 
     def train_step(self, batch: RolloutSamples, std: float) -> dict[str, torch.Tensor]:
         return {**self.actor_step(batch, std), **self.hjb_critic_step(batch)}

@@ -80,10 +80,14 @@ class PPO(Algorithm):
     def actor_step(self, batch: RolloutSamples, std: float) -> dict[str, torch.Tensor]:
         """One clipped-surrogate gradient step on the actor (Algorithm 2, steps 4-6)."""
         mean, _, cache = self.actor_net.forward(batch.observations, normalised=True)
-        loss, d_mean, clip_fraction = actor_loss_and_mean_gradient(mean, batch, std, self.config.clip,
-                                                                   self.config.mean_bound_penalty)
+        loss, d_mean, clip_fraction = self.actor_loss(mean, batch, std)
         self.optimise("actor", self.actor_net.backward(cache, d_mean))
         return {"policy_loss": loss, "clip_fraction": clip_fraction}
+
+    def actor_loss(self, mean: torch.Tensor, batch: RolloutSamples, std: float
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(loss, d loss / d mu, clip fraction) on a minibatch: the clipped surrogate (+ options)."""
+        return actor_loss_and_mean_gradient(mean, batch, std, self.config.clip, self.config.mean_bound_penalty)
 
     def value_step(self, batch: RolloutSamples) -> dict[str, torch.Tensor]:
         """One step on 0.5 E[(V(s) - R)^2], R the GAE returns."""

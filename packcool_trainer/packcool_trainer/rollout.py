@@ -37,9 +37,13 @@ class RolloutSamples(NamedTuple):
     rewards: torch.Tensor           # (M,) scaled rewards
     advantages: torch.Tensor        # (M,)
     returns: torch.Tensor           # (M,) advantages + values
+    greedy: torch.Tensor | None = None   # (M,) 1.0 where the action came from the HJB-greedy law
     # HJB losses only: (3, M + 1, 2 nx) the observations, the plant drift f(s, sigma = 0) and (0, B W)
     # stacked for the critic's one pass; row M is the anchor state (its tangents set by the loss)
     critic_inputs: torch.Tensor | None = None
+
+
+CRITIC_INPUTS = RolloutSamples._fields.index("critic_inputs")
 
 
 class RolloutBuffer:
@@ -108,7 +112,7 @@ class RolloutBuffer:
         return RolloutSamples(observations=observations, actions=tensor(self.actions, total),
                               log_probs=tensor(self.log_probs, total), rewards=tensor(self.rewards, total),
                               advantages=tensor(self.advantages, total), returns=tensor(self.returns, total),
-                              critic_inputs=critic_inputs)
+                              greedy=tensor(self.greedy, total), critic_inputs=critic_inputs)
 
     def reset(self) -> None:
         self.position = 0
@@ -137,7 +141,7 @@ def minibatches(samples: RolloutSamples, batch_size: int, generator: torch.Gener
     for number, start in enumerate(range(0, total, batch_size)):
         batch = [field[start:start + batch_size] if field is not None else None for field in fields]
         if blocks is not None:
-            batch[0], batch[-1] = blocks[number][0, :-1], blocks[number]
+            batch[0], batch[CRITIC_INPUTS] = blocks[number][0, :-1], blocks[number]
         yield RolloutSamples(*batch)
 
 
