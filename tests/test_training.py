@@ -13,7 +13,7 @@ from packcool_controller.evaluate import evaluate_policy, validation_coefficient
 from packcool_controller.policies import ActorPolicy, HJBGreedyPolicy, make_policy
 from packcool_sim.plant import PlantParameters, sample_coefficients
 from packcool_trainer.config import TrainConfig
-from packcool_trainer.train import train
+from packcool_trainer.train import Trainer, train
 
 
 def test_resume_is_bit_identical(tmp_path):
@@ -97,3 +97,14 @@ def test_trained_checkpoints_load_as_policies(tmp_path, algorithm):
     for controller in (policy, greedy):
         result = evaluate_policy(controller, coefficients, params)
         assert np.all(np.isfinite(result.per_ic))
+
+
+def test_a_critic_at_learning_rate_zero_stays_as_given():
+    """critic_lr 0 freezes the critic (a recipe trains an actor against a fixed HJB critic); the actor learns."""
+    params = PlantParameters(episode_steps=40)
+    config = TrainConfig(algorithm="hjbppo", steps=512, horizon=256, n_envs=4, critic_lr=0.0, validation=False)
+    trainer = Trainer(config, params)
+    critic, actor = trainer.algorithm.critic_net.flat.clone(), trainer.algorithm.actor_net.flat.clone()
+    trainer.iterate()
+    assert torch.equal(trainer.algorithm.critic_net.flat, critic)
+    assert not torch.equal(trainer.algorithm.actor_net.flat, actor)

@@ -135,8 +135,9 @@ class Algorithm:
             net.read_from_module()
 
     def optimise(self, network: str, grad: torch.Tensor) -> None:
-        """Clip the gradient and take one Adam step on ``network`` ("actor" or "critic")."""
-        self.optimizers[network].step(clip_gradient(grad, self.config.max_grad_norm))
+        """Clip the gradient and take one Adam step on ``network`` ("actor" or "critic"); none at lr 0 (frozen)."""
+        if self.base_rates[network] > 0.0:
+            self.optimizers[network].step(clip_gradient(grad, self.config.max_grad_norm))
 
     def set_progress(self, progress: float) -> None:
         """Schedules after ``progress`` (0..1) of the run: lr = (1 - progress) x the configured rate if annealed."""

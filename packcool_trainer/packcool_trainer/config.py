@@ -45,7 +45,8 @@ class TrainConfig:
     gae_lambda: float = option(1.0, "GAE lambda (paper: 0.95; ours 1.0: with 0.95 PPO drifted to sigma = 1 on 2 "
                                     "of 3 seeds, see the README's choices)")
     actor_lr: float = option(3e-4, "actor learning rate (Adam)")
-    critic_lr: float = option(1e-3, "critic learning rate (Adam)")
+    critic_lr: float = option(1e-3, "critic learning rate (Adam); 0: the critic is not trained (one given by "
+                                    "--init-checkpoint stays as it is)")
     epochs: int = option(10, "passes over each horizon per update")
     minibatch_size: int = option(64, "transitions per gradient step")
     clip: float = option(0.2, "PPO clip epsilon")
@@ -103,11 +104,11 @@ class TrainConfig:
         if not 0.0 <= self.greedy_decay_fraction <= 1.0:
             raise ValueError(f"greedy_decay_fraction must lie in [0, 1], got {self.greedy_decay_fraction}")
         nonnegative = ("mean_bound_penalty", "critic_return_weight", "std_decrement", "residual_scale",
-                       "greedy_imitation_weight")
+                       "greedy_imitation_weight", "critic_lr")
         for name in nonnegative:
             if getattr(self, name) < 0.0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("actor_lr", "critic_lr", "clip", "std_initial", "std_minimum", "reward_scale", "max_grad_norm"):
+        for name in ("actor_lr", "clip", "std_initial", "std_minimum", "reward_scale", "max_grad_norm"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if not self.hidden or any(width < 1 for width in self.hidden):
