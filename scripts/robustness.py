@@ -51,13 +51,16 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ics", type=Path, default=REPO / "tests" / "data" / "ics_public.npz")
     parser.add_argument("--json", type=Path, default=REPO / "docs" / "robustness.json")
+    parser.add_argument("--policies", nargs="+", choices=POLICIES, default=list(POLICIES),
+                        help="score only these (default: all); a subset's table is not docs/robustness.json's")
     args = parser.parse_args()
+    policies = tuple(args.policies)
     default = load_plant()
     coefficients = load_initial_conditions(args.ics)
     report: dict[str, dict[str, dict[str, float]]] = {}
     for plant_name, plant in plants(default).items():
         report[plant_name] = {}
-        for name in POLICIES:
+        for name in policies:
             policy = controller(name, plant)
             result = evaluate_policy(policy, coefficients, plant.params, plant=plant)
             total = result.per_ic * plant.params.dt / default.dt
@@ -66,10 +69,10 @@ def main() -> None:
                                         "bounded": int(np.sum(max_u < BOUND)), "n": len(total)}
             print(f"{plant_name:16s} {name:11s} {total.mean():10.1f}  max u {np.max(max_u):8.2f}", flush=True)
     args.json.write_text(json.dumps(report, indent=2))
-    header = "| plant | " + " | ".join(POLICIES) + " |"
-    print("\n" + header + "\n|" + "---|" * (len(POLICIES) + 1))
+    header = "| plant | " + " | ".join(policies) + " |"
+    print("\n" + header + "\n|" + "---|" * (len(policies) + 1))
     for plant_name, row in report.items():
-        cells = [f"{row[n]['mean']:.0f} / {row[n]['max_u']:.1f} / {row[n]['bounded']}" for n in POLICIES]
+        cells = [f"{row[n]['mean']:.0f} / {row[n]['max_u']:.1f} / {row[n]['bounded']}" for n in policies]
         print(f"| {plant_name} | " + " | ".join(cells) + " |")
 
 

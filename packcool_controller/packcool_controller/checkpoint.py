@@ -25,8 +25,10 @@ VERSION = 1
 PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
 # The checkpoint algorithms each learned policy runs. An actor policy runs its own algorithm's
 # networks only (an hjbppo file must not score as ppo). hjb-greedy needs only a critic, so it takes
-# any: the HJB-trained critics of hjbppo and hjb-vi are what it is for; a ppo critic (fitted to
-# returns, not to the HJB residual) is accepted but makes a poor switching function.
+# any: its shipped one (pretrained/hjb-greedy.pt, an hjb-vi file without an actor) is the critic
+# packcool_trainer.greedy_dagger fits to the switching function; the HJB-trained critics of hjbppo
+# and hjb-vi run too, and a ppo critic (fitted to returns) is accepted, but both make a poor
+# switching function (docs/optimal-control.md).
 POLICY_ALGORITHMS: dict[str, tuple[str, ...]] = {"hjbppo": ("hjbppo",), "ppo": ("ppo",), "hjb-vi": ("hjb-vi",),
                                                  "hjb-greedy": ("hjbppo", "hjb-vi", "ppo")}
 
@@ -164,8 +166,8 @@ def load_for_policy(path: str | Path | None, policy: str) -> Checkpoint:
 
 
 def pretrained_path(policy: str) -> Path:
-    """The shipped checkpoint for a learned policy name (hjb-greedy uses the hjbppo critic)."""
-    name = {"hjbppo": "hjbppo", "ppo": "ppo", "hjb-vi": "hjb-vi", "hjb-greedy": "hjbppo"}.get(policy)
+    """The shipped checkpoint for a learned policy name (hjb-greedy: the critic of packcool_trainer.greedy_dagger)."""
+    name = {"hjbppo": "hjbppo", "ppo": "ppo", "hjb-vi": "hjb-vi", "hjb-greedy": "hjb-greedy"}.get(policy)
     if name is None:
         raise CheckpointError(f"no pretrained checkpoint for policy {policy!r}")
     return PRETRAINED_DIR / f"{name}.pt"

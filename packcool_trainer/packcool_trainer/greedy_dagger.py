@@ -1,0 +1,340 @@
+"""An HJB critic whose greedy law is a good controller: DAgger on the switching function.
+
+    python -m packcool_trainer.greedy_dagger --out runs/greedy-dagger --rounds 8
+    python -m packcool_controller.evaluate --policy hjb-greedy --checkpoint runs/greedy-dagger/best.pt --ics tests/data/ics_public.npz
+
+The greedy law reads one number of the critic, the switching function S = grad_W V . B W (sigma = 1
+where S < 0). A critic fitted to values or costates alone gets the sign of S wrong exactly where
+its data are thin: hot packs with warm coolant in the pipe, the states a greedy law that fails to
+cool drives itself into. Each round here therefore (1) rolls the batched plant over whole 1000-step
+episodes under the current critic's greedy law (part of it with random flips), PI, sigma = 0 for a
+random stretch of up to the whole episode followed by the greedy law (hot states and the way back),
+and random coolant pulses; (2) labels every 4th visited state with the decision of a value-free
+model search (the best of "hold a for k steps, then the other action, then sigma = 0" for a = 0 and
+1: a cheap batched labeller that scores better than PI by itself) and with the gap between the
+two branches' discounted costs; (3) takes the discounted cost to go of the greedy law's own
+episodes (gamma 0.99, reward_scale 0.01: the trainer's critic units) as the value target; (4)
+fits the project's Critic on all rounds' data: normalised value error plus a margin (logistic)
+loss on the sign of -S against the label, weighted by the branch gap (a wrong sign costs what the
+gap says); (5) scores the greedy law on the validation ICs (seed 999) and keeps the best critic.
+Everything a round produces is cached under --out: a run resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from packcool_controller.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from packcool_controller.evaluate import evaluate_policy, load_initial_conditions, validation_coefficients
+from packcool_controller.networks import Critic, default_normalisation
+from packcool_controller.optimal import rollout
+from packcool_controller.policies import HJBGreedyPolicy, PIPolicy, greedy_sigma
+from packcool_sim.config import load_plant
+from packcool_sim.plant import PlantParameters, Stepper, coolant_gradient, initial_state, sample_coefficients
+
+GAMMA = 0.99            # the trainer's discount per step (TrainConfig.gamma)
+REWARD_SCALE = 0.01     # the trainer's critic units (TrainConfig.reward_scale)
+BEHAVIOURS = ("greedy", "noisy-greedy", "pi", "zero-then-greedy", "pulses")
+
+
+@dataclass
+class Options:
+    """What a run does; stored with its output so that a resumed run keeps them."""
+
+    rounds: int = 8
+    episodes: int = 64              # behaviour episodes per round (1000 steps each)
+    stride: int = 4                 # label every stride-th visited state
+    horizon: int = 30               # labeller: search horizon in steps
+    switches: tuple[int, ...] = (1, 3, 10, 30)   # labeller: steps the first action is held
+    tail: int = 0                   # labeller: steps appended to every candidate (long-term cost)
+    tail_policy: str = "zero"       # labeller: what runs in the tail, sigma = 0 ("zero") or PI ("pi")
+    label_gamma: float = 0.99       # labeller: discount per step of the candidates' costs
+    value_steps: int = 400          # steps run past the episode for complete costs to go (gamma^400 = 0.02)
+    fit_steps: int = 3000           # Adam steps per round (warm-started from the previous round's critic)
+    batch_size: int = 512
+    lr: float = 1e-3
+    value_weight: float = 1.0
+    sign_weight: float = 1.0
+    seed: int = 0
+
+
+def schedules(options: Options) -> np.ndarray:
+    """The labeller's candidate schedules: a for k steps, then 1 - a; rows 0..K-1 start with 0, K..2K-1 with 1.
+    A zero tail is part of the schedule; a PI tail is run after it (``label``)."""
+    zero_tail = options.tail if options.tail_policy == "zero" else 0
+    rows = []
+    for first in (0.0, 1.0):
+        for hold in options.switches:
+            row = np.zeros(options.horizon + zero_tail)
+            row[:options.horizon] = 1.0 - first
+            row[:hold] = first
+            rows.append(row)
+    return np.array(rows)
+
+
+def pi_tail_cost(u: np.ndarray, w: np.ndarray, params: PlantParameters, options: Options) -> np.ndarray:
+    """Discounted cost (label_gamma, counted from the tail's start) of PI run for ``tail`` steps from (u, w)."""
+    stepper = Stepper(params)
+    controller = PIPolicy(params.dt)
+    controller.reset(len(u))
+    cost, weight = np.zeros(len(u)), 1.0
+    for _ in range(options.tail):
+        u, w, _ = stepper.step(u, w, controller(u, w))
+        cost += weight * params.dx * np.sum(u ** 2, axis=1)
+        weight *= options.label_gamma
+    return cost
+
+
+def label(u: np.ndarray, w: np.ndarray, params: PlantParameters, options: Options,
+          chunk: int = 512) -> tuple[np.ndarray, np.ndarray]:
+    """(decision in {0, 1}, cost of the best 0-branch minus the best 1-branch) of the search per state."""
+    candidates = schedules(options)
+    count, half = len(candidates), len(candidates) // 2
+    decisions, gaps = np.empty(len(u)), np.empty(len(u))
+    for start in range(0, len(u), chunk):
+        rows = slice(start, min(start + chunk, len(u)))
+        batch = rows.stop - rows.start
+        sigma = np.tile(candidates, (batch, 1))
+        branch = rollout(np.repeat(u[rows], count, axis=0), np.repeat(w[rows], count, axis=0), sigma, params,
+                         options.label_gamma, gradient=False)
+        cost = branch.cost
+        if options.tail_policy == "pi" and options.tail > 0:
+            cost = cost + options.label_gamma ** sigma.shape[1] * pi_tail_cost(branch.u[:, -1], branch.w[:, -1],
+                                                                                 params, options)
+        cost = cost.reshape(batch, count)
+        gaps[rows] = cost[:, :half].min(axis=1) - cost[:, half:].min(axis=1)
+        decisions[rows] = (gaps[rows] > 0.0).astype(np.float64)
+    return decisions, gaps
+
+
+class SearchPolicy:
+    """The labeller as a controller (evaluate's interface): each step, the first action of the best schedule."""
+
+    name = "search"
+
+    def __init__(self, params: PlantParameters, options: Options) -> None:
+        self.params, self.options = params, options
+
+    def reset(self, batch_size: int) -> None:
+        pass
+
+    def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+        return label(np.atleast_2d(u), np.atleast_2d(w), self.params, self.options)[0]
+
+
+def collect(critic: Critic | None, params: PlantParameters, options: Options, rng: np.random.Generator
+            ) -> dict[str, np.ndarray]:
+    """Episodes of the behaviour mix from random ICs: every stride-th state of the first episode_steps, its
+    behaviour index and, where the behaviour is the greedy law (PI before there is one), its discounted cost
+    to go in critic units (NaN elsewhere). Episodes run value_steps past the end so that every kept state's
+    cost to go is complete to gamma^value_steps."""
+    episodes, steps = options.episodes, params.episode_steps
+    kinds = rng.integers(0 if critic is not None else 2, len(BEHAVIOURS), episodes)
+    stepper = Stepper(params)
+    u, w = initial_state(sample_coefficients(rng, params, episodes), params)
+    pi = PIPolicy(params.dt)
+    pi.reset(episodes)
+    zero_until = rng.integers(0, steps + 1, episodes)
+    pulse = np.zeros(episodes)
+    pulse_left = np.zeros(episodes, dtype=int)
+    kept_u, kept_w = [], []
+    costs = np.zeros((episodes, steps + options.value_steps))
+    for step in range(steps + options.value_steps):
+        if step < steps and step % options.stride == 0:
+            kept_u.append(u.copy())
+            kept_w.append(w.copy())
+        pi_sigma = pi(u, w)
+        if critic is not None:
+            observation = torch.from_numpy(np.concatenate([u, w], axis=1))
+            greedy = greedy_sigma(critic, observation, params).detach().numpy()
+        else:
+            greedy = pi_sigma
+        renew = pulse_left <= 0
+        pulse = np.where(renew, (rng.random(episodes) < 0.3).astype(np.float64), pulse)
+        pulse_left = np.where(renew, rng.integers(5, 100, episodes), pulse_left) - 1
+        flipped = np.where(rng.random(episodes) < 0.1, 1.0 - greedy, greedy)
+        sigma = np.select([kinds == 0, kinds == 1, kinds == 2, kinds == 3],
+                          [greedy, flipped, pi_sigma, np.where(step < zero_until, 0.0, greedy)], pulse)
+        u, w, _ = stepper.step(u, w, sigma)
+        costs[:, step] = params.dx * np.sum(u ** 2, axis=1)
+    to_go = np.zeros((episodes, costs.shape[1] + 1))
+    for step in range(costs.shape[1] - 1, -1, -1):
+        to_go[:, step] = costs[:, step] + GAMMA * to_go[:, step + 1]
+    on_policy = kinds == (0 if critic is not None else 2)
+    value = np.where(on_policy[None], -REWARD_SCALE * to_go[:, :steps:options.stride].T, np.nan)
+    return {"u": np.concatenate(kept_u), "w": np.concatenate(kept_w), "kind": np.tile(kinds, len(kept_u)),
+            "value": value.reshape(-1)}
+
+
+def run_round(index: int, critic: Critic | None, params: PlantParameters, options: Options, out: Path) -> Path:
+    """Collect and label one round's data (cached: an existing file is reused)."""
+    path = out / "data" / f"round-{index:02d}.npz"
+    if path.is_file():
+        return path
+    rng = np.random.default_rng([options.seed, index])
+    visited = collect(critic, params, options, rng)
+    decision, gap = label(visited["u"], visited["w"], params, options)
+    data = {"observation": np.concatenate([visited["u"], visited["w"]], axis=1), "decision": decision, "gap": gap,
+            "value": visited["value"], "kind": visited["kind"]}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_suffix(".tmp.npz")
+    np.savez(temporary, **data)
+    temporary.replace(path)
+    return path
+
+
+def load_rounds(out: Path, count: int) -> dict[str, torch.Tensor]:
+    """The first ``count`` rounds' data, stacked (DAgger aggregates)."""
+    parts: dict[str, list[np.ndarray]] = {}
+    for index in range(count):
+        with np.load(out / "data" / f"round-{index:02d}.npz") as sample:
+            for key in ("observation", "decision", "gap", "value"):
+                parts.setdefault(key, []).append(sample[key])
+    return {key: torch.from_numpy(np.concatenate(value)) for key, value in parts.items()}
+
+
+def fit(critic: Critic, data: dict[str, torch.Tensor], params: PlantParameters, options: Options,
+        generator: torch.Generator) -> dict[str, float]:
+    """Value error on the rows with a value target + gap-weighted logistic loss on sign(-S) against the decision."""
+    nx = params.nx
+    has_value = torch.isfinite(data["value"])
+    value_rows = torch.nonzero(has_value).squeeze(-1)
+    value_scale = data["value"][has_value].var()
+    weight = data["gap"].abs()
+    weight = (weight / weight.mean()).clamp(max=10.0)
+    target = 2.0 * data["decision"] - 1.0                     # +1: cool (want S < 0)
+    # the temperature of the logistic loss: the size of the gap as a rate, in the critic's units per second
+    temperature = float(torch.median(data["gap"].abs())) * REWARD_SCALE / (options.horizon * params.dt)
+    optimizer = torch.optim.Adam(critic.parameters(), lr=options.lr)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, options.fit_steps)
+    count = len(data["decision"])
+    critic.train()
+    for _ in range(options.fit_steps):
+        batch = torch.randint(count, (options.batch_size,), generator=generator)
+        value_batch = value_rows[torch.randint(len(value_rows), (options.batch_size,), generator=generator)]
+        observation = data["observation"][batch].clone().requires_grad_(True)
+        value = critic(observation)
+        (gradient,) = torch.autograd.grad(value.sum(), observation, create_graph=True)
+        switch = (gradient[:, nx:] * coolant_gradient(observation[:, nx:].detach(), params)).sum(dim=-1)
+        sign_loss = (weight[batch] * torch.nn.functional.softplus(target[batch] * switch / temperature)).mean()
+        value_loss = (critic(data["observation"][value_batch]) - data["value"][value_batch]).square().mean()
+        loss = options.sign_weight * sign_loss + options.value_weight * value_loss / value_scale
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        schedule.step()
+    critic.eval()
+    observation = data["observation"].clone().requires_grad_(True)
+    value = critic(observation)
+    (gradient,) = torch.autograd.grad(value.sum(), observation)
+    value, observation = value.detach(), observation.detach()
+    switch = (gradient[:, nx:] * coolant_gradient(observation[:, nx:], params)).sum(dim=-1)
+    agree = ((switch < 0.0).double() == data["decision"]).double()
+    return {"states": count, "value_nmse": float((value[has_value] - data["value"][has_value]).square().mean()
+                                                 / value_scale),
+            "sign_agreement": float(agree.mean()),
+            "weighted_sign_agreement": float((agree * weight).sum() / weight.sum())}
+
+
+def score(critic: Critic, params: PlantParameters, coefficients: np.ndarray) -> tuple[float, np.ndarray]:
+    """Mean cumulative reward of the greedy law on ``coefficients`` and its sigma(t) (for the hot-IC check)."""
+    checkpoint = Checkpoint(algorithm="hjb-vi", plant=params, critic=critic, actor=None, hidden=list(critic.hidden),
+                            steps=0, seed=0, action_std=0.0, reward_scale=REWARD_SCALE)
+    result = evaluate_policy(HJBGreedyPolicy(checkpoint), coefficients, params, keep_trajectories=True)
+    return result.mean, result.sigma
+
+
+def save(path: Path, critic: Critic, params: PlantParameters, options: Options, report: dict) -> None:
+    """The critic alone in the one checkpoint format (hjb-vi, no actor, no optimiser state)."""
+    save_checkpoint(path, algorithm="hjb-vi", plant=params, critic=critic, actor=None, steps=0, seed=options.seed,
+                    action_std=0.0, reward_scale=REWARD_SCALE, extra={"greedy_dagger": report})
+
+
+def train(out: Path, params: PlantParameters, options: Options, public: np.ndarray | None) -> dict:
+    """All rounds; returns the report (also written to out/report.json). Resumes from out/round-NN.pt."""
+    from tqdm import tqdm
+
+    torch.set_num_threads(1)        # small batches: threads only contend
+    torch.manual_seed(options.seed)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "options.json").write_text(json.dumps(asdict(options)))
+    validation = validation_coefficients(params)
+    report_path = out / "report.json"
+    report = json.loads(report_path.read_text()) if report_path.is_file() else {"rounds": [], "seconds": 0.0}
+    centre, scale = default_normalisation(params)
+    critic = Critic(2 * params.nx, [64, 64], centre, scale)
+    done = len(report["rounds"])
+    if done:
+        critic = load_checkpoint(out / f"round-{done - 1:02d}.pt").critic
+    generator = torch.Generator().manual_seed(options.seed)
+    best = max((entry["validation"] for entry in report["rounds"]), default=-np.inf)
+    for index in tqdm(range(done, options.rounds), desc="greedy-dagger", unit="round", file=sys.stderr,
+                      initial=done, total=options.rounds):
+        start = time.time()
+        run_round(index, critic if index > 0 else None, params, options, out)
+        data_seconds = time.time() - start
+        fitted = fit(critic, load_rounds(out, index + 1), params, options, generator)
+        mean, _ = score(critic, params, validation)
+        entry = {"round": index, "validation": mean, **fitted, "data_seconds": data_seconds,
+                 "seconds": time.time() - start}
+        if public is not None:
+            entry["public"], sigma = score(critic, params, public)
+            entry["public_hot_ic_sigma_first_100"] = float(sigma[1, :100].mean()) if len(public) > 1 else None
+        report["rounds"].append(entry)
+        report["seconds"] += entry["seconds"]
+        save(out / f"round-{index:02d}.pt", critic, params, options, entry)
+        if mean > best:
+            best = mean
+            save(out / "best.pt", critic, params, options, entry | {"training_seconds": report["seconds"]})
+        report_path.write_text(json.dumps(report, indent=1))
+        print(json.dumps(entry), file=sys.stderr, flush=True)
+    return report
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m packcool_trainer.greedy_dagger", description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--out", type=Path, default=Path("runs") / "greedy-dagger",
+                        help="output folder: data/round-NN.npz, round-NN.pt, best.pt, report.json (resumable)")
+    parser.add_argument("--config", help="plant file or config folder (default config/plant.yaml)")
+    parser.add_argument("--public", type=Path, help="also score every round on this IC file (reporting only)")
+    defaults = Options()
+    for name, value in asdict(defaults).items():
+        if name == "switches":
+            parser.add_argument("--switches", type=int, nargs="+", default=list(value),
+                                help="labeller: steps the first action is held before the other")
+        else:
+            parser.add_argument(f"--{name.replace('_', '-')}", type=type(value), default=value)
+    parser.add_argument("--search-ics", type=Path, help="only score the labeller itself on this IC file and exit")
+    args = parser.parse_args(argv)
+    values = {name: getattr(args, name) for name in asdict(defaults)}
+    values["switches"] = tuple(values["switches"])
+    options = Options(**values)
+    try:
+        params = load_plant(args.config)
+        if max(options.switches) > options.horizon or min(options.switches) < 1:
+            raise ValueError(f"switches must lie in [1, horizon = {options.horizon}], got {options.switches}")
+        if args.search_ics is not None:
+            result = evaluate_policy(SearchPolicy(params, options), load_initial_conditions(args.search_ics), params)
+            print(json.dumps({"policy": "search", "mean": result.mean}))
+            return 0
+        public = load_initial_conditions(args.public) if args.public is not None else None
+        report = train(args.out, params, options, public)
+        print(json.dumps({"best_validation": max(entry["validation"] for entry in report["rounds"]),
+                          "seconds": report["seconds"]}))
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

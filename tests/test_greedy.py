@@ -1,0 +1,39 @@
+"""The shipped HJB-greedy controller (issue 11, points 4 and 6) and the DAgger module that trains it."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from packcool_controller.checkpoint import load_for_policy, pretrained_path
+from packcool_controller.evaluate import evaluate_policy, load_initial_conditions
+from packcool_controller.policies import make_policy
+from packcool_sim.plant import PlantParameters
+
+
+def test_shipped_hjb_greedy_beats_pi_on_ics_public(data_dir):
+    """The greedy law on the shipped critic beats PI on ics_public (both scored here, nothing hard-coded)
+    and cools the hot IC (ic 1: mean u 1.9 at t = 0) at once."""
+    params = PlantParameters()
+    ics = load_initial_conditions(data_dir / "ics_public.npz")
+    greedy = evaluate_policy(make_policy("hjb-greedy", params), ics, params, keep_trajectories=True)
+    pi = evaluate_policy(make_policy("pi", params), ics, params)
+    assert greedy.mean > pi.mean
+    assert np.all(greedy.bounded)
+    assert greedy.sigma[1, :20].mean() > 0.5
+
+
+def test_shipped_hjb_greedy_critic_is_small_and_has_no_actor():
+    """What ships for hjb-greedy: the 2 x 64 critic alone, no optimiser state."""
+    checkpoint = load_for_policy(None, "hjb-greedy")
+    assert checkpoint.actor is None and checkpoint.hidden == [64, 64]
+    assert pretrained_path("hjb-greedy").stat().st_size < 200_000
+
+
+def test_dagger_labeller_prefers_cooling_a_hot_pack():
+    """The labeller's search says cool for a hot pack with warm coolant and wait for a cold one."""
+    from packcool_trainer.greedy_dagger import Options, label
+
+    params = PlantParameters()
+    hot, cold = np.full((1, params.nx), 2.0), np.full((1, params.nx), -1.0)
+    decision, gap = label(np.concatenate([hot, cold]), np.concatenate([hot, cold]), params, Options())
+    assert decision.tolist() == [1.0, 0.0] and gap[0] > 0.0 > gap[1]
