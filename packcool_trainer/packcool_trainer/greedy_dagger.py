@@ -1,7 +1,7 @@
 """An HJB critic whose greedy law is a good controller: DAgger on the switching function.
 
-    python -m packcool_trainer.greedy_dagger --out runs/greedy-dagger --rounds 8
-    python -m packcool_controller.evaluate --policy hjb-greedy --checkpoint runs/greedy-dagger/best.pt --ics tests/data/ics_public.npz
+    python -m packcool_trainer.greedy_dagger --out runs/greedy-dagger --rounds 10
+    python -m packcool_controller.evaluate --policy hjb-greedy --checkpoint runs/greedy-dagger/best.pt --ics FILE
 
 The greedy law reads one number of the critic, the switching function S = grad_W V . B W (sigma = 1
 where S < 0). A critic fitted to values or costates alone gets the sign of S wrong exactly where
@@ -42,23 +42,26 @@ from packcool_sim.plant import PlantParameters, Stepper, coolant_gradient, initi
 
 GAMMA = 0.99            # the trainer's discount per step (TrainConfig.gamma)
 REWARD_SCALE = 0.01     # the trainer's critic units (TrainConfig.reward_scale)
-BEHAVIOURS = ("greedy", "noisy-greedy", "pi", "zero-then-greedy", "pulses")
+BEHAVIOURS = ("greedy", "noisy-greedy", "pi", "zero-then-greedy", "pulses", "search")
 
 
 @dataclass
 class Options:
     """What a run does; stored with its output so that a resumed run keeps them."""
 
-    rounds: int = 8
-    episodes: int = 64              # behaviour episodes per round (1000 steps each)
+    rounds: int = 10
+    episodes: int = 32              # behaviour episodes per round (1000 steps each), the first five behaviours
+    search_episodes: int = 32       # episodes of the labeller itself per round (its path; its cost to go)
+    search_weight: float = 1.0      # fit: weight of the sign loss on the labeller's own path against the rest
     stride: int = 4                 # label every stride-th visited state
     horizon: int = 30               # labeller: search horizon in steps
     switches: tuple[int, ...] = (1, 3, 10, 30)   # labeller: steps the first action is held
+    family: str = "switch"          # labeller: "switch" (a for k steps, then 1 - a) or "pulse" (0: wait j, flush k)
     tail: int = 0                   # labeller: steps appended to every candidate (long-term cost)
     tail_policy: str = "zero"       # labeller: what runs in the tail, sigma = 0 ("zero") or PI ("pi")
     label_gamma: float = 0.99       # labeller: discount per step of the candidates' costs
     value_steps: int = 400          # steps run past the episode for complete costs to go (gamma^400 = 0.02)
-    fit_steps: int = 3000           # Adam steps per round (warm-started from the previous round's critic)
+    fit_steps: int = 2000           # Adam steps per round (warm-started from the previous round's critic)
     batch_size: int = 512
     lr: float = 1e-3
     value_weight: float = 1.0
@@ -66,18 +69,36 @@ class Options:
     seed: int = 0
 
 
-def schedules(options: Options) -> np.ndarray:
-    """The labeller's candidate schedules: a for k steps, then 1 - a; rows 0..K-1 start with 0, K..2K-1 with 1.
-    A zero tail is part of the schedule; a PI tail is run after it (``label``)."""
-    zero_tail = options.tail if options.tail_policy == "zero" else 0
-    rows = []
-    for first in (0.0, 1.0):
-        for hold in options.switches:
-            row = np.zeros(options.horizon + zero_tail)
-            row[:options.horizon] = 1.0 - first
-            row[:hold] = first
-            rows.append(row)
-    return np.array(rows)
+def schedules(options: Options) -> tuple[np.ndarray, int]:
+    """The labeller's candidate schedules and how many start with sigma = 0 (those come first).
+
+    switch: a for k steps, then 1 - a, for a in {0, 1} and k in ``switches``. pulse: starting with 1,
+    flush for k steps then wait; starting with 0, wait for the whole horizon or wait j steps, flush for
+    k, then wait (j, k in ``switches``): the shape of the optimum, sigma = 0 with flushes.
+    A zero tail is part of the schedule; a PI tail is run after it (``label``).
+    """
+    length = options.horizon + (options.tail if options.tail_policy == "zero" else 0)
+    zero_first, one_first = [], []
+    for hold in options.switches:
+        if options.family == "switch":
+            row = np.zeros(length)
+            row[:options.horizon] = 1.0
+            row[:hold] = 0.0
+            zero_first.append(row)
+        else:
+            for flush in options.switches:
+                if hold + flush <= options.horizon:
+                    row = np.zeros(length)
+                    row[hold:hold + flush] = 1.0
+                    zero_first.append(row)
+        row = np.zeros(length)
+        row[:hold] = 1.0
+        if options.family == "switch":
+            row[hold:options.horizon] = 0.0
+        one_first.append(row)
+    if options.family == "pulse":
+        zero_first.append(np.zeros(length))
+    return np.array(zero_first + one_first), len(zero_first)
 
 
 def pi_tail_cost(u: np.ndarray, w: np.ndarray, params: PlantParameters, options: Options) -> np.ndarray:
@@ -96,8 +117,8 @@ def pi_tail_cost(u: np.ndarray, w: np.ndarray, params: PlantParameters, options:
 def label(u: np.ndarray, w: np.ndarray, params: PlantParameters, options: Options,
           chunk: int = 512) -> tuple[np.ndarray, np.ndarray]:
     """(decision in {0, 1}, cost of the best 0-branch minus the best 1-branch) of the search per state."""
-    candidates = schedules(options)
-    count, half = len(candidates), len(candidates) // 2
+    candidates, half = schedules(options)
+    count = len(candidates)
     decisions, gaps = np.empty(len(u)), np.empty(len(u))
     for start in range(0, len(u), chunk):
         rows = slice(start, min(start + chunk, len(u)))
@@ -133,11 +154,14 @@ class SearchPolicy:
 def collect(critic: Critic | None, params: PlantParameters, options: Options, rng: np.random.Generator
             ) -> dict[str, np.ndarray]:
     """Episodes of the behaviour mix from random ICs: every stride-th state of the first episode_steps, its
-    behaviour index and, where the behaviour is the greedy law (PI before there is one), its discounted cost
-    to go in critic units (NaN elsewhere). Episodes run value_steps past the end so that every kept state's
-    cost to go is complete to gamma^value_steps."""
-    episodes, steps = options.episodes, params.episode_steps
-    kinds = rng.integers(0 if critic is not None else 2, len(BEHAVIOURS), episodes)
+    behaviour index and, where the behaviour is the greedy law (PI before there is one) or the labeller, its
+    discounted cost to go in critic units (NaN elsewhere). Episodes run value_steps past the end so that every
+    kept state's cost to go is complete to gamma^value_steps."""
+    steps = params.episode_steps
+    kinds = np.concatenate([rng.integers(0 if critic is not None else 2, 5, options.episodes),
+                            np.full(options.search_episodes, 5)])
+    episodes = len(kinds)
+    searching = kinds == 5
     stepper = Stepper(params)
     u, w = initial_state(sample_coefficients(rng, params, episodes), params)
     pi = PIPolicy(params.dt)
@@ -161,33 +185,55 @@ def collect(critic: Critic | None, params: PlantParameters, options: Options, rn
         pulse = np.where(renew, (rng.random(episodes) < 0.3).astype(np.float64), pulse)
         pulse_left = np.where(renew, rng.integers(5, 100, episodes), pulse_left) - 1
         flipped = np.where(rng.random(episodes) < 0.1, 1.0 - greedy, greedy)
-        sigma = np.select([kinds == 0, kinds == 1, kinds == 2, kinds == 3],
-                          [greedy, flipped, pi_sigma, np.where(step < zero_until, 0.0, greedy)], pulse)
+        search = np.zeros(episodes)
+        if searching.any():
+            search[searching] = label(u[searching], w[searching], params, options)[0]
+        sigma = np.select([kinds == 0, kinds == 1, kinds == 2, kinds == 3, kinds == 5],
+                          [greedy, flipped, pi_sigma, np.where(step < zero_until, 0.0, greedy), search], pulse)
         u, w, _ = stepper.step(u, w, sigma)
         costs[:, step] = params.dx * np.sum(u ** 2, axis=1)
     to_go = np.zeros((episodes, costs.shape[1] + 1))
     for step in range(costs.shape[1] - 1, -1, -1):
         to_go[:, step] = costs[:, step] + GAMMA * to_go[:, step + 1]
-    on_policy = kinds == (0 if critic is not None else 2)
+    on_policy = (kinds == (0 if critic is not None else 2)) | searching
     value = np.where(on_policy[None], -REWARD_SCALE * to_go[:, :steps:options.stride].T, np.nan)
     return {"u": np.concatenate(kept_u), "w": np.concatenate(kept_w), "kind": np.tile(kinds, len(kept_u)),
             "value": value.reshape(-1)}
 
 
-def run_round(index: int, critic: Critic | None, params: PlantParameters, options: Options, out: Path) -> Path:
-    """Collect and label one round's data (cached: an existing file is reused)."""
-    path = out / "data" / f"round-{index:02d}.npz"
-    if path.is_file():
-        return path
-    rng = np.random.default_rng([options.seed, index])
-    visited = collect(critic, params, options, rng)
-    decision, gap = label(visited["u"], visited["w"], params, options)
-    data = {"observation": np.concatenate([visited["u"], visited["w"]], axis=1), "decision": decision, "gap": gap,
-            "value": visited["value"], "kind": visited["kind"]}
+def labeller_key(options: Options) -> str:
+    """The labeller's options as one string: a round file labelled with other options is relabelled."""
+    return json.dumps([options.family, options.horizon, list(options.switches), options.tail, options.tail_policy,
+                       options.label_gamma])
+
+
+def write_round(path: Path, data: dict[str, np.ndarray]) -> None:
+    """Atomically (temp + rename), so that an interrupted run never leaves half a file."""
     path.parent.mkdir(parents=True, exist_ok=True)
     temporary = path.with_suffix(".tmp.npz")
     np.savez(temporary, **data)
     temporary.replace(path)
+
+
+def run_round(index: int, critic: Critic | None, params: PlantParameters, options: Options, out: Path) -> Path:
+    """Collect and label one round's data (cached: an existing file is reused, relabelled if the labeller changed)."""
+    path = out / "data" / f"round-{index:02d}.npz"
+    if path.is_file():
+        with np.load(path) as sample:
+            data = dict(sample)
+        if str(data.get("labeller", "")) != labeller_key(options):
+            nx = params.nx
+            data["decision"], data["gap"] = label(data["observation"][:, :nx], data["observation"][:, nx:], params,
+                                                  options)
+            data["labeller"] = np.array(labeller_key(options))
+            write_round(path, data)
+        return path
+    rng = np.random.default_rng([options.seed, index])
+    visited = collect(critic, params, options, rng)
+    decision, gap = label(visited["u"], visited["w"], params, options)
+    write_round(path, {"observation": np.concatenate([visited["u"], visited["w"]], axis=1), "decision": decision,
+                       "gap": gap, "value": visited["value"], "kind": visited["kind"],
+                       "labeller": np.array(labeller_key(options))})
     return path
 
 
@@ -196,7 +242,7 @@ def load_rounds(out: Path, count: int) -> dict[str, torch.Tensor]:
     parts: dict[str, list[np.ndarray]] = {}
     for index in range(count):
         with np.load(out / "data" / f"round-{index:02d}.npz") as sample:
-            for key in ("observation", "decision", "gap", "value"):
+            for key in ("observation", "decision", "gap", "value", "kind"):
                 parts.setdefault(key, []).append(sample[key])
     return {key: torch.from_numpy(np.concatenate(value)) for key, value in parts.items()}
 
@@ -210,6 +256,7 @@ def fit(critic: Critic, data: dict[str, torch.Tensor], params: PlantParameters, 
     value_scale = data["value"][has_value].var()
     weight = data["gap"].abs()
     weight = (weight / weight.mean()).clamp(max=10.0)
+    weight = torch.where(data["kind"] == BEHAVIOURS.index("search"), options.search_weight * weight, weight)
     target = 2.0 * data["decision"] - 1.0                     # +1: cool (want S < 0)
     # the temperature of the logistic loss: the size of the gap as a rate, in the critic's units per second
     temperature = float(torch.median(data["gap"].abs())) * REWARD_SCALE / (options.horizon * params.dt)
