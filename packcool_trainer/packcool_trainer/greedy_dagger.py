@@ -26,7 +26,7 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -43,30 +43,36 @@ from packcool_sim.plant import PlantParameters, Stepper, coolant_gradient, initi
 GAMMA = 0.99            # the trainer's discount per step (TrainConfig.gamma)
 REWARD_SCALE = 0.01     # the trainer's critic units (TrainConfig.reward_scale)
 BEHAVIOURS = ("greedy", "noisy-greedy", "pi", "zero-then-greedy", "pulses", "search")
+CHOICES = {"family": ("switch", "pulse"), "tail_policy": ("zero", "pi")}
+
+
+def option(default: object, help: str) -> object:
+    """A dataclass field with its help text (the CLI's --help shows it)."""
+    return field(default=default, metadata={"help": help})
 
 
 @dataclass
 class Options:
-    """What a run does; stored with its output so that a resumed run keeps them."""
+    """What a run does (written to out/options.json); the labeller part is also stored with each round's data."""
 
-    rounds: int = 10
-    episodes: int = 32              # behaviour episodes per round (1000 steps each), the first five behaviours
-    search_episodes: int = 32       # episodes of the labeller itself per round (its path; its cost to go)
-    search_weight: float = 1.0      # fit: weight of the sign loss on the labeller's own path against the rest
-    stride: int = 4                 # label every stride-th visited state
-    horizon: int = 30               # labeller: search horizon in steps
-    switches: tuple[int, ...] = (1, 3, 10, 30)   # labeller: steps the first action is held
-    family: str = "switch"          # labeller: "switch" (a for k steps, then 1 - a) or "pulse" (0: wait j, flush k)
-    tail: int = 0                   # labeller: steps appended to every candidate (long-term cost)
-    tail_policy: str = "zero"       # labeller: what runs in the tail, sigma = 0 ("zero") or PI ("pi")
-    label_gamma: float = 0.99       # labeller: discount per step of the candidates' costs
-    value_steps: int = 400          # steps run past the episode for complete costs to go (gamma^400 = 0.02)
-    fit_steps: int = 2000           # Adam steps per round (warm-started from the previous round's critic)
-    batch_size: int = 512
-    lr: float = 1e-3
-    value_weight: float = 1.0
-    sign_weight: float = 1.0
-    seed: int = 0
+    rounds: int = option(10, "DAgger rounds (each: collect, label, fit, score)")
+    episodes: int = option(32, "behaviour episodes per round (1000 steps each), the first five behaviours")
+    search_episodes: int = option(32, "episodes of the labeller itself per round (its path; its cost to go)")
+    search_weight: float = option(1.0, "fit: weight of the sign loss on the labeller's own path against the rest")
+    stride: int = option(4, "label every stride-th visited state")
+    horizon: int = option(30, "labeller: search horizon in steps")
+    switches: tuple[int, ...] = option((1, 3, 10, 30), "labeller: steps the first action is held")
+    family: str = option("switch", "labeller: 'switch' (a for k steps, then 1 - a) or 'pulse' (0: wait j, flush k)")
+    tail: int = option(0, "labeller: steps appended to every candidate (long-term cost)")
+    tail_policy: str = option("zero", "labeller: what runs in the tail, sigma = 0 ('zero') or PI ('pi')")
+    label_gamma: float = option(0.99, "labeller: discount per step of the candidates' costs")
+    value_steps: int = option(400, "steps run past the episode for complete costs to go (gamma^400 = 0.02)")
+    fit_steps: int = option(2000, "Adam steps per round (warm-started from the previous round's critic)")
+    batch_size: int = option(512, "fit: states per Adam step")
+    lr: float = option(1e-3, "fit: Adam learning rate (cosine-annealed over each round)")
+    value_weight: float = option(1.0, "fit: weight of the normalised value error")
+    sign_weight: float = option(1.0, "fit: weight of the gap-weighted logistic loss on the sign of the switching function")
+    seed: int = option(0, "seed of the behaviour ICs, the exploration and the fit")
 
 
 def schedules(options: Options) -> tuple[np.ndarray, int]:
@@ -353,16 +359,17 @@ def main(argv: list[str] | None = None) -> int:
                         help="output folder: data/round-NN.npz, round-NN.pt, best.pt, report.json (resumable)")
     parser.add_argument("--config", help="plant file or config folder (default config/plant.yaml)")
     parser.add_argument("--public", type=Path, help="also score every round on this IC file (reporting only)")
-    defaults = Options()
-    for name, value in asdict(defaults).items():
-        if name == "switches":
-            parser.add_argument("--switches", type=int, nargs="+", default=list(value),
-                                help="labeller: steps the first action is held before the other")
+    for entry in fields(Options):
+        flag, text = f"--{entry.name.replace('_', '-')}", entry.metadata["help"]
+        if entry.name == "switches":
+            parser.add_argument(flag, type=int, nargs="+", default=list(entry.default), help=text)
+        elif entry.name in CHOICES:
+            parser.add_argument(flag, choices=CHOICES[entry.name], default=entry.default, help=text)
         else:
-            parser.add_argument(f"--{name.replace('_', '-')}", type=type(value), default=value)
+            parser.add_argument(flag, type=type(entry.default), default=entry.default, help=text)
     parser.add_argument("--search-ics", type=Path, help="only score the labeller itself on this IC file and exit")
     args = parser.parse_args(argv)
-    values = {name: getattr(args, name) for name in asdict(defaults)}
+    values = {entry.name: getattr(args, entry.name) for entry in fields(Options)}
     values["switches"] = tuple(values["switches"])
     options = Options(**values)
     try:
