@@ -6,7 +6,8 @@
   ros__parameters:
     policy: hjbppo             # hjbppo, hjb-greedy, ppo, hjb-vi, constant, pi, bang-bang, mpc
     checkpoint: ""             # empty: the shipped checkpoint; must be of the policy's algorithm
-                               # (hjb-greedy takes any checkpoint's critic: hjbppo, hjb-vi or ppo)
+                               # (hjb-greedy: its own shipped critic, pretrained/hjb-greedy.pt;
+                               # it takes any checkpoint's critic: hjbppo, hjb-vi or ppo)
     constant_sigma: 0.18
     kp: 1.0
     ki: 10.0
