@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from packcool_controller.checkpoint import load_for_policy, pretrained_path
 from packcool_controller.evaluate import evaluate_policy, load_initial_conditions
@@ -37,3 +38,21 @@ def test_dagger_labeller_prefers_cooling_a_hot_pack():
     hot, cold = np.full((1, params.nx), 2.0), np.full((1, params.nx), -1.0)
     decision, gap = label(np.concatenate([hot, cold]), np.concatenate([hot, cold]), params, Options())
     assert decision.tolist() == [1.0, 0.0] and gap[0] > 0.0 > gap[1]
+
+
+def test_dagger_cli_writes_a_greedy_checkpoint_and_resumes(tmp_path):
+    """One tiny round end to end: data cached per round, the critic in the one checkpoint format
+    (hjb-vi, no actor) that --policy hjb-greedy runs; a second call finds the round done."""
+    import json
+    import subprocess
+    import sys
+
+    command = [sys.executable, "-m", "packcool_trainer.greedy_dagger", "--out", str(tmp_path), "--rounds", "1",
+               "--episodes", "2", "--search-episodes", "1", "--fit-steps", "5", "--value-steps", "10"]
+    first = subprocess.run(command, capture_output=True, text=True, check=True)
+    assert (tmp_path / "data" / "round-00.npz").is_file() and "greedy-dagger" in first.stderr
+    checkpoint = load_for_policy(tmp_path / "best.pt", "hjb-greedy")
+    assert checkpoint.actor is None and checkpoint.extra["greedy_dagger"]["round"] == 0
+    second = subprocess.run(command, capture_output=True, text=True, check=True)
+    assert json.loads(second.stdout.strip().splitlines()[-1])["seconds"] == pytest.approx(
+        json.loads(first.stdout.strip().splitlines()[-1])["seconds"])
