@@ -56,16 +56,17 @@ def finished(path: Path, steps: int) -> bool:
 
 
 # What ships in packcool_controller/pretrained: algorithm -> (seeds, steps, extra training flags).
-# PPO and HJBPPO train 3M steps (PPO seed 3: -1272 on the validation ICs at 1M, -996 at 3M). HJBPPO
-# uses the critic of HJBLoss2 at the paper's weight plus return regression, and the greedy half of
-# Algorithm 3 only for the first 5% of the run (see the README: its actor otherwise learns to be the
-# complement of a greedy law that seldom cools). The seed that ships is chosen on the validation ICs
-# only (HJBPPO seeds 0-3 ended at -1051, -925, -2223, -933 there; seed 1 ships).
+# PPO trains 3M steps (seed 3: -1272 on the validation ICs at 1M, -996 at 3M). HJBPPO is the
+# "HJB-critic distillation" recipe (not the paper's algorithm as written, see the README): the critic
+# is the shipped HJB-greedy critic (greedy_dagger), held fixed; Algorithm 3's mixture of greedy and
+# Gaussian actions as in the paper (P(greedy) 0.5); the actor's loss is the clipped surrogate plus a
+# regression of its mean on the greedy actions taken. The seed that ships is chosen on the validation
+# ICs only.
 SHIPPED: dict[str, tuple[tuple[int, ...], int, list[str]]] = {
     "ppo": ((3,), 3_000_000, []),
     "hjb-vi": ((0, 1, 2, 3, 4), 1_000_000, []),
-    "hjbppo": ((0, 1, 2, 3), 3_000_000, ["--residual-scale", "1", "--critic-return-weight", "1",
-                                   "--greedy-decay-fraction", "0.05", "--mean-bound-penalty", "10"]),
+    "hjbppo": ((0, 1, 2, 3, 4), 1_000_000, ["--init-checkpoint", "packcool_controller/packcool_controller/pretrained/"
+                                            "hjb-greedy.pt", "--critic-lr", "0", "--greedy-imitation-weight", "10"]),
 }
 
 
@@ -230,7 +231,7 @@ def shipped_figures(out: Path) -> None:
     chosen = select(out, SHIPPED["hjbppo"][0], "hjbppo")
     if chosen is not None:
         seed, checkpoint, _ = chosen
-        trajectory_plot("hjbppo", checkpoint, f"HJBPPO shipped (seed {seed}, 3M steps)",
+        trajectory_plot("hjbppo", checkpoint, f"HJBPPO shipped (seed {seed}, {SHIPPED['hjbppo'][1]:,} steps)",
                         REPO / "docs" / "trajectory_hjbppo_shipped.png")
 
 

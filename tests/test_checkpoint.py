@@ -64,9 +64,9 @@ def test_corrupt_truncated_and_mismatched_files_give_one_line_errors(tmp_path):
     assert len(result.stderr.strip().splitlines()) == 1 and "corrupt or truncated" in result.stderr
 
 
-def test_shipped_checkpoints_are_trained_1m_steps_and_hjbppo_beats_bang_bang(data_dir):
-    """Issue 4's quality bar on the shipped files: >= 1M training steps each; HJBPPO's actor beats
-    bang-bang on ics_public (both scored here, nothing hard-coded)."""
+def test_shipped_checkpoints_are_trained_1m_steps_and_hjbppo_beats_pi_by_3_percent(data_dir):
+    """The quality bars on the shipped files: >= 1M training steps each (issue 4); HJBPPO's actor costs
+    at least 3% less than PI on ics_public (issue 11; so it beats bang-bang too). Scored here."""
     from packcool_controller.checkpoint import pretrained_path
     from packcool_controller.evaluate import load_initial_conditions
 
@@ -78,4 +78,5 @@ def test_shipped_checkpoints_are_trained_1m_steps_and_hjbppo_beats_bang_bang(dat
     def score(name: str) -> float:
         return evaluate_policy(make_policy(name, params), ics, params).mean
 
-    assert score("hjbppo") > score("bang-bang")
+    hjbppo, pi = score("hjbppo"), score("pi")
+    assert hjbppo >= 0.97 * pi and hjbppo > score("bang-bang"), (hjbppo, pi)
