@@ -26,7 +26,7 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -39,16 +39,12 @@ from packcool_controller.optimal import rollout
 from packcool_controller.policies import HJBGreedyPolicy, PIPolicy, greedy_sigma
 from packcool_sim.config import load_plant
 from packcool_sim.plant import PlantParameters, Stepper, coolant_gradient, initial_state, sample_coefficients
+from packcool_trainer.config import option
 
 GAMMA = 0.99            # the trainer's discount per step (TrainConfig.gamma)
 REWARD_SCALE = 0.01     # the trainer's critic units (TrainConfig.reward_scale)
 BEHAVIOURS = ("greedy", "noisy-greedy", "pi", "zero-then-greedy", "pulses", "search")
 CHOICES = {"family": ("switch", "pulse"), "tail_policy": ("zero", "pi")}
-
-
-def option(default: object, help: str) -> object:
-    """A dataclass field with its help text (the CLI's --help shows it)."""
-    return field(default=default, metadata={"help": help})
 
 
 @dataclass
