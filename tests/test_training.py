@@ -105,6 +105,9 @@ def test_a_critic_at_learning_rate_zero_stays_as_given():
     config = TrainConfig(algorithm="hjbppo", steps=512, horizon=256, n_envs=4, critic_lr=0.0, validation=False)
     trainer = Trainer(config, params)
     critic, actor = trainer.algorithm.critic_net.flat.clone(), trainer.algorithm.actor_net.flat.clone()
+    weights = {key: value.clone() for key, value in trainer.algorithm.critic.state_dict().items()}
     trainer.iterate()
+    trainer.algorithm.write_back()
     assert torch.equal(trainer.algorithm.critic_net.flat, critic)
     assert not torch.equal(trainer.algorithm.actor_net.flat, actor)
+    assert all(torch.equal(value, weights[key]) for key, value in trainer.algorithm.critic.state_dict().items())

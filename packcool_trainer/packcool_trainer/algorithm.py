@@ -125,9 +125,11 @@ class Algorithm:
         return [net for net in (self.critic_net, self.actor_net) if net is not None]
 
     def write_back(self) -> None:
-        """The float64 modules <- the training parameters (before a checkpoint is written)."""
-        for net in self.networks():
-            net.write_back()
+        """The float64 modules <- the training parameters (before a checkpoint is written); a frozen
+        network (learning rate 0) keeps its module's weights bit for bit (no float32 round trip)."""
+        for name, net in (("critic", self.critic_net), ("actor", self.actor_net)):
+            if net is not None and self.base_rates[name] > 0.0:
+                net.write_back()
 
     def read_from_modules(self) -> None:
         """The training parameters <- the modules (after a checkpoint was loaded into them)."""

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple, get_type_hints
 
@@ -106,11 +107,11 @@ class TrainConfig:
         nonnegative = ("mean_bound_penalty", "critic_return_weight", "std_decrement", "residual_scale",
                        "greedy_imitation_weight", "critic_lr")
         for name in nonnegative:
-            if getattr(self, name) < 0.0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0.0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {getattr(self, name)}")
         for name in ("actor_lr", "clip", "std_initial", "std_minimum", "reward_scale", "max_grad_norm"):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0.0):
+                raise ValueError(f"{name} must be a finite number > 0, got {getattr(self, name)}")
         if not self.hidden or any(width < 1 for width in self.hidden):
             raise ValueError(f"hidden must list positive layer widths, got {self.hidden}")
 

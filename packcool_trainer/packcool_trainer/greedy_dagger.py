@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from dataclasses import asdict, dataclass, fields
@@ -69,6 +70,22 @@ class Options:
     value_weight: float = option(1.0, "fit: weight of the normalised value error")
     sign_weight: float = option(1.0, "fit: weight of the gap-weighted logistic loss on the sign of the switching function")
     seed: int = option(0, "seed of the behaviour ICs, the exploration and the fit")
+
+    def validate(self) -> None:
+        """A ValueError naming the first option no run can use."""
+        at_least = {"rounds": 1, "episodes": 1, "search_episodes": 0, "stride": 1, "horizon": 1, "tail": 0,
+                    "value_steps": 0, "fit_steps": 1, "batch_size": 1}
+        for name, lowest in at_least.items():
+            if getattr(self, name) < lowest:
+                raise ValueError(f"{name} must be >= {lowest}, got {getattr(self, name)}")
+        for name in ("search_weight", "value_weight", "sign_weight", "lr"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value}")
+        if not (self.lr > 0.0 and 0.0 < self.label_gamma <= 1.0):
+            raise ValueError(f"lr must be > 0 and label_gamma in (0, 1], got {self.lr} and {self.label_gamma}")
+        if max(self.switches) > self.horizon or min(self.switches) < 1:
+            raise ValueError(f"switches must lie in [1, horizon = {self.horizon}], got {self.switches}")
 
 
 def schedules(options: Options) -> tuple[np.ndarray, int]:
@@ -369,9 +386,8 @@ def main(argv: list[str] | None = None) -> int:
     values["switches"] = tuple(values["switches"])
     options = Options(**values)
     try:
+        options.validate()
         params = load_plant(args.config)
-        if max(options.switches) > options.horizon or min(options.switches) < 1:
-            raise ValueError(f"switches must lie in [1, horizon = {options.horizon}], got {options.switches}")
         if args.search_ics is not None:
             result = evaluate_policy(SearchPolicy(params, options), load_initial_conditions(args.search_ics), params)
             print(json.dumps({"policy": "search", "mean": result.mean}))
@@ -382,6 +398,9 @@ def main(argv: list[str] | None = None) -> int:
                           "seconds": report["seconds"]}))
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
+        return 2
+    except OSError as error:
+        print(f"error: {error.filename or args.out}: {error.strerror or error}", file=sys.stderr)
         return 2
     return 0
 

@@ -385,6 +385,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, CheckpointError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    except OSError as error:
+        print(f"error: {error.filename or args.out}: {error.strerror or error}", file=sys.stderr)
+        return 2
     recent = np.mean(trainer.recent_rewards) if trainer.recent_rewards else float("nan")
     best = trainer.best_validation
     print(f"trained {config.algorithm} seed {config.seed}: {trainer.timesteps} steps in {trainer.wall_seconds:.0f} s, "
