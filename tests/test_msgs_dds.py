@@ -74,15 +74,6 @@ def expected_plain(message) -> dict:
     return to_plain(message)
 
 
-@pytest.fixture(scope="module")
-def node():
-    rclpy.init()
-    node = rclpy.create_node("test_msgs_publisher")
-    yield node
-    node.destroy_node()
-    rclpy.try_shutdown()
-
-
 def wait_ready(process: subprocess.Popen, timeout: float = 30.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -95,18 +86,18 @@ def wait_ready(process: subprocess.Popen, timeout: float = 30.0) -> None:
 
 
 @pytest.mark.parametrize("type_name,build", CASES, ids=[c[0].rsplit("/", 1)[1] for c in CASES])
-def test_message_survives_dds_exactly(node, type_name, build):
+def test_message_survives_dds_exactly(ros_node, type_name, build):
     message = build()
     topic = f"/test_{type_name.rsplit('/', 1)[1].lower()}"
     process = subprocess.Popen([sys.executable, HELPER, "sub", type_name, topic], stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True)
     try:
         wait_ready(process)
-        publisher = node.create_publisher(type(message), topic, 10)
+        publisher = ros_node.create_publisher(type(message), topic, 10)
         deadline = time.monotonic() + 30.0
         while process.poll() is None and time.monotonic() < deadline:
             publisher.publish(message)
-            rclpy.spin_once(node, timeout_sec=0.05)
+            rclpy.spin_once(ros_node, timeout_sec=0.05)
         output, errors = process.communicate(timeout=10)
         assert process.returncode == 0, errors
         received = json.loads(output.strip().splitlines()[-1])
@@ -114,24 +105,24 @@ def test_message_survives_dds_exactly(node, type_name, build):
         if type_name.endswith("PackState"):
             u = np.array([float.fromhex(v) for v in received["u"]])
             assert u.shape == (101,) and np.array_equal(u.view(np.uint64), FIELD.view(np.uint64))
-        node.destroy_publisher(publisher)
+        ros_node.destroy_publisher(publisher)
     finally:
         if process.poll() is None:
             process.kill()
 
 
-def test_reset_service_round_trips_across_processes(node):
+def test_reset_service_round_trips_across_processes(ros_node):
     process = subprocess.Popen([sys.executable, HELPER, "serve", "/test_reset"], stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True)
     try:
         wait_ready(process)
-        client = node.create_client(ResetEpisode, "/test_reset")
+        client = ros_node.create_client(ResetEpisode, "/test_reset")
         assert client.wait_for_service(timeout_sec=30.0), "service never appeared"
         request = ResetEpisode.Request()
         request.seed = 42
         request.coefficients = FIELD[:10].tolist()
         future = client.call_async(request)
-        rclpy.spin_until_future_complete(node, future, timeout_sec=30.0)
+        rclpy.spin_until_future_complete(ros_node, future, timeout_sec=30.0)
         response = future.result()
         assert response is not None
         assert response.success and response.message == "seed 42"

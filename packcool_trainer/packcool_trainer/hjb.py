@@ -117,9 +117,11 @@ class HJBLoss:
         return self.stacked(critic, self.stack(critic, observations, tangents, normalised), scaled_rewards, returns)
 
     def stacked(self, critic: FlatMLP, inputs: torch.Tensor, scaled_rewards: torch.Tensor,
-                returns: torch.Tensor | None = None) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+                returns: torch.Tensor | None = None, gradient: bool = True
+                ) -> tuple[dict[str, torch.Tensor], torch.Tensor | None]:
         """(losses, d J / d parameters) for stacked inputs (3, M + 1, D) in input units, the anchor last
-        (``stack``, or the trainer's minibatches); the anchor's first tangent is set here."""
+        (``stack``, or the trainer's minibatches); the anchor's first tangent is set here. Without
+        ``gradient`` (a frozen critic) only the losses, for the logs."""
         batch = inputs.shape[1] - 1
         _, anchor_gradient = critic.input_gradient(inputs[0, batch:], normalised=True)
         # c = 2 grad_x V(anchor) in input units: grad_x = grad_z / scale and tangents are m / scale
@@ -145,7 +147,7 @@ class HJBLoss:
         mse_u, mse_n = anchor[0].square(), 0.5 * anchor[1]
         losses = {"total": mse_f + mse_u + mse_n, "mse_f": mse_f, "mse_u": mse_u, "mse_n": mse_n,
                   "hjb_residual": residual.abs().mean()}
-        return losses, critic.backward_stacked(cache, d_outputs)
+        return losses, (critic.backward_stacked(cache, d_outputs) if gradient else None)
 
 
 class HJBCriticMixin:
@@ -155,7 +157,10 @@ class HJBCriticMixin:
         return self.hjb_loss.anchor_input(self.critic_net)
 
     def hjb_critic_step(self: Algorithm, batch: RolloutSamples) -> dict[str, torch.Tensor]:
-        losses, grad = self.hjb_loss.stacked(self.critic_net, batch.critic_inputs, batch.rewards, batch.returns)
-        self.optimise("critic", grad)
+        frozen = self.base_rates["critic"] == 0.0
+        losses, grad = self.hjb_loss.stacked(self.critic_net, batch.critic_inputs, batch.rewards, batch.returns,
+                                             gradient=not frozen)
+        if not frozen:
+            self.optimise("critic", grad)
         return {"value_loss": losses["total"], "mse_f": losses["mse_f"], "mse_u": losses["mse_u"],
                 "mse_n": losses["mse_n"], "hjb_residual": losses["hjb_residual"]}
