@@ -131,14 +131,6 @@ def main(argv: list[str] | None = None) -> int:
     return SystemLauncher(args, params, run_dir).run()
 
 
-class Stopped(Exception):
-    """SIGINT, SIGTERM or SIGHUP reached the launcher: stop the run, keep what it has."""
-
-    def __init__(self, signum: int) -> None:
-        super().__init__(signal.Signals(signum).name)
-        self.signum = signum
-
-
 class SystemLauncher:
     """Starts the node processes, follows the episodes over ROS, writes the run folder, shuts down."""
 
@@ -152,15 +144,16 @@ class SystemLauncher:
         self.trajectories: dict[int, dict[str, list]] = {}
         self.training_dir = args.train_out or run_dir / "training"
         self.reported: set[str] = set()                    # nodes whose failure was already printed
-        self.stopping = False
+        self.stopping = False                              # shutting down: a further signal is only noted
+        self.stop_signal: int | None = None                # SIGINT, SIGTERM or SIGHUP received: stop the run
 
     def on_signal(self, signum: int, _frame) -> None:
-        """The first stop signal ends following; later ones are noted while the shutdown runs."""
-        if self.stopping:
+        """The first stop signal ends following (the loops check it every 0.1 s at most; raising from the
+        handler could land inside rclpy's own code); later ones are noted while the shutdown runs."""
+        if self.stopping or self.stop_signal is not None:
             print(f"{signal.Signals(signum).name}: already shutting down", file=sys.stderr, flush=True)
             return
-        self.stopping = True
-        raise Stopped(signum)
+        self.stop_signal = signum
 
     def node_command(self, module: str, node_file: str | None, overrides: dict[str, object]) -> list[str]:
         from packcool_ros.processes import node_command
@@ -203,8 +196,10 @@ class SystemLauncher:
         deadline = time.monotonic() + 120.0
         while node.count_subscribers(f"{args.namespace}/state") < listeners and time.monotonic() < deadline:
             rclpy.spin_once(node, timeout_sec=0.05)       # so that the bag holds the very first state
-            if self.nodes.failed() is not None:
+            if self.nodes.failed() is not None or self.stop_signal is not None:
                 return
+        if self.stop_signal is not None:
+            return
         sim["wait_for_subscribers"] = listeners
         self.nodes.start("sim", self.node_command("packcool_sim.sim_node", "sim.yaml", sim))
 
@@ -261,6 +256,10 @@ class SystemLauncher:
             self.launch(node, rclpy)
             wanted = self.args.episodes if not self.args.train else None
             while True:
+                if self.stop_signal is not None:
+                    print(f"{signal.Signals(self.stop_signal).name}: shutting down", file=sys.stderr, flush=True)
+                    code = 128 + self.stop_signal
+                    break
                 rclpy.spin_once(node, timeout_sec=0.1)
                 if wanted is not None and len(self.summaries) >= wanted:
                     self._drain(node, rclpy)
@@ -275,9 +274,6 @@ class SystemLauncher:
                     print(f"error: timed out after {self.args.timeout} s", file=sys.stderr)
                     code = 1
                     break
-        except Stopped as stop:
-            print(f"{stop}: shutting down", file=sys.stderr, flush=True)
-            code = 128 + stop.signum
         finally:
             self.stopping = True
             node.destroy_node()
@@ -351,11 +347,7 @@ class SystemLauncher:
     def run(self) -> int:
         for signum in STOP_SIGNALS:
             signal.signal(signum, self.on_signal)
-        try:
-            code = self.follow()
-        except Stopped as stop:                 # a signal before the ROS listener was up
-            print(f"{stop}: shutting down", file=sys.stderr, flush=True)
-            code = 128 + stop.signum
+        code = self.follow()
         self.stopping = True
         shutdown_code = self.shutdown()
         self.write_outputs()
