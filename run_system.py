@@ -29,6 +29,7 @@ REPO = Path(__file__).resolve().parent
 DEFAULT_DOMAIN_ID = "42"
 NAMESPACE = re.compile(r"^(/[A-Za-z_][A-Za-z0-9_]*)+$")
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+STARTUP_SECONDS = 120.0  # the longest the nodes may take to start and match each other
 
 
 def use_project_python() -> None:
@@ -161,17 +162,23 @@ class SystemLauncher:
         return node_command(module, self.args.namespace, self.run_dir / "config", node_file, overrides)
 
     def launch(self, node, rclpy) -> None:
-        """Start the recorder and the controller (or trainer), wait until they listen, then the sim."""
+        """Start the nodes so that the bag misses nothing: recorder, then the sim (which publishes its first
+        state only once every state listener is matched), then the controller, which listens for states
+        only once the recorder and the sim are matched to its commands; for training, the trainer before
+        the sim (it resets the episodes itself)."""
         args = self.args
+        listeners = 2 + (0 if args.no_record else 1)      # this launcher, the controller/trainer, the recorder
         sim = {"episodes": 0 if args.train else args.episodes, "seed": args.seed, "mode": args.mode,
-               "plant_model": args.plant, "run_id": self.run_id,
+               "plant_model": args.plant, "run_id": self.run_id, "wait_for_subscribers": listeners,
                "real_time_factor": float(args.real_time_factor)}
         if args.rate is not None:
             sim["rate"] = float(args.rate)
         if args.train:
             sim["command_timeout"] = 300.0   # the trainer pauses to update; its lockstep is the safety here
-        elif args.policy == "mpc" and args.mode == "lockstep":
-            sim["command_timeout"] = 10.0    # a re-plan takes 0.1-0.5 s on a loaded 2-core machine
+        else:
+            sim["startup_grace"] = STARTUP_SECONDS   # the controller starts after the sim (loading, compiling)
+            if args.policy == "mpc" and args.mode == "lockstep":
+                sim["command_timeout"] = 10.0    # a re-plan takes 0.1-0.5 s on a loaded 2-core machine
         if not args.no_record:
             self.nodes.start("recorder", self.node_command("packcool_bag.recorder_node", None,
                                                            {"bag_path": str(self.run_dir / "bag")}))
@@ -179,29 +186,26 @@ class SystemLauncher:
             self.nodes.start("trainer", self.node_command("packcool_trainer.trainer_node", "trainer.yaml", {
                 "algorithm": args.train, "steps": args.train_steps, "out": str(self.training_dir.resolve()),
                 "resume": bool(args.resume)}))
-        else:
-            # the controller listens for states only once the recorder hears its commands: the wait for state
-            # subscribers below then also means that no command of the first steps is lost to the bag
-            controller = {"policy": args.policy, "wait_for_command_subscribers": 0 if args.no_record else 1}
-            if args.sigma is not None:
-                controller["constant_sigma"] = float(args.sigma)
-            for option in ("mpc_horizon", "mpc_replan_interval"):
-                if getattr(args, option) is not None:
-                    controller[option] = getattr(args, option)
-            if args.checkpoint:
-                controller["checkpoint"] = str(Path(args.checkpoint).resolve())
-            self.nodes.start("controller", self.node_command("packcool_controller.controller_node", "controller.yaml",
-                                                             controller))
-        listeners = 2 + (0 if args.no_record else 1)      # this launcher, the controller/trainer, the recorder
-        deadline = time.monotonic() + 120.0
-        while node.count_subscribers(f"{args.namespace}/state") < listeners and time.monotonic() < deadline:
-            rclpy.spin_once(node, timeout_sec=0.05)       # so that the bag holds the very first state
-            if self.nodes.failed() is not None or self.stop_signal is not None:
-                return
-        if self.stop_signal is not None:
+            deadline = time.monotonic() + STARTUP_SECONDS
+            while node.count_subscribers(f"{args.namespace}/state") < listeners and time.monotonic() < deadline:
+                rclpy.spin_once(node, timeout_sec=0.05)       # so that the bag holds the very first state
+                if self.nodes.failed() is not None or self.stop_signal is not None:
+                    return
+            if self.stop_signal is None:
+                self.nodes.start("sim", self.node_command("packcool_sim.sim_node", "sim.yaml", sim))
             return
-        sim["wait_for_subscribers"] = listeners
         self.nodes.start("sim", self.node_command("packcool_sim.sim_node", "sim.yaml", sim))
+        # the same parameters restart a controller mid-run without a gap in the bag (docs/system.md)
+        controller = {"policy": args.policy, "wait_for_command_subscribers": 1 if args.no_record else 2}
+        if args.sigma is not None:
+            controller["constant_sigma"] = float(args.sigma)
+        for option in ("mpc_horizon", "mpc_replan_interval"):
+            if getattr(args, option) is not None:
+                controller[option] = getattr(args, option)
+        if args.checkpoint:
+            controller["checkpoint"] = str(Path(args.checkpoint).resolve())
+        self.nodes.start("controller", self.node_command("packcool_controller.controller_node", "controller.yaml",
+                                                         controller))
 
     def report_failure(self, name: str) -> int:
         """Print a node's own `error:` line (else its exit code) once; 2 for a configuration error, else 1."""
@@ -351,13 +355,14 @@ class SystemLauncher:
         self.stopping = True
         shutdown_code = self.shutdown()
         self.write_outputs()
-        if not self.args.no_record:
+        code = code or shutdown_code
+        if not self.args.no_record and (self.summaries or code == 0):   # a run that failed at start-up recorded nothing
             print(f"bag: {self.run_dir / 'bag'}")
         if self.args.train and (self.training_dir / "final.pt").exists():
             print(f"trained checkpoint: {self.training_dir / 'final.pt'} "
                   f"(run it: python run_system.py --policy {self.args.train} --checkpoint {self.training_dir / 'final.pt'})")
-        print(f"run folder: {self.run_dir}")
-        return code or shutdown_code
+        print(f"run folder: {self.run_dir}" + (" (the nodes' logs)" if code and not self.summaries else ""))
+        return code
 
 
 if __name__ == "__main__":

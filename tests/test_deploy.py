@@ -335,14 +335,17 @@ def test_controller_answers_each_step_once_and_warns_while_rejecting(ros_node, p
     namespace = "/deploy_edges"
     commands: list[CoolingCommand] = []
     diagnostics: list = []
-    ros_node.create_subscription(CoolingCommand, f"{namespace}/cooling_command", commands.append, COMMAND_QOS)
+    listener = ros_node.create_subscription(CoolingCommand, f"{namespace}/cooling_command", commands.append,
+                                            COMMAND_QOS)
     ros_node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: diagnostics.extend(
         s for s in m.status if namespace in s.name), DIAGNOSTICS_QOS)
     publisher = ros_node.create_publisher(PackState, f"{namespace}/state", STATE_QOS)
     announcements = ros_node.create_publisher(CheckpointAnnouncement, f"{namespace}/checkpoint", LATCHED_QOS)
     processes.start("controller", controller_command(namespace, "policy:=hjb-vi", "plant.dt:=0.02"))
-    assert spin_until(ros_node, lambda: publisher.get_subscription_count() > 0 and ros_node.count_publishers(
-        f"{namespace}/cooling_command") > 0, 90), processes.log("controller")
+    # both directions matched (the graph's publisher count can run ahead of this subscription's match,
+    # and then the first answers went nowhere: a flake seen once under load)
+    assert spin_until(ros_node, lambda: publisher.get_subscription_count() > 0 and listener.get_publisher_count() > 0,
+                      90), processes.log("controller")
 
     def state(episode: int, step: int, **changes) -> PackState:
         return PackState(**({"episode": episode, "step": step, "dt": 0.02, "dx": 0.01, "u": [0.5] * 101,

@@ -199,6 +199,50 @@ def test_a_flood_changes_nothing_and_is_counted_exactly(ros_node, processes, tmp
     assert flood == report["sent"]
 
 
+def test_a_controller_restarted_mid_run_leaves_no_gap_in_the_bag(ros_node, processes, tmp_path):
+    """kill -9 of the controller in a lockstep run, then a new one with run_system's parameters
+    (wait_for_command_subscribers:=2: the recorder and the sim): every step it commanded is in the bag."""
+    namespace = "/restart"
+    states: list[PackState] = []
+    subscription = ros_node.create_subscription(PackState, f"{namespace}/state", states.append, STATE_QOS)
+    bag = tmp_path / "bag"
+    controller = ("packcool_controller.controller_node", namespace, "policy:=pi", "wait_for_command_subscribers:=2")
+    processes.start("recorder", node_command("packcool_bag.recorder_node", namespace, f"bag_path:={bag}"))
+    processes.start("sim", node_command("packcool_sim.sim_node", namespace, "episodes:=20", "seed:=5",
+                                        "wait_for_subscribers:=3", node_file="sim.yaml"))
+    processes.start("controller", node_command(*controller, node_file="controller.yaml"))
+    assert spin_until(ros_node, lambda: len(states) > 300, 120)
+    processes.stop("controller", signal.SIGKILL)
+    assert spin_until(ros_node, lambda: any(state.fail_safe for state in states[-5:]), 30)   # the sim is on its own
+    restarted = processes.start("controller", node_command(*controller, node_file="controller.yaml"))
+    restart_index = len(states)
+    assert spin_until(ros_node, lambda: sum(not s.fail_safe for s in states[restart_index:]) > 500, 120)
+    processes.stop("recorder")
+    processes.stop("sim")
+    ros_node.destroy_subscription(subscription)
+    from rosbags.highlevel import AnyReader
+
+    from packcool_bag.typestore import packcool_typestore
+
+    commanded, recorded_states = set(), []
+    with AnyReader([bag], default_typestore=packcool_typestore()) as reader:
+        for connection, _, raw in reader.messages():
+            message = reader.deserialize(raw, connection.msgtype)
+            if connection.topic == f"{namespace}/cooling_command" and message.controller_id.endswith(
+                    f"pid {restarted.pid}"):
+                commanded.add((message.episode, message.step))
+            elif connection.topic == f"{namespace}/state":
+                recorded_states.append((message.episode, message.step, message.fail_safe))
+    first_fail_safe = next(index for index, state in enumerate(recorded_states)
+                           if state[2] and index > 300)
+    applied = [(episode, step - 1) for episode, step, fail_safe in recorded_states[first_fail_safe:]
+               if step > 0 and not fail_safe]            # a state's sigma is the answer to the state before it
+    print(f"restart: {len(applied)} steps commanded by the new controller, {len(commanded)} of its commands in the bag")
+    assert len(applied) >= 400
+    missing = [key for key in applied if key not in commanded]
+    assert not missing, f"{len(missing)} commands of the restarted controller are not in the bag, first {missing[:3]}"
+
+
 # ---------------------------------------------------------------------------------------------- point 2
 def test_realtime_applies_only_commands_for_the_current_state_from_its_controller(ros_node, processes):
     """Wrong episode, future, old and second-sender commands in realtime: none changes a step."""

@@ -56,3 +56,8 @@ def test_dagger_cli_writes_a_greedy_checkpoint_and_resumes(tmp_path):
     second = subprocess.run(command, capture_output=True, text=True, check=True)
     assert json.loads(second.stdout.strip().splitlines()[-1])["seconds"] == pytest.approx(
         json.loads(first.stdout.strip().splitlines()[-1])["seconds"])
+    changed = command[:command.index("--fit-steps") + 1] + ["6"] + command[command.index("--fit-steps") + 2:]
+    third = subprocess.run(changed, capture_output=True, text=True, check=True)   # resumed with another option
+    assert "changed options: fit_steps 5 -> 6" in third.stderr
+    stored = json.loads((tmp_path / "options.json").read_text())
+    assert stored["fit_steps"] == 6 and stored["earlier"][0]["fit_steps"] == 5

@@ -38,7 +38,7 @@ def test_rollout_buffer_minibatches_cover_the_horizon_once():
     for t in range(4):
         buffer.add(np.full((2, 6), t), np.array([t, -t]), np.zeros(2), np.ones(2), np.zeros(2), np.zeros(2, bool))
     assert buffer.full
-    seen = torch.cat([batch.actions for batch in minibatches(buffer.samples(), 3, torch.Generator().manual_seed(0))])
+    seen = torch.cat([batch.actions for batch in minibatches(buffer.samples(), 3, torch.randperm(8))])
     assert sorted(seen.tolist()) == sorted([0, 0, 1, -1, 2, -2, 3, -3])
 
 
@@ -54,8 +54,9 @@ def test_minibatches_normalise_advantages_per_minibatch_and_stack_the_anchor_las
     buffer.tangents = generator.normal(size=(2, 5, 2, 6))
     anchor = torch.arange(6, dtype=torch.float64)
     samples = buffer.samples(anchor=anchor)
-    plain = list(minibatches(samples, 4, torch.Generator().manual_seed(3)))
-    batches = list(minibatches(samples, 4, torch.Generator().manual_seed(3), normalise_advantages=True))
+    order = torch.randperm(10, generator=torch.Generator().manual_seed(3))
+    plain = list(minibatches(samples, 4, order))
+    batches = list(minibatches(samples, 4, order, normalise_advantages=True))
     assert [len(batch.actions) for batch in batches] == [4, 4, 2]
     for raw, batch in zip(plain, batches):
         expected = (raw.advantages - raw.advantages.mean()) / (raw.advantages.std() + 1e-8)

@@ -106,7 +106,7 @@ def test_ppo_ratio_is_one_at_the_old_parameters_on_the_first_minibatch():
     trainer.buffer.compute_advantages(config.gamma, config.gae_lambda)
     algorithm = trainer.algorithm
     samples = trainer.buffer.samples(algorithm.dtype, normalise=algorithm.critic_net.normalise)
-    batch = next(minibatches(samples, 64, torch.Generator().manual_seed(0)))
+    batch = next(minibatches(samples, 64, torch.randperm(256)))
     from packcool_trainer.ppo import gaussian_log_prob
 
     mean, _, _ = algorithm.actor_net.forward(batch.observations, normalised=True)

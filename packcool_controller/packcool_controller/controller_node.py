@@ -78,8 +78,9 @@ class ControllerNode(Node):
         self.command = CoolingCommand(controller_id=f"{self.get_fully_qualified_name()} pid {os.getpid()}")   # reused
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
         self.wait_for_command_subscribers = declare(
-            self, "wait_for_command_subscribers", 0, "listen for states only once this many subscribers (a "
-            "recorder) are matched to the commands, so that none misses the first ones", (0, 1000))
+            self, "wait_for_command_subscribers", 0, "listen for states only once this many subscribers (the "
+            "recorder and the sim: 2) are matched to the commands, so that none misses the first ones, also "
+            "when this controller joins a running system", (0, 1000))
         self.listen_timer = None
         if self.wait_for_command_subscribers:
             self.listen_timer = self.create_timer(0.02, self._listen_when_heard)

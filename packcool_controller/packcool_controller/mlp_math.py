@@ -35,24 +35,31 @@ class FlatMLP:
         self.module, self.dtype = module, dtype
         self.linears = [layer for layer in module.body if isinstance(layer, torch.nn.Linear)]
         total = sum(layer.weight.numel() + layer.bias.numel() for layer in self.linears)
-        self.flat = torch.zeros(total, dtype=dtype)
         self.grad = torch.zeros(total, dtype=dtype)
-        self.weights: list[torch.Tensor] = []
-        self.biases: list[torch.Tensor] = []
-        self._grad_weights: list[torch.Tensor] = []
-        self._grad_biases: list[torch.Tensor] = []
-        offset = 0
-        for layer in self.linears:
-            for parameter, store, grad_store in ((layer.weight, self.weights, self._grad_weights),
-                                                 (layer.bias, self.biases, self._grad_biases)):
-                size = parameter.numel()
-                store.append(self.flat[offset:offset + size].view(parameter.shape))
-                grad_store.append(self.grad[offset:offset + size].view(parameter.shape))
-                offset += size
+        self._grad_weights, self._grad_biases = self._views(self.grad)
+        self.attach(torch.zeros(total, dtype=dtype))
         self.centre, self.scale = module.centre.to(dtype), module.scale.to(dtype)
         self.scale_squared = self.scale.square()       # raw units of a gradient from input units: / scale^2
         self._one = torch.ones((), dtype=dtype)
         self.read_from_module()
+
+    def _views(self, flat: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """(weights, biases): views of ``flat`` shaped as the module's layers."""
+        weights, biases, offset = [], [], 0
+        for layer in self.linears:
+            for parameter, store in ((layer.weight, weights), (layer.bias, biases)):
+                store.append(flat[offset:offset + parameter.numel()].view(parameter.shape))
+                offset += parameter.numel()
+        return weights, biases
+
+    def attach(self, flat: torch.Tensor) -> None:
+        """Use ``flat`` as the parameter storage (as it is, not copied): the trainer's critic process
+        steps the parameters in a shared-memory tensor that the collecting process reads."""
+        if flat.shape != self.grad.shape or flat.dtype != self.dtype:
+            raise ValueError(f"parameters of shape {tuple(flat.shape)} {flat.dtype}; the network has "
+                             f"{tuple(self.grad.shape)} {self.dtype}")
+        self.flat = flat
+        self.weights, self.biases = self._views(flat)
 
     def read_from_module(self) -> None:
         """flat <- the module's parameters (after building or loading a state dict)."""

@@ -1,15 +1,15 @@
 """What PPO, HJB value iteration and HJBPPO share: networks on flat parameters, Adam, the
 learning-rate schedule, optimiser state, and the epoch / minibatch loop (as SB3's base classes).
 
-An algorithm writes ``act`` (collection) and ``train_step`` (one minibatch); the loop, the
-optimisers and their checkpointed state live here once. Gradients come from the closed-form passes
+An algorithm writes ``act`` (collection), ``critic_step`` and ``actor_step`` (one minibatch each); the
+loop, the optimisers and their checkpointed state live here once. Gradients come from the closed-form passes
 of ``packcool_controller.mlp_math``; Adam and gradient clipping act on one flat tensor per network
 (the same arithmetic as torch.optim.Adam and nn.utils.clip_grad_norm_, a handful of vector ops).
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import numpy as np
 import torch
@@ -18,6 +18,7 @@ from packcool_controller.mlp_math import FlatMLP
 from packcool_controller.networks import Actor, Critic
 from packcool_sim.plant import PlantParameters
 from packcool_trainer.config import TrainConfig
+from packcool_trainer.critic_worker import CriticWorker, usable_cpus
 from packcool_trainer.rollout import RolloutBuffer, RolloutSamples, minibatches
 
 
@@ -54,6 +55,16 @@ class FlatAdam:
         torch._fused_adam_([self.parameters], [grad], [self.exp_avg], [self.exp_avg_sq], [], [self._step], lr=self.lr,
                            beta1=self.betas[0], beta2=self.betas[1], weight_decay=0.0, eps=self.eps, amsgrad=False,
                            maximize=False)
+
+    def shared_state(self) -> tuple[torch.Tensor, ...]:
+        """(parameters, first and second moments, step count), moved to shared memory in place, for ``attach``
+        in the critic process; the parameters' views (the network's layers) stay valid."""
+        return tuple(tensor.share_memory_() for tensor in (self.parameters, self.exp_avg, self.exp_avg_sq, self._step))
+
+    def attach(self, parameters: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: torch.Tensor,
+               step: torch.Tensor) -> None:
+        """Step the tensors of another optimiser's ``shared_state`` (as they are, not copied)."""
+        self.parameters, self.exp_avg, self.exp_avg_sq, self._step = parameters, exp_avg, exp_avg_sq, step
 
     def state_dict(self) -> dict:
         return {"exp_avg": self.exp_avg.clone(), "exp_avg_sq": self.exp_avg_sq.clone(), "steps": self.steps,
@@ -94,27 +105,70 @@ class Algorithm:
         if self.actor_net is not None:
             self.optimizers["actor"] = FlatAdam(self.actor_net.flat, config.actor_lr)
         self.base_rates = {"critic": config.critic_lr, "actor": config.actor_lr}
+        self._worker: CriticWorker | None = None
 
     def act(self, observation: torch.Tensor, std: float) -> Actions:
         raise NotImplementedError
 
-    def train_step(self, batch: RolloutSamples, std: float) -> dict[str, torch.Tensor]:
-        """One gradient step per network on one minibatch; returns scalar diagnostics."""
+    def critic_step(self, batch: RolloutSamples) -> dict[str, torch.Tensor]:
+        """One gradient step on the critic for one minibatch; returns scalar diagnostics."""
+        raise NotImplementedError
+
+    def actor_step(self, batch: RolloutSamples, std: float) -> dict[str, torch.Tensor]:
+        """One gradient step on the actor for one minibatch (algorithms with an actor)."""
         raise NotImplementedError
 
     def update(self, buffer: RolloutBuffer, std: float) -> dict[str, float]:
         """``epochs`` passes over the horizon in shuffled minibatches; mean diagnostics.
 
-        Minibatch observations and tangents arrive in network input units (normalised once).
+        One permutation per epoch, drawn from the algorithm's generator, orders the minibatches of
+        both networks. The actor's and the critic's steps each read their own network only (the
+        advantages were fixed at collection), so the critic's run in the critic process where there
+        is one (``critic_worker``), beside the actor's, with the same results as one after the other.
+        Minibatches arrive in network input units (the horizon is normalised once).
         """
-        stats: dict[str, list[torch.Tensor]] = {}
         samples = buffer.samples(self.dtype, normalise=self.critic_net.normalise, anchor=self.minibatch_anchor())
-        for _ in range(self.config.epochs):
-            for batch in minibatches(samples, self.config.minibatch_size, self.generator,
-                                     normalise_advantages=self.actor_net is not None):
-                for key, value in self.train_step(batch, std).items():
+        orders = torch.stack([torch.randperm(samples.actions.shape[0], generator=self.generator)
+                              for _ in range(self.config.epochs)])
+        critic_samples = samples._replace(actions=None, log_probs=None, advantages=None, greedy=None)
+        if samples.critic_inputs is not None:     # the critic's observations are row 0 of its stacked inputs
+            critic_samples = critic_samples._replace(observations=None)
+        if self.actor_net is None:
+            return self.critic_epochs(critic_samples, orders)
+        worker = self.critic_worker()
+        if worker is not None:
+            worker.start(critic_samples, orders, self.optimizers["critic"].lr)
+        else:
+            critic_stats = self.critic_epochs(critic_samples, orders)
+        actor_samples = samples._replace(rewards=None, returns=None, critic_inputs=None)
+        actor_stats = self._epochs(lambda batch: self.actor_step(batch, std), actor_samples, orders,
+                                   normalise_advantages=True)
+        return {**actor_stats, **(worker.result() if worker is not None else critic_stats)}
+
+    def critic_epochs(self, samples: RolloutSamples, orders: torch.Tensor) -> dict[str, float]:
+        """The critic's steps over the minibatches of every epoch's order; mean diagnostics."""
+        return self._epochs(self.critic_step, samples, orders, normalise_advantages=False)
+
+    def _epochs(self, step: Callable[[RolloutSamples], dict[str, torch.Tensor]], samples: RolloutSamples,
+                orders: torch.Tensor, normalise_advantages: bool) -> dict[str, float]:
+        stats: dict[str, list[torch.Tensor]] = {}
+        for order in orders:
+            for batch in minibatches(samples, self.config.minibatch_size, order, normalise_advantages):
+                for key, value in step(batch).items():
                     stats.setdefault(key, []).append(value)
         return {key: float(torch.stack(values).mean()) for key, values in stats.items()}
+
+    def critic_worker(self) -> CriticWorker | None:
+        """The critic process (started at the first update), or None: no actor, ``critic_process`` off, or one CPU."""
+        if self._worker is None and self.actor_net is not None and self.config.critic_process and usable_cpus() > 1:
+            self._worker = CriticWorker(self)
+        return self._worker
+
+    def close(self) -> None:
+        """Stop the critic process, if one was started (it also stops when this object is collected)."""
+        if self._worker is not None:
+            self._worker.close()
+            self._worker = None
 
     def minibatch_anchor(self) -> torch.Tensor | None:
         """An observation (input units) appended to every minibatch's stacked critic inputs (the HJB anchor;

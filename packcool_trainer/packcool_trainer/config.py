@@ -39,6 +39,8 @@ class TrainConfig:
     validation: bool = option(True, "score every checkpoint's deployed policy on 20 held-out ICs; keep best.pt")
     tensorboard: bool = option(True, "write TensorBoard logs to OUT/tensorboard")
     threads: int = option(1, "torch intra-op threads (1 is fastest for 2 x 64 MLPs)")
+    critic_process: bool = option(True, "PPO/HJBPPO: the critic's minibatch steps run in a second process beside "
+                                        "the actor's (a core each, same results as one process); needs 2 CPUs")
     dtype: str = option("float32", "training arithmetic: float32 (about 1.5x faster) or float64; checkpoints and "
                                    "controllers are float64 either way", choices=("float32", "float64"))
     # hyperparameters

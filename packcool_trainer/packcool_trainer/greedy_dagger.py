@@ -324,6 +324,24 @@ def save(path: Path, critic: Critic, params: PlantParameters, options: Options, 
                     action_std=0.0, reward_scale=REWARD_SCALE, extra={"greedy_dagger": report})
 
 
+def note_changed_options(path: Path, options: Options, rounds_done: int) -> None:
+    """Write ``options`` to ``path``; when a resumed run changes options (other than ``rounds``), say which
+    on stderr and keep the earlier sets in the file's "earlier" list with the round they applied up to."""
+    current = json.loads(json.dumps(asdict(options)))      # as stored (tuples become lists)
+    earlier: list[dict] = []
+    if path.is_file() and rounds_done:
+        stored = json.loads(path.read_text())
+        earlier = stored.pop("earlier", [])
+        changed = {key: (stored.get(key), value) for key, value in current.items()
+                   if key != "rounds" and stored.get(key) != value}
+        if changed:
+            print(f"note: resuming {path.parent} after round {rounds_done - 1} with changed options: "
+                  + ", ".join(f"{key} {old} -> {new}" for key, (old, new) in changed.items())
+                  + f"; the earlier set is kept in {path.name}", file=sys.stderr)
+            earlier.append({**stored, "used_for_rounds_before": rounds_done})
+    path.write_text(json.dumps({**current, "earlier": earlier} if earlier else current))
+
+
 def train(out: Path, params: PlantParameters, options: Options, public: np.ndarray | None) -> dict:
     """All rounds; returns the report (also written to out/report.json). Resumes from out/round-NN.pt."""
     from tqdm import tqdm
@@ -331,10 +349,10 @@ def train(out: Path, params: PlantParameters, options: Options, public: np.ndarr
     torch.set_num_threads(1)        # small batches: threads only contend
     torch.manual_seed(options.seed)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "options.json").write_text(json.dumps(asdict(options)))
     validation = validation_coefficients(params)
     report_path = out / "report.json"
     report = json.loads(report_path.read_text()) if report_path.is_file() else {"rounds": [], "seconds": 0.0}
+    note_changed_options(out / "options.json", options, len(report["rounds"]))
     centre, scale = default_normalisation(params)
     critic = Critic(2 * params.nx, [64, 64], centre, scale)
     done = len(report["rounds"])

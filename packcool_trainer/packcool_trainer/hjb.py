@@ -156,7 +156,7 @@ class HJBCriticMixin:
     def minibatch_anchor(self: Algorithm) -> torch.Tensor:
         return self.hjb_loss.anchor_input(self.critic_net)
 
-    def hjb_critic_step(self: Algorithm, batch: RolloutSamples) -> dict[str, torch.Tensor]:
+    def critic_step(self: Algorithm, batch: RolloutSamples) -> dict[str, torch.Tensor]:
         frozen = self.base_rates["critic"] == 0.0
         losses, grad = self.hjb_loss.stacked(self.critic_net, batch.critic_inputs, batch.rewards, batch.returns,
                                              gradient=not frozen)

@@ -12,7 +12,6 @@ import torch
 
 from packcool_trainer.algorithm import Actions, Algorithm
 from packcool_trainer.hjb import HJBCriticMixin, HJBLoss, greedy_actions
-from packcool_trainer.rollout import RolloutSamples
 
 
 class HJBValueIteration(HJBCriticMixin, Algorithm):
@@ -29,6 +28,3 @@ class HJBValueIteration(HJBCriticMixin, Algorithm):
     def act(self, observation: torch.Tensor, std: float) -> Actions:
         value, action = greedy_actions(self.critic_net, observation, self.params)
         return Actions(action.numpy(), np.zeros(action.shape), np.ones(action.shape, dtype=bool), value.numpy())
-
-    def train_step(self, batch: RolloutSamples, std: float) -> dict[str, torch.Tensor]:
-        return self.hjb_critic_step(batch)

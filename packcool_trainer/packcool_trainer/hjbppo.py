@@ -68,6 +68,3 @@ class HJBPPO(HJBCriticMixin, PPO):
             loss = loss + weight * error.square().mean()
             d_mean = d_mean.add_(error, alpha=2.0 * weight / mean.numel())
         return loss, d_mean, clip_fraction
-
-    def train_step(self, batch: RolloutSamples, std: float) -> dict[str, torch.Tensor]:
-        return {**self.actor_step(batch, std), **self.hjb_critic_step(batch)}

@@ -89,15 +89,12 @@ class PPO(Algorithm):
         """(loss, d loss / d mu, clip fraction) on a minibatch: the clipped surrogate (+ options)."""
         return actor_loss_and_mean_gradient(mean, batch, std, self.config.clip, self.config.mean_bound_penalty)
 
-    def value_step(self, batch: RolloutSamples) -> dict[str, torch.Tensor]:
+    def critic_step(self, batch: RolloutSamples) -> dict[str, torch.Tensor]:
         """One step on 0.5 E[(V(s) - R)^2], R the GAE returns."""
         value, _, cache = self.critic_net.forward(batch.observations, normalised=True)
         error = value - batch.returns
         self.optimise("critic", self.critic_net.backward(cache, error / error.numel()))
         return {"value_loss": 0.5 * error.square().mean()}
-
-    def train_step(self, batch: RolloutSamples, std: float) -> dict[str, torch.Tensor]:
-        return {**self.actor_step(batch, std), **self.value_step(batch)}
 
     def update(self, buffer, std: float) -> dict[str, float]:
         stats = super().update(buffer, std)

@@ -118,9 +118,10 @@ class RolloutBuffer:
         self.position = 0
 
 
-def minibatches(samples: RolloutSamples, batch_size: int, generator: torch.Generator,
+def minibatches(samples: RolloutSamples, batch_size: int, order: torch.Tensor,
                 normalise_advantages: bool = False) -> Iterator[RolloutSamples]:
-    """One epoch of shuffled minibatches: one permutation gather per field, then slices (views).
+    """One epoch of minibatches in ``order`` (a permutation of the horizon): one gather per field, then
+    slices (views). Fields that are None stay None (the actor's and the critic's steps each get theirs).
 
     With ``critic_inputs`` (HJB), each minibatch's stacked inputs (3, m + 1, D) end with the anchor
     column, gathered for the whole epoch in one operation so that the loss needs no concatenation;
@@ -128,16 +129,15 @@ def minibatches(samples: RolloutSamples, batch_size: int, generator: torch.Gener
     advantages (A - mean) / (std + 1e-8) over that minibatch (SB3's normalize_advantage; not for a
     minibatch of one), for the whole epoch in a few operations.
     """
-    total = samples.observations.shape[0]
-    order = torch.randperm(total, generator=generator)
-    fields = [field[order] if field is not None and name not in ("observations", "critic_inputs") else None
-              for name, field in zip(RolloutSamples._fields, samples)]
+    total = order.numel()
+    fields = [field.index_select(0, order) if field is not None and name not in ("observations", "critic_inputs")
+              else None for name, field in zip(RolloutSamples._fields, samples)]
     if normalise_advantages:
         index = RolloutSamples._fields.index("advantages")
         fields[index] = _normalised_per_minibatch(fields[index], batch_size)
     blocks = _anchored_blocks(samples.critic_inputs, order, batch_size) if samples.critic_inputs is not None else None
-    if blocks is None:
-        fields[0] = samples.observations[order]
+    if blocks is None and samples.observations is not None:
+        fields[0] = samples.observations.index_select(0, order)
     for number, start in enumerate(range(0, total, batch_size)):
         batch = [field[start:start + batch_size] if field is not None else None for field in fields]
         if blocks is not None:
@@ -151,11 +151,18 @@ def _anchored_blocks(critic_inputs: torch.Tensor, order: torch.Tensor, batch_siz
     depth, columns, width = critic_inputs.shape
     total = columns - 1
     offsets = columns * torch.arange(depth)[:, None]            # row of (k, n) in the flattened inputs: k (N + 1) + n
-    starts = range(0, total, batch_size)
-    columns_of = [torch.cat([order[start:start + batch_size], torch.tensor([total])]) for start in starts]
-    index = torch.cat([(column[None] + offsets).reshape(-1) for column in columns_of])
-    gathered = critic_inputs.reshape(depth * columns, width)[index]
-    return [part.view(depth, -1, width) for part in gathered.split([depth * column.numel() for column in columns_of])]
+    full = total // batch_size * batch_size
+    anchor = torch.full((1,), total, dtype=order.dtype)
+    columns_of = []
+    if full:                                                    # the full minibatches, each + the anchor, at once
+        runs = order[:full].view(-1, batch_size)
+        columns_of.append(torch.cat([runs, anchor.expand(runs.shape[0], 1)], dim=1))
+    if full < total:
+        columns_of.append(torch.cat([order[full:], anchor])[None])
+    index = torch.cat([(part[:, None, :] + offsets).reshape(-1) for part in columns_of])
+    gathered = critic_inputs.reshape(depth * columns, width).index_select(0, index)
+    sizes = [depth * (batch_size + 1)] * (full // batch_size) + ([depth * (total - full + 1)] if full < total else [])
+    return [part.view(depth, -1, width) for part in gathered.split(sizes)]
 
 
 def _normalised_per_minibatch(advantages: torch.Tensor, batch_size: int) -> torch.Tensor:

@@ -198,6 +198,10 @@ class Trainer:
         })
         return stats, finished
 
+    def close(self) -> None:
+        """Stop the algorithm's critic process (if any); the trainer can still save checkpoints."""
+        self.algorithm.close()
+
     # ---------------------------------------------------------------- checkpoints
     def save(self, path: Path) -> Path:
         self.algorithm.write_back()
@@ -361,6 +365,7 @@ def train(config: TrainConfig, params: PlantParameters, source: Any | None = Non
     finally:
         bar.close()
         logs.close()
+        trainer.close()
     final = trainer.save(out_dir / "final.pt")
     if on_checkpoint is not None:
         on_checkpoint(final, trainer.timesteps)

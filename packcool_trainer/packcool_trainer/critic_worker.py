@@ -1,0 +1,156 @@
+"""The critic's minibatch steps in a second process, beside the actor's: one core each.
+
+In PPO and HJBPPO the actor and the critic are separate networks with separate losses and
+optimisers, and the advantages are fixed when the horizon is collected: within an update the
+critic's steps never read the actor's parameters and the actor's never read the critic's. The two
+sequences can therefore run at the same time, with results identical to running them one after the
+other (tests/test_critic_worker.py compares the parameters bit for bit). Python threads do not get
+this (the GIL: an HJBPPO iteration took 400 ms with a thread against 270 ms without), so it is a
+process: the critic's flat parameters and Adam state live in shared memory, stepped in place by the
+worker and read by the collecting process between updates; the horizon's critic samples are copied
+into shared tensors once per update; one message per update carries the learning rate (the epochs'
+minibatch orders travel with the samples), one message back the critic's mean losses.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+import traceback
+import weakref
+from typing import TYPE_CHECKING
+
+import torch
+import torch.multiprocessing
+
+from packcool_trainer.rollout import RolloutSamples
+
+if TYPE_CHECKING:
+    from packcool_trainer.algorithm import Algorithm
+
+STARTUP_SECONDS = 120.0     # the worker imports torch and packcool before it answers its first update
+SPIN_SECONDS = 0.25         # how long a wait for the other process polls before it blocks (see receive)
+
+
+def usable_cpus() -> int:
+    """CPUs this process may run on (the affinity mask where the OS has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+class CriticWorker:
+    """A process that runs ``algorithm.critic_epochs`` on the algorithm's shared critic; ``start`` then ``result``."""
+
+    def __init__(self, algorithm: Algorithm) -> None:
+        shared_state = algorithm.optimizers["critic"].shared_state()    # parameters, moments, step count
+        context = torch.multiprocessing.get_context("spawn")            # no fork of a process with DDS threads
+        self._connection, child = context.Pipe()
+        self._process = context.Process(
+            target=_serve, name="packcool-critic", daemon=True,
+            args=(child, algorithm.params, algorithm.config, algorithm.actor, algorithm.critic, shared_state))
+        self._process.start()
+        child.close()
+        self._shared: RolloutSamples | None = None
+        self._orders: torch.Tensor | None = None
+        self._waiting = False
+        self._started = False
+        self._finalizer = weakref.finalize(self, _stop, self._connection, self._process)
+
+    def start(self, samples: RolloutSamples, orders: torch.Tensor, learning_rate: float) -> None:
+        """Begin the critic's epochs over ``samples`` (fields the critic does not use set to None) in ``orders``."""
+        new = self._shared is None or self._orders.shape != orders.shape or any(
+            (mine is None) != (theirs is None) or (mine is not None and mine.shape != theirs.shape)
+            for mine, theirs in zip(self._shared, samples))
+        if new:   # first update, or another horizon shape: new shared tensors, sent once
+            self._shared = RolloutSamples(*(field.clone().share_memory_() if field is not None else None
+                                            for field in samples))
+            self._orders = orders.clone().share_memory_()
+        else:
+            for mine, theirs in zip(self._shared, samples):
+                if mine is not None:
+                    mine.copy_(theirs)
+            self._orders.copy_(orders)
+        try:
+            self._connection.send(((self._shared, self._orders) if new else None, learning_rate))
+        except OSError:                                  # a broken pipe: the process is gone
+            raise self._ended() from None
+        self._waiting = True
+
+    def result(self) -> dict[str, float]:
+        """The critic's mean losses of the update begun by ``start`` (waits for it)."""
+        if not self._waiting:
+            raise RuntimeError("no critic update in progress")
+        try:
+            if not self._started and not self._connection.poll(STARTUP_SECONDS):
+                raise RuntimeError(f"the critic process did not answer within {STARTUP_SECONDS:.0f} s")
+            status, payload = receive(self._connection)
+        except (EOFError, OSError):
+            raise self._ended() from None
+        finally:
+            self._waiting = False
+        self._started = True
+        if status != "ok":
+            raise RuntimeError(f"the critic process failed:\n{payload}")
+        return payload
+
+    def close(self) -> None:
+        self._finalizer()
+
+    def _ended(self) -> RuntimeError:
+        self._process.join(5.0)
+        return RuntimeError(f"the critic process ended (exit code {self._process.exitcode}); "
+                            f"--no-critic-process runs the critic in this process")
+
+
+def receive(connection, spin_seconds: float = SPIN_SECONDS):
+    """``connection.recv()``, polling without sleeping for up to ``spin_seconds`` first.
+
+    Between updates each process waits for the other for about one collection (~0.1 s). A process that
+    blocks there lets its virtual CPU halt, and the next update then ran up to 1.5x slower on this
+    2-core machine (measured: an HJBPPO iteration 365-375 ms blocking, 261-327 ms polling, in the same
+    minutes). Longer waits (validation, checkpoints, the end of the run) block as usual.
+    """
+    deadline = time.perf_counter() + spin_seconds
+    while not connection.poll(0) and time.perf_counter() < deadline:
+        pass
+    return connection.recv()
+
+
+def _stop(connection, process) -> None:
+    """End the worker: a None message, then terminate if it does not exit within a few seconds."""
+    try:
+        connection.send(None)
+    except (OSError, ValueError):
+        pass
+    process.join(5.0)
+    if process.is_alive():
+        process.terminate()
+        process.join(5.0)
+    connection.close()
+
+
+def _serve(connection, params, config, actor, critic, shared_state: tuple[torch.Tensor, ...]) -> None:
+    """The worker's loop: an algorithm of the same configuration whose critic steps the shared tensors."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)      # Ctrl-C is the parent's to handle (it stops this process)
+    torch.set_num_threads(config.threads)
+    from packcool_trainer.train import ALGORITHM_CLASSES  # here: the algorithm modules import this one
+
+    algorithm = ALGORITHM_CLASSES[config.algorithm](params, config, actor, critic, torch.Generator())
+    algorithm.critic_net.attach(shared_state[0])
+    algorithm.optimizers["critic"].attach(*shared_state)
+    samples = orders = None
+    while True:
+        try:
+            message = receive(connection)
+        except (EOFError, OSError):           # the parent is gone
+            return
+        if message is None:
+            return
+        shared, learning_rate = message
+        if shared is not None:
+            samples, orders = shared
+        try:
+            algorithm.optimizers["critic"].lr = learning_rate
+            connection.send(("ok", algorithm.critic_epochs(samples, orders)))
+        except Exception:                                           # reported to the parent, which raises
+            connection.send(("error", traceback.format_exc()))
