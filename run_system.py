@@ -195,7 +195,7 @@ class SystemLauncher:
                 self.nodes.start("sim", self.node_command("packcool_sim.sim_node", "sim.yaml", sim))
             return
         self.nodes.start("sim", self.node_command("packcool_sim.sim_node", "sim.yaml", sim))
-        # the same parameters restart a controller mid-run without a gap in the bag (docs/system.md)
+        # waits for the recorder and the sim: the parameters that restart a hand-started controller without a gap
         controller = {"policy": args.policy, "wait_for_command_subscribers": 1 if args.no_record else 2}
         if args.sigma is not None:
             controller["constant_sigma"] = float(args.sigma)

@@ -111,3 +111,41 @@ def test_a_critic_at_learning_rate_zero_stays_as_given():
     assert torch.equal(trainer.algorithm.critic_net.flat, critic)
     assert not torch.equal(trainer.algorithm.actor_net.flat, actor)
     assert all(torch.equal(value, weights[key]) for key, value in trainer.algorithm.critic.state_dict().items())
+
+
+def test_ctrl_c_ends_training_with_one_line_and_no_process_left(tmp_path):
+    """SIGINT to the training CLI's process group (a terminal's Ctrl-C): one line, exit 130, the critic process
+    gone, and --resume continues from the last checkpoint."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    command = [sys.executable, "-m", "packcool_trainer.train", "--algorithm", "hjbppo", "--steps", "400000",
+               "--horizon", "256", "--n-envs", "4", "--checkpoint-interval", "2", "--no-validation",
+               "--no-tensorboard", "--no-progress", "--out", str(tmp_path)]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, process_group=0)
+    deadline = time.monotonic() + 120
+    while not (tmp_path / "checkpoint.pt").exists() and time.monotonic() < deadline and process.poll() is None:
+        time.sleep(0.2)
+    workers = [int(pid) for pid in os.listdir("/proc") if pid.isdigit() and _parent(int(pid)) == process.pid]
+    assert workers, "no critic process started"
+    os.killpg(process.pid, signal.SIGINT)
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 130 and "Traceback" not in stderr, stderr
+    assert stderr.strip().splitlines()[-1].startswith("interrupted:")
+    time.sleep(1.0)
+    assert not [pid for pid in workers if _parent(pid) is not None], "the critic process outlived the trainer"
+    resumed = subprocess.run(command[:command.index("400000")] + ["2048"] + command[command.index("400000") + 1:]
+                             + ["--resume"], capture_output=True, text=True, timeout=120)
+    assert resumed.returncode == 0 and "resuming" in resumed.stderr, resumed.stderr
+
+
+def _parent(pid: int) -> int | None:
+    """The parent pid of a running process (None once it is gone or a zombie)."""
+    try:
+        fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return None if fields[0] == "Z" else int(fields[1])

@@ -90,7 +90,7 @@ class CriticWorker:
             self._waiting = False
         self._started = True
         if status != "ok":
-            raise RuntimeError(f"the critic process failed:\n{payload}")
+            raise RuntimeError(f"the critic process failed: {payload.strip().splitlines()[-1]}\n{payload}")
         return payload
 
     def close(self) -> None:

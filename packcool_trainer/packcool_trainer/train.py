@@ -393,6 +393,13 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as error:
         print(f"error: {error.filename or args.out}: {error.strerror or error}", file=sys.stderr)
         return 2
+    except RuntimeError as error:        # the critic process ended or failed: its own one-line reason
+        print(f"error: {str(error).splitlines()[0]}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"interrupted: {Path(args.out) / 'checkpoint.pt'} holds the last checkpoint (--resume continues "
+              f"from it)", file=sys.stderr)
+        return 130
     recent = np.mean(trainer.recent_rewards) if trainer.recent_rewards else float("nan")
     best = trainer.best_validation
     print(f"trained {config.algorithm} seed {config.seed}: {trainer.timesteps} steps in {trainer.wall_seconds:.0f} s, "
