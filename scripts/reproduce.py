@@ -90,7 +90,8 @@ def train_all(out: Path, runs: list[tuple[str, int, int, list[str]]], jobs: int)
             path.mkdir(parents=True, exist_ok=True)
             log = (path / "train.log").open("a")
             command = [sys.executable, "-m", "packcool_trainer.train", "--algo", algorithm, "--seed", str(seed),
-                       "--steps", str(steps), "--out", str(path), "--resume", "--no-progress", *flags]
+                       "--steps", str(steps), "--out", str(path), "--resume", "--no-progress", *flags,
+                       *(["--no-critic-process"] if jobs > 1 else [])]   # a core per run: no second process each
             running.append((subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, cwd=REPO), path.name))
             print(f"started {path.name}", flush=True)
         time.sleep(2)
