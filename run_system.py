@@ -114,8 +114,16 @@ def main(argv: list[str] | None = None) -> int:
                 read_parameters(args.config / file)
     except ConfigError as error:
         return fail_config(str(error))
-    if args.checkpoint and not Path(args.checkpoint).is_file():
-        return fail_config(f"checkpoint {args.checkpoint} not found")
+    if args.checkpoint and not args.train:   # checked before any node starts: no run folder for a bad one
+        from packcool_controller.checkpoint import POLICY_ALGORITHMS, CheckpointError, load_for_policy
+
+        if args.policy not in POLICY_ALGORITHMS:
+            return fail_config(f"--checkpoint is for the learned policies ({', '.join(POLICY_ALGORITHMS)}); "
+                               f"--policy {args.policy} takes none")
+        try:
+            load_for_policy(args.checkpoint, args.policy)
+        except CheckpointError as error:
+            return fail_config(str(error))
 
     label = f"train-{args.train}" if args.train else args.policy
     run_dir = args.out / f"{datetime.now().strftime('%Y%m%d-%H%M%S')}-{label}"

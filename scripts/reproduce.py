@@ -1,6 +1,7 @@
 """Reproduce the paper's experiment: PPO, HJB value iteration and HJBPPO, 5 seeds x 1M steps each.
 
     python scripts/reproduce.py [--steps 1000000] [--seeds 5] [--jobs 2] [--out runs/reproduce] [--figures-only]
+                                [--docs DIR]
     python scripts/reproduce.py --recipe shipped --ship      # train and ship the pretrained checkpoints
 
 ``--recipe paper`` (default) is the paper's protocol with our defaults. ``--recipe shipped`` trains
@@ -10,7 +11,8 @@ curves and the shipped HJBPPO's trajectory (docs/*_shipped.png).
 
 Runs are independent processes (``--jobs`` at a time, one per core), each resumable: rerunning the
 command after a kill continues every unfinished run from its last checkpoint and skips finished
-ones. At the end it draws the paper's figures into docs/: the reward curves (mean over seeds of
+ones. At the end it draws the paper's figures into docs/ (OUT/figures for a shorter protocol, or
+--docs DIR): the reward curves (mean over seeds of
 20-episode averages, shaded 0.2 std), the validation curves of the deterministic policies beside
 the classical controllers, and the trajectory of each algorithm's selected policy from one fixed
 initial condition; it writes docs/reproduction.json with every run's score on ics_public.
@@ -128,13 +130,14 @@ def select(out: Path, seeds: range | tuple[int, ...], algorithm: str) -> tuple[i
     return best, sources[best], scores
 
 
-def figures(out: Path, seeds: int) -> None:
+def figures(out: Path, seeds: int, docs: Path) -> None:
+    """The paper's figures and reproduction.json from the runs in ``out``, into ``docs``."""
     from packcool_controller.evaluate import evaluate_policy, load_initial_conditions
     from packcool_controller.policies import make_policy
     from packcool_sim.config import load_plant
     from packcool_sim.plotting import reward_curves_figure, save_figure, validation_curves_figure
 
-    docs = REPO / "docs"
+    docs.mkdir(parents=True, exist_ok=True)
     params = load_plant()
     finished_runs = {a: [s for s in range(seeds) if (run_dir(out, a, s) / "final.pt").exists()] for a in ALGORITHMS}
     curves = {}
@@ -213,9 +216,9 @@ def trajectory_plot(algorithm: str, checkpoint: Path, label: str, path: Path) ->
                                   title=f"{label}, IC 0 of ics_public: cumulative reward {trajectory.per_ic[0]:.1f}"), path)
 
 
-def shipped_figures(out: Path) -> None:
+def shipped_figures(out: Path, docs: Path) -> None:
     """Validation curves of the shipped recipe's runs (band: min-max over seeds) and the shipped
-    HJBPPO's trajectory, into docs/."""
+    HJBPPO's trajectory, into ``docs``."""
     from packcool_sim.config import load_plant
     from packcool_sim.plotting import save_figure, validation_curves_figure
 
@@ -228,12 +231,12 @@ def shipped_figures(out: Path) -> None:
             curves[f"{LABELS[algorithm]}, shipped recipe"] = (series[0][0][:length], np.stack([v[:length] for _, v in series]))
     save_figure(validation_curves_figure(curves, validation_references(load_plant()),
                                          title="Shipped recipes: deterministic policy on the 20 validation ICs"),
-                REPO / "docs" / "validation_curves_shipped.png")
+                docs / "validation_curves_shipped.png")
     chosen = select(out, SHIPPED["hjbppo"][0], "hjbppo")
     if chosen is not None:
         seed, checkpoint, _ = chosen
         trajectory_plot("hjbppo", checkpoint, f"HJBPPO shipped (seed {seed}, {SHIPPED['hjbppo'][1]:,} steps)",
-                        REPO / "docs" / "trajectory_hjbppo_shipped.png")
+                        docs / "trajectory_hjbppo_shipped.png")
 
 
 def ship(out: Path, seeds: dict[str, range | tuple[int, ...]]) -> None:
@@ -251,24 +254,37 @@ def ship(out: Path, seeds: dict[str, range | tuple[int, ...]]) -> None:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=1_000_000)
-    parser.add_argument("--seeds", type=int, default=5)
-    parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (one per core)")
+    parser = argparse.ArgumentParser(
+        description=__doc__.splitlines()[0],
+        epilog="Figures and reproduction.json go to docs/ (what the README shows) only for the full protocol "
+               "(--steps 1000000 --seeds 5, or --recipe shipped); a shorter run writes them to OUT/figures, "
+               "so that a smoke test never replaces the published results. --docs DIR chooses the folder.")
+    parser.add_argument("--steps", type=int, default=1_000_000, help="timesteps per run (paper: 1,000,000)")
+    parser.add_argument("--seeds", type=int, default=5, help="seeds 0 .. N-1 of each algorithm (paper: 5)")
+    parser.add_argument("--jobs", type=int, default=2,
+                        help="runs in parallel, one per core; with more than one, each keeps its critic in its "
+                             "own process (--no-critic-process), so that the runs do not compete for the cores")
     parser.add_argument("--out", type=Path, help="runs folder (default runs/reproduce, or runs/pretrained for --recipe shipped)")
-    parser.add_argument("--recipe", choices=("paper", "shipped"), default="paper")
-    parser.add_argument("--figures-only", action="store_true")
+    parser.add_argument("--recipe", choices=("paper", "shipped"), default="paper",
+                        help="paper: the paper's protocol with our defaults; shipped: the recipes of what "
+                             "packcool_controller/pretrained holds (SHIPPED in this script)")
+    parser.add_argument("--figures-only", action="store_true",
+                        help="train nothing: draw the figures and scores from the finished runs in OUT")
+    parser.add_argument("--docs", type=Path, help="folder for the figures and reproduction.json (see below)")
     parser.add_argument("--ship", action="store_true",
                         help="copy the best seed (held-out validation ICs) to packcool_controller/pretrained")
     args = parser.parse_args()
     shipped = args.recipe == "shipped"
     out = args.out or REPO / "runs" / ("pretrained" if shipped else "reproduce")
+    full = shipped or (args.steps >= 1_000_000 and args.seeds >= 5)
+    docs = args.docs or (REPO / "docs" if full else out / "figures")
     if not args.figures_only:
         train_all(out, shipped_runs() if shipped else paper_runs(args.steps, args.seeds), args.jobs)
     if shipped:
-        shipped_figures(out)
+        shipped_figures(out, docs)
     else:
-        figures(out, args.seeds)
+        figures(out, args.seeds, docs)
+    print(f"figures and scores: {docs}", flush=True)
     if args.ship:
         ship(out, {a: SHIPPED[a][0] for a in ALGORITHMS} if shipped else {a: range(args.seeds) for a in ALGORITHMS})
 

@@ -394,6 +394,13 @@ def test_make_policy_takes_only_checkpoints_of_the_policys_algorithm(policy, che
         make_policy(policy, PlantParameters(), path)
 
 
+def test_make_policy_refuses_a_checkpoint_for_a_classical_policy():
+    """A classical controller would ignore a checkpoint; being given one is a mistake to say, not to hide."""
+    for policy in ("pi", "constant", "bang-bang", "mpc"):
+        with pytest.raises(ValueError, match=f"policy {policy} takes no checkpoint"):
+            make_policy(policy, PlantParameters(), PRETRAINED_DIR / "hjbppo.pt")
+
+
 def test_evaluate_refuses_a_checkpoint_of_another_algorithm_in_one_line():
     policy, checkpoint = "ppo", "hjbppo"
     path = PRETRAINED_DIR / f"{checkpoint}.pt"

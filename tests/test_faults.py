@@ -25,6 +25,7 @@ from test_bag import write_bag
 from packcool_bag.cli import main as bag_main
 from packcool_bag.reader import read_episodes
 from packcool_bag.recover import recover
+from packcool_controller.checkpoint import PRETRAINED_DIR
 from packcool_controller.evaluate import evaluate_policy
 from packcool_controller.policies import PIPolicy
 from packcool_ros.ros_common import COMMAND_SUBSCRIPTION_QOS, DIAGNOSTICS_QOS, LATCHED_QOS, STATE_QOS
@@ -357,11 +358,17 @@ def test_run_system_refuses_bad_options_with_one_line(arguments, expected):
     assert result.returncode == 2 and expected in one_error_line(result)
 
 
-def test_run_system_reports_a_failing_nodes_reason_once_and_exits_2(tmp_path):
-    checkpoint = tmp_path / "broken.pt"
-    checkpoint.write_bytes(b"not a checkpoint")
-    result = run_system("--policy", "hjbppo", "--checkpoint", str(checkpoint), "--no-record", "--out", str(tmp_path))
-    assert result.returncode == 2 and str(checkpoint) in one_error_line(result)
+@pytest.mark.parametrize("policy,contents,expected", [
+    ("hjbppo", b"not a checkpoint", "not a readable checkpoint"), ("pi", None, "--policy pi takes none")])
+def test_run_system_refuses_a_bad_checkpoint_in_one_line_before_any_node_starts(tmp_path, policy, contents, expected):
+    """A corrupt checkpoint, or one given to a classical policy (which would ignore it): exit 2, one line,
+    and no run folder (the check comes before the nodes and the bag)."""
+    checkpoint = tmp_path / "given.pt"
+    checkpoint.write_bytes(contents) if contents is not None else shutil.copy(PRETRAINED_DIR / "hjbppo.pt", checkpoint)
+    runs = tmp_path / "runs"
+    result = run_system("--policy", policy, "--checkpoint", str(checkpoint), "--no-record", "--out", str(runs))
+    assert result.returncode == 2 and expected in one_error_line(result)
+    assert not runs.exists() or not any(runs.iterdir())
 
 
 def test_run_system_works_with_any_python3_and_says_what_to_run_without_set_up(tmp_path):

@@ -15,7 +15,7 @@ from packcool_controller.policies import ActorPolicy, greedy_sigma, switching_fu
 from packcool_sim.plant import PlantParameters
 from packcool_trainer.config import TrainConfig
 from packcool_trainer.hjb import HJBLoss, greedy_actions, physics_terms
-from packcool_trainer.ppo import actor_loss_and_mean_gradient, clipped_surrogate, gaussian_log_prob
+from packcool_trainer.ppo import actor_loss_and_mean_gradient, gaussian_log_prob
 from packcool_trainer.rollout import RolloutBuffer, RolloutSamples, generalized_advantage_estimate, minibatches
 from packcool_trainer.train import Trainer, train
 
@@ -42,9 +42,10 @@ def test_rollout_buffer_minibatches_cover_the_horizon_once():
     assert sorted(seen.tolist()) == sorted([0, 0, 1, -1, 2, -2, 3, -3])
 
 
-def test_minibatches_normalise_advantages_per_minibatch_and_stack_the_anchor_last():
+def test_minibatches_normalise_advantages_per_minibatch_and_carry_the_horizons_critic_inputs():
     """The epoch-at-once normalisation equals normalising each minibatch alone (a short last one too);
-    HJB minibatches carry observations, drift and (0, B W) stacked, the anchor observation last."""
+    HJB minibatches carry the horizon's stacked observations, drift and (0, B W) with the anchor
+    observation in the last column, and their own rows as ``indices`` (the other fields' rows)."""
     buffer = RolloutBuffer(5, 2, 6)
     generator = np.random.default_rng(0)
     for t in range(5):
@@ -54,21 +55,20 @@ def test_minibatches_normalise_advantages_per_minibatch_and_stack_the_anchor_las
     buffer.tangents = generator.normal(size=(2, 5, 2, 6))
     anchor = torch.arange(6, dtype=torch.float64)
     samples = buffer.samples(anchor=anchor)
+    inputs = samples.critic_inputs
+    assert inputs.shape == (3, 11, 6) and torch.equal(inputs[0, -1], anchor) and not inputs[1:, -1].any()
+    torch.testing.assert_close(inputs[1:, :-1], torch.from_numpy(buffer.tangents.reshape(2, 10, 6)), rtol=0, atol=0)
     order = torch.randperm(10, generator=torch.Generator().manual_seed(3))
     plain = list(minibatches(samples, 4, order))
     batches = list(minibatches(samples, 4, order, normalise_advantages=True))
     assert [len(batch.actions) for batch in batches] == [4, 4, 2]
+    assert torch.equal(torch.cat([batch.indices for batch in batches]), order)
     for raw, batch in zip(plain, batches):
         expected = (raw.advantages - raw.advantages.mean()) / (raw.advantages.std() + 1e-8)
         torch.testing.assert_close(batch.advantages, expected, rtol=0, atol=1e-12)
-        inputs = batch.critic_inputs
-        assert inputs.shape == (3, len(batch.actions) + 1, 6) and inputs.is_contiguous()
-        assert torch.equal(inputs[0, -1], anchor) and not inputs[1:, -1].any()
-        assert torch.equal(inputs[0, :-1], batch.observations)
-        rows = [int(np.flatnonzero((samples.observations == row).all(dim=1))[0]) for row in batch.observations]
-        torch.testing.assert_close(inputs[1:, :-1], samples.critic_inputs[1:, rows], rtol=0, atol=0)
-        torch.testing.assert_close(inputs[1:, :-1], torch.from_numpy(buffer.tangents.reshape(2, 10, 6))[:, rows],
-                                   rtol=0, atol=0)
+        assert batch.critic_inputs is inputs
+        assert torch.equal(inputs[0, batch.indices], batch.observations)
+        assert torch.equal(samples.actions[batch.indices], batch.actions)
 
 
 def test_greedy_imitation_adds_the_regression_on_greedy_actions_and_its_gradient():
@@ -97,13 +97,17 @@ def test_greedy_imitation_adds_the_regression_on_greedy_actions_and_its_gradient
 
 
 def test_ppo_clipped_loss_hand_computed():
+    """Ratios 1.5, 0.5, 1.1 (mu = 0, s = 1, a = 0.1: the old log-probabilities set the ratio)."""
     ratio = torch.tensor([1.5, 0.5, 1.1], dtype=torch.float64)
     advantages = torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64)
-    loss, d_ratio = clipped_surrogate(ratio, advantages, 0.2)
+    actions = torch.full((3,), 0.1, dtype=torch.float64)
+    log_probs = gaussian_log_prob(actions, torch.zeros(3, dtype=torch.float64), 1.0) - ratio.log()
+    batch = RolloutSamples(None, actions, log_probs, None, advantages, None, None)
+    loss, d_mean, clip_fraction = actor_loss_and_mean_gradient(torch.zeros(3, dtype=torch.float64), batch, 1.0, 0.2)
     # min(1.5, 1.2) = 1.2; min(0.5, 0.8) = 0.5; min(-1.1, -1.1) = -1.1 -> mean 0.2
-    assert float(loss) == pytest.approx(-0.2, abs=1e-12)
-    # clipped from above with A > 0: no gradient; otherwise -A / n
-    assert d_ratio.tolist() == pytest.approx([0.0, -1.0 / 3, 1.0 / 3], abs=1e-12)
+    assert loss == pytest.approx(-0.2, abs=1e-12) and clip_fraction == pytest.approx(2 / 3)
+    # d loss / d ratio: clipped from above with A > 0: none; otherwise -A / n; d ratio / d mu = ratio (a - mu) / s^2
+    assert d_mean.tolist() == pytest.approx([0.0, -1.0 / 3 * 0.5 * 0.1, 1.0 / 3 * 1.1 * 0.1], abs=1e-12)
     value = gaussian_log_prob(torch.tensor([0.3]), torch.tensor([0.1]), 0.5)
     assert float(value) == pytest.approx(float(torch.distributions.Normal(0.1, 0.5).log_prob(torch.tensor(0.3))), abs=1e-6)
 

@@ -14,10 +14,10 @@ from torch import nn
 from packcool_controller.mlp_math import FlatMLP
 from packcool_controller.networks import Actor, Critic, default_normalisation
 from packcool_sim.plant import PlantParameters
-from packcool_trainer.algorithm import FlatAdam, clip_gradient
+from packcool_trainer.algorithm import FlatAdam
 from packcool_trainer.config import TrainConfig
 from packcool_trainer.hjb import HJBLoss, anchor_state, physics_terms
-from packcool_trainer.ppo import actor_loss_and_mean_gradient, gaussian_log_prob
+from packcool_trainer.ppo import actor_gradient, actor_loss_and_mean_gradient, gaussian_log_prob
 from packcool_trainer.rollout import RolloutSamples
 
 PARAMS = PlantParameters(nx=11, fourier_modes=4)
@@ -128,6 +128,41 @@ def test_hjb_loss_gradient_matches_autograd(residual_scale, weight):
     torch.testing.assert_close(grad, expected, rtol=1e-10, atol=1e-11)
 
 
+def test_hjb_kernel_in_float32_matches_the_float64_autograd_loss_and_gradient():
+    """Training runs the HJB kernel in float32 with a rational tanh: its loss and gradient stay within
+    float32 round-off of the float64 autograd reference, and the minibatch's columns may come in any
+    order from anywhere in the horizon (the kernel gathers them)."""
+    _, reference = networks(hidden=(64, 64))
+    observation = states(40, seed=4)
+    reward, returns = -torch.rand(40, dtype=torch.float64), torch.randn(40, dtype=torch.float64)
+    drift, direction = physics_terms(observation.numpy(), PARAMS)
+    tangents = torch.from_numpy(np.stack([drift, direction], axis=1))
+    single = FlatMLP(reference, torch.float32)
+    loss = HJBLoss(PARAMS, 0.99, 100.0, 0.0, torch.float32)
+    horizon = loss.stack(single, observation.float(), tangents.float())          # (3, 41, D), anchor last
+    columns = torch.randperm(40, generator=torch.Generator().manual_seed(2))[:24]
+    losses, grad = loss.stacked(single, horizon, columns, reward.float()[columns], returns.float()[columns])
+    expected_loss = hjb_reference(reference, observation[columns], reward[columns], PARAMS, 0.99, 100.0,
+                                  returns[columns], 0.0)
+    expected = flat_gradient(reference, expected_loss)
+    assert losses["total"] == pytest.approx(float(expected_loss.detach()), rel=1e-4)
+    assert float((grad.double() - expected).norm() / expected.norm()) < 1e-4
+
+
+@pytest.mark.parametrize("dtype,tolerance", [(np.float32, 3e-7), (np.float64, 1e-15)])
+def test_the_kernels_tanh_matches_numpy(dtype, tolerance):
+    """The HJB kernel's tanh (rational for float32, expm1 form for float64) and its slope 1 - tanh^2."""
+    from packcool_trainer.mlp_kernels import activate
+
+    pre = np.concatenate([np.linspace(-12.0, 12.0, 4001), [0.0, 1e-9, -1e-9, 1e-30, 40.0, -40.0]]).astype(dtype)[None]
+    value, slope = np.empty_like(pre), np.empty_like(pre)
+    activate(pre, np.zeros(pre.shape[1], dtype), 1, value, slope)
+    exact = np.tanh(pre.astype(np.float64))
+    assert np.abs(value - exact).max() <= tolerance * 1.01
+    assert np.all(np.abs(value - exact) <= tolerance * np.abs(exact) + 1e-45)          # relative, near 0 too
+    np.testing.assert_allclose(slope, 1.0 - value.astype(np.float64) ** 2, rtol=0, atol=4 * tolerance)
+
+
 @pytest.mark.parametrize("penalty", [0.0, 10.0])
 def test_ppo_actor_gradient_matches_autograd(penalty):
     fast, reference = networks(Actor)
@@ -144,7 +179,13 @@ def test_ppo_actor_gradient_matches_autograd(penalty):
     batch = RolloutSamples(observation, actions, log_probs, torch.zeros(32), normalised, torch.zeros(32), None)
     mean, _, cache = fast.forward(observation)
     loss, d_mean, _ = actor_loss_and_mean_gradient(mean, batch, std, 0.2, penalty)
-    grad = fast.backward(cache, d_mean)
+    grad = fast.backward(cache, d_mean).clone()
+    inputs = fast.normalise(observation)[0]                       # training passes take input units
+    kernel_loss, _ = actor_gradient(fast.flat.numpy(), fast.grad.numpy(), fast.layer_sizes, inputs.numpy(),
+                                    actions.numpy(), log_probs.numpy(), normalised.numpy(), np.zeros(32), std, 0.2,
+                                    penalty, 0.0)
+    assert kernel_loss == pytest.approx(loss, rel=1e-12)
+    torch.testing.assert_close(fast.grad, grad, rtol=1e-12, atol=1e-14)       # the training step's compiled passes
     mean_reference = reference(observation).squeeze(-1)
     ratio = torch.exp(gaussian_log_prob(actions, mean_reference, std) - log_probs)
     expected_loss = -torch.min(ratio * normalised, torch.clamp(ratio, 0.8, 1.2) * normalised).mean()
@@ -161,7 +202,7 @@ def test_flat_adam_and_clipping_match_torch():
     for step in range(5):
         y, _, cache = fast.forward(x)
         optimizer.lr = torch_optimizer.param_groups[0]["lr"] = 1e-3 * (1.0 - 0.1 * step)
-        optimizer.step(clip_gradient(fast.backward(cache, (y - 1.0) / 16), 0.5))
+        optimizer.step(fast.backward(cache, (y - 1.0) / 16), 0.5)
         torch_optimizer.zero_grad()
         (0.5 * (reference(x) - 1.0).square().mean()).backward()
         nn.utils.clip_grad_norm_(reference.parameters(), 0.5)

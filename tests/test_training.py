@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -44,6 +45,23 @@ def test_resume_is_bit_identical(tmp_path):
     best = evaluate_policy(make_policy("hjbppo", params, tmp_path / "resumed" / "best.pt"),
                            validation_coefficients(params), params).mean
     assert best == pytest.approx(max(scores), abs=1e-6)
+
+
+def test_a_resume_with_other_learning_options_says_so_and_keeps_the_earlier_ones(tmp_path, capsys):
+    """Resuming with another learning rate notes the change (not the longer --steps, which a resume
+    is for) and config.json keeps the options the first updates used."""
+    params = PlantParameters(episode_steps=100)
+    config = TrainConfig(algorithm="ppo", seed=1, steps=256, out=str(tmp_path), horizon=128, n_envs=2, epochs=1,
+                         minibatch_size=64, checkpoint_interval=1, validation=False, tensorboard=False)
+    train(config, params, progress=False)
+    train(dataclasses.replace(config, steps=512), params, resume=True, progress=False)
+    assert "changed options" not in capsys.readouterr().err
+    train(dataclasses.replace(config, steps=768, critic_lr=3e-4), params, resume=True, progress=False)
+    err = capsys.readouterr().err
+    assert "changed options: critic_lr 0.001 -> 0.0003" in err and "steps" not in err.split("changed options")[1]
+    stored = json.loads((tmp_path / "config.json").read_text())
+    assert stored["train"]["critic_lr"] == 3e-4 and stored["train"]["steps"] == 768
+    assert [(e["train"]["critic_lr"], e["used_for_updates_up_to"]) for e in stored["earlier"]] == [(1e-3, 4)]
 
 
 def test_run_files_are_written_with_one_mode(tmp_path):

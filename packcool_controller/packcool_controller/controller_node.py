@@ -64,6 +64,9 @@ class ControllerNode(Node):
         if self.policy_name not in POLICY_NAMES:
             raise NodeConfigError(f"parameter policy must be one of {POLICY_NAMES}, got {self.policy_name!r}")
         self.loaded = None
+        if self.checkpoint_path and self.policy_name not in POLICY_ALGORITHMS:
+            raise NodeConfigError(f"parameter checkpoint is for the learned policies ({', '.join(POLICY_ALGORITHMS)}); "
+                                  f"policy {self.policy_name} takes none")
         if self.policy_name in POLICY_ALGORITHMS:
             try:
                 self.loaded = load_for_policy(self.checkpoint_path or None, self.policy_name)

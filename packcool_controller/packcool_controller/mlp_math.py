@@ -17,6 +17,7 @@ out layer by layer:
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch.nn import functional
 
@@ -35,6 +36,7 @@ class FlatMLP:
         self.module, self.dtype = module, dtype
         self.linears = [layer for layer in module.body if isinstance(layer, torch.nn.Linear)]
         total = sum(layer.weight.numel() + layer.bias.numel() for layer in self.linears)
+        self.layer_sizes = np.array([self.linears[0].in_features] + [layer.out_features for layer in self.linears])
         self.grad = torch.zeros(total, dtype=dtype)
         self._grad_weights, self._grad_biases = self._views(self.grad)
         self.attach(torch.zeros(total, dtype=dtype))

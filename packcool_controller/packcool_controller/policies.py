@@ -210,6 +210,9 @@ def make_policy(name: str, plant: PlantParameters, checkpoint: str | Path | Chec
     plant's states onto the checkpoint's grid themselves; mpc models ``plant`` and takes MPCPolicy's
     keyword arguments (horizon, replan_interval, ...) from ``mpc_options``.
     """
+    if checkpoint is not None and name not in POLICY_ALGORITHMS:
+        raise ValueError(f"policy {name} takes no checkpoint (the learned policies do: "
+                         f"{', '.join(POLICY_ALGORITHMS)})")
     if name == "constant":
         return ConstantPolicy(constant_sigma)
     if name == "pi":

@@ -1,16 +1,19 @@
 """What PPO, HJB value iteration and HJBPPO share: networks on flat parameters, Adam, the
 learning-rate schedule, optimiser state, and the epoch / minibatch loop (as SB3's base classes).
 
-An algorithm writes ``act`` (collection), ``critic_step`` and ``actor_step`` (one minibatch each); the
+An algorithm writes ``act`` (collection), ``critic_step`` and ``actor_step`` (one minibatch each; the HJB
+critic instead runs its whole ``critic_epochs`` in one compiled kernel, packcool_trainer.hjb); the
 loop, the optimisers and their checkpointed state live here once. Gradients come from the closed-form passes
 of ``packcool_controller.mlp_math``; Adam and gradient clipping act on one flat tensor per network
-(the same arithmetic as torch.optim.Adam and nn.utils.clip_grad_norm_, a handful of vector ops).
+(``adam_step``: the arithmetic of torch.optim.Adam and nn.utils.clip_grad_norm_ in one compiled loop).
 """
 
 from __future__ import annotations
 
+from statistics import fmean
 from typing import Callable, NamedTuple
 
+import numba
 import numpy as np
 import torch
 
@@ -31,30 +34,54 @@ class Actions(NamedTuple):
     values: np.ndarray       # critic V(s), for GAE
 
 
-class FlatAdam:
-    """torch.optim.Adam(fused=True) (no weight decay, no amsgrad) on one flat parameter tensor, in place.
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def adam_step(parameters: np.ndarray, grad: np.ndarray, exp_avg: np.ndarray, exp_avg_sq: np.ndarray,
+              step: np.ndarray, lr: float, beta1: float, beta2: float, eps: float, max_grad_norm: float) -> None:
+    """Clip ``grad`` to norm <= max_grad_norm, then one Adam step on ``parameters``, all in place.
 
-    It calls the fused kernel behind torch.optim.Adam(fused=True), ``torch._fused_adam_``, directly:
-    one operation a step (13 us here) where the optimiser object's Python bookkeeping takes 49 us and
-    the same update written as vector ops 41 us; a minibatch step is about 0.5 ms in all.
+    The clip is nn.utils.clip_grad_norm_'s rule (factor max_norm / (norm + 1e-6), applied only when
+    below 1); the step is torch.optim.Adam's arithmetic without weight decay (m, v, the bias
+    corrections of step count ``step[0]`` after its increment); tests/test_mlp_math.py pins both.
+    One compiled loop: 5 us for a 2 x 64 critic where torch's fused kernel took 13-21 us.
     """
+    squares = 0.0
+    for i in range(grad.shape[0]):
+        squares += grad[i] * grad[i]
+    factor = max_grad_norm / (np.sqrt(squares) + 1e-6)
+    scale = factor if factor < 1.0 else 1.0
+    step[0] += 1.0
+    # the loop's constants in the parameters' dtype (read back from an array of it), so that a float32
+    # network's step runs in float32 vector instructions
+    constants = np.array((scale, 1.0 - beta1, beta2, 1.0 - beta2, lr / (1.0 - beta1 ** step[0]),
+                          1.0 / np.sqrt(1.0 - beta2 ** step[0]), eps)).astype(parameters.dtype)
+    scale, weight1, beta2, weight2, step_size, correction2, eps = constants
+    for i in range(parameters.shape[0]):
+        g = grad[i] * scale
+        grad[i] = g
+        exp_avg[i] += weight1 * (g - exp_avg[i])
+        exp_avg_sq[i] = beta2 * exp_avg_sq[i] + weight2 * g * g
+        parameters[i] -= step_size * exp_avg[i] / (np.sqrt(exp_avg_sq[i]) * correction2 + eps)
+
+
+class FlatAdam:
+    """Adam (no weight decay, no amsgrad) with gradient clipping on one flat parameter tensor, in place
+    (``adam_step``); the HJB critic's compiled epochs call the same kernel on the same state."""
 
     def __init__(self, parameters: torch.Tensor, lr: float, betas: tuple[float, float] = (0.9, 0.999),
                  eps: float = 1e-8) -> None:
-        self.parameters, self.lr, self.betas, self.eps = parameters, float(lr), betas, eps
-        self.exp_avg = torch.zeros_like(parameters)
-        self.exp_avg_sq = torch.zeros_like(parameters)
-        self._step = torch.zeros((), dtype=torch.float32)    # the step count, a tensor as the kernel wants it
+        self.lr, self.betas, self.eps = float(lr), betas, eps
+        self.attach(parameters, torch.zeros_like(parameters), torch.zeros_like(parameters),
+                    torch.zeros(1, dtype=torch.float64))
 
     @property
     def steps(self) -> int:
         return int(self._step)
 
-    def step(self, grad: torch.Tensor) -> None:
-        self._step.add_(1.0)                    # the kernel reads the count after the increment, as Adam does
-        torch._fused_adam_([self.parameters], [grad], [self.exp_avg], [self.exp_avg_sq], [], [self._step], lr=self.lr,
-                           beta1=self.betas[0], beta2=self.betas[1], weight_decay=0.0, eps=self.eps, amsgrad=False,
-                           maximize=False)
+    def step(self, grad: torch.Tensor, max_grad_norm: float = float("inf")) -> None:
+        """Clip ``grad`` (in place) to norm <= max_grad_norm and take one Adam step."""
+        parameters, exp_avg, exp_avg_sq, step = self.arrays
+        adam_step(parameters, grad.numpy(), exp_avg, exp_avg_sq, step, self.lr, self.betas[0], self.betas[1], self.eps,
+                  max_grad_norm)
 
     def shared_state(self) -> tuple[torch.Tensor, ...]:
         """(parameters, first and second moments, step count), moved to shared memory in place, for ``attach``
@@ -63,8 +90,9 @@ class FlatAdam:
 
     def attach(self, parameters: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: torch.Tensor,
                step: torch.Tensor) -> None:
-        """Step the tensors of another optimiser's ``shared_state`` (as they are, not copied)."""
+        """Step these tensors (as they are, not copied: another optimiser's ``shared_state``)."""
         self.parameters, self.exp_avg, self.exp_avg_sq, self._step = parameters, exp_avg, exp_avg_sq, step
+        self.arrays = tuple(tensor.numpy() for tensor in (parameters, exp_avg, exp_avg_sq, step))
 
     def state_dict(self) -> dict:
         return {"exp_avg": self.exp_avg.clone(), "exp_avg_sq": self.exp_avg_sq.clone(), "steps": self.steps,
@@ -78,13 +106,6 @@ class FlatAdam:
         self.exp_avg_sq.copy_(state["exp_avg_sq"])
         self._step.fill_(int(state["steps"]))
         self.lr = float(state["lr"])
-
-
-def clip_gradient(grad: torch.Tensor, max_norm: float) -> torch.Tensor:
-    """Scale ``grad`` in place to norm <= max_norm (nn.utils.clip_grad_norm_'s rule; its factor is
-    clamped to 1, so a gradient inside the ball is left as it is)."""
-    factor = max_norm / (float(torch.linalg.vector_norm(grad)) + 1e-6)
-    return grad.mul_(factor) if factor < 1.0 else grad
 
 
 class Algorithm:
@@ -110,7 +131,7 @@ class Algorithm:
     def act(self, observation: torch.Tensor, std: float) -> Actions:
         raise NotImplementedError
 
-    def critic_step(self, batch: RolloutSamples) -> dict[str, torch.Tensor]:
+    def critic_step(self, batch: RolloutSamples) -> dict[str, torch.Tensor | float]:
         """One gradient step on the critic for one minibatch; returns scalar diagnostics."""
         raise NotImplementedError
 
@@ -149,14 +170,14 @@ class Algorithm:
         """The critic's steps over the minibatches of every epoch's order; mean diagnostics."""
         return self._epochs(self.critic_step, samples, orders, normalise_advantages=False)
 
-    def _epochs(self, step: Callable[[RolloutSamples], dict[str, torch.Tensor]], samples: RolloutSamples,
+    def _epochs(self, step: Callable[[RolloutSamples], dict[str, torch.Tensor | float]], samples: RolloutSamples,
                 orders: torch.Tensor, normalise_advantages: bool) -> dict[str, float]:
-        stats: dict[str, list[torch.Tensor]] = {}
+        stats: dict[str, list[torch.Tensor | float]] = {}
         for order in orders:
             for batch in minibatches(samples, self.config.minibatch_size, order, normalise_advantages):
                 for key, value in step(batch).items():
                     stats.setdefault(key, []).append(value)
-        return {key: float(torch.stack(values).mean()) for key, values in stats.items()}
+        return {key: fmean(float(value) for value in values) for key, values in stats.items()}
 
     def critic_worker(self) -> CriticWorker | None:
         """The critic process (started at the first update), or None: no actor, ``critic_process`` off, or one CPU."""
@@ -193,7 +214,7 @@ class Algorithm:
     def optimise(self, network: str, grad: torch.Tensor) -> None:
         """Clip the gradient and take one Adam step on ``network`` ("actor" or "critic"); none at lr 0 (frozen)."""
         if self.base_rates[network] > 0.0:
-            self.optimizers[network].step(clip_gradient(grad, self.config.max_grad_norm))
+            self.optimizers[network].step(grad, self.config.max_grad_norm)
 
     def set_progress(self, progress: float) -> None:
         """Schedules after ``progress`` (0..1) of the run: lr = (1 - progress) x the configured rate if annealed."""

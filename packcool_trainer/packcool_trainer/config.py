@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple, get_type_hints
@@ -38,7 +39,8 @@ class TrainConfig:
     checkpoint_interval: int = option(25, "updates between checkpoints (each also scored on the validation ICs)")
     validation: bool = option(True, "score every checkpoint's deployed policy on 20 held-out ICs; keep best.pt")
     tensorboard: bool = option(True, "write TensorBoard logs to OUT/tensorboard")
-    threads: int = option(1, "torch intra-op threads (1 is fastest for 2 x 64 MLPs)")
+    threads: int = option(1, "intra-op threads of torch and of the BLAS behind the HJB kernel (1 is fastest for "
+                             "2 x 64 MLPs)")
     critic_process: bool = option(True, "PPO/HJBPPO: the critic's minibatch steps run in a second process beside "
                                         "the actor's (a core each, same results as one process); needs 2 CPUs")
     dtype: str = option("float32", "training arithmetic: float32 (about 1.5x faster) or float64; checkpoints and "
@@ -84,6 +86,16 @@ class TrainConfig:
         import torch
 
         return getattr(torch, self.dtype)
+
+    def apply_threads(self) -> None:
+        """Use ``threads`` intra-op threads in torch and in the BLAS that the compiled HJB kernel's products
+        call (scipy's OpenBLAS starts one thread per CPU; on 2 x 64 MLPs a second thread only contends)."""
+        import scipy.linalg.cython_blas  # noqa: F401  (loaded now, so that the limit reaches it)
+        import torch
+        from threadpoolctl import threadpool_limits
+
+        torch.set_num_threads(self.threads)
+        threadpool_limits(self.threads, user_api="blas")
 
     def validate(self) -> None:
         """Raise ValueError (one line) for an option no run can use."""
@@ -186,3 +198,17 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
 
 def config_from_arguments(arguments: argparse.Namespace) -> TrainConfig:
     return TrainConfig(**{item.name: getattr(arguments, item.name) for item, _ in config_fields()})
+
+
+def changed_options(stored: dict[str, Any], current: dict[str, Any], ignored: tuple[str, ...] = ()
+                    ) -> dict[str, tuple[Any, Any]]:
+    """{option: (stored value, current value)} for each option a resumed run changes (those in ``ignored`` aside),
+    values compared as JSON stores them (tuples as lists)."""
+    current = json.loads(json.dumps(current))
+    return {key: (stored.get(key), value) for key, value in current.items()
+            if key not in ignored and stored.get(key) != value}
+
+
+def describe_changes(changes: dict[str, tuple[Any, Any]]) -> str:
+    """``seed 0 -> 1, critic_lr 0.001 -> 0.0003`` for a note."""
+    return ", ".join(f"{key} {old} -> {new}" for key, (old, new) in changes.items())

@@ -138,15 +138,13 @@ def load_data(out: Path) -> dict[str, torch.Tensor]:
 
 
 def fit(out: Path, checkpoint: Path, params: PlantParameters, epochs: int = 300, gradient_weight: float = 1.0,
-        residual_weight: float = 0.0, seed: int = 0, batch_size: int = 256, switch_weight: float = 1.0,
+        seed: int = 0, batch_size: int = 256, switch_weight: float = 1.0,
         initial: Path | None = None) -> dict[str, float]:
-    """Sobolev fit (value + gradient + switching function, optional HJB residual) of a fresh Critic.
+    """Sobolev fit (value + gradient + switching function) of a fresh Critic.
 
     The switching term fits grad_W V . B W, the one projection of the gradient the greedy law reads:
     a gradient accurate to 7% in the mean can still get its sign wrong a quarter of the time.
     """
-    from packcool_trainer.hjb import hjb_losses
-
     torch.manual_seed(seed)
     torch.set_num_threads(1)        # small batches: threads only contend
     data = load_data(out)
@@ -181,10 +179,6 @@ def fit(out: Path, checkpoint: Path, params: PlantParameters, epochs: int = 300,
         for batch in permutation.split(batch_size):
             value_loss, gradient_loss, switch_loss = losses(batch, True)
             loss = value_loss + gradient_weight * gradient_loss + switch_weight * switch_loss
-            if residual_weight > 0.0:
-                residual = hjb_losses(critic, data["observation"][batch], data["reward"][batch], params, GAMMA,
-                                      residual_scale=100.0)
-                loss = loss + residual_weight * residual["mse_f"]
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
@@ -199,7 +193,7 @@ def fit(out: Path, checkpoint: Path, params: PlantParameters, epochs: int = 300,
               "validation_value_nmse": value_loss.item(),
               "validation_gradient_nmse": gradient_loss.item(), "validation_switch_nmse": switch_loss.item(),
               "epochs": epochs, "gradient_weight": gradient_weight, "switch_weight": switch_weight,
-              "residual_weight": residual_weight, "seconds": time.time() - start}
+              "seconds": time.time() - start}
     save_checkpoint(checkpoint, algorithm="hjb-vi", plant=params, critic=critic, actor=None, steps=0, seed=seed,
                     action_std=0.0, reward_scale=REWARD_SCALE, extra={"costate_fit": report})
     return report
@@ -221,7 +215,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--switch-weight", type=float, default=1.0, help="weight of the switching-function error")
     parser.add_argument("--initial", type=Path, help="fit: start from this checkpoint's critic (fine-tune)")
-    parser.add_argument("--residual-weight", type=float, default=0.0, help="weight of the HJB residual (0: data only)")
     args = parser.parse_args(argv)
     try:
         params = load_plant(args.config)
@@ -230,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
                      behaviour=args.behaviour)
         else:
             report = fit(args.out, args.checkpoint or args.out / "critic.pt", params, args.epochs,
-                         args.gradient_weight, args.residual_weight, args.seed, args.batch_size, args.switch_weight,
+                         args.gradient_weight, args.seed, args.batch_size, args.switch_weight,
                          args.initial)
             print(json.dumps(report))
     except ValueError as error:

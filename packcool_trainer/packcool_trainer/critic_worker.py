@@ -132,7 +132,7 @@ def _stop(connection, process) -> None:
 def _serve(connection, params, config, actor, critic, shared_state: tuple[torch.Tensor, ...]) -> None:
     """The worker's loop: an algorithm of the same configuration whose critic steps the shared tensors."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)      # Ctrl-C is the parent's to handle (it stops this process)
-    torch.set_num_threads(config.threads)
+    config.apply_threads()
     from packcool_trainer.train import ALGORITHM_CLASSES  # here: the algorithm modules import this one
 
     algorithm = ALGORITHM_CLASSES[config.algorithm](params, config, actor, critic, torch.Generator())

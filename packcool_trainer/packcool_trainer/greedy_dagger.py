@@ -40,7 +40,7 @@ from packcool_controller.optimal import rollout
 from packcool_controller.policies import HJBGreedyPolicy, PIPolicy, greedy_sigma
 from packcool_sim.config import load_plant
 from packcool_sim.plant import PlantParameters, Stepper, coolant_gradient, initial_state, sample_coefficients
-from packcool_trainer.config import option
+from packcool_trainer.config import changed_options, describe_changes, option
 
 GAMMA = 0.99            # the trainer's discount per step (TrainConfig.gamma)
 REWARD_SCALE = 0.01     # the trainer's critic units (TrainConfig.reward_scale)
@@ -332,12 +332,10 @@ def note_changed_options(path: Path, options: Options, rounds_done: int) -> None
     if path.is_file() and rounds_done:
         stored = json.loads(path.read_text())
         earlier = stored.pop("earlier", [])
-        changed = {key: (stored.get(key), value) for key, value in current.items()
-                   if key != "rounds" and stored.get(key) != value}
+        changed = changed_options(stored, current, ignored=("rounds",))
         if changed:
             print(f"note: resuming {path.parent} after round {rounds_done - 1} with changed options: "
-                  + ", ".join(f"{key} {old} -> {new}" for key, (old, new) in changed.items())
-                  + f"; the earlier set is kept in {path.name}", file=sys.stderr)
+                  f"{describe_changes(changed)}; the earlier set is kept in {path.name}", file=sys.stderr)
             earlier.append({**stored, "used_for_rounds_before": rounds_done})
     path.write_text(json.dumps({**current, "earlier": earlier} if earlier else current))
 

@@ -13,9 +13,13 @@ Choices where the paper is inconsistent (also listed in the README):
 - Physics: u_dot and B W come from packcool_sim.plant.dynamics (+D u_xx, upwind w_x with the
   inlet value), the single source of the plant model.
 - Computation: grad V . f and grad_W V . B W are directional derivatives of the critic, computed
-  with the critic in one forward pass with tangents, and the loss gradient in closed form
-  (packcool_controller.mlp_math): no double backward through autograd. Minibatches arrive with
-  observations, tangents and the anchor row stacked (rollout.minibatches), one block per pass.
+  with the critic in one forward pass with tangents, and the loss gradient in closed form (the
+  passes of packcool_controller.mlp_math): no double backward through autograd. A training step
+  is one call of the compiled kernel ``hjb_step`` (numba: the gather of the minibatch's columns
+  of the horizon's stacked observations and tangents, the forward pass, the loss, the backward
+  pass; BLAS products, loops for the rest), where the same arithmetic as ~80 small torch
+  operations took three times as long. In float32 its tanh is a rational function (float32
+  accuracy, vectorised); tests/test_mlp_math.py pins the kernel to autograd in float64 and float32.
 - Reward scale: L is the observed step reward times ``reward_scale``, the same scale the critic
   sees in GAE for PPO advantages (one network, one scale).
 - Anchor (eqs. HJBInitLoss, HJBNeumannLoss): the paper's state u = 0, w = -R, where u_t = 0
@@ -26,12 +30,14 @@ Choices where the paper is inconsistent (also listed in the README):
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 import torch
 
 from packcool_controller.mlp_math import FlatMLP
 from packcool_sim.plant import PlantParameters, coolant_gradient, dynamics
-from packcool_trainer.algorithm import Algorithm
+from packcool_trainer.algorithm import Algorithm, adam_step
+from packcool_trainer.mlp_kernels import backward, forward, layer_views
 from packcool_trainer.rollout import RolloutSamples
 
 
@@ -84,18 +90,17 @@ class HJBLoss:
     and grad_W V . B W are the critic's directional derivatives along the two tangents.
     The anchor row rides in the same pass: MSE_n = |grad V(anchor)|^2 has the parameter gradient
     of grad V . c with c = 2 grad V(anchor) held fixed, a directional derivative along c.
+    One minibatch is one call of the compiled kernel ``hjb_step`` (gather, forward with tangents,
+    loss, backward): about 80 small tensor operations a step before, a third of the time now.
     """
 
     def __init__(self, params: PlantParameters, gamma: float, residual_scale: float,
                  return_weight: float = 0.0, dtype: torch.dtype = torch.float64) -> None:
         self.params, self.gamma, self.residual_scale, self.return_weight = params, gamma, residual_scale, return_weight
         self.anchor = anchor_state(params, dtype)
-        # d J / d (V, grad V . c, switch) at the anchor row = (2 V, 1, 0) = offset + scale * outputs
-        self._anchor_offset = torch.tensor([0.0, 1.0, 0.0], dtype=dtype)
-        self._anchor_scale = torch.tensor([2.0, 0.0, 0.0], dtype=dtype)
 
     def anchor_input(self, critic: FlatMLP) -> torch.Tensor:
-        """The anchor observation (D,) in the critic's input units (the last row of every minibatch)."""
+        """The anchor observation (D,) in the critic's input units (the last column of the stacked inputs)."""
         return critic.normalise(self.anchor)[0][0]
 
     def stack(self, critic: FlatMLP, observations: torch.Tensor, tangents: torch.Tensor, normalised: bool = False
@@ -109,45 +114,84 @@ class HJBLoss:
 
     def __call__(self, critic: FlatMLP, observations: torch.Tensor, scaled_rewards: torch.Tensor,
                  tangents: torch.Tensor, returns: torch.Tensor | None = None, normalised: bool = False
-                 ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+                 ) -> tuple[dict[str, float], torch.Tensor]:
         """(losses, d J / d parameters) on a minibatch; tangents (M, 2, 2 nx) are (drift, (0, B W)).
 
         With ``normalised`` the observations and tangents are in the critic's input units already.
         """
-        return self.stacked(critic, self.stack(critic, observations, tangents, normalised), scaled_rewards, returns)
+        inputs = self.stack(critic, observations, tangents, normalised)
+        columns = torch.arange(inputs.shape[1] - 1)
+        return self.stacked(critic, inputs, columns, scaled_rewards, returns)
 
-    def stacked(self, critic: FlatMLP, inputs: torch.Tensor, scaled_rewards: torch.Tensor,
-                returns: torch.Tensor | None = None, gradient: bool = True
-                ) -> tuple[dict[str, torch.Tensor], torch.Tensor | None]:
-        """(losses, d J / d parameters) for stacked inputs (3, M + 1, D) in input units, the anchor last
-        (``stack``, or the trainer's minibatches); the anchor's first tangent is set here. Without
-        ``gradient`` (a frozen critic) only the losses, for the logs."""
-        batch = inputs.shape[1] - 1
-        _, anchor_gradient = critic.input_gradient(inputs[0, batch:], normalised=True)
-        # c = 2 grad_x V(anchor) in input units: grad_x = grad_z / scale and tangents are m / scale
-        torch.div(anchor_gradient, critic.scale_squared, out=inputs[1, batch:]).mul_(2.0)
-        outputs, cache = critic.forward_stacked(inputs)          # V, grad V . drift, grad_W V . B W
-        (value, drift_term, switch), anchor = outputs[:, :batch].unbind(), outputs[:, batch]
-        cooling = torch.relu(-switch)                                         # sup over sigma in [0, 1]
-        hamiltonian = drift_term + cooling
-        residual = torch.add(scaled_rewards, value, alpha=self.gamma - 1.0).add_(hamiltonian,
-                                                                                 alpha=self.gamma * self.params.dt)
-        scale2 = self.residual_scale ** 2
-        d_residual = residual * (2.0 * scale2 / batch)                        # chain rule to V and the derivatives
-        d_outputs = torch.empty_like(outputs)
-        (d_value, d_drift_term, d_switch), d_anchor = d_outputs[:, :batch].unbind(), d_outputs[:, batch]
-        torch.mul(d_residual, self.gamma - 1.0, out=d_value)
-        if self.return_weight > 0.0 and returns is not None:   # optional regression on the GAE returns
-            d_value.add_(value - returns, alpha=self.return_weight / batch)
-        torch.mul(d_residual, self.gamma * self.params.dt, out=d_drift_term)
-        torch.mul(d_drift_term, torch.sign(cooling), out=d_switch).neg_()
-        # anchor: MSE_u = V^2 -> 2 V; MSE_n = (grad V . c) / 2 with c = 2 grad V -> 1 on the first tangent
-        torch.addcmul(self._anchor_offset, anchor, self._anchor_scale, out=d_anchor)
-        mse_f = scale2 * residual.square().mean()
-        mse_u, mse_n = anchor[0].square(), 0.5 * anchor[1]
-        losses = {"total": mse_f + mse_u + mse_n, "mse_f": mse_f, "mse_u": mse_u, "mse_n": mse_n,
-                  "hjb_residual": residual.abs().mean()}
-        return losses, (critic.backward_stacked(cache, d_outputs) if gradient else None)
+    def stacked(self, critic: FlatMLP, inputs: torch.Tensor, columns: torch.Tensor, scaled_rewards: torch.Tensor,
+                returns: torch.Tensor | None = None, gradient: bool = True) -> tuple[dict[str, float], torch.Tensor | None]:
+        """(losses, d J / d parameters into ``critic.grad``) for the samples ``columns`` of stacked inputs
+        (3, N + 1, D) in input units with the anchor in the last column (``stack``, or a horizon's
+        ``critic_inputs``); rewards and returns are the minibatch's. Without ``gradient`` (a frozen
+        critic) only the losses, for the logs."""
+        returns = scaled_rewards if returns is None or self.return_weight == 0.0 else returns
+        total, mse_f, mse_u, mse_n, residual = hjb_step(
+            critic.flat.numpy(), critic.grad.numpy(), critic.layer_sizes, inputs.numpy(), columns.numpy(),
+            scaled_rewards.numpy(), returns.numpy(), critic.scale_squared.numpy(), self.gamma, self.params.dt,
+            self.residual_scale, self.return_weight, gradient)
+        losses = {"total": total, "mse_f": mse_f, "mse_u": mse_u, "mse_n": mse_n, "hjb_residual": residual}
+        return losses, (critic.grad if gradient else None)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def hjb_step(flat, grad, sizes, inputs, columns, rewards, returns, scale_squared, gamma, dt, residual_scale,
+             return_weight, with_gradient):
+    """One minibatch of the HJB loss: (J, MSE_f, MSE_u, MSE_n, mean |residual|), d J / d parameters into grad.
+
+    inputs (3, N + 1, D): observations, drift and (0, B W) in input units, the anchor in column N;
+    the minibatch is ``columns`` plus the anchor. ``HJBLoss``'s chain rule between the compiled
+    passes of mlp_kernels (tests/test_mlp_math.py pins it to autograd), one call a step.
+    """
+    depth, width = inputs.shape[0], inputs.shape[2]
+    batch, anchor_column = columns.shape[0], inputs.shape[1] - 1
+    cols = batch + 1
+    weights, biases = layer_views(flat, sizes)
+    # the minibatch block (depth x (batch + 1), D): rows k cols + c, the anchor last in each depth
+    hidden = np.empty((depth * cols, width), flat.dtype)
+    for k in range(depth):
+        for c in range(batch):
+            hidden[k * cols + c] = inputs[k, columns[c]]
+        hidden[k * cols + batch] = inputs[k, anchor_column]
+    # c = 2 grad_x V(anchor) in input units (grad_x = grad_z / scale, a tangent is m / scale): the
+    # anchor's first tangent, from a values-only pass at the anchor and its reverse pass to the input
+    _, anchor_inputs, _, anchor_slopes = forward(weights, biases, hidden[batch:batch + 1], 1)
+    anchor_gradient = weights[-1][0].copy()
+    for layer in range(len(weights) - 2, -1, -1):
+        anchor_gradient = (anchor_gradient * anchor_slopes[layer][0]) @ weights[layer]
+    for d in range(width):
+        hidden[cols + batch, d] = 2.0 * anchor_gradient[d] / scale_squared[d]
+    out, layer_inputs, pre_activations, slopes = forward(weights, biases, hidden, depth)
+    # the loss and its derivative with respect to (V, grad V . drift, switch) of each column
+    d_out = np.zeros(depth * cols, flat.dtype)
+    scale2 = residual_scale * residual_scale
+    squares, magnitudes = 0.0, 0.0
+    for c in range(batch):
+        value, drift_term, switch = out[c], out[cols + c], out[2 * cols + c]
+        cooling = max(-switch, 0.0)                                   # sup over sigma in [0, 1]
+        residual = rewards[c] + (gamma - 1.0) * value + gamma * dt * (drift_term + cooling)
+        squares += residual * residual
+        magnitudes += abs(residual)
+        d_residual = residual * (2.0 * scale2 / batch)
+        d_value = d_residual * (gamma - 1.0)
+        if return_weight > 0.0:                                       # optional regression on the GAE returns
+            d_value += (value - returns[c]) * (return_weight / batch)
+        d_out[c] = d_value
+        d_out[cols + c] = d_residual * gamma * dt
+        d_out[2 * cols + c] = -d_residual * gamma * dt if cooling > 0.0 else 0.0
+    # anchor: MSE_u = V^2 -> 2 V; MSE_n = (grad V . c) / 2 with c = 2 grad V -> 1 on the first tangent
+    anchor_value, anchor_slope = out[batch], out[cols + batch]
+    d_out[batch] = 2.0 * anchor_value
+    d_out[cols + batch] = 1.0
+    if with_gradient:
+        grad_weights, grad_biases = layer_views(grad, sizes)
+        backward(weights, layer_inputs, pre_activations, slopes, d_out, depth, grad_weights, grad_biases)
+    mse_f, mse_u, mse_n = scale2 * squares / batch, anchor_value * anchor_value, 0.5 * anchor_slope
+    return float(mse_f + mse_u + mse_n), float(mse_f), float(mse_u), float(mse_n), float(magnitudes / batch)
 
 
 class HJBCriticMixin:
@@ -156,11 +200,40 @@ class HJBCriticMixin:
     def minibatch_anchor(self: Algorithm) -> torch.Tensor:
         return self.hjb_loss.anchor_input(self.critic_net)
 
-    def critic_step(self: Algorithm, batch: RolloutSamples) -> dict[str, torch.Tensor]:
-        frozen = self.base_rates["critic"] == 0.0
-        losses, grad = self.hjb_loss.stacked(self.critic_net, batch.critic_inputs, batch.rewards, batch.returns,
-                                             gradient=not frozen)
-        if not frozen:
-            self.optimise("critic", grad)
-        return {"value_loss": losses["total"], "mse_f": losses["mse_f"], "mse_u": losses["mse_u"],
-                "mse_n": losses["mse_n"], "hjb_residual": losses["hjb_residual"]}
+    def critic_epochs(self: Algorithm, samples: RolloutSamples, orders: torch.Tensor) -> dict[str, float]:
+        """Algorithm 1 steps 3-4 / Algorithm 2 steps 7-8 for every epoch's order: per minibatch, J and its
+        gradient (``hjb_step``), then the clipped Adam step (``adam_step``), all in one compiled call;
+        a frozen critic (learning rate 0) only computes J for the logs. Mean diagnostics."""
+        optimizer = self.optimizers["critic"]
+        parameters, exp_avg, exp_avg_sq, step = optimizer.arrays
+        net, loss = self.critic_net, self.hjb_loss
+        returns = samples.returns if samples.returns is not None else samples.rewards
+        means = hjb_epochs(parameters, net.grad.numpy(), exp_avg, exp_avg_sq, step, net.layer_sizes,
+                           samples.critic_inputs.numpy(), orders.numpy(), samples.rewards.numpy(), returns.numpy(),
+                           net.scale_squared.numpy(), loss.gamma, loss.params.dt, loss.residual_scale,
+                           loss.return_weight, self.config.minibatch_size, optimizer.lr, optimizer.betas[0],
+                           optimizer.betas[1], optimizer.eps, self.config.max_grad_norm,
+                           self.base_rates["critic"] > 0.0)
+        return dict(zip(("value_loss", "mse_f", "mse_u", "mse_n", "hjb_residual"), map(float, means)))
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def hjb_epochs(flat, grad, exp_avg, exp_avg_sq, step, sizes, inputs, orders, rewards, returns, scale_squared, gamma,
+               dt, residual_scale, return_weight, batch_size, lr, beta1, beta2, eps, max_grad_norm, train):
+    """The HJB critic's epochs: for each order (a permutation of the horizon) its minibatches of
+    ``batch_size`` columns, each one ``hjb_step`` and (if ``train``) one ``adam_step``; the means of
+    (J, MSE_f, MSE_u, MSE_n, mean |residual|) over the steps."""
+    total = np.zeros(5)
+    steps = 0
+    count = orders.shape[1]
+    for epoch in range(orders.shape[0]):
+        for start in range(0, count, batch_size):
+            columns = orders[epoch, start:min(start + batch_size, count)]
+            j, mse_f, mse_u, mse_n, residual = hjb_step(flat, grad, sizes, inputs, columns, rewards[columns],
+                                                         returns[columns], scale_squared, gamma, dt, residual_scale,
+                                                         return_weight, train)
+            total += np.array((j, mse_f, mse_u, mse_n, residual))
+            steps += 1
+            if train:
+                adam_step(flat, grad, exp_avg, exp_avg_sq, step, lr, beta1, beta2, eps, max_grad_norm)
+    return total / steps

@@ -23,7 +23,6 @@ import torch
 from packcool_trainer.algorithm import Actions
 from packcool_trainer.hjb import HJBCriticMixin, HJBLoss, greedy_actions
 from packcool_trainer.ppo import PPO, gaussian_log_prob
-from packcool_trainer.rollout import RolloutSamples
 
 
 class HJBPPO(HJBCriticMixin, PPO):
@@ -35,6 +34,7 @@ class HJBPPO(HJBCriticMixin, PPO):
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.greedy_probability = self.config.greedy_probability
+        self.imitation_weight = self.config.greedy_imitation_weight   # + w mean(greedy (mu - a)^2), ppo.surrogate_loss
         self.hjb_loss = HJBLoss(self.params, self.config.gamma, self.config.residual_scale,
                                 self.config.critic_return_weight, self.dtype)
 
@@ -56,15 +56,3 @@ class HJBPPO(HJBCriticMixin, PPO):
             action = sample
         log_prob = gaussian_log_prob(action, mean, std)
         return Actions(action.numpy(), log_prob.numpy(), use_greedy.numpy(), value.numpy())
-
-    def actor_loss(self, mean: torch.Tensor, batch: RolloutSamples, std: float
-                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The clipped surrogate, + greedy_imitation_weight x mean(greedy (mu - a)^2) if set (not in the
-        paper: the actor learns the greedy law's actions where they were taken, not only their advantage)."""
-        loss, d_mean, clip_fraction = super().actor_loss(mean, batch, std)
-        weight = self.config.greedy_imitation_weight
-        if weight > 0.0:
-            error = (mean - batch.actions).mul_(batch.greedy)
-            loss = loss + weight * error.square().mean()
-            d_mean = d_mean.add_(error, alpha=2.0 * weight / mean.numel())
-        return loss, d_mean, clip_fraction

@@ -3,7 +3,8 @@
 The update, top to bottom (``Algorithm.update`` loops over epochs and shuffled minibatches): on
 each minibatch, (1) the clipped surrogate step on the actor (paper Algorithm 2, steps 4-6),
 (2) the value-regression step on the critic. Gradients are written out in closed form (the chain
-rule through the loss here, through the network in ``mlp_math``); ``tests/test_ppo.py`` checks
+rule through the loss here, through the network in ``mlp_math``; the actor's step is one compiled
+call of ``actor_gradient`` on the passes of ``mlp_kernels``); ``tests/test_mlp_math.py`` checks
 them against autograd.
 """
 
@@ -11,9 +12,12 @@ from __future__ import annotations
 
 import math
 
+import numba
+import numpy as np
 import torch
 
 from packcool_trainer.algorithm import Actions, Algorithm
+from packcool_trainer.mlp_kernels import backward, forward, layer_views
 from packcool_trainer.rollout import RolloutSamples
 
 
@@ -26,40 +30,70 @@ def gaussian_entropy(std: float) -> float:
     return 0.5 + 0.5 * math.log(2.0 * math.pi) + math.log(std)
 
 
-def clipped_surrogate(ratio: torch.Tensor, advantages: torch.Tensor, clip: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """(loss, d loss / d ratio) of L = -E[min(r A, clip(r, 1 - eps, 1 + eps) A)] (Algorithm 2, step 5).
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def surrogate_loss(mean, actions, log_probs, advantages, greedy, std, clip, mean_bound_penalty, imitation_weight,
+                   d_mean):
+    """(loss, clip fraction) of the actor on a minibatch, and d loss / d mu into ``d_mean``.
 
-    The gradient flows through the unclipped term where it is the smaller one (or both are equal,
-    inside the clip range), and is zero where the clipped term is selected.
+    The clipped surrogate L = -E[min(r A, clip(r, 1 - eps, 1 + eps) A)] (Algorithm 2, step 5) with
+    r = N(a; mu, s) / exp(log_prob_old): the gradient flows through the unclipped term where it is
+    the smaller one (or both are equal, inside the clip range), and is zero where the clipped term
+    is selected; d r / d mu = r (a - mu) / s^2. ``advantages`` arrive normalised per minibatch
+    (``rollout.minibatches``, as SB3's normalize_advantage). Options, 0 for off:
+    mean_bound_penalty x mean(relu(|mu| - 1 - s)^2) pulls back a mean past which every sample of
+    N(mu, s) clips to the same sigma; imitation_weight x mean(greedy (mu - a)^2) regresses the mean
+    on the HJB-greedy actions taken (HJBPPO's greedy_imitation_weight).
     """
-    unclipped = ratio * advantages
-    clipped = torch.clamp(ratio, 1.0 - clip, 1.0 + clip).mul_(advantages)
-    loss = -torch.minimum(unclipped, clipped).mean()
-    d_ratio = torch.where(unclipped <= clipped, advantages, 0.0).mul_(-1.0 / ratio.numel())
-    return loss, d_ratio
+    count = mean.shape[0]
+    log_normaliser = -np.log(std) - 0.5 * np.log(2.0 * np.pi)
+    surrogate, penalty, imitation, clipped_count = 0.0, 0.0, 0.0, 0
+    for c in range(count):
+        z = (actions[c] - mean[c]) / std
+        ratio = np.exp(log_normaliser - log_probs[c] - 0.5 * z * z)
+        unclipped = ratio * advantages[c]
+        clipped = min(max(ratio, 1.0 - clip), 1.0 + clip) * advantages[c]
+        surrogate += min(unclipped, clipped)
+        gradient = -advantages[c] / count * ratio * z / std if unclipped <= clipped else 0.0
+        if abs(ratio - 1.0) > clip:
+            clipped_count += 1
+        if mean_bound_penalty > 0.0:
+            excess = max(abs(mean[c]) - 1.0 - std, 0.0)
+            penalty += excess * excess
+            gradient += mean_bound_penalty * 2.0 * excess * np.sign(mean[c]) / count
+        if imitation_weight > 0.0:
+            error = (mean[c] - actions[c]) * greedy[c]
+            imitation += error * error
+            gradient += 2.0 * imitation_weight * error / count
+        d_mean[c] = gradient
+    loss = (-surrogate + mean_bound_penalty * penalty + imitation_weight * imitation) / count
+    return loss, clipped_count / count
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def actor_gradient(flat, grad, sizes, observations, actions, log_probs, advantages, greedy, std, clip,
+                   mean_bound_penalty, imitation_weight):
+    """One minibatch of the actor: (loss, clip fraction), d loss / d parameters into ``grad``; the compiled
+    forward pass, ``surrogate_loss`` and the backward pass in one call."""
+    weights, biases = layer_views(flat, sizes)
+    mean, layer_inputs, pre_activations, slopes = forward(weights, biases, observations, 1)
+    d_mean = np.empty_like(mean)
+    loss, clip_fraction = surrogate_loss(mean, actions, log_probs, advantages, greedy, std, clip, mean_bound_penalty,
+                                         imitation_weight, d_mean)
+    grad_weights, grad_biases = layer_views(grad, sizes)
+    backward(weights, layer_inputs, pre_activations, slopes, d_mean, 1, grad_weights, grad_biases)
+    return loss, clip_fraction
 
 
 def actor_loss_and_mean_gradient(mean: torch.Tensor, batch: RolloutSamples, std: float, clip: float,
-                                 mean_bound_penalty: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(loss, d loss / d mu, clip fraction) of the clipped surrogate (+ the optional mean-bound penalty).
-
-    ``batch.advantages`` arrive normalised per minibatch (``rollout.minibatches``, as SB3's
-    normalize_advantage). The penalty mean_bound_penalty x mean(relu(|mu| - 1 - s)^2) pulls back a
-    mean past which every sample of N(mu, s) clips to the same sigma.
-    """
-    advantages = batch.advantages
-    z = torch.sub(batch.actions, mean).mul_(1.0 / std)                   # (a - mu) / s
-    # log N(a; mu, s) - log_prob_old = -z^2 / 2 - log s - log(2 pi) / 2 - log_prob_old
-    log_ratio = torch.addcmul(torch.rsub(batch.log_probs, -math.log(std) - 0.5 * math.log(2.0 * math.pi)), z, z,
-                              value=-0.5)
-    ratio = torch.exp(log_ratio)
-    loss, d_ratio = clipped_surrogate(ratio, advantages, clip)
-    d_mean = d_ratio.mul_(ratio).mul_(z).mul_(1.0 / std)                 # d ratio / d mu = ratio (a - mu) / s^2
-    if mean_bound_penalty > 0.0:
-        excess = torch.relu(mean.abs() - 1.0 - std)
-        loss = loss + mean_bound_penalty * excess.square().mean()
-        d_mean = d_mean + mean_bound_penalty * 2.0 * excess * torch.sign(mean) / mean.numel()
-    clip_fraction = (ratio - 1.0).abs_().gt_(clip).mean()                # gt_ in place: 1.0 where clipped
+                                 mean_bound_penalty: float = 0.0, imitation_weight: float = 0.0
+                                 ) -> tuple[float, torch.Tensor, float]:
+    """(loss, d loss / d mu, clip fraction) of ``surrogate_loss`` at actor means ``mean`` (tensors in, for tests
+    and callers that hold the means already)."""
+    d_mean = torch.empty_like(mean)
+    greedy = batch.greedy if batch.greedy is not None else torch.zeros_like(mean)
+    loss, clip_fraction = surrogate_loss(mean.detach().numpy(), batch.actions.numpy(), batch.log_probs.numpy(),
+                                         batch.advantages.numpy(), greedy.numpy(), std, clip, mean_bound_penalty,
+                                         imitation_weight, d_mean.numpy())
     return loss, d_mean, clip_fraction
 
 
@@ -77,17 +111,22 @@ class PPO(Algorithm):
         return Actions(action.numpy(), gaussian_log_prob(action, mean, std).numpy(),
                        torch.zeros(mean.shape, dtype=torch.bool).numpy(), value.numpy())
 
-    def actor_step(self, batch: RolloutSamples, std: float) -> dict[str, torch.Tensor]:
-        """One clipped-surrogate gradient step on the actor (Algorithm 2, steps 4-6)."""
-        mean, _, cache = self.actor_net.forward(batch.observations, normalised=True)
-        loss, d_mean, clip_fraction = self.actor_loss(mean, batch, std)
-        self.optimise("actor", self.actor_net.backward(cache, d_mean))
+    imitation_weight = 0.0      # HJBPPO's greedy_imitation_weight; plain PPO has no greedy actions
+
+    def actor_step(self, batch: RolloutSamples, std: float) -> dict[str, float]:
+        """One clipped-surrogate gradient step on the actor (Algorithm 2, steps 4-6): ``actor_gradient``, Adam."""
+        net, config = self.actor_net, self.config
+        loss, clip_fraction = actor_gradient(
+            net.flat.numpy(), net.grad.numpy(), net.layer_sizes, batch.observations.numpy(), batch.actions.numpy(),
+            batch.log_probs.numpy(), batch.advantages.numpy(), batch.greedy.numpy(), std, config.clip,
+            config.mean_bound_penalty, self.imitation_weight)
+        self.optimise("actor", net.grad)
         return {"policy_loss": loss, "clip_fraction": clip_fraction}
 
-    def actor_loss(self, mean: torch.Tensor, batch: RolloutSamples, std: float
-                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(loss, d loss / d mu, clip fraction) on a minibatch: the clipped surrogate (+ options)."""
-        return actor_loss_and_mean_gradient(mean, batch, std, self.config.clip, self.config.mean_bound_penalty)
+    def actor_loss(self, mean: torch.Tensor, batch: RolloutSamples, std: float) -> tuple[float, torch.Tensor, float]:
+        """(loss, d loss / d mu, clip fraction) at actor means ``mean``, with this run's options."""
+        return actor_loss_and_mean_gradient(mean, batch, std, self.config.clip, self.config.mean_bound_penalty,
+                                            self.imitation_weight)
 
     def critic_step(self, batch: RolloutSamples) -> dict[str, torch.Tensor]:
         """One step on 0.5 E[(V(s) - R)^2], R the GAE returns."""

@@ -38,12 +38,11 @@ class RolloutSamples(NamedTuple):
     advantages: torch.Tensor        # (M,)
     returns: torch.Tensor           # (M,) advantages + values
     greedy: torch.Tensor | None = None   # (M,) 1.0 where the action came from the HJB-greedy law
-    # HJB losses only: (3, M + 1, 2 nx) the observations, the plant drift f(s, sigma = 0) and (0, B W)
-    # stacked for the critic's one pass; row M is the anchor state (its tangents set by the loss)
+    # HJB losses only: the horizon's (3, N + 1, 2 nx) observations, plant drift f(s, sigma = 0) and
+    # (0, B W), the anchor state in column N (its tangents set by the loss); shared by every
+    # minibatch, whose columns are ``indices`` (the HJB kernel gathers them)
     critic_inputs: torch.Tensor | None = None
-
-
-CRITIC_INPUTS = RolloutSamples._fields.index("critic_inputs")
+    indices: torch.Tensor | None = None  # (M,) the minibatch's rows in the horizon
 
 
 class RolloutBuffer:
@@ -123,46 +122,20 @@ def minibatches(samples: RolloutSamples, batch_size: int, order: torch.Tensor,
     """One epoch of minibatches in ``order`` (a permutation of the horizon): one gather per field, then
     slices (views). Fields that are None stay None (the actor's and the critic's steps each get theirs).
 
-    With ``critic_inputs`` (HJB), each minibatch's stacked inputs (3, m + 1, D) end with the anchor
-    column, gathered for the whole epoch in one operation so that the loss needs no concatenation;
-    ``observations`` is then a view of that block. ``normalise_advantages``: each minibatch's
-    advantages (A - mean) / (std + 1e-8) over that minibatch (SB3's normalize_advantage; not for a
-    minibatch of one), for the whole epoch in a few operations.
+    ``critic_inputs`` (HJB) is not gathered: every minibatch carries the horizon's block and its
+    ``indices``, and the HJB kernel copies those columns as it goes. ``normalise_advantages``: each
+    minibatch's advantages (A - mean) / (std + 1e-8) over that minibatch (SB3's normalize_advantage;
+    not for a minibatch of one), for the whole epoch in a few operations.
     """
     total = order.numel()
-    fields = [field.index_select(0, order) if field is not None and name not in ("observations", "critic_inputs")
-              else None for name, field in zip(RolloutSamples._fields, samples)]
+    fields = {name: field.index_select(0, order) for name, field in zip(RolloutSamples._fields, samples)
+              if field is not None and name not in ("critic_inputs", "indices")}
     if normalise_advantages:
-        index = RolloutSamples._fields.index("advantages")
-        fields[index] = _normalised_per_minibatch(fields[index], batch_size)
-    blocks = _anchored_blocks(samples.critic_inputs, order, batch_size) if samples.critic_inputs is not None else None
-    if blocks is None and samples.observations is not None:
-        fields[0] = samples.observations.index_select(0, order)
-    for number, start in enumerate(range(0, total, batch_size)):
-        batch = [field[start:start + batch_size] if field is not None else None for field in fields]
-        if blocks is not None:
-            batch[0], batch[CRITIC_INPUTS] = blocks[number][0, :-1], blocks[number]
-        yield RolloutSamples(*batch)
-
-
-def _anchored_blocks(critic_inputs: torch.Tensor, order: torch.Tensor, batch_size: int) -> list[torch.Tensor]:
-    """``critic_inputs`` (K + 1, N + 1, D) cut in ``order`` into contiguous (K + 1, m + 1, D) blocks, each
-    ending with the anchor column (index N): one gather from the rows of the flattened inputs."""
-    depth, columns, width = critic_inputs.shape
-    total = columns - 1
-    offsets = columns * torch.arange(depth)[:, None]            # row of (k, n) in the flattened inputs: k (N + 1) + n
-    full = total // batch_size * batch_size
-    anchor = torch.full((1,), total, dtype=order.dtype)
-    columns_of = []
-    if full:                                                    # the full minibatches, each + the anchor, at once
-        runs = order[:full].view(-1, batch_size)
-        columns_of.append(torch.cat([runs, anchor.expand(runs.shape[0], 1)], dim=1))
-    if full < total:
-        columns_of.append(torch.cat([order[full:], anchor])[None])
-    index = torch.cat([(part[:, None, :] + offsets).reshape(-1) for part in columns_of])
-    gathered = critic_inputs.reshape(depth * columns, width).index_select(0, index)
-    sizes = [depth * (batch_size + 1)] * (full // batch_size) + ([depth * (total - full + 1)] if full < total else [])
-    return [part.view(depth, -1, width) for part in gathered.split(sizes)]
+        fields["advantages"] = _normalised_per_minibatch(fields["advantages"], batch_size)
+    for start in range(0, total, batch_size):
+        rows = slice(start, start + batch_size)
+        yield RolloutSamples(*(fields[name][rows] if name in fields else None for name in RolloutSamples._fields)
+                             )._replace(critic_inputs=samples.critic_inputs, indices=order[rows])
 
 
 def _normalised_per_minibatch(advantages: torch.Tensor, batch_size: int) -> torch.Tensor:

@@ -37,7 +37,7 @@ from packcool_sim.env import action_to_sigma
 from packcool_sim.plant import PlantParameters
 from packcool_sim.vector_env import PackCoolingVectorEnv
 from packcool_trainer.algorithm import Algorithm
-from packcool_trainer.config import TrainConfig, add_config_arguments, config_from_arguments
+from packcool_trainer.config import TrainConfig, add_config_arguments, changed_options, config_from_arguments, describe_changes
 from packcool_trainer.hjb import physics_terms
 from packcool_trainer.hjb_vi import HJBValueIteration
 from packcool_trainer.hjbppo import HJBPPO
@@ -115,6 +115,7 @@ class Trainer:
 
     def __init__(self, config: TrainConfig, params: PlantParameters, source: Any | None = None) -> None:
         config.validate()
+        config.apply_threads()      # the same intra-op threads here and in the critic process: the same sums
         self.params, self.config = params, config
         self.algorithm = build_algorithm(config, params)
         self.source = source if source is not None else PackCoolingVectorEnv(config.n_envs, params)
@@ -321,6 +322,31 @@ class RunLogs:
             self.writer.close()
 
 
+# options a resumed run may change without changing what is learned (steps extends the run)
+OPERATIONAL_OPTIONS = ("steps", "out", "checkpoint_interval", "validation", "tensorboard", "threads", "critic_process")
+
+
+def write_run_config(path: Path, config: TrainConfig, params: PlantParameters, resumed_update: int | None) -> None:
+    """OUT/config.json: the run's options and plant. A resume that changes a learning option says which on
+    stderr, and the file keeps the earlier options in its "earlier" list with the update they applied up to."""
+    current = {"train": config.to_dict(), "plant": params.to_dict()}
+    earlier: list[dict] = []
+    if resumed_update is not None and path.is_file():
+        try:
+            stored = json.loads(path.read_text())
+        except (OSError, ValueError):
+            stored = {}
+        earlier = stored.get("earlier", []) if isinstance(stored, dict) else []
+        changed = changed_options(stored.get("train", {}) if isinstance(stored, dict) else {}, current["train"],
+                                  ignored=OPERATIONAL_OPTIONS)
+        if changed:
+            print(f"note: resuming {path.parent} at update {resumed_update} with changed options: "
+                  f"{describe_changes(changed)} (the updates so far used the earlier ones, kept in {path.name})",
+                  file=sys.stderr)
+            earlier.append({"train": stored["train"], "used_for_updates_up_to": resumed_update})
+    path.write_text(json.dumps({**current, "earlier": earlier} if earlier else current, indent=2))
+
+
 def train(config: TrainConfig, params: PlantParameters, source: Any | None = None, resume: bool = False,
           progress: bool = True, on_update: Callable[[dict[str, float]], None] | None = None,
           on_checkpoint: Callable[[Path, int], None] | None = None) -> Trainer:
@@ -332,7 +358,6 @@ def train(config: TrainConfig, params: PlantParameters, source: Any | None = Non
     config.validate()
     out_dir = Path(config.out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(config.threads)
     trainer = Trainer(config, params, source)
     checkpoint_path = out_dir / "checkpoint.pt"
     resumed = resume and checkpoint_path.exists()
@@ -342,7 +367,7 @@ def train(config: TrainConfig, params: PlantParameters, source: Any | None = Non
               file=sys.stderr)
     validator = Validator(config.algorithm, params, out_dir, trainer.update_index if resumed else None) \
         if config.validation else None
-    (out_dir / "config.json").write_text(json.dumps({"train": config.to_dict(), "plant": params.to_dict()}, indent=2))
+    write_run_config(out_dir / "config.json", config, params, trainer.update_index if resumed else None)
     logs = RunLogs(out_dir, trainer, resumed, config.tensorboard)
     bar = tqdm(total=config.steps, initial=min(trainer.timesteps, config.steps), unit="step", disable=not progress,
                desc=f"{config.algorithm} seed {config.seed}", dynamic_ncols=True)
