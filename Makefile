@@ -12,7 +12,7 @@ SETUP_FILES := $(foreach p,$(PACKAGES),$(p)/setup.py $(p)/package.xml)
 
 .PHONY: setup run test lint bench bench-train clean
 
-setup: $(VENV)/.deps-stamp $(VENV)/.msgs-stamp $(VENV)/.packages-stamp
+setup: $(VENV)/.deps-stamp $(VENV)/.msgs-stamp $(VENV)/.packages-stamp $(VENV)/.kernels-stamp
 
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
@@ -29,6 +29,17 @@ $(VENV)/.msgs-stamp: $(VENV)/.deps-stamp scripts/build_msgs.py $(MSG_SOURCES)
 
 $(VENV)/.packages-stamp: $(VENV)/.deps-stamp $(SETUP_FILES)
 	$(VPY) -m pip install --quiet --no-deps --no-build-isolation --config-settings editable_mode=compat $(foreach p,$(PACKAGES),-e ./$(p))
+	touch $@
+
+# The compiled (numba) training kernels and plant stepper, compiled once here into numba's cache
+# (about 30 s) by one short training update, instead of in a user's first run.
+KERNEL_FILES := $(wildcard packcool_trainer/packcool_trainer/*.py) packcool_sim/packcool_sim/plant.py
+$(VENV)/.kernels-stamp: $(VENV)/.packages-stamp $(KERNEL_FILES)
+	rm -rf build/kernel-warm-up
+	$(VPY) -m packcool_trainer.train --algorithm hjbppo --steps 1024 --no-validation --no-tensorboard \
+		--no-critic-process --no-progress --out build/kernel-warm-up > build/kernel-warm-up.log 2>&1 \
+		|| (tail -n 20 build/kernel-warm-up.log; exit 1)
+	rm -rf build/kernel-warm-up
 	touch $@
 
 run: setup

@@ -253,17 +253,26 @@ def ship(out: Path, seeds: dict[str, range | tuple[int, ...]]) -> None:
                   f"{ {s: round(v, 1) for s, v in scores.items()} }) -> {destination}", flush=True)
 
 
+def figures_folder(docs: Path | None, out: Path, shipped: bool, steps: int, seeds: int) -> Path:
+    """Where the figures and reproduction.json go: ``docs`` if given, else docs/ (what the README shows) for the
+    full protocol only (1M steps and 5 seeds, or the shipped recipe), else OUT/figures."""
+    if docs is not None:
+        return docs
+    return REPO / "docs" if shipped or (steps >= 1_000_000 and seeds >= 5) else out / "figures"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
-        description=__doc__.splitlines()[0],
+        description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         epilog="Figures and reproduction.json go to docs/ (what the README shows) only for the full protocol "
                "(--steps 1000000 --seeds 5, or --recipe shipped); a shorter run writes them to OUT/figures, "
                "so that a smoke test never replaces the published results. --docs DIR chooses the folder.")
     parser.add_argument("--steps", type=int, default=1_000_000, help="timesteps per run (paper: 1,000,000)")
     parser.add_argument("--seeds", type=int, default=5, help="seeds 0 .. N-1 of each algorithm (paper: 5)")
     parser.add_argument("--jobs", type=int, default=2,
-                        help="runs in parallel, one per core; with more than one, each keeps its critic in its "
-                             "own process (--no-critic-process), so that the runs do not compete for the cores")
+                        help="runs in parallel, one per core; with more than one, each run trains with "
+                             "--no-critic-process (no second process per run), so that the runs do not compete "
+                             "for the cores")
     parser.add_argument("--out", type=Path, help="runs folder (default runs/reproduce, or runs/pretrained for --recipe shipped)")
     parser.add_argument("--recipe", choices=("paper", "shipped"), default="paper",
                         help="paper: the paper's protocol with our defaults; shipped: the recipes of what "
@@ -276,8 +285,7 @@ def main() -> None:
     args = parser.parse_args()
     shipped = args.recipe == "shipped"
     out = args.out or REPO / "runs" / ("pretrained" if shipped else "reproduce")
-    full = shipped or (args.steps >= 1_000_000 and args.seeds >= 5)
-    docs = args.docs or (REPO / "docs" if full else out / "figures")
+    docs = figures_folder(args.docs, out, shipped, args.steps, args.seeds)
     if not args.figures_only:
         train_all(out, shipped_runs() if shipped else paper_runs(args.steps, args.seeds), args.jobs)
     if shipped:

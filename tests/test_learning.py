@@ -92,7 +92,7 @@ def test_greedy_imitation_adds_the_regression_on_greedy_actions_and_its_gradient
     leaf = mean.clone().requires_grad_(True)
     extra = 2.0 * (greedy * (leaf - actions)).square().mean()
     (expected,) = torch.autograd.grad(extra, leaf)
-    assert float(loss - base_loss) == pytest.approx(float(extra), rel=1e-12)
+    assert float(loss - base_loss) == pytest.approx(float(extra.detach()), rel=1e-12)
     torch.testing.assert_close(gradient - base_gradient, expected, rtol=0, atol=1e-12)
 
 
@@ -187,7 +187,7 @@ def test_greedy_controller_sign_on_constructed_case():
     prefers_cold = Linear(torch.cat([torch.zeros(nx), -torch.ones(nx)]).double())   # dV/dw < 0
     prefers_warm = Linear(torch.cat([torch.zeros(nx), torch.ones(nx)]).double())    # dV/dw > 0
     _, switch = switching_function(prefers_cold, observation, params)
-    assert float(switch) == pytest.approx(-np.sum(np.diff(np.concatenate([[params.inlet_temperature], w]))) / params.dx)
+    assert float(switch.detach()) == pytest.approx(-np.sum(np.diff(np.concatenate([[params.inlet_temperature], w]))) / params.dx)
     assert float(greedy_sigma(prefers_cold, observation, params)) == 1.0   # flush the warm coolant out
     assert float(greedy_sigma(prefers_warm, observation, params)) == 0.0
     for weights, action in ((-1.0, 1.0), (1.0, -1.0)):      # the trainer's closed-form greedy law agrees

@@ -190,7 +190,7 @@ def test_ppo_actor_gradient_matches_autograd(penalty):
     ratio = torch.exp(gaussian_log_prob(actions, mean_reference, std) - log_probs)
     expected_loss = -torch.min(ratio * normalised, torch.clamp(ratio, 0.8, 1.2) * normalised).mean()
     expected_loss = expected_loss + penalty * torch.relu(mean_reference.abs() - 1.0 - std).square().mean()
-    assert float(loss) == pytest.approx(float(expected_loss), rel=1e-12)
+    assert float(loss) == pytest.approx(float(expected_loss.detach()), rel=1e-12)
     torch.testing.assert_close(grad, flat_gradient(reference, expected_loss), rtol=1e-10, atol=1e-12)
 
 

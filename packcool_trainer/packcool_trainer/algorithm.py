@@ -42,7 +42,8 @@ def adam_step(parameters: np.ndarray, grad: np.ndarray, exp_avg: np.ndarray, exp
     The clip is nn.utils.clip_grad_norm_'s rule (factor max_norm / (norm + 1e-6), applied only when
     below 1); the step is torch.optim.Adam's arithmetic without weight decay (m, v, the bias
     corrections of step count ``step[0]`` after its increment); tests/test_mlp_math.py pins both.
-    One compiled loop: 5 us for a 2 x 64 critic where torch's fused kernel took 13-21 us.
+    One compiled loop (18 us for a 2 x 64 critic, torch's fused kernel 11-20 us), callable inside the HJB
+    critic's compiled epochs; error_model="numpy" lets it vectorise (numba's default checks every division).
     """
     squares = 0.0
     for i in range(grad.shape[0]):

@@ -39,8 +39,8 @@ class TrainConfig:
     checkpoint_interval: int = option(25, "updates between checkpoints (each also scored on the validation ICs)")
     validation: bool = option(True, "score every checkpoint's deployed policy on 20 held-out ICs; keep best.pt")
     tensorboard: bool = option(True, "write TensorBoard logs to OUT/tensorboard")
-    threads: int = option(1, "intra-op threads of torch and of the BLAS behind the HJB kernel (1 is fastest for "
-                             "2 x 64 MLPs)")
+    threads: int = option(1, "torch intra-op threads (1 is fastest for 2 x 64 MLPs; the compiled training "
+                             "kernels' BLAS always runs one)")
     critic_process: bool = option(True, "PPO/HJBPPO: the critic's minibatch steps run in a second process beside "
                                         "the actor's (a core each, same results as one process); needs 2 CPUs")
     dtype: str = option("float32", "training arithmetic: float32 (about 1.5x faster) or float64; checkpoints and "
@@ -88,14 +88,16 @@ class TrainConfig:
         return getattr(torch, self.dtype)
 
     def apply_threads(self) -> None:
-        """Use ``threads`` intra-op threads in torch and in the BLAS that the compiled HJB kernel's products
-        call (scipy's OpenBLAS starts one thread per CPU; on 2 x 64 MLPs a second thread only contends)."""
+        """``threads`` intra-op threads in torch, one in the BLAS that the compiled training kernels' products
+        call: scipy's OpenBLAS starts one spinning thread per CPU, which on these small matrices only
+        contends (measured 7-30x slower with 2, worse beside the critic process), and a different thread
+        count in the critic process would give other sums than one process."""
         import scipy.linalg.cython_blas  # noqa: F401  (loaded now, so that the limit reaches it)
         import torch
         from threadpoolctl import threadpool_limits
 
         torch.set_num_threads(self.threads)
-        threadpool_limits(self.threads, user_api="blas")
+        threadpool_limits(1, user_api="blas")
 
     def validate(self) -> None:
         """Raise ValueError (one line) for an option no run can use."""

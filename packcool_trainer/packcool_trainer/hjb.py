@@ -91,7 +91,8 @@ class HJBLoss:
     The anchor row rides in the same pass: MSE_n = |grad V(anchor)|^2 has the parameter gradient
     of grad V . c with c = 2 grad V(anchor) held fixed, a directional derivative along c.
     One minibatch is one call of the compiled kernel ``hjb_step`` (gather, forward with tangents,
-    loss, backward): about 80 small tensor operations a step before, a third of the time now.
+    loss, backward; ``hjb_epochs`` runs all of an update's steps with Adam): less than half the time of
+    the ~80 small torch operations a step that did the same before.
     """
 
     def __init__(self, params: PlantParameters, gamma: float, residual_scale: float,

@@ -357,8 +357,8 @@ def train(config: TrainConfig, params: PlantParameters, source: Any | None = Non
     """
     config.validate()
     out_dir = Path(config.out)
+    trainer = Trainer(config, params, source)     # first: a bad --init-checkpoint leaves no empty OUT behind
     out_dir.mkdir(parents=True, exist_ok=True)
-    trainer = Trainer(config, params, source)
     checkpoint_path = out_dir / "checkpoint.pt"
     resumed = resume and checkpoint_path.exists()
     if resumed:
@@ -427,7 +427,8 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     recent = np.mean(trainer.recent_rewards) if trainer.recent_rewards else float("nan")
     best = trainer.best_validation
-    print(f"trained {config.algorithm} seed {config.seed}: {trainer.timesteps} steps in {trainer.wall_seconds:.0f} s, "
+    print(f"trained {config.algorithm} seed {config.seed}: {trainer.timesteps} steps in {trainer.wall_seconds:.0f} s "
+          f"of training{' (all runs of this folder)' if args.resume else ''}, "
           f"recent mean episode reward {recent:.1f}; checkpoint {Path(config.out) / 'final.pt'}"
           + (f"; best validation {best:.1f} in {Path(config.out) / 'best.pt'}" if np.isfinite(best) else ""))
     return 0
