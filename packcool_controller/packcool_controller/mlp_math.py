@@ -141,15 +141,6 @@ class FlatMLP:
             hidden = following
         raise RuntimeError("network has no layers")
 
-    def input_gradient(self, observation: torch.Tensor, normalised: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
-        """(y (B,), dy/dx (B, D)): one forward and one reverse pass; in raw units, or input units if ``normalised``."""
-        value, cache = self._values(observation if normalised else self.normalise(observation)[0])
-        gradient = self.weights[-1]
-        for index in range(len(self.weights) - 2, -1, -1):
-            value = cache[index][3]
-            gradient = torch.matmul(torch.addcmul(gradient, gradient * value, value, value=-1.0), self.weights[index])
-        return value, gradient if normalised else gradient / self.scale
-
     def backward(self, cache: tuple, dy: torch.Tensor, dtangents: torch.Tensor | None = None,
                  accumulate: bool = False) -> torch.Tensor:
         """d/dparameters [sum(dy y) + sum(dtangents ydot)] into ``self.grad`` (added if ``accumulate``).

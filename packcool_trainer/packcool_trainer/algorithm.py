@@ -193,8 +193,8 @@ class Algorithm:
             self._worker = None
 
     def minibatch_anchor(self) -> torch.Tensor | None:
-        """An observation (input units) appended to every minibatch's stacked critic inputs (the HJB anchor;
-        only algorithms with physics tangents stack them)."""
+        """An observation (input units) in the last column of the horizon's stacked critic inputs, part of every
+        minibatch (the HJB anchor; only algorithms with physics tangents stack them)."""
         return None
 
     def networks(self) -> list[FlatMLP]:

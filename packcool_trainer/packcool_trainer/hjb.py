@@ -17,9 +17,10 @@ Choices where the paper is inconsistent (also listed in the README):
   passes of packcool_controller.mlp_math): no double backward through autograd. A training step
   is one call of the compiled kernel ``hjb_step`` (numba: the gather of the minibatch's columns
   of the horizon's stacked observations and tangents, the forward pass, the loss, the backward
-  pass; BLAS products, loops for the rest), where the same arithmetic as ~80 small torch
-  operations took three times as long. In float32 its tanh is a rational function (float32
-  accuracy, vectorised); tests/test_mlp_math.py pins the kernel to autograd in float64 and float32.
+  pass; BLAS products, loops for the rest; ``hjb_epochs`` runs an update's steps with Adam in
+  one call), in less than half the time of the ~80 small torch operations a step that did the
+  same before. In float32 its tanh is a rational function (float32 accuracy, vectorised);
+  tests/test_mlp_math.py pins the kernel to autograd in float64 and float32.
 - Reward scale: L is the observed step reward times ``reward_scale``, the same scale the critic
   sees in GAE for PPO advantages (one network, one scale).
 - Anchor (eqs. HJBInitLoss, HJBNeumannLoss): the paper's state u = 0, w = -R, where u_t = 0
@@ -90,9 +91,7 @@ class HJBLoss:
     and grad_W V . B W are the critic's directional derivatives along the two tangents.
     The anchor row rides in the same pass: MSE_n = |grad V(anchor)|^2 has the parameter gradient
     of grad V . c with c = 2 grad V(anchor) held fixed, a directional derivative along c.
-    One minibatch is one call of the compiled kernel ``hjb_step`` (gather, forward with tangents,
-    loss, backward; ``hjb_epochs`` runs all of an update's steps with Adam): less than half the time of
-    the ~80 small torch operations a step that did the same before.
+    One minibatch is one call of the compiled kernel ``hjb_step`` (see the module's notes).
     """
 
     def __init__(self, params: PlantParameters, gamma: float, residual_scale: float,
@@ -160,7 +159,7 @@ def hjb_step(flat, grad, sizes, inputs, columns, rewards, returns, scale_squared
         hidden[k * cols + batch] = inputs[k, anchor_column]
     # c = 2 grad_x V(anchor) in input units (grad_x = grad_z / scale, a tangent is m / scale): the
     # anchor's first tangent, from a values-only pass at the anchor and its reverse pass to the input
-    _, anchor_inputs, _, anchor_slopes = forward(weights, biases, hidden[batch:batch + 1], 1)
+    _, _, _, anchor_slopes = forward(weights, biases, hidden[batch:batch + 1], 1)
     anchor_gradient = weights[-1][0].copy()
     for layer in range(len(weights) - 2, -1, -1):
         anchor_gradient = (anchor_gradient * anchor_slopes[layer][0]) @ weights[layer]
