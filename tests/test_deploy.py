@@ -351,6 +351,18 @@ def test_controller_answers_each_step_once_and_warns_while_rejecting(ros_node, p
         return PackState(**({"episode": episode, "step": step, "dt": 0.02, "dx": 0.01, "u": [0.5] * 101,
                              "w": [-4.0] * 101, "plant_parameters": [0.01, 2.0, -4.0, 0.1]} | changes))
 
+    # Our publisher counting the controller's subscription does not mean that subscription has matched
+    # our publisher yet (discovery matches the two ends apart), and a volatile reader drops what came
+    # first: a flake seen in a clean-clone CI run. Knock with a state it rejects (no answer, no step
+    # recorded) until /diagnostics counts one, so that the sequence below arrives whole.
+    def rejected() -> int:
+        return max((int({kv.key: kv.value for kv in s.values}.get("rejected_states", 0)) for s in diagnostics), default=0)
+
+    deadline = time.monotonic() + 60
+    while rejected() == 0 and time.monotonic() < deadline:
+        publisher.publish(state(0, 0, dt=0.0))
+        spin_until(ros_node, lambda: rejected() > 0, 0.5)
+    assert rejected() > 0, processes.log("controller")
     for message in (state(0, 0), state(0, 1), state(0, 1), state(0, 0), state(0, 2), state(1, 0)):
         publisher.publish(message)
     assert spin_until(ros_node, lambda: len(commands) >= 5, 30)

@@ -163,7 +163,16 @@ def test_controller_rejects_malformed_states(ros_node, processes):
     publisher = ros_node.create_publisher(PackState, f"{namespace}/state", STATE_QOS)
     processes.start("controller", node_command("packcool_controller.controller_node", namespace, "policy:=pi"))
     assert spin_until(ros_node, lambda: publisher.get_subscription_count() > 0, 60)
-    time.sleep(0.5)
+    # the controller's subscription can match our publisher after ours matched it (discovery matches the
+    # two ends apart; a volatile reader drops what came first): knock with step 0 until it is answered
+    knock = PackState(episode=0, step=0, dx=0.01, dt=0.01, u=[0.1] * 101, w=[-5.0] * 101)
+    deadline = time.monotonic() + 60
+    while not commands and time.monotonic() < deadline:
+        publisher.publish(knock)
+        spin_until(ros_node, lambda: bool(commands), 0.5)
+    assert commands, processes.log("controller")
+    spin_until(ros_node, lambda: False, 0.3)          # answers to knocks still in flight
+    commands.clear()
     good = PackState(episode=0, step=1, dx=0.01, dt=0.01, u=[0.1] * 101, w=[-5.0] * 101)
     short = PackState(episode=0, step=2, dx=0.01, dt=0.01, u=[0.1] * 50, w=[-5.0] * 101)   # u and w disagree
     nan = PackState(episode=0, step=3, dx=0.01, dt=0.01, u=[float("nan")] * 101, w=[-5.0] * 101)
