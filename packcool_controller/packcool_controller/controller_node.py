@@ -44,6 +44,8 @@ from packcool_ros.ros_common import (
 from packcool_sim.plant import PlantConfigError, PlantParameters
 from packcool_sim.ros_plant import declare_plant_parameters
 
+MATCH_SETTLE_SECONDS = 1.0     # after the command subscribers match, for their readers to match our writer
+
 
 class ControllerNode(Node):
     """A thin shell: message in, policy call, message out."""
@@ -84,7 +86,7 @@ class ControllerNode(Node):
             self, "wait_for_command_subscribers", 0, "listen for states only once this many subscribers (the "
             "recorder and the sim: 2) are matched to the commands, so that none misses the first ones, also "
             "when this controller joins a running system", (0, 1000))
-        self.listen_timer = None
+        self.listen_timer, self.matched_since = None, None
         if self.wait_for_command_subscribers:
             self.listen_timer = self.create_timer(0.02, self._listen_when_heard)
             state_topic = f"{self.get_namespace().rstrip('/')}/state (once its commands are heard)"
@@ -108,8 +110,16 @@ class ControllerNode(Node):
                                f"with commands on {self.command_publisher.topic_name}")
 
     def _listen_when_heard(self) -> None:
-        """Subscribe to states once the command subscribers are matched (the contract's start-up rule)."""
-        if self.command_publisher.get_subscription_count() >= self.wait_for_command_subscribers:
+        """Subscribe to states once the command subscribers are matched (the contract's start-up rule), and
+        MATCH_SETTLE_SECONDS more: our writer counting a subscriber does not mean that subscriber's reader
+        has matched our writer (discovery matches the two ends apart), and a volatile reader drops what
+        comes first (a restarted controller's first command was once missing from the bag under load)."""
+        if self.command_publisher.get_subscription_count() < self.wait_for_command_subscribers:
+            self.matched_since = None
+            return
+        now = time.monotonic()
+        self.matched_since = self.matched_since or now
+        if now - self.matched_since >= MATCH_SETTLE_SECONDS:
             self.destroy_timer(self.listen_timer)
             self.listen_timer = None
             self.create_subscription(PackState, "state", self.on_state, STATE_QOS)
