@@ -53,6 +53,7 @@ class ArgumentParser(argparse.ArgumentParser):
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     from packcool_controller.names import ALGORITHMS, POLICY_NAMES
+    from packcool_controller.options import ControllerOptions
 
     parser = ArgumentParser(description="Run simulator + controller + recorder over ROS 2.")
     parser.add_argument("--policy", default="hjbppo",
@@ -72,12 +73,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--namespace", default="/pack")
     parser.add_argument("--plant", choices=["pde", "lumped"], default="pde",
                         help="pde: the packcool PDE stepper; lumped: N cells in a coolant loop (scipy ODEs)")
-    parser.add_argument("--sigma", type=float, help="the constant policy's sigma (default from controller.yaml)")
-    parser.add_argument("--mpc-horizon", type=int, help="mpc: steps planned ahead (default from controller.yaml)")
-    parser.add_argument("--mpc-replan-interval", type=int, help="mpc: steps between re-plans")
     parser.add_argument("--out", type=Path, default=REPO / "runs", help="parent folder of the run folder")
     parser.add_argument("--timeout", type=float, default=0.0, help="give up after this many wall seconds (0 = never)")
+    ControllerOptions.add_arguments(parser, defaults=False)   # not given: controller.yaml, else the defaults
     args = parser.parse_args(argv)
+    try:
+        ControllerOptions.from_arguments(args)
+    except ValueError as error:
+        parser.error(str(error))
     if args.episodes < 1:
         parser.error("--episodes must be >= 1")
     if args.train_steps < 1:
@@ -93,6 +96,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     if not NAMESPACE.match(args.namespace):
         parser.error(f"--namespace {args.namespace!r} is not a ROS namespace (/name/name, letters, digits, _)")
     return args
+
+
+def given_controller_options(args: argparse.Namespace) -> dict[str, object]:
+    """The controller options given as flags (ControllerOptions' fields), as the node's parameters."""
+    from packcool_controller.options import ControllerOptions
+
+    return {item.name: getattr(args, item.name) for item in ControllerOptions.fields()
+            if getattr(args, item.name) is not None}
 
 
 def fail_config(message: str) -> int:
@@ -205,11 +216,7 @@ class SystemLauncher:
         self.nodes.start("sim", self.node_command("packcool_sim.sim_node", "sim.yaml", sim))
         # waits for the recorder and the sim: the parameters that restart a hand-started controller without a gap
         controller = {"policy": args.policy, "wait_for_command_subscribers": 1 if args.no_record else 2}
-        if args.sigma is not None:
-            controller["constant_sigma"] = float(args.sigma)
-        for option in ("mpc_horizon", "mpc_replan_interval"):
-            if getattr(args, option) is not None:
-                controller[option] = getattr(args, option)
+        controller.update(given_controller_options(args))
         if args.checkpoint:
             controller["checkpoint"] = str(Path(args.checkpoint).resolve())
         self.nodes.start("controller", self.node_command("packcool_controller.controller_node", "controller.yaml",
@@ -234,7 +241,7 @@ class SystemLauncher:
         from packcool_msgs.msg import EpisodeSummary, PackState
         from rclpy.signals import SignalHandlerOptions
 
-        from packcool_ros.ros_common import LATCHED_QOS, NODE_OPTIONS, STATE_QOS
+        from packcool_ros.ros_common import EPISODE_QOS, NODE_OPTIONS, STATE_QOS
 
         rclpy.init(signal_handler_options=SignalHandlerOptions.NO)     # this launcher handles the signals
         node = rclpy.create_node("run_system", namespace=self.args.namespace, **NODE_OPTIONS)
@@ -261,7 +268,7 @@ class SystemLauncher:
                       f"commanded by {', '.join(message.controllers) or '-'}", flush=True)
 
         node.create_subscription(PackState, "state", on_state, STATE_QOS)
-        node.create_subscription(EpisodeSummary, "episode", on_summary, LATCHED_QOS)
+        node.create_subscription(EpisodeSummary, "episode", on_summary, EPISODE_QOS)
         code = 0
         start = time.monotonic()
         try:

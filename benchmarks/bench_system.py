@@ -45,13 +45,13 @@ class SimWatcher:
         from diagnostic_msgs.msg import DiagnosticArray
         from packcool_msgs.msg import EpisodeSummary
 
-        from packcool_ros.ros_common import DIAGNOSTICS_QOS, LATCHED_QOS
+        from packcool_ros.ros_common import DIAGNOSTICS_QOS, EPISODE_QOS
 
         self.namespace, self.ros_node = namespace, ros_node
         self.summaries: list[tuple[float, int]] = []            # (arrival, episode)
         self.diagnostics: list[tuple[float, dict[str, str]]] = []  # (arrival, values)
         self.subscriptions = [
-            ros_node.create_subscription(EpisodeSummary, f"{namespace}/episode", self.on_summary, LATCHED_QOS),
+            ros_node.create_subscription(EpisodeSummary, f"{namespace}/episode", self.on_summary, EPISODE_QOS),
             ros_node.create_subscription(DiagnosticArray, "/diagnostics", self.on_diagnostics, DIAGNOSTICS_QOS)]
 
     def on_summary(self, message) -> None:

@@ -132,7 +132,8 @@ def select(out: Path, seeds: range | tuple[int, ...], algorithm: str) -> tuple[i
 
 def figures(out: Path, seeds: int, docs: Path) -> None:
     """The paper's figures and reproduction.json from the runs in ``out``, into ``docs``."""
-    from packcool_controller.evaluate import evaluate_policy, load_initial_conditions
+    from packcool_controller.evaluate import evaluate_policy
+    from packcool_controller.initial_conditions import load_initial_conditions
     from packcool_controller.policies import make_policy
     from packcool_sim.config import load_plant
     from packcool_sim.plotting import reward_curves_figure, save_figure, validation_curves_figure
@@ -190,7 +191,8 @@ def figures(out: Path, seeds: int, docs: Path) -> None:
 
 def validation_references(params) -> dict[str, float]:
     """PI, bang-bang and the best constant on the validation ICs (the lines beside the curves)."""
-    from packcool_controller.evaluate import evaluate_policy, validation_coefficients
+    from packcool_controller.evaluate import evaluate_policy
+    from packcool_controller.initial_conditions import validation_coefficients
     from packcool_controller.policies import make_policy
 
     validation = validation_coefficients(params)
@@ -203,7 +205,8 @@ def validation_references(params) -> dict[str, float]:
 
 def trajectory_plot(algorithm: str, checkpoint: Path, label: str, path: Path) -> None:
     """The policy's closed loop from IC 0 of ics_public, drawn to ``path``."""
-    from packcool_controller.evaluate import evaluate_policy, load_initial_conditions
+    from packcool_controller.evaluate import evaluate_policy
+    from packcool_controller.initial_conditions import load_initial_conditions
     from packcool_controller.policies import make_policy
     from packcool_sim.config import load_plant
     from packcool_sim.plotting import save_figure, trajectory_figure

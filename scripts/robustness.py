@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from packcool_controller.evaluate import evaluate_policy, load_initial_conditions
+from packcool_controller.evaluate import evaluate_policy
+from packcool_controller.initial_conditions import load_initial_conditions
 from packcool_controller.policies import make_policy
 from packcool_sim.config import load_plant
 from packcool_sim.lumped import LumpedPack

@@ -1,4 +1,11 @@
-"""Shared test set-up: ROS isolation (own domain, localhost discovery) and data paths."""
+"""Shared test set-up: ROS isolation (own domain, localhost discovery), data paths and the markers.
+
+Markers (registered here, selected with -m): ``ros`` for every test that starts ROS nodes or talks over
+DDS (any test using the ros_node, processes, plant_node or ros_context fixture is marked by itself;
+the others say so with @pytest.mark.ros), ``slow`` for ROS-free tests of more than about 10 s.
+``pytest -m "not ros"`` runs the numerical core's tests alone, ``pytest -m "not ros and not slow"``
+the quick ones.
+"""
 
 from __future__ import annotations
 
@@ -16,6 +23,21 @@ REPO = Path(__file__).resolve().parent.parent
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(110, 160)))
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.pop("ROS_LOCALHOST_ONLY", None)
+
+
+ROS_FIXTURES = {"ros_node", "processes", "plant_node", "ros_context"}
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line("markers", "ros: starts ROS 2 nodes or talks over DDS (real processes; minutes)")
+    config.addinivalue_line("markers", "slow: a ROS-free test of more than about 10 s")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark ``ros`` every test that uses a ROS fixture."""
+    for item in items:
+        if ROS_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.ros)
 
 
 @pytest.fixture(scope="session")

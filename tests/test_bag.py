@@ -17,6 +17,8 @@ from packcool_bag.recover import recover
 from packcool_bag.typestore import packcool_typestore
 from packcool_sim.plant import PlantParameters, Stepper, initial_state, sample_coefficients
 
+NAMES, VALUES = PlantParameters().report()
+
 
 def write_bag(path, episodes: int = 2, steps: int = 50, retransmit: bool = True) -> list[float]:
     """A bag as the recorder writes it (PackState with real plant fields); returns each episode's reward."""
@@ -38,7 +40,8 @@ def write_bag(path, episodes: int = 2, steps: int = 50, retransmit: bool = True)
             message = PackState(header=Header(stamp=Time(sec=0, nanosec=0), frame_id="pde"), episode=episode, step=step,
                                 t=step * params.dt, dt=params.dt, x0=0.0, dx=params.dx, u=u.copy(), w=w.copy(),
                                 sigma=sigma, reward=reward, terminated=False, truncated=step == steps, fail_safe=False,
-                                plant="pde", plant_parameters=np.array([0.01, 2.0, -5.0, 0.1]))
+                                plant="pde", parameter_names=list(NAMES),
+                                parameter_values=np.array(VALUES), plant_parameters=np.zeros(0))
             data = store.serialize_cdr(message, "packcool_msgs/msg/PackState")
             writer.write(connection, stamp, data)
             if retransmit and step == 3:
@@ -145,6 +148,7 @@ def test_plot_export_compare(tmp_path):
     assert (tmp_path / "cmp.png").stat().st_size > 10_000
 
 
+@pytest.mark.ros
 def test_play_publishes_the_recorded_states(tmp_path):
     import rclpy
     from packcool_msgs.msg import PackState

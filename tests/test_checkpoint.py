@@ -68,7 +68,7 @@ def test_shipped_checkpoints_are_trained_1m_steps_and_hjbppo_beats_pi_by_3_perce
     """The quality bars on the shipped files: >= 1M training steps each (issue 4); HJBPPO's actor costs
     at least 3% less than PI on ics_public (issue 11; so it beats bang-bang too). Scored here."""
     from packcool_controller.checkpoint import pretrained_path
-    from packcool_controller.evaluate import load_initial_conditions
+    from packcool_controller.initial_conditions import load_initial_conditions
 
     for name in ("ppo", "hjb-vi", "hjbppo"):
         assert load_checkpoint(pretrained_path(name)).steps >= 1_000_000, name

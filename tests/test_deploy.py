@@ -27,7 +27,7 @@ from ros_util import REPO, spin_until
 
 from packcool_controller.checkpoint import PRETRAINED_DIR, CheckpointError, load_checkpoint
 from packcool_controller.policies import POLICY_NAMES, HJBGreedyPolicy, ReportedPlant, make_policy
-from packcool_ros.ros_common import COMMAND_QOS, DIAGNOSTICS_QOS, LATCHED_QOS, STATE_QOS
+from packcool_ros.ros_common import CHECKPOINT_QOS, COMMAND_QOS, DIAGNOSTICS_QOS, STATE_QOS
 from packcool_sim.plant import PlantParameters
 
 LOCKSTEP_SEED, REALTIME_SEED = 12, 11
@@ -340,7 +340,7 @@ def test_controller_answers_each_step_once_and_warns_while_rejecting(ros_node, p
     ros_node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: diagnostics.extend(
         s for s in m.status if namespace in s.name), DIAGNOSTICS_QOS)
     publisher = ros_node.create_publisher(PackState, f"{namespace}/state", STATE_QOS)
-    announcements = ros_node.create_publisher(CheckpointAnnouncement, f"{namespace}/checkpoint", LATCHED_QOS)
+    announcements = ros_node.create_publisher(CheckpointAnnouncement, f"{namespace}/checkpoint", CHECKPOINT_QOS)
     processes.start("controller", controller_command(namespace, "policy:=hjb-vi", "plant.dt:=0.02"))
     # both directions matched (the graph's publisher count can run ahead of this subscription's match,
     # and then the first answers went nowhere: a flake seen once under load)
@@ -370,7 +370,8 @@ def test_controller_answers_each_step_once_and_warns_while_rejecting(ros_node, p
     assert [(c.episode, c.step) for c in commands] == [(0, 0), (0, 1), (0, 1), (0, 2), (1, 0)]
     assert commands[2].sigma == commands[1].sigma
     bad = (state(1, 1, dt=0.0), state(1, 2, plant_parameters=[1.0, 2.0, 3.0]), state(1, 3, u=[0.5] * 2, w=[0.5] * 2),
-           state(1, 4, plant_parameters=[0.01, -2.0, -4.0, 0.1]))
+           state(1, 4, plant_parameters=[0.01, -2.0, -4.0, 0.1]),
+           state(1, 4, parameter_names=["resistance", "heat_capacity"], parameter_values=[2.0]))
     end = time.monotonic() + 2.5
     while time.monotonic() < end:            # keep rejecting for two diagnostic periods
         for message in bad:
@@ -423,6 +424,39 @@ def test_evaluate_refuses_a_checkpoint_of_another_algorithm_in_one_line():
     assert f"is a {checkpoint} checkpoint" in result.stderr and "Traceback" not in result.stderr
 
 
+def test_controller_uses_the_parameters_a_plant_reports_by_name_and_ignores_unknown_ones(ros_node, processes):
+    """Named parameters (any order, one this controller does not know): the policy is built for them, the
+    log says once where they come from, once which are ignored and once how the plant differs."""
+    namespace = "/deploy_named"
+    commands: list[CoolingCommand] = []
+    listener = ros_node.create_subscription(CoolingCommand, f"{namespace}/cooling_command", commands.append,
+                                            COMMAND_QOS)
+    publisher = ros_node.create_publisher(PackState, f"{namespace}/state", STATE_QOS)
+    processes.start("controller", controller_command(namespace, "policy:=hjb-greedy"))
+    assert spin_until(ros_node, lambda: publisher.get_subscription_count() > 0 and listener.get_publisher_count() > 0,
+                      90), processes.log("controller")
+    names = ["coolant_speed", "pump_efficiency", "resistance", "heat_capacity", "inlet_temperature"]
+    values = [1.5, 0.9, 2.0, 2.5, -4.0]
+    step = 0
+    deadline = time.monotonic() + 60
+    while not commands and time.monotonic() < deadline:   # until the controller's reader has matched ours
+        publisher.publish(PackState(episode=0, step=step, dt=0.01, dx=0.01, u=[0.5] * 101, w=[-4.0] * 101,
+                                    plant="named", parameter_names=names, parameter_values=values))
+        spin_until(ros_node, lambda: bool(commands), 0.5)
+    assert commands, processes.log("controller")
+    for step in range(1, 4):
+        publisher.publish(PackState(episode=0, step=step, dt=0.01, dx=0.01, u=[0.5] * 101, w=[-4.0] * 101,
+                                    plant="named", parameter_names=names, parameter_values=values))
+    assert spin_until(ros_node, lambda: commands[-1].step == 3, 20)
+    # coolant resting at the plant's own inlet temperature: B W = 0, so the greedy law does not pump
+    assert all(command.sigma == 0.0 for command in commands)
+    log = processes.log("controller")
+    assert one_line_count(log, "plant parameters as the plant reports them (by name: coolant_speed, resistance, "
+                          "heat_capacity, inlet_temperature)") == 1
+    assert one_line_count(log, "does not know, ignored: pump_efficiency") == 1
+    assert one_line_count(log, "differs from") == 1 and "heat_capacity 2.5 vs 1.0" in log and "Traceback" not in log
+
+
 def test_controller_node_refuses_a_checkpoint_of_another_algorithm(processes):
     process = processes.start("controller", controller_command(
         "/deploy_refuse", "policy:=ppo", f"checkpoint:={PRETRAINED_DIR / 'hjbppo.pt'}"))
@@ -435,10 +469,18 @@ def test_every_policy_runs_in_process_on_other_grids_and_parameters():
     """make_policy for the controlled plant: any nx, dt (sigma dt / dx > 1 too), D, R, U, k; PI takes the
     plant's dt; hjb-greedy's B W uses the plant's U: coolant resting at the plant's inlet temperature
     has B W = 0, so no reason to pump (against the trained U = -5 it pumped, issue 14's sigma = 1)."""
+    named = {"diffusion": 0.02, "resistance": 1.5, "inlet_temperature": -4.0, "heat_rate": 0.12,
+             "heat_offset": 0.3, "heat_capacity": 2.0, "coolant_speed": 1.5}
     for nx, dt in ((21, 0.02), (101, 0.02), (8, 0.01)):
+        positional = ReportedPlant(nx=nx, x0=0.0, dx=1.0 / (nx - 1), dt=dt, name="other",
+                                   positional=(0.02, 1.5, -4.0, 0.12))
         reported = ReportedPlant(nx=nx, x0=0.0, dx=1.0 / (nx - 1), dt=dt, name="other",
-                                 parameters=(0.02, 1.5, -4.0, 0.12))
+                                 parameter_names=tuple(named), parameter_values=tuple(named.values()))
+        assert positional.problem() is None and reported.problem() is None
+        old_style = positional.parameters_for(PlantParameters())
+        assert (old_style.resistance, old_style.inlet_temperature, old_style.heat_capacity) == (1.5, -4.0, 1.0)
         plant = reported.parameters_for(PlantParameters())
+        assert all(getattr(plant, name) == value for name, value in named.items()) and plant.nx == nx
         u, w = np.linspace(-1.0, 2.0, nx)[None], np.full((1, nx), -4.0)
         for name in POLICY_NAMES:
             sigma = make_policy(name, plant, grid=reported.grid)(u, w)

@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from packcool_controller.policies import PIPolicy
+from packcool_controller.classical import PIPolicy
 
 
 def test_evaluation_cli_anchors(data_dir):

@@ -26,9 +26,9 @@ from packcool_bag.cli import main as bag_main
 from packcool_bag.reader import read_episodes
 from packcool_bag.recover import recover
 from packcool_controller.checkpoint import PRETRAINED_DIR
+from packcool_controller.classical import PIPolicy
 from packcool_controller.evaluate import evaluate_policy
-from packcool_controller.policies import PIPolicy
-from packcool_ros.ros_common import COMMAND_SUBSCRIPTION_QOS, DIAGNOSTICS_QOS, LATCHED_QOS, STATE_QOS
+from packcool_ros.ros_common import COMMAND_SUBSCRIPTION_QOS, DIAGNOSTICS_QOS, EPISODE_QOS, STATE_QOS
 from packcool_sim.plant import PlantParameters, sample_coefficients
 
 FLOOD_RATE = 6000.0      # commands per second asked of the flooding process
@@ -106,7 +106,7 @@ def test_launcher_signals_leave_no_node_and_keep_the_record(ros_node, tmp_path, 
 def test_a_run_never_reports_another_runs_episodes(ros_node, tmp_path):
     """30 latched summaries of an orphaned sim on the same namespace: the new run reports only its own."""
     namespace = "/stray"
-    publisher = ros_node.create_publisher(EpisodeSummary, f"{namespace}/episode", LATCHED_QOS)
+    publisher = ros_node.create_publisher(EpisodeSummary, f"{namespace}/episode", EPISODE_QOS)
     for episode in range(30):
         publisher.publish(EpisodeSummary(episode=episode, steps=1000, cumulative_reward=-1.0, run_id="orphan"))
     result = subprocess.run([sys.executable, "run_system.py", "--policy", "pi", "--episodes", "1", "--no-record",
@@ -134,7 +134,7 @@ def test_a_flood_changes_nothing_and_is_counted_exactly(ros_node, processes, tmp
                            for s in message.status if s.name == f"{namespace}/sim")
 
     subscriptions = [ros_node.create_subscription(EpisodeSummary, f"{namespace}/episode", summaries.append,
-                                                  LATCHED_QOS),
+                                                  EPISODE_QOS),
                      ros_node.create_subscription(PackState, f"{namespace}/state", states.append, STATE_QOS),
                      ros_node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, DIAGNOSTICS_QOS)]
     bag = tmp_path / "bag"
@@ -386,6 +386,7 @@ def test_run_system_works_with_any_python3_and_says_what_to_run_without_set_up(t
 
 @pytest.mark.parametrize("parameters", [["-p", "plant.nx:=abc"], ["-p", "fail_safe_sigma:=3.0"], ["-p", "mode:=fast"],
                                         ["--params-file", "MALFORMED"]])
+@pytest.mark.ros
 def test_a_node_refuses_bad_parameters_with_one_line(tmp_path, parameters):
     malformed = tmp_path / "malformed.yaml"
     malformed.write_text("/**:\n  ros__parameters:\n    plant: [1, 2\n")

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from packcool_controller.checkpoint import load_for_policy, pretrained_path
-from packcool_controller.evaluate import evaluate_policy, load_initial_conditions
+from packcool_controller.evaluate import evaluate_policy
+from packcool_controller.initial_conditions import load_initial_conditions
 from packcool_controller.policies import make_policy
 from packcool_sim.plant import PlantParameters
 

@@ -5,13 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from torch import nn
 
 from packcool_controller.checkpoint import load_checkpoint
-from packcool_controller.evaluate import evaluate_policy, load_initial_conditions
+from packcool_controller.evaluate import evaluate_policy
+from packcool_controller.greedy import greedy_sigma, switching_function
+from packcool_controller.initial_conditions import load_initial_conditions
 from packcool_controller.mlp_math import FlatMLP
 from packcool_controller.networks import Actor, Critic
-from packcool_controller.policies import ActorPolicy, greedy_sigma, switching_function
+from packcool_controller.policies import ActorPolicy
 from packcool_sim.plant import PlantParameters
 from packcool_trainer.config import TrainConfig
 from packcool_trainer.hjb import HJBLoss, greedy_actions, physics_terms
@@ -169,13 +170,14 @@ def test_hjb_losses_hand_computed_for_a_linear_critic():
     assert float(losses["total"]) == pytest.approx(residual**2 + anchor_value**2 + np.sum(g**2), rel=1e-12)
 
 
-class Linear(nn.Module):
-    def __init__(self, weights: torch.Tensor) -> None:
-        super().__init__()
-        self.weights = weights
-
-    def forward(self, s: torch.Tensor) -> torch.Tensor:
-        return (s * self.weights).sum(dim=-1)
+def linear_critic(weights: torch.Tensor) -> Critic:
+    """V(s) = weights . s: a critic with no hidden layer and no normalisation."""
+    dimension = len(weights)
+    critic = Critic(dimension, [], torch.zeros(dimension, dtype=torch.float64), torch.ones(dimension, dtype=torch.float64))
+    with torch.no_grad():
+        critic.body[0].weight.copy_(weights[None])
+        critic.body[0].bias.zero_()
+    return critic
 
 
 def test_greedy_controller_sign_on_constructed_case():
@@ -184,16 +186,16 @@ def test_greedy_controller_sign_on_constructed_case():
     u = np.ones(nx)
     w = params.inlet_temperature + 6.0 * params.x          # coolant warms along the pipe: B W > 0
     observation = torch.tensor(np.concatenate([u, w])[None], dtype=torch.float64)
-    prefers_cold = Linear(torch.cat([torch.zeros(nx), -torch.ones(nx)]).double())   # dV/dw < 0
-    prefers_warm = Linear(torch.cat([torch.zeros(nx), torch.ones(nx)]).double())    # dV/dw > 0
+    prefers_cold = linear_critic(torch.cat([torch.zeros(nx), -torch.ones(nx)]).double())   # dV/dw < 0
+    prefers_warm = linear_critic(torch.cat([torch.zeros(nx), torch.ones(nx)]).double())    # dV/dw > 0
     _, switch = switching_function(prefers_cold, observation, params)
-    assert float(switch.detach()) == pytest.approx(-np.sum(np.diff(np.concatenate([[params.inlet_temperature], w]))) / params.dx)
+    assert float(switch) == pytest.approx(-np.sum(np.diff(np.concatenate([[params.inlet_temperature], w]))) / params.dx)
     assert float(greedy_sigma(prefers_cold, observation, params)) == 1.0   # flush the warm coolant out
     assert float(greedy_sigma(prefers_warm, observation, params)) == 0.0
-    for weights, action in ((-1.0, 1.0), (1.0, -1.0)):      # the trainer's closed-form greedy law agrees
-        critic = Critic(2 * nx, [], torch.zeros(2 * nx, dtype=torch.float64), torch.ones(2 * nx, dtype=torch.float64))
-        with torch.no_grad():
-            critic.body[0].weight.copy_(torch.cat([torch.zeros(nx), torch.full((nx,), weights)]).double()[None])
+    faster = params.replace(coolant_speed=0.5)                              # B W scales with the coolant speed
+    assert float(switching_function(prefers_cold, observation, faster)[1]) == pytest.approx(0.5 * float(switch))
+    for weights, action in ((-1.0, 1.0), (1.0, -1.0)):      # the trainer's greedy actions are the same law
+        critic = linear_critic(torch.cat([torch.zeros(nx), torch.full((nx,), weights)]).double())
         assert float(greedy_actions(FlatMLP(critic), observation, params)[1]) == action
 
 

@@ -8,11 +8,14 @@ import numpy as np
 import pytest
 
 from packcool_controller import evaluate, optimal
-from packcool_controller.evaluate import evaluate_policy, load_initial_conditions
+from packcool_controller.classical import PIPolicy
+from packcool_controller.evaluate import evaluate_policy
+from packcool_controller.initial_conditions import load_initial_conditions
 from packcool_controller.mpc import MPCPolicy
-from packcool_controller.optimal import OptimalOptions, optimal_control, rollout
-from packcool_controller.policies import PIPolicy, make_policy
-from packcool_sim.plant import PlantParameters, initial_state
+from packcool_controller.optimal import OptimalOptions, optimal_control
+from packcool_controller.options import ControllerOptions
+from packcool_controller.policies import make_policy
+from packcool_sim.plant import PlantParameters, initial_state, rollout
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +52,8 @@ def test_adjoint_gradient_matches_finite_differences(public_ics, inlet):
 def test_rollout_cost_is_minus_the_evaluated_reward(public_ics):
     params = PlantParameters(episode_steps=200)
     u0, w0 = initial_state(public_ics[:3], params)
-    scored = evaluate_policy(make_policy("constant", params, constant_sigma=0.3), public_ics[:3], params)
+    constant = make_policy("constant", params, options=ControllerOptions(constant_sigma=0.3))
+    scored = evaluate_policy(constant, public_ics[:3], params)
     np.testing.assert_allclose(-rollout(u0, w0, np.full((3, 200), 0.3), params, gradient=False).cost,
                                scored.per_ic, rtol=1e-12)
 
@@ -80,7 +84,11 @@ def test_mpc_rejects_bad_options():
     for options, fragment in [({"horizon": 0}, "horizon"), ({"replan_interval": 300}, "must not exceed"),
                               ({"iterations": 2.5}, "iterations"), ({"initial_sigma": 2.0}, "initial_sigma")]:
         with pytest.raises(ValueError, match=fragment):
-            make_policy("mpc", params, mpc_options=options)
+            MPCPolicy(params, **options)
+    for options, fragment in [({"mpc_horizon": 0}, "mpc_horizon"), ({"mpc_replan_interval": 300}, "must not exceed"),
+                              ({"mpc_iterations": 2.5}, "mpc_iterations"), ({"constant_sigma": 2.0}, "constant_sigma")]:
+        with pytest.raises(ValueError, match=fragment):
+            ControllerOptions(**options)
 
 
 def bad_ics_files(tmp_path):
@@ -136,3 +144,27 @@ def test_costate_path_is_the_gradient_of_the_cost_to_go(public_ics):
     tail = rollout(whole.u[:, t], whole.w[:, t], sigma[:, t:], params, discount)
     np.testing.assert_allclose(whole.costates[:, t] / discount**t, tail.costate, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(whole.costate, rollout(u0, w0, sigma, params, discount).costate, rtol=1e-12)
+
+
+@pytest.mark.parametrize("heat,inlet", [("exp", "exact"), ("linear", "reference")])
+def test_adjoint_gradient_matches_finite_differences_for_a_family_member(public_ics, heat, inlet):
+    """Every physical parameter away from its default: a parameter forgotten in the adjoint fails here."""
+    from test_plant import FAMILY_MEMBER
+
+    params = PlantParameters(**FAMILY_MEMBER, heat_generation=heat, inlet=inlet)
+    u0, w0 = initial_state(public_ics[:2], params)
+    w0 = w0 + np.linspace(0.0, 2.0, params.nx)
+    sigma = np.random.default_rng(1).uniform(0.2, 0.8, (2, 30))
+
+    def cost(s=sigma, u=u0, w=w0):
+        return rollout(u, w, s, params, 0.99, gradient=False).cost
+
+    exact = rollout(u0, w0, sigma, params, discount=0.99)
+    for step in (0, 11, 29):
+        numeric = central_difference(lambda s: cost(s=s), sigma, (slice(None), step))
+        np.testing.assert_allclose(exact.grad_sigma[:, step], numeric, rtol=1e-5, atol=1e-7)
+    for node in (0, 20, 40):
+        numeric_u = central_difference(lambda u: cost(u=u), u0, (slice(None), node))
+        numeric_w = central_difference(lambda w: cost(w=w), w0, (slice(None), node))
+        np.testing.assert_allclose(exact.costate[:, node], numeric_u, rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(exact.costate[:, params.nx + node], numeric_w, rtol=1e-5, atol=1e-7)

@@ -14,7 +14,6 @@ from packcool_sim.plant import (
     initial_state,
     laplacian,
     reward,
-    transition,
 )
 
 # Documented difference between the exact inlet (default) and the authors' inlet row over 300 steps,
@@ -143,7 +142,7 @@ def test_blow_up_terminates_with_finite_reward():
     stepper = Stepper(params)
     u, w = initial_state(np.full((1, 10), 2.0), params)
     for _ in range(400):
-        result = transition(stepper, u, w, np.zeros(1))
+        result = stepper.advance(u, w, np.zeros(1))
         u, w = result.u, result.w
         assert np.all(np.isfinite(result.u)) and np.all(np.isfinite(result.reward))
         if result.terminated[0]:
@@ -213,3 +212,67 @@ def test_config_loader(tmp_path):
         load_plant(bad)
     with pytest.raises(ConfigError, match="not found"):
         load_plant(tmp_path / "missing.yaml")
+
+
+# Every physical parameter away from its default (the plant family's members differ in all of them), so
+# that a parameter forgotten in the stepper, the dynamics or the adjoint fails the tests below.
+FAMILY_MEMBER = dict(nx=41, dt=0.004, diffusion=0.023, resistance=1.3, inlet_temperature=-3.2, heat_rate=0.17,
+                     heat_offset=0.4, heat_capacity=2.5, coolant_speed=3.0)
+
+
+def test_family_member_changes_every_reported_parameter():
+    member = PlantParameters(**FAMILY_MEMBER)
+    defaults = PlantParameters()
+    numeric = [name for name in PlantParameters.reported_names() if name not in ("heat_generation", "inlet")]
+    assert all(getattr(member, name) != getattr(defaults, name) for name in numeric)
+
+
+@pytest.mark.parametrize("heat", ["exp", "linear"])
+def test_dynamics_is_the_stepper_limit_for_a_family_member(heat):
+    params = PlantParameters(**(FAMILY_MEMBER | {"dt": 1e-6}), heat_generation=heat)
+    u, w = initial_state(np.array([0.5, 1.0, -0.5]), params)
+    w = w + 2.0 * params.x
+    for sigma in (0.0, 0.7):
+        u_next, w_next, _ = Stepper(params).step(u, w, sigma)
+        u_dot, w_dot = dynamics(u, w, sigma, params)
+        assert np.allclose((u_next - u) / params.dt, u_dot, rtol=1e-3, atol=1e-3)
+        assert np.allclose((w_next[1:] - w[1:]) / params.dt, w_dot[1:], rtol=1e-3, atol=1e-3)
+    # the parameters do enter: the default plant's dynamics differ at this state
+    assert not np.allclose(dynamics(u, w, 0.7, PlantParameters(nx=41))[0], u_dot, atol=1e-2)
+
+
+def test_lumped_plant_and_the_pde_share_the_family_record():
+    from packcool_sim.lumped import LumpedPack, LumpedParameters
+
+    params = PlantParameters(**FAMILY_MEMBER)
+    pack = LumpedPack(params, LumpedParameters(cells=6, conductance=0.0))
+    u, w = np.full((1, 6), 0.3), np.full((1, 6), -1.0)
+    state = np.stack([u, w], axis=1).reshape(-1)
+    rates = pack._rates(state, np.array([0.5]), 1).reshape(2, 6)
+    heat = params.heat_offset + np.exp(params.heat_rate * 0.3)
+    assert np.allclose(rates[0], (heat + (-1.0 - 0.3) / params.resistance) / params.heat_capacity)
+    assert np.isclose(rates[1, 0], params.coolant_speed * 0.5 * 6 * (params.inlet_temperature + 1.0)
+                      + (0.3 + 1.0) / params.resistance)
+
+
+def test_stepper_limit_counts_the_coolant_speed():
+    with pytest.raises(PlantConfigError, match="sigma dt / dx"):
+        PlantParameters(nx=101, dt=0.006, coolant_speed=2.0)
+    described = PlantParameters(nx=101, dt=0.006, coolant_speed=2.0, stepper_limit=False)
+    assert described.substeps == 2 and PlantParameters().substeps == 1
+
+
+def test_reported_parameters_round_trip_by_name():
+    member = PlantParameters(**FAMILY_MEMBER, heat_generation="linear", inlet="reference")
+    names, values = member.report()
+    assert set(names) == {"diffusion", "resistance", "inlet_temperature", "heat_generation", "heat_rate",
+                          "heat_offset", "heat_capacity", "coolant_speed", "inlet"}
+    rebuilt, unknown = PlantParameters().replace(nx=41, dt=0.004).with_report(names, values)
+    assert rebuilt == member and unknown == ()
+    shuffled = list(zip(names, values))[::-1] + [("pump_efficiency", 0.9)]
+    rebuilt, unknown = PlantParameters(nx=41, dt=0.004).with_report([n for n, _ in shuffled], [v for _, v in shuffled])
+    assert rebuilt == member and unknown == ("pump_efficiency",)
+    with pytest.raises(PlantConfigError, match="heat_generation"):
+        PlantParameters().with_report(["heat_generation"], [7.0])
+    with pytest.raises(PlantConfigError, match="resistance"):
+        PlantParameters().with_report(["resistance"], [-1.0])

@@ -8,11 +8,15 @@ import dataclasses
 import numpy as np
 import pytest
 
-from packcool_controller.evaluate import evaluate_policy, load_initial_conditions
+from packcool_controller.evaluate import evaluate_policy
+from packcool_controller.initial_conditions import load_initial_conditions
+from packcool_controller.options import ControllerOptions
 from packcool_controller.policies import make_policy
 from packcool_sim.lumped import LumpedPack
 from packcool_sim.plant import PlantParameters, Stepper, Transition, finish_transition
 from packcool_sim.vector_env import PackCoolingVectorEnv
+
+OFF = ControllerOptions(constant_sigma=0.0)
 
 
 class ExplicitPack:
@@ -58,14 +62,14 @@ def test_a_user_plant_runs_in_the_vector_env_and_evaluation(data_dir):
     assert np.allclose(reward, -PARAMS.dx * np.sum(env.u ** 2, axis=1)) and not terminated.any()
     coefficients = load_initial_conditions(data_dir / "ics_public.npz")[:5, :4]
     pi = evaluate_policy(make_policy("pi", PARAMS), coefficients, PARAMS, plant=plant)
-    off = evaluate_policy(make_policy("constant", PARAMS, constant_sigma=0.0), coefficients, PARAMS, plant=plant)
+    off = evaluate_policy(make_policy("constant", PARAMS, options=OFF), coefficients, PARAMS, plant=plant)
     assert pi.bounded.all() and pi.mean > off.mean
 
 
 def test_blow_up_ends_the_episode_with_a_finite_state_and_max_abs_temperature(data_dir):
     runaway = ExplicitPack(dataclasses.replace(PARAMS, heat_rate=1.0), heat_gain=50.0)
     coefficients = load_initial_conditions(data_dir / "ics_public.npz")[:3, :4]
-    result = evaluate_policy(make_policy("constant", PARAMS, constant_sigma=0.0), coefficients, PARAMS, plant=runaway)
+    result = evaluate_policy(make_policy("constant", PARAMS, options=OFF), coefficients, PARAMS, plant=runaway)
     assert not result.bounded.any() and np.all(np.isfinite(result.per_ic))
     assert np.all(result.max_abs_temperature > 10.0)
     transition = finish_transition(np.array([[np.nan, 1.0]]), np.array([[0.0, 2e3]]), np.array([True]), 0.5, 1000.0)

@@ -16,9 +16,9 @@ from packcool_msgs.msg import CoolingCommand, EpisodeSummary, PackState
 from ros_util import REPO, node_command, spin_until
 
 from packcool_bag.reader import read_episodes
+from packcool_controller.classical import PIPolicy
 from packcool_controller.evaluate import evaluate_policy
-from packcool_controller.policies import PIPolicy
-from packcool_ros.ros_common import COMMAND_QOS, DIAGNOSTICS_QOS, LATCHED_QOS, STATE_QOS
+from packcool_ros.ros_common import COMMAND_QOS, DIAGNOSTICS_QOS, EPISODE_QOS, STATE_QOS
 from packcool_sim.plant import PlantParameters, sample_coefficients
 
 
@@ -31,7 +31,7 @@ class Listener:
         self.diagnostics: list = []
         self.subscriptions = [
             node.create_subscription(PackState, f"{namespace}/state", self.states.append, STATE_QOS),
-            node.create_subscription(EpisodeSummary, f"{namespace}/episode", self.summaries.append, LATCHED_QOS),
+            node.create_subscription(EpisodeSummary, f"{namespace}/episode", self.summaries.append, EPISODE_QOS),
             node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: self.diagnostics.extend(m.status),
                                      DIAGNOSTICS_QOS),
         ]
@@ -48,6 +48,7 @@ class Listener:
         return None
 
 
+@pytest.mark.ros
 def test_run_system_episode_matches_in_process_evaluation(tmp_path):
     result = subprocess.run([sys.executable, "run_system.py", "--policy", "pi", "--episodes", "2", "--seed", "3",
                              "--out", str(tmp_path), "--timeout", "120"], cwd=REPO, capture_output=True, text=True,
@@ -86,6 +87,7 @@ def test_run_system_episode_matches_in_process_evaluation(tmp_path):
         assert np.allclose(episode.recomputed_reward, episode.reward, rtol=1e-12)
 
 
+@pytest.mark.ros
 def test_malformed_config_exits_2_with_one_line(tmp_path):
     config = tmp_path / "config"
     config.mkdir()
@@ -275,6 +277,7 @@ def test_several_sims_side_by_side_and_trainer_sees_every_transition_once(ros_no
         listener.close()
 
 
+@pytest.mark.ros
 @pytest.mark.parametrize("policy", ["hjb-greedy", "pi"])
 def test_controller_keeps_the_lumped_plant_bounded_where_no_cooling_runs_away(tmp_path, policy):
     """The unchanged controller node on the 8-cell lumped plant (resampled to its 101-node grid), 20 s."""

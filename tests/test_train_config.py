@@ -114,6 +114,7 @@ def test_ppo_ratio_is_one_at_the_old_parameters_on_the_first_minibatch():
     torch.testing.assert_close(ratio, torch.ones_like(ratio), rtol=0, atol=1e-5)
 
 
+@pytest.mark.ros
 def test_every_option_is_a_trainer_node_parameter_and_reaches_its_config(tmp_path):
     """The node declares one parameter per TrainConfig field (n_envs = the number of simulators)."""
     values = changed_values()

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from packcool_controller.evaluate import evaluate_policy, validation_coefficients
+from packcool_controller.evaluate import evaluate_policy
+from packcool_controller.initial_conditions import validation_coefficients
 from packcool_controller.policies import ActorPolicy, HJBGreedyPolicy, make_policy
 from packcool_sim.plant import PlantParameters, sample_coefficients
 from packcool_trainer.config import TrainConfig

@@ -8,9 +8,12 @@ import json
 import subprocess
 import sys
 
+import pytest
 from ros_util import REPO
 
 from packcool_controller.checkpoint import load_checkpoint
+
+pytestmark = pytest.mark.ros
 
 
 def run_system(*arguments: str, timeout: float = 400.0) -> subprocess.CompletedProcess:

@@ -29,13 +29,15 @@ from rosgraph_msgs.msg import Clock
 
 from packcool_bag.typestore import packcool_typestore
 from packcool_ros.ros_common import (
+    CHECKPOINT_QOS,
     CLOCK_QOS,
     COMMAND_QOS,
-    COMMAND_SUBSCRIPTION_QOS,
     DIAGNOSTICS_QOS,
-    LATCHED_QOS,
+    EPISODE_QOS,
     NODE_OPTIONS,
+    RECORDING_QOS,
     STATE_QOS,
+    TRAINING_STATS_QOS,
     NodeConfigError,
     declare,
     drain,
@@ -46,9 +48,9 @@ from packcool_ros.ros_common import (
 TOPICS = {
     "state": (PackState, "packcool_msgs/msg/PackState", STATE_QOS),
     "cooling_command": (CoolingCommand, "packcool_msgs/msg/CoolingCommand", COMMAND_QOS),
-    "episode": (EpisodeSummary, "packcool_msgs/msg/EpisodeSummary", LATCHED_QOS),
-    "training_stats": (TrainingStats, "packcool_msgs/msg/TrainingStats", STATE_QOS),
-    "checkpoint": (CheckpointAnnouncement, "packcool_msgs/msg/CheckpointAnnouncement", LATCHED_QOS),
+    "episode": (EpisodeSummary, "packcool_msgs/msg/EpisodeSummary", EPISODE_QOS),
+    "training_stats": (TrainingStats, "packcool_msgs/msg/TrainingStats", TRAINING_STATS_QOS),
+    "checkpoint": (CheckpointAnnouncement, "packcool_msgs/msg/CheckpointAnnouncement", CHECKPOINT_QOS),
     "/diagnostics": (DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", DIAGNOSTICS_QOS),
     "/clock": (Clock, "rosgraph_msgs/msg/Clock", CLOCK_QOS),
 }
@@ -98,10 +100,8 @@ class RecorderNode(Node):
             connection = self.writer.add_connection(topic, type_name, typestore=typestore,
                                                     offered_qos_profiles=[bag_qos(qos)])
             self.counts[topic] = 0
-            # keep all on the step-rate topics: flow control, never a bounded history, decides what waits
-            subscription_qos = COMMAND_SUBSCRIPTION_QOS if qos is STATE_QOS else qos
             write = self._writer_for(connection, topic)
-            subscription = self.create_subscription(message_class, name, write, subscription_qos, raw=True)
+            subscription = self.create_subscription(message_class, name, write, RECORDING_QOS[name], raw=True)
             self.drains[topic] = subscription
         self.create_timer(self.flush_interval, self.flush)
         self.closed = False

@@ -16,7 +16,7 @@ from typing import Any
 
 import torch
 
-from packcool_controller.names import ALGORITHMS
+from packcool_controller.names import CHECKPOINT_ALGORITHMS
 from packcool_controller.networks import Actor, Critic
 from packcool_sim.plant import PlantConfigError, PlantParameters
 
@@ -25,12 +25,13 @@ VERSION = 1
 PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
 # The checkpoint algorithms each learned policy runs. An actor policy runs its own algorithm's
 # networks only (an hjbppo file must not score as ppo). hjb-greedy needs only a critic, so it takes
-# any: its shipped one (pretrained/hjb-greedy.pt, an hjb-vi file without an actor) is the critic
+# any: its shipped one (pretrained/hjb-greedy.pt, algorithm hjb-greedy, no actor) is the critic
 # packcool_trainer.greedy_dagger fits to the switching function; the HJB-trained critics of hjbppo
 # and hjb-vi run too, and a ppo critic (fitted to returns) is accepted, but both make a poor
-# switching function (docs/optimal-control.md).
+# switching function (docs/optimal-control.md). hjb-greedy files written before that label existed
+# say hjb-vi.
 POLICY_ALGORITHMS: dict[str, tuple[str, ...]] = {"hjbppo": ("hjbppo",), "ppo": ("ppo",), "hjb-vi": ("hjb-vi",),
-                                                 "hjb-greedy": ("hjbppo", "hjb-vi", "ppo")}
+                                                 "hjb-greedy": ("hjb-greedy", "hjbppo", "hjb-vi", "ppo")}
 
 
 class CheckpointError(RuntimeError):
@@ -58,8 +59,8 @@ def save_checkpoint(path: str | Path, *, algorithm: str, plant: PlantParameters,
                     actor: Actor | None, steps: int, seed: int, action_std: float, reward_scale: float,
                     extra: dict[str, Any] | None = None) -> Path:
     """Write atomically: a crash mid-write leaves the previous file intact."""
-    if algorithm not in ALGORITHMS:
-        raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {algorithm!r}")
+    if algorithm not in CHECKPOINT_ALGORITHMS:
+        raise ValueError(f"algorithm must be one of {CHECKPOINT_ALGORITHMS}, got {algorithm!r}")
     payload = {
         "format": FORMAT,
         "version": VERSION,
@@ -116,7 +117,7 @@ def load_checkpoint(path: str | Path, expect_algorithm: str | tuple[str, ...] | 
     _require(isinstance(payload, dict) and payload.get("format") == FORMAT, path, "not a packcool checkpoint")
     _require(payload.get("version") == VERSION, path, f"checkpoint version {payload.get('version')} is not {VERSION}")
     algorithm = payload.get("algorithm")
-    _require(algorithm in ALGORITHMS, path, f"unknown algorithm {algorithm!r}")
+    _require(algorithm in CHECKPOINT_ALGORITHMS, path, f"unknown algorithm {algorithm!r}")
     if expect_algorithm is not None:
         expected = (expect_algorithm,) if isinstance(expect_algorithm, str) else tuple(expect_algorithm)
         _require(algorithm in expected, path, f"is a {algorithm} checkpoint, expected {' or '.join(expected)}")

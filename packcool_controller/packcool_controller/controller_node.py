@@ -2,9 +2,10 @@
 
 Subscribes ``state``, publishes ``cooling_command`` and ``/diagnostics``; listens on ``checkpoint``
 (CheckpointAnnouncement) to hot-reload a learned policy. The policy is built for the plant the
-states describe (grid, dt, [D, R, U, k]) and rebuilt when that changes; its own grid and
-parameters come from its checkpoint. The plant.* parameters (plant.yaml, optional) supply only
-what states do not carry (heat_generation, inlet) and are checked against the states. Malformed
+states describe (grid, dt and the parameters the plant reports by name) and rebuilt when that
+changes; its own grid and parameters come from its checkpoint. The plant.* parameters
+(plant.yaml, optional) supply only what states do not carry and are checked against the states;
+a reported parameter this controller does not know is ignored with one warning. Malformed
 states (wrong size, NaN, no dt) are rejected with a diagnostic and no command. Each state gets one
 decision: a retransmit of the state just answered gets the same command again (the plant re-sends
 because it did not hear it: at start-up, discovery matches the two directions at different times),
@@ -26,14 +27,17 @@ from packcool_msgs.msg import CheckpointAnnouncement, CoolingCommand, PackState
 from rclpy.node import Node
 
 from packcool_controller.checkpoint import POLICY_ALGORITHMS, CheckpointError, load_for_policy
-from packcool_controller.policies import POLICY_NAMES, Policy, ReportedPlant, make_policy, mismatch_warning
+from packcool_controller.classical import Policy
+from packcool_controller.names import POLICY_NAMES
+from packcool_controller.policies import ReportedPlant, make_policy, mismatch_warning
+from packcool_controller.ros_options import declare_controller_options
 from packcool_ros.ros_common import (
+    CHECKPOINT_QOS,
     COMMAND_QOS,
     DIAGNOSTIC_ERROR,
     DIAGNOSTIC_OK,
     DIAGNOSTIC_WARN,
     DIAGNOSTICS_QOS,
-    LATCHED_QOS,
     NODE_OPTIONS,
     STATE_QOS,
     NodeConfigError,
@@ -55,14 +59,7 @@ class ControllerNode(Node):
         self.configured = declare_plant_parameters(self, stepper_limit=False)
         self.policy_name = declare(self, "policy", "hjbppo", f"one of {', '.join(POLICY_NAMES)}")
         self.checkpoint_path = declare(self, "checkpoint", "", "checkpoint file; empty = the shipped one")
-        self.constant_sigma = declare(self, "constant_sigma", 0.18, "sigma of the constant policy", (0.0, 1.0))
-        self.kp = declare(self, "kp", 1.0, "PI proportional gain", (-1e6, 1e6))
-        self.ki = declare(self, "ki", 10.0, "PI integral gain", (-1e6, 1e6))
-        self.mpc_options = {"horizon": declare(self, "mpc_horizon", 200, "mpc: steps planned ahead", (1, 100000)),
-                            "replan_interval": declare(self, "mpc_replan_interval", 10, "mpc: steps between re-plans",
-                                                       (1, 100000)),
-                            "iterations": declare(self, "mpc_iterations", 30, "mpc: L-BFGS-B iterations per re-plan",
-                                                  (1, 100000))}
+        self.options = declare_controller_options(self)
         if self.policy_name not in POLICY_NAMES:
             raise NodeConfigError(f"parameter policy must be one of {POLICY_NAMES}, got {self.policy_name!r}")
         self.loaded = None
@@ -92,7 +89,7 @@ class ControllerNode(Node):
             state_topic = f"{self.get_namespace().rstrip('/')}/state (once its commands are heard)"
         else:
             state_topic = self.create_subscription(PackState, "state", self.on_state, STATE_QOS).topic_name
-        self.create_subscription(CheckpointAnnouncement, "checkpoint", self.on_checkpoint, LATCHED_QOS)
+        self.create_subscription(CheckpointAnnouncement, "checkpoint", self.on_checkpoint, CHECKPOINT_QOS)
         self.latencies: deque[float] = deque(maxlen=2000)
         self.answered = 0
         self.rejected = 0
@@ -125,8 +122,7 @@ class ControllerNode(Node):
             self.create_subscription(PackState, "state", self.on_state, STATE_QOS)
 
     def _build(self, plant: PlantParameters, grid: np.ndarray | None) -> Policy:
-        return make_policy(self.policy_name, plant, self.loaded, grid=grid, constant_sigma=self.constant_sigma,
-                           kp=self.kp, ki=self.ki, mpc_options=self.mpc_options)
+        return make_policy(self.policy_name, plant, self.loaded, grid=grid, options=self.options)
 
     def _adopt(self, plant: ReportedPlant) -> str | None:
         """Rebuild the policy for a plant seen for the first time; the reason if its description is invalid."""
@@ -135,6 +131,10 @@ class ControllerNode(Node):
         except (PlantConfigError, ValueError) as error:
             return f"plant description: {error}"
         self.plant = plant
+        self.get_logger().info(f"plant '{plant.name}': {plant.source_note()}")
+        if plant.unknown_parameters:
+            self.get_logger().warn(f"plant '{plant.name}' reports parameters this controller does not know, "
+                                   f"ignored: {', '.join(plant.unknown_parameters)}")
         warning = mismatch_warning(self.policy, plant, self.configured)
         self.plant_note = "matches the checkpoint and plant.*" if warning is None else "differs (see the log)"
         if warning is not None:
@@ -166,7 +166,9 @@ class ControllerNode(Node):
         if not (np.all(np.isfinite(u)) and np.all(np.isfinite(w))):
             return self._reject("state contains NaN or inf")
         plant = ReportedPlant(nx=u.size, x0=message.x0, dx=message.dx, dt=message.dt, name=message.plant,
-                              parameters=tuple(message.plant_parameters))
+                              parameter_names=tuple(message.parameter_names),
+                              parameter_values=tuple(message.parameter_values),
+                              positional=tuple(message.plant_parameters))
         if plant != self.plant:
             problem = plant.problem() or self._adopt(plant)
             if problem is not None:

@@ -16,14 +16,17 @@ import json
 import sys
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from packcool_controller.checkpoint import CheckpointError
-from packcool_controller.policies import POLICY_NAMES, Policy, make_policy
+from packcool_controller.classical import Policy
+from packcool_controller.initial_conditions import load_initial_conditions
+from packcool_controller.names import POLICY_NAMES
+from packcool_controller.options import ControllerOptions
+from packcool_controller.policies import make_policy
 from packcool_sim.config import ConfigError, load_plant
-from packcool_sim.plant import Plant, PlantParameters, sample_coefficients
+from packcool_sim.plant import Plant, PlantParameters
 from packcool_sim.vector_env import PackCoolingVectorEnv
 
 
@@ -45,35 +48,6 @@ class Evaluation:
     @property
     def std(self) -> float:
         return float(np.std(self.per_ic))
-
-
-VALIDATION_SEED = 999   # held-out random ICs for model selection; the IC files are for scoring only
-
-
-def validation_coefficients(params: PlantParameters, count: int = 20) -> np.ndarray:
-    """``count`` random ICs from the training distribution, drawn with VALIDATION_SEED (never trained on:
-    training draws its ICs from the run's seed)."""
-    return sample_coefficients(np.random.default_rng(VALIDATION_SEED), params, count)
-
-
-def load_initial_conditions(path: str | Path) -> np.ndarray:
-    """Fourier coefficients C of shape (N, modes) from an .npz with key 'C'."""
-    path = Path(path)
-    try:
-        data = np.load(path)
-    except FileNotFoundError:
-        raise ValueError(f"{path}: initial-condition file not found") from None
-    except (OSError, EOFError, ValueError) as error:    # numpy says ValueError ("pickled data") for garbage
-        raise ValueError(f"{path}: not a readable .npz file: {str(error).splitlines()[0][:120]}") from None
-    if not isinstance(data, np.lib.npyio.NpzFile):
-        raise ValueError(f"{path}: not an .npz archive (expected key 'C' with the Fourier coefficients)")
-    with data:
-        if "C" not in data:
-            raise ValueError(f"{path}: no key 'C' (Fourier coefficients) in the file")
-        coefficients = np.asarray(data["C"], dtype=np.float64)
-    if coefficients.ndim != 2 or not np.all(np.isfinite(coefficients)):
-        raise ValueError(f"{path}: 'C' must be a finite (N, modes) array, got shape {coefficients.shape}")
-    return coefficients
 
 
 def evaluate_policy(policy: Policy, coefficients: np.ndarray, params: PlantParameters,
@@ -116,12 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoint", help="checkpoint file (default: the shipped one for learned policies)")
     parser.add_argument("--ics", required=True, help=".npz with key C of shape (N, modes)")
     parser.add_argument("--config", help="plant file or config folder (default config/plant.yaml)")
-    parser.add_argument("--sigma", type=float, default=0.18, help="sigma of the constant policy")
-    parser.add_argument("--kp", type=float, default=1.0)
-    parser.add_argument("--ki", type=float, default=10.0)
-    parser.add_argument("--horizon", type=int, default=200, help="mpc: steps planned ahead")
-    parser.add_argument("--replan-interval", type=int, default=10, help="mpc: steps between re-plans")
-    parser.add_argument("--mpc-iterations", type=int, default=30, help="mpc: L-BFGS-B iterations per re-plan")
+    ControllerOptions.add_arguments(parser)
     optimum = parser.add_mutually_exclusive_group()
     optimum.add_argument("--optimal", action="store_true", help="compute (or read cached) the optimum: adds the gap")
     optimum.add_argument("--optimal-file", help="the --json output of packcool_controller.optimal: adds the gap")
@@ -131,10 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         params = load_plant(args.config)
         coefficients = load_initial_conditions(args.ics)
         optimal = optimal_rewards(args, coefficients, params)
-        mpc_options = {"horizon": args.horizon, "replan_interval": args.replan_interval,
-                       "iterations": args.mpc_iterations}
-        policy = make_policy(args.policy, params, args.checkpoint, constant_sigma=args.sigma, kp=args.kp, ki=args.ki,
-                             mpc_options=mpc_options)
+        policy = make_policy(args.policy, params, args.checkpoint, options=ControllerOptions.from_arguments(args))
         start = time.perf_counter()
         result = evaluate_policy(policy, coefficients, params)
         seconds = time.perf_counter() - start

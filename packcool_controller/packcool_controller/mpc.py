@@ -13,14 +13,14 @@ another plant (robustness runs, the controller node's plant.* parameters) it pla
 
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
 
-from packcool_controller.optimal import optimise_schedule, rollout
-from packcool_controller.policies import PIPolicy
-from packcool_sim.plant import PlantParameters, Stepper, initial_state
+from packcool_controller.classical import PIPolicy, closed_loop
+from packcool_controller.optimal import optimise_schedule
+from packcool_controller.options import DEFAULT_OPTIONS
+from packcool_sim.plant import PlantParameters, Stepper, initial_state, rollout
 
 
 class MPCPolicy:
@@ -28,8 +28,11 @@ class MPCPolicy:
 
     name = "mpc"
 
-    def __init__(self, params: PlantParameters, horizon: int = 200, replan_interval: int = 10,
-                 segment_steps: int = 10, iterations: int = 30, initial_sigma: float = 0.18) -> None:
+    def __init__(self, params: PlantParameters, horizon: int = DEFAULT_OPTIONS.mpc_horizon,
+                 replan_interval: int = DEFAULT_OPTIONS.mpc_replan_interval,
+                 segment_steps: int = DEFAULT_OPTIONS.mpc_segment_steps, iterations: int = DEFAULT_OPTIONS.mpc_iterations,
+                 initial_sigma: float = DEFAULT_OPTIONS.constant_sigma, kp: float = DEFAULT_OPTIONS.kp,
+                 ki: float = DEFAULT_OPTIONS.ki) -> None:
         for label, value in (("horizon", horizon), ("replan_interval", replan_interval),
                              ("segment_steps", segment_steps), ("iterations", iterations)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
@@ -38,11 +41,11 @@ class MPCPolicy:
             raise ValueError(f"MPC replan_interval ({replan_interval}) must not exceed the horizon ({horizon})")
         if not 0.0 <= initial_sigma <= 1.0:
             raise ValueError(f"MPC initial_sigma must lie in [0, 1], got {initial_sigma}")
-        # the model: the characteristic stepper, sub-stepped where the plant's sigma dt / dx > 1 at sigma = 1
-        self.substeps = max(1, math.ceil(params.dt / params.dx - 1e-9))
+        # the model: the characteristic stepper, sub-stepped where the plant's v sigma dt / dx > 1 at sigma = 1
+        self.substeps = params.substeps
         self.params = params.replace(dt=params.dt / self.substeps) if self.substeps > 1 else params
         self.stepper = Stepper(self.params)
-        self.feedback = PIPolicy(params.dt)
+        self.feedback = PIPolicy(params.dt, kp, ki)
         self.horizon, self.replan_interval = int(horizon) * self.substeps, int(replan_interval) * self.substeps
         self.segment_steps = int(segment_steps) * self.substeps
         self.iterations, self.initial_sigma = int(iterations), float(initial_sigma)
@@ -69,11 +72,7 @@ class MPCPolicy:
         """sigma(t) of PI over the horizon on the model, from (u, w) and PI's current integral."""
         controller = PIPolicy(self.params.dt, self.feedback.kp, self.feedback.ki)
         controller.integral = integral.copy()
-        plan = np.empty((len(u), self.horizon))
-        for step in range(self.horizon):
-            plan[:, step] = controller(u, w)
-            u, w, _ = self.stepper.step(u, w, plan[:, step])
-        return plan
+        return closed_loop(controller, self.stepper, u, w, self.horizon)[0]
 
     def _replan(self, u: np.ndarray, w: np.ndarray, integral: np.ndarray) -> None:
         """Re-optimise each plan from (u, w), started from the better of the shifted plan and PI's response."""
@@ -114,6 +113,7 @@ class LookaheadPolicy:
 
     def __init__(self, params: PlantParameters, hold: int = 30, gamma: float = 0.99, critic=None,
                  reward_scale: float = 0.01) -> None:
+        """gamma and reward_scale: the discount per step and the critic's units of the trainer that made ``critic``."""
         if isinstance(hold, bool) or not isinstance(hold, (int, np.integer)) or hold < 1:
             raise ValueError(f"lookahead hold must be an integer >= 1, got {hold!r}")
         self.params, self.hold, self.gamma = params, int(hold), float(gamma)

@@ -4,15 +4,15 @@
 
 For each IC, sigma(t) over the whole episode minimises the cost dx sum_t |u(t+1)|^2 (minus the
 cumulative reward evaluate reports), bounds [0, 1]. The gradient is exact for the plant's own
-stepper: a forward pass with packcool_sim.plant's Crank-Nicolson + characteristics + Newton step,
-then a reverse (adjoint) pass that differentiates each step at its converged Newton solution by
-the implicit function theorem (one transposed tridiagonal solve per step). L-BFGS-B runs over
+stepper: packcool_sim.plant.rollout runs the Crank-Nicolson + characteristics + Newton step forward,
+then its adjoint backward (each step differentiated at its converged Newton solution by the
+implicit function theorem, one transposed tridiagonal solve per step). L-BFGS-B runs over
 piecewise-constant segments from several starts (constant, P and PI trajectories), then polishes
-the best per step. Results are cached per IC under runs/cache/optimal (keyed by a hash of the IC,
+the best per step. Results are cached per IC under the checkout's runs/cache/optimal (keyed by a hash of the IC,
 the plant and the options), so a second call is instant and an interrupted one resumes.
 
 The adjoint also returns the costate, d cost / d (u0, w0): the gradient of the value along the
-optimal trajectory, which packcool_trainer.costate uses as critic training data.
+optimal trajectory (``Rollout.costates``).
 """
 
 from __future__ import annotations
@@ -24,202 +24,15 @@ import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import numba
 import numpy as np
 from scipy.optimize import minimize
 
-from packcool_sim.plant import PlantParameters, Stepper, _step_one, initial_state
+from packcool_controller.classical import PIPolicy, closed_loop
+from packcool_controller.options import DEFAULT_OPTIONS
+from packcool_sim.plant import PlantParameters, Stepper, initial_state, rollout
 
 CACHE_VERSION = 1
-DEFAULT_CACHE_DIR = Path("runs") / "cache" / "optimal"
-
-
-# --------------------------------------------------------------------------------------------
-# Forward and adjoint passes (compiled, batched over plants)
-# --------------------------------------------------------------------------------------------
-
-@numba.njit(cache=True, nogil=True)
-def _adjoint_step(u, w, z, sigma, gu_next, gw_next, gu, gw, D, R, U, k, linear, dt, dx, exact_inlet):
-    """Pull the cost gradient (gu_next, gw_next) at the step's output back to its input (gu, gw); returns d/dsigma.
-
-    Mirrors plant._step_one: w' = a (rw + z/(2R)) per non-Dirichlet row, z solves M z - h(z)/2 = b(u, w, l)
-    (implicit function theorem: dz = J^-1 db with the tridiagonal Newton Jacobian J at the solution).
-    """
-    n = u.shape[0]
-    l = sigma * dt / dx
-    c = D / (2.0 * dx * dx)
-    c2 = 2.0 * c
-    inv_dt = 1.0 / dt
-    half_r = 1.0 / (2.0 * R)
-    a = 1.0 / (inv_dt + half_r)
-    dirichlet = exact_inlet and l > 0.0
-    work = np.empty((4, n))
-    gz, grw, pivot, mu = work[0], work[1], work[2], work[3]
-    for i in range(n):
-        if i == 0 and dirichlet:
-            gz[i] = gu_next[i]
-            grw[i] = 0.0
-        else:
-            gz[i] = gu_next[i] + a * half_r * gw_next[i]
-            grw[i] = a * gw_next[i]
-    # J^T mu = gz; J has sub-diagonal -c (-2c in the last row) and super-diagonal -c (-2c in row 0)
-    for i in range(n):
-        if i == 0 and dirichlet:
-            diagonal = inv_dt + half_r + c2
-        else:
-            diagonal = inv_dt + half_r - a * half_r * half_r + c2
-        hp = k if linear else k * np.exp(k * z[i])
-        pivot[i] = diagonal - 0.5 * hp
-    mu[0] = gz[0]
-    for i in range(1, n):
-        lower = c2 if i == 1 else c                 # -J^T[i, i-1] = -J[i-1, i]
-        upper_previous = c2 if i == n - 1 else c    # -J^T[i-1, i] = -J[i, i-1]
-        factor = -lower / pivot[i - 1]
-        pivot[i] = pivot[i] + factor * upper_previous
-        mu[i] = gz[i] - factor * mu[i - 1]
-    mu[n - 1] = mu[n - 1] / pivot[n - 1]
-    for i in range(n - 2, -1, -1):
-        upper = c2 if i + 1 == n - 1 else c
-        mu[i] = (mu[i] + upper * mu[i + 1]) / pivot[i]
-    for i in range(n):
-        gu[i] = 0.0
-        gw[i] = 0.0
-    explicit = inv_dt - half_r
-    for i in range(n):
-        m = mu[i]
-        if not (i == 0 and dirichlet):
-            grw[i] += a * half_r * m
-        hpu = k if linear else k * np.exp(k * u[i])
-        gu[i] += m * (explicit + 0.5 * hpu)
-        gw[i] += m * half_r
-        cm = c * m
-        if i == 0:
-            gu[1] += 2.0 * cm
-            gu[0] -= 2.0 * cm
-        elif i == n - 1:
-            gu[n - 2] += 2.0 * cm
-            gu[n - 1] -= 2.0 * cm
-        else:
-            gu[i - 1] += cm
-            gu[i] -= 2.0 * cm
-            gu[i + 1] += cm
-    g_l = 0.0
-    for i in range(n):
-        g = grw[i]
-        if i == 0:
-            gw[0] += g * (1.0 - l) * explicit
-            gu[0] += g * (1.0 - l) * half_r
-            gu[1] += g * l * half_r
-            if exact_inlet:
-                g_l += g * ((U - w[0]) * explicit + (u[1] - u[0]) * half_r)
-            else:
-                g_l += g * ((U - w[0]) * inv_dt + (u[1] - u[0] + w[0] + U) * half_r)
-        else:
-            gw[i] += g * (1.0 - l) * explicit
-            gw[i - 1] += g * l * explicit
-            gu[i] += g * (1.0 - l) * half_r
-            gu[i - 1] += g * l * half_r
-            g_l += g * ((w[i - 1] - w[i]) * explicit + (u[i - 1] - u[i]) * half_r)
-    return g_l * dt / dx
-
-
-@numba.njit(cache=True, nogil=True)
-def _forward_one(sigma, us, ws, weights, D, R, U, k, linear, dt, dx, exact, tol, max_iter):
-    """Roll one plant from us[0], ws[0] under sigma, filling us, ws; returns (weighted cost, converged)."""
-    cost = 0.0
-    converged = True
-    for t in range(sigma.shape[0]):
-        iterations = _step_one(us[t], ws[t], sigma[t], us[t + 1], ws[t + 1], D, R, U, k, linear, dt, dx, exact, tol,
-                               max_iter)
-        converged = converged and iterations > 0
-        total = 0.0
-        for i in range(us.shape[1]):
-            total += us[t + 1, i] * us[t + 1, i]
-        cost += weights[t] * dx * total
-    return cost, converged
-
-
-@numba.njit(cache=True, nogil=True)
-def _backward_one(sigma, us, ws, weights, grad_sigma, costates, D, R, U, k, linear, dt, dx, exact):
-    """Adjoint pass of one plant: d cost / d sigma[t] into grad_sigma, d cost / d (u_t, w_t) into costates[t].
-
-    costates has T+1 rows (the whole costate path) or one row (only t = 0 is kept).
-    """
-    n = us.shape[1]
-    whole_path = costates.shape[0] > 1
-    buffers = np.zeros((4, n))
-    gu, gw, gu_previous, gw_previous = buffers[0], buffers[1], buffers[2], buffers[3]
-    for t in range(sigma.shape[0] - 1, -1, -1):
-        if whole_path:                      # the cost from state t+1 on excludes step t's own cost
-            for i in range(n):
-                costates[t + 1, i] = gu[i]
-                costates[t + 1, n + i] = gw[i]
-        for i in range(n):
-            gu[i] += 2.0 * weights[t] * dx * us[t + 1, i]
-        grad_sigma[t] = _adjoint_step(us[t], ws[t], us[t + 1], sigma[t], gu, gw, gu_previous, gw_previous,
-                                      D, R, U, k, linear, dt, dx, exact)
-        gu, gu_previous = gu_previous, gu
-        gw, gw_previous = gw_previous, gw
-    for i in range(n):
-        costates[0, i] = gu[i]
-        costates[0, n + i] = gw[i]
-
-
-@numba.njit(cache=True, nogil=True, parallel=True)
-def _cost_gradient_batch(sigma, us, ws, weights, costs, converged, grad_sigma, costates,
-                         D, R, U, k, linear, dt, dx, exact, tol, max_iter, with_gradient):
-    for p in numba.prange(sigma.shape[0]):
-        costs[p], converged[p] = _forward_one(sigma[p], us[p], ws[p], weights, D, R, U, k, linear, dt, dx, exact,
-                                              tol, max_iter)
-        if with_gradient:
-            _backward_one(sigma[p], us[p], ws[p], weights, grad_sigma[p], costates[p], D, R, U, k, linear, dt, dx,
-                          exact)
-
-
-@dataclass
-class Rollout:
-    """Cost, gradients and trajectory of a batch of plants under given sigma schedules."""
-
-    cost: np.ndarray          # (B,) sum_t weight_t dx |u(t+1)|^2 (minus the weighted cumulative reward)
-    grad_sigma: np.ndarray    # (B, T) d cost / d sigma[t]
-    costates: np.ndarray      # (B, T+1 or 1, 2 nx) d cost / d concat(u_t, w_t) (row 0: the initial state)
-    u: np.ndarray             # (B, T+1, nx)
-    w: np.ndarray             # (B, T+1, nx)
-    converged: np.ndarray     # (B,) every Newton solve converged
-
-    @property
-    def costate(self) -> np.ndarray:
-        """(B, 2 nx) d cost / d concat(u0, w0): minus the value gradient at the initial state."""
-        return self.costates[:, 0]
-
-
-def plant_scalars(params: PlantParameters) -> tuple:
-    """The scalar arguments of the compiled kernels, in plant._step_one's order."""
-    return Stepper(params)._scalars
-
-
-def rollout(u0: np.ndarray, w0: np.ndarray, sigma: np.ndarray, params: PlantParameters,
-            discount: float = 1.0, gradient: bool = True, costate_path: bool = False) -> Rollout:
-    """Forward pass (and adjoint pass) of (B, nx) states under (B, T) schedules with cost weights discount^t;
-    ``costate_path`` keeps the costate at every step, not only at t = 0."""
-    u0, w0 = np.atleast_2d(np.asarray(u0, dtype=np.float64)), np.atleast_2d(np.asarray(w0, dtype=np.float64))
-    sigma = np.ascontiguousarray(np.atleast_2d(np.asarray(sigma, dtype=np.float64)))
-    batch, steps = sigma.shape
-    if u0.shape != (batch, params.nx) or w0.shape != u0.shape:
-        raise ValueError(f"expected states of shape ({batch}, {params.nx}), got {u0.shape} and {w0.shape}")
-    if not np.all((sigma >= 0.0) & (sigma <= 1.0)):
-        raise ValueError("sigma must lie in [0, 1]")
-    us = np.empty((batch, steps + 1, params.nx))
-    ws = np.empty_like(us)
-    us[:, 0], ws[:, 0] = u0, w0
-    weights = discount ** np.arange(steps, dtype=np.float64)
-    costs, converged = np.empty(batch), np.empty(batch, dtype=np.bool_)
-    grad_sigma = np.zeros((batch, steps))
-    costates = np.zeros((batch, steps + 1 if costate_path else 1, 2 * params.nx))
-    D, R, U, k, linear, dt, dx, exact, tol, max_iter = plant_scalars(params)
-    _cost_gradient_batch(sigma, us, ws, weights, costs, converged, grad_sigma, costates,
-                         D, R, U, k, linear, dt, dx, exact, tol, max_iter, gradient)
-    return Rollout(costs, grad_sigma, costates, us, ws, converged)
+DEFAULT_CACHE_DIR = Path(__file__).resolve().parents[2] / "runs" / "cache" / "optimal"   # the checkout's runs/
 
 
 # --------------------------------------------------------------------------------------------
@@ -280,19 +93,13 @@ def schedule_cost(u0: np.ndarray, w0: np.ndarray, sigma: np.ndarray, params: Pla
 def closed_loop_schedules(coefficients: np.ndarray, params: PlantParameters,
                           gains: tuple[tuple[float, float], ...]) -> list[np.ndarray]:
     """sigma(t) of PI controllers with the given (kp, ki) from each IC: the starts of the optimiser."""
-    from packcool_controller.policies import PIPolicy
-
     stepper = Stepper(params)
     schedules = []
     for kp, ki in gains:
         policy = PIPolicy(params.dt, kp=kp, ki=ki)
         u, w = initial_state(coefficients, params)
         policy.reset(len(u))
-        sigma = np.empty((len(u), params.episode_steps))
-        for t in range(params.episode_steps):
-            sigma[:, t] = np.clip(policy(u, w), 0.0, 1.0)
-            u, w, _ = stepper.step(u, w, sigma[:, t])
-        schedules.append(sigma)
+        schedules.append(closed_loop(policy, stepper, u, w, params.episode_steps)[0])
     return schedules
 
 
@@ -302,7 +109,7 @@ class OptimalOptions:
 
     segment_steps: int = 10          # sigma held constant over this many steps
     max_iterations: int = 500        # L-BFGS-B iterations per start
-    constant_start: float = 0.18     # the constant start (best constant sigma on the default plant)
+    constant_start: float = DEFAULT_OPTIONS.constant_sigma   # the constant start
     polish: bool = True              # refine the best segment solution per step
     polish_iterations: int = 300
 
@@ -404,7 +211,7 @@ def load_optimum(path: str | Path, count: int | None = None, inlet: str | None =
 
 
 def main(argv: list[str] | None = None) -> int:
-    from packcool_controller.evaluate import load_initial_conditions
+    from packcool_controller.initial_conditions import load_initial_conditions
     from packcool_sim.config import ConfigError, load_plant
 
     parser = argparse.ArgumentParser(prog="python -m packcool_controller.optimal", description=__doc__.splitlines()[0])

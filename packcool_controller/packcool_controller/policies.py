@@ -1,16 +1,16 @@
-"""Controllers: a batch of plant states (u, w) -> coolant speed sigma in [0, 1].
+"""The learned controllers, the factory of every controller and the controlled plant as its states describe it.
 
-One interface for every controller: ``policy.reset(batch_size)`` at the start of episodes, then
-``policy(u, w) -> sigma`` once per step (u, w of shape (B, nx) on the controlled plant's nodes).
-``make_policy(name, plant, ...)`` builds one for the plant it controls; learned policies map that
-plant's states onto their checkpoint's grid themselves. No ROS import.
+One interface for every controller (classical.Policy): ``policy.reset(batch_size)`` at the start of
+episodes, then ``policy(u, w) -> sigma`` once per step (u, w of shape (B, nx) on the controlled
+plant's nodes). ``make_policy(name, plant, ...)`` builds one for the plant it controls; learned
+policies map that plant's states onto their checkpoint's grid themselves. The classical ones live
+in classical.py, MPC in mpc.py, the greedy law in greedy.py. No ROS import.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
 
 import numpy as np
 import torch
@@ -22,77 +22,18 @@ from packcool_controller.checkpoint import (
     check_algorithm,
     load_for_policy,
 )
+from packcool_controller.classical import BangBangPolicy, ConstantPolicy, PIPolicy, Policy
+from packcool_controller.greedy import greedy_sigma
+from packcool_controller.mlp_math import FlatMLP
 from packcool_controller.names import POLICY_NAMES
-from packcool_controller.networks import Critic
-from packcool_sim.plant import PlantParameters, coolant_gradient
-
-
-class Policy(Protocol):
-    """A controller; may carry ``adaptation``, one line on how it handles a plant other than its
-    checkpoint's (the controller node's mismatch warning quotes it)."""
-
-    name: str
-
-    def reset(self, batch_size: int) -> None: ...
-
-    def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray: ...
-
-
-class ConstantPolicy:
-    """sigma = constant."""
-
-    def __init__(self, sigma: float = 0.18) -> None:
-        if not (0.0 <= sigma <= 1.0):
-            raise ValueError(f"constant sigma must lie in [0, 1], got {sigma}")
-        self.name, self.sigma = "constant", float(sigma)
-        self.adaptation = "needs nothing of the plant"
-
-    def reset(self, batch_size: int) -> None:
-        pass
-
-    def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
-        return np.full(np.shape(u)[0], self.sigma)
-
-
-class BangBangPolicy:
-    """sigma = 1 when the mean pack temperature is above zero, else 0."""
-
-    name = "bang-bang"
-    adaptation = "needs nothing of the plant"
-
-    def reset(self, batch_size: int) -> None:
-        pass
-
-    def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
-        return (np.mean(u, axis=-1) > 0.0).astype(np.float64)
-
-
-class PIPolicy:
-    """sigma = clip(0.5 + kp m + ki I, 0, 1), m = mean(u), I = integral of m dt.
-
-    Anti-windup by conditional integration: each step tentatively adds m dt to I and keeps the
-    addition only if the unclipped output is not saturated in the direction of m.
-    """
-
-    name = "pi"
-
-    def __init__(self, dt: float, kp: float = 1.0, ki: float = 10.0) -> None:
-        self.dt, self.kp, self.ki = float(dt), float(kp), float(ki)
-        self.integral = np.zeros(1)
-        self.adaptation = f"integrates with the plant's dt = {self.dt:g} s"
-
-    def reset(self, batch_size: int) -> None:
-        self.integral = np.zeros(batch_size)
-
-    def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
-        m = np.mean(u, axis=-1)
-        if self.integral.shape != m.shape:
-            self.reset(m.shape[0])
-        tentative = self.integral + m * self.dt
-        raw = 0.5 + self.kp * m + self.ki * tentative
-        saturated = ((raw > 1.0) & (m > 0.0)) | ((raw < 0.0) & (m < 0.0))
-        self.integral = np.where(saturated, self.integral, tentative)
-        return np.clip(0.5 + self.kp * m + self.ki * self.integral, 0.0, 1.0)
+from packcool_controller.options import DEFAULT_OPTIONS, ControllerOptions
+from packcool_sim.plant import (
+    POSITIONAL_PARAMETERS,
+    PlantConfigError,
+    PlantParameters,
+    decode_parameter,
+    encode_parameter,
+)
 
 
 def resampling_matrix(source_x: np.ndarray, target_x: np.ndarray) -> np.ndarray:
@@ -107,34 +48,6 @@ def grid_map(source_x: np.ndarray, target_x: np.ndarray) -> torch.Tensor | None:
     if source_x.shape == target_x.shape and np.allclose(source_x, target_x, rtol=0.0, atol=1e-12):
         return None
     return torch.from_numpy(resampling_matrix(source_x, target_x))
-
-
-def switching_function(critic: Critic, observation: torch.Tensor, params: PlantParameters,
-                       create_graph: bool = False, resampling: torch.Tensor | None = None
-                       ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(V, grad_W V . B W) at a batch of observations concat(u, w) on params' grid; the greedy law's sign.
-
-    grad is taken with respect to the raw w entries (the critic normalises inside), and B W is the
-    upwind w_x with params' inlet U that the plant's semi-discrete dynamics use. With ``resampling``
-    (M, params' nodes -> the critic's grid) V is evaluated at (M u, M w) and its gradient pulled back
-    to params' nodes by the chain rule: the sign is that of d/dsigma dV/dt on the plant's own dynamics.
-    """
-    nx = params.nx
-    if not observation.requires_grad:
-        observation = observation.detach().requires_grad_(True)
-    inputs = observation if resampling is None else torch.cat(
-        [observation[..., :nx] @ resampling.T, observation[..., nx:] @ resampling.T], dim=-1)
-    value = critic(inputs)
-    (gradient,) = torch.autograd.grad(value.sum(), observation, create_graph=create_graph)
-    w = observation[..., nx:]
-    return value, (gradient[..., nx:] * coolant_gradient(w, params)).sum(dim=-1)
-
-
-def greedy_sigma(critic: Critic, observation: torch.Tensor, params: PlantParameters,
-                 resampling: torch.Tensor | None = None) -> torch.Tensor:
-    """The paper's optimal controller (corollary OptimalController): sigma = 1 where grad_W V . B W < 0."""
-    _, switch = switching_function(critic, observation, params, resampling=resampling)
-    return (switch < 0.0).to(observation.dtype)
 
 
 def _grid_note(matrix: torch.Tensor | None, source_nodes: int, checkpoint: Checkpoint) -> str:
@@ -173,56 +86,59 @@ class ActorPolicy:
 
 
 class HJBGreedyPolicy:
-    """sigma = 1 where grad_W V . B W < 0 else 0, V a trained critic (paper eq. OptimalControlExperiment).
+    """The greedy law (packcool_controller.greedy) on a trained critic V.
 
     ``plant`` is the controlled plant (default: the checkpoint's) and ``grid`` its node positions
-    (default plant.x): B W is that plant's upwind w_x with its inlet U, V the critic on the
-    checkpoint's grid at the resampled state (see ``switching_function``).
+    (default plant.x): B W is that plant's v w_x (upwind, with its inlet U), V the critic on the
+    checkpoint's grid at the resampled state (see ``greedy.switching_function``).
     """
 
     def __init__(self, checkpoint: Checkpoint, name: str = "hjb-greedy", plant: PlantParameters | None = None,
                  grid: np.ndarray | None = None) -> None:
-        self.name, self.checkpoint, self.critic = name, checkpoint, checkpoint.critic
+        self.name, self.checkpoint, self.critic = name, checkpoint, FlatMLP(checkpoint.critic)
         self.plant = checkpoint.plant if plant is None else plant
         grid = self.plant.x if grid is None else np.asarray(grid, dtype=np.float64)
         if len(grid) != self.plant.nx:
             raise ValueError(f"grid has {len(grid)} nodes, the plant {self.plant.nx}")
         self.matrix = grid_map(grid, checkpoint.plant.x)
-        self.adaptation = (f"{_grid_note(self.matrix, len(grid), checkpoint)} for V; B W is the upwind w_x on the "
-                           f"plant's {self.plant.nx} nodes with the plant's inlet U = {self.plant.inlet_temperature:g}")
+        self.adaptation = (f"{_grid_note(self.matrix, len(grid), checkpoint)} for V; B W is the plant's v w_x on "
+                           f"its {self.plant.nx} nodes (v = {self.plant.coolant_speed:g}, inlet U = "
+                           f"{self.plant.inlet_temperature:g})")
 
     def reset(self, batch_size: int) -> None:
         pass
 
+    @torch.no_grad()
     def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
         observation = torch.from_numpy(np.concatenate([u, w], axis=-1))
-        return greedy_sigma(self.critic, observation, self.plant, self.matrix).detach().numpy()
+        return greedy_sigma(self.critic, observation, self.plant, self.matrix).numpy()
 
 
 def make_policy(name: str, plant: PlantParameters, checkpoint: str | Path | Checkpoint | None = None, *,
-                grid: np.ndarray | None = None, constant_sigma: float = 0.18, kp: float = 1.0,
-                ki: float = 10.0, mpc_options: dict | None = None) -> Policy:
+                grid: np.ndarray | None = None, options: ControllerOptions = DEFAULT_OPTIONS) -> Policy:
     """Build the controller ``name`` for the plant it controls.
 
-    ``plant``: the controlled plant (its nx, dt, D, R, U, k); ``grid``: its states' node positions
-    (default plant.x). Learned policies take ``checkpoint`` (a path, a loaded Checkpoint, or None for
-    the shipped one), refused when of another algorithm (checkpoint.POLICY_ALGORITHMS), and map the
-    plant's states onto the checkpoint's grid themselves; mpc models ``plant`` and takes MPCPolicy's
-    keyword arguments (horizon, replan_interval, ...) from ``mpc_options``.
+    ``plant``: the controlled plant (its nx, dt and physical parameters); ``grid``: its states' node
+    positions (default plant.x). Learned policies take ``checkpoint`` (a path, a loaded Checkpoint, or
+    None for the shipped one), refused when of another algorithm (checkpoint.POLICY_ALGORITHMS), and
+    map the plant's states onto the checkpoint's grid themselves; constant, pi and mpc take their
+    options from ``options``; mpc models ``plant``.
     """
     if checkpoint is not None and name not in POLICY_ALGORITHMS:
         raise ValueError(f"policy {name} takes no checkpoint (the learned policies do: "
                          f"{', '.join(POLICY_ALGORITHMS)})")
     if name == "constant":
-        return ConstantPolicy(constant_sigma)
+        return ConstantPolicy(options.constant_sigma)
     if name == "pi":
-        return PIPolicy(plant.dt, kp=kp, ki=ki)
+        return PIPolicy(plant.dt, kp=options.kp, ki=options.ki)
     if name == "bang-bang":
         return BangBangPolicy()
     if name == "mpc":
-        from packcool_controller.mpc import MPCPolicy
+        from packcool_controller.mpc import MPCPolicy  # the optimiser's compiled kernels load only when needed
 
-        return MPCPolicy(plant, **(mpc_options or {}))
+        return MPCPolicy(plant, horizon=options.mpc_horizon, replan_interval=options.mpc_replan_interval,
+                         segment_steps=options.mpc_segment_steps, iterations=options.mpc_iterations,
+                         initial_sigma=options.constant_sigma, kp=options.kp, ki=options.ki)
     if name in POLICY_ALGORITHMS:
         if isinstance(checkpoint, Checkpoint):
             loaded = check_algorithm(checkpoint, name)
@@ -238,24 +154,37 @@ def make_policy(name: str, plant: PlantParameters, checkpoint: str | Path | Chec
 # The controlled plant as its states describe it
 # ------------------------------------------------------------------------------------------------
 
-PARAMETER_LABELS = ("D", "R", "U", "k")
-
-
 @dataclass(frozen=True)
 class ReportedPlant:
-    """What a PackState says about its plant: node count, grid, control period, name and [D, R, U, k]
-    (empty where they do not apply). The controller builds its policy from this, not from plant.yaml."""
+    """What a PackState says about its plant: node count, grid, control period, name and its parameters by
+    name (PlantParameters field names; an old positional [D, R, U, k] report is read as those four). The
+    controller builds its policy from this, not from plant.yaml."""
 
     nx: int
     x0: float
     dx: float
     dt: float
     name: str
-    parameters: tuple[float, ...]
+    parameter_names: tuple[str, ...] = ()
+    parameter_values: tuple[float, ...] = ()
+    positional: tuple[float, ...] = ()       # PackState.plant_parameters, read where no names are given
 
     @property
     def grid(self) -> np.ndarray:
         return self.x0 + self.dx * np.arange(self.nx)
+
+    @property
+    def named(self) -> tuple[tuple[str, ...], tuple[float, ...]]:
+        """(names, values) reported, the positional form translated."""
+        if self.parameter_names or self.parameter_values:
+            return self.parameter_names, self.parameter_values
+        return (POSITIONAL_PARAMETERS, self.positional) if len(self.positional) == len(POSITIONAL_PARAMETERS) else ((), ())
+
+    @property
+    def unknown_parameters(self) -> tuple[str, ...]:
+        """Reported names that are no PlantParameters field: ignored, with one warning."""
+        known = set(PlantParameters.reported_names())
+        return tuple(name for name in self.named[0] if name not in known)
 
     def problem(self) -> str | None:
         """Why these values cannot describe a plant (one line), or None."""
@@ -265,20 +194,36 @@ class ReportedPlant:
             return f"grid x0 = {self.x0}, dx = {self.dx}: need finite values and dx > 0"
         if not (np.isfinite(self.dt) and self.dt > 0):
             return f"dt = {self.dt}: need a finite control period > 0"
-        if len(self.parameters) not in (0, 4) or not np.all(np.isfinite(self.parameters)):
-            return f"plant_parameters {list(self.parameters)}: need [D, R, U, k] (finite) or nothing"
+        if len(self.parameter_names) != len(self.parameter_values):
+            return (f"{len(self.parameter_names)} parameter_names but {len(self.parameter_values)} parameter_values: "
+                    "need one value per name")
+        if len(set(self.parameter_names)) != len(self.parameter_names):
+            return f"parameter_names {list(self.parameter_names)} name a parameter twice"
+        if not self.parameter_names and len(self.positional) not in (0, len(POSITIONAL_PARAMETERS)):
+            return f"plant_parameters {list(self.positional)}: need [D, R, U, k] or nothing (or report them by name)"
+        values = self.named[1]
+        if not np.all(np.isfinite(values)):
+            return f"plant parameters {dict(zip(*self.named))}: need finite values"
         return None
 
     def parameters_for(self, configured: PlantParameters) -> PlantParameters:
-        """``configured`` (the controller's plant.* parameters) with nx, dt and D, R, U, k as reported;
-        what states do not carry (heat_generation, inlet) stays configured. No stepper limit applies:
-        the controller integrates nothing. Raises PlantConfigError for values no plant can have."""
-        values = configured.to_dict() | {"nx": self.nx, "dt": self.dt,
-                                         "fourier_modes": min(configured.fourier_modes, self.nx)}
-        if self.parameters:
-            names = ("diffusion", "resistance", "inlet_temperature", "heat_rate")
-            values.update(zip(names, map(float, self.parameters)))
-        return PlantParameters.from_dict(values, stepper_limit=False)
+        """``configured`` (the controller's plant.* parameters) with nx, dt and the reported parameters; what
+        states do not carry stays configured. No stepper limit applies: the controller integrates nothing.
+        Raises PlantConfigError for values no plant can have."""
+        base = configured.from_dict(configured.to_dict() | {"nx": self.nx, "dt": self.dt, "fourier_modes":
+                                                             min(configured.fourier_modes, self.nx)},
+                                    stepper_limit=False)
+        names, values = self.named
+        return base.with_report(names, values)[0]
+
+    def source_note(self) -> str:
+        """One line on where the controller's plant parameters come from."""
+        names = [name for name in self.named[0] if name not in self.unknown_parameters]
+        if not names:
+            return "the plant reports no parameters: using the plant.* parameters (plant.yaml or the defaults)"
+        kind = "by name" if self.parameter_names else "positionally as [D, R, U, k]"
+        return (f"plant parameters as the plant reports them ({kind}: {', '.join(names)}); the rest from the "
+                "plant.* parameters")
 
 
 def plant_differences(reported: ReportedPlant, other: PlantParameters) -> list[str]:
@@ -289,11 +234,25 @@ def plant_differences(reported: ReportedPlant, other: PlantParameters) -> list[s
                            f"nodes from 0 dx {other.dx:g}")
     if abs(reported.dt - other.dt) > 1e-12:
         differences.append(f"dt {reported.dt:g} vs {other.dt:g}")
-    expected = (other.diffusion, other.resistance, other.inlet_temperature, other.heat_rate)
-    for label, seen, value in zip(PARAMETER_LABELS, reported.parameters, expected):
+    known = set(PlantParameters.reported_names())
+    for name, seen in zip(*reported.named):
+        if name not in known:
+            continue
+        try:
+            value = encode_parameter(name, getattr(other, name))
+        except ValueError:
+            continue
         if not np.isclose(seen, value, rtol=1e-9, atol=1e-12):
-            differences.append(f"{label} {seen:g} vs {value:g}")
+            differences.append(f"{name} {decode_or_value(name, seen)} vs {getattr(other, name)}")
     return differences
+
+
+def decode_or_value(name: str, value: float) -> object:
+    """A reported value as the plant means it (a kind's name), for messages."""
+    try:
+        return decode_parameter(name, value)
+    except PlantConfigError:
+        return value
 
 
 def mismatch_warning(policy: Policy, reported: ReportedPlant, configured: PlantParameters) -> str | None:

@@ -14,4 +14,7 @@ bool terminated             # episode ended by a blow-up (non-finite or |u| abov
 bool truncated              # episode ended by its step limit
 bool fail_safe              # the last step used the fail-safe sigma (no valid command in time)
 string plant                # plant model name, e.g. "pde" or "lumped"
-float64[] plant_parameters  # [D, R, U, k] of the plant, empty if they do not apply
+string[] parameter_names    # the plant's parameters by name, the ones it has (docs/plant-interface.md), e.g.
+                            # "diffusion", "resistance", "inlet_temperature", "heat_rate", "heat_offset", ...
+float64[] parameter_values  # one value per name; a kind is its index (heat_generation: 0 exp, 1 linear)
+float64[] plant_parameters  # older positional form [D, R, U, k], read where parameter_names is empty

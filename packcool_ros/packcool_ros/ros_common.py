@@ -8,6 +8,7 @@ from __future__ import annotations
 import array
 import ast
 import ctypes
+import dataclasses
 import inspect
 import os
 import signal
@@ -30,26 +31,44 @@ from rclpy.subscription import Subscription
 
 from packcool_ros.processes import PARENT_PID_ENV
 
-# Lockstep control must not lose a state or a command, and the recorder must not lose either when
-# it falls behind on a loaded machine: reliable, with 2000 messages (2 s at 1 kHz) of history. At
-# depth 50 a starved recorder lost 30% of a run's states under full CPU load.
-STATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2000, reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.VOLATILE)
-COMMAND_QOS = STATE_QOS
-# What the sim and the recorder subscribe the step-rate topics with: keep all, so that a flood from
-# another publisher is throttled by reliable flow control instead of pushing the controller's
-# commands out of a bounded history. With it and drain() below, a 20k/s flood changed nothing
-# (docs/system.md); without drain(), a 6k/s flood delayed the controller's commands past the watchdog.
-COMMAND_SUBSCRIPTION_QOS = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
-                                      durability=DurabilityPolicy.VOLATILE)
-# Episode summaries and checkpoint announcements are rare and matter to late joiners (recorder, CLI).
-LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# QoS, declared per topic, each with its reason. Every profile is its own object: changing one topic's
+# QoS changes nothing else, and nothing compares profiles by identity.
+
+
+def _reliable(depth: int | None, latched: bool = False) -> QoSProfile:
+    """Reliable; KEEP_LAST depth, or KEEP_ALL for depth None; transient-local when latched."""
+    history = HistoryPolicy.KEEP_ALL if depth is None else HistoryPolicy.KEEP_LAST
+    return QoSProfile(history=history, depth=depth or 1, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+
+
+# state: lockstep control must not lose a state, nor the recorder when it falls behind on a loaded
+# machine: reliable, 2000 messages (2 s at 1 kHz) of history. At depth 50 a starved recorder lost 30%
+# of a run's states under full CPU load.
+STATE_QOS = _reliable(2000)
+# cooling_command, as its senders offer it: reliable for the same reasons as the state.
+COMMAND_QOS = _reliable(2000)
+# cooling_command, as the sim subscribes to it: keep all, so that a flood from another publisher is
+# throttled by reliable flow control instead of pushing the controller's commands out of a bounded
+# history. With it and drain() below, a 20k/s flood changed nothing (docs/system.md); without
+# drain(), a 6k/s flood delayed the controller's commands past the watchdog.
+COMMAND_SUBSCRIPTION_QOS = _reliable(None)
+# episode: summaries are rare and matter to late joiners (the recorder, the launcher, a CLI).
+EPISODE_QOS = _reliable(100, latched=True)
+# checkpoint: a controller started after the trainer's latest announcement still hot-loads it.
+CHECKPOINT_QOS = _reliable(100, latched=True)
+# training_stats: one per update, all of them wanted in the bag.
+TRAINING_STATS_QOS = _reliable(2000)
 # /clock: only the newest value matters (the rosbag2 / ros2 convention).
 CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
                        durability=DurabilityPolicy.VOLATILE)
-DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.VOLATILE)
+# /diagnostics: once a second per node; a few seconds of history is plenty.
+DIAGNOSTICS_QOS = _reliable(10)
+# What the recorder subscribes with, per topic: keep all on the step-rate topics (flow control, never a
+# bounded history, decides what waits), the publishers' own profiles elsewhere.
+RECORDING_QOS = {"state": _reliable(None), "cooling_command": _reliable(None), "training_stats": _reliable(None),
+                 "episode": _reliable(100, latched=True), "checkpoint": _reliable(100, latched=True),
+                 "/diagnostics": _reliable(10), "/clock": CLOCK_QOS}
 
 # Parameters come from the YAML files and the command line at start-up; the nodes do not support
 # changing them at run time, so the parameter and type-description services stay off. Each service
@@ -70,6 +89,19 @@ class ParameterSpec:
     default: object
     description: str
     value_range: tuple[float, float] | None = None
+
+
+def dataclass_specs(cls: type, prefix: str = "") -> list[ParameterSpec]:
+    """One ParameterSpec per field of an options dataclass whose fields carry metadata 'help' and 'range'
+    (PlantParameters, ControllerOptions): their ROS parameters are generated, not written out."""
+    return [ParameterSpec(f"{prefix}{item.name}", item.default, item.metadata["help"], item.metadata["range"])
+            for item in dataclasses.fields(cls)]
+
+
+def declare_dataclass(node: Node, cls: type, prefix: str = "") -> dict[str, object]:
+    """Declare the parameters of ``dataclass_specs(cls, prefix)``; returns their values by field name."""
+    return {spec.name.removeprefix(prefix): declare(node, spec.name, spec.default, spec.description, spec.value_range)
+            for spec in dataclass_specs(cls, prefix)}
 
 
 def descriptor(description: str, value_range: tuple[float, float] | None, default: object) -> ParameterDescriptor:

@@ -13,7 +13,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from packcool_sim.plant import PlantParameters, Stepper, initial_state, sample_coefficients, transition
+from packcool_sim.plant import PlantParameters, Stepper, initial_state, sample_coefficients
 
 ENV_ID = "PackCooling-v0"
 
@@ -78,7 +78,7 @@ class PackCoolingEnv(gym.Env):
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
         sigma = float(action_to_sigma(action).reshape(-1)[0])
-        result = transition(self.stepper, self._u, self._w, np.array([sigma]))
+        result = self.stepper.advance(self._u, self._w, np.array([sigma]))
         self._u, self._w = result.u[0], result.w[0]
         self._step += 1
         reward = float(result.reward[0])

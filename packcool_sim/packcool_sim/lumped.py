@@ -3,12 +3,14 @@
 Each cell i (centre x_i = (i + 1/2)/N) has one temperature u_i; the coolant has one temperature
 w_i per cell and flows through the cells in series from the inlet (temperature U) with speed sigma:
 
-    du_i/dt = G (u_{i-1} - 2 u_i + u_{i+1}) + h(u_i) + (w_i - u_i)/R      (insulated ends)
-    dw_i/dt = sigma N (w_{i-1} - w_i) + (u_i - w_i)/R                       (w_{-1} = U)
+    C du_i/dt = G (u_{i-1} - 2 u_i + u_{i+1}) + h(u_i) + (w_i - u_i)/R      (insulated ends)
+    dw_i/dt = v sigma N (w_{i-1} - w_i) + (u_i - w_i)/R                     (w_{-1} = U)
 
-with G the cell-to-cell conductance. The ODEs are integrated over each dt by scipy's solve_ivp
-(LSODA, rtol 1e-8) for all plants of a batch at once. It offers the Stepper's ``advance``, so the
-sim node serves it unchanged, and publishes the cell centres as its grid.
+with G the cell-to-cell conductance and C, h, v, R, U those of the PlantParameters it is given (the
+one definition of the plant family; h is packcool_sim.plant.heat_generation). The ODEs are
+integrated over each dt by scipy's solve_ivp (LSODA, rtol 1e-8) for all plants of a batch at once.
+It offers the Stepper's ``advance``, so the sim node serves it unchanged, and publishes the cell
+centres as its grid.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from packcool_sim.plant import PlantConfigError, PlantParameters, Transition, finish_transition
+from packcool_sim.plant import PlantConfigError, PlantParameters, Transition, finish_transition, heat_generation
 
 
 @dataclass(frozen=True)
@@ -61,10 +63,9 @@ class LumpedPack:
         u, w = state.reshape(batch, 2, cells)[:, 0], state.reshape(batch, 2, cells)[:, 1]
         padded = np.concatenate([u[:, :1], u, u[:, -1:]], axis=1)
         conduction = self.lumped.conductance * (padded[:, :-2] - 2.0 * u + padded[:, 2:])
-        heat = p.heat_rate * u if p.heat_generation == "linear" else np.exp(np.clip(p.heat_rate * u, None, 700.0))
         upstream = np.concatenate([np.full((batch, 1), p.inlet_temperature), w[:, :-1]], axis=1)
-        u_dot = conduction + heat + (w - u) / p.resistance
-        w_dot = sigma[:, None] * cells * (upstream - w) + (u - w) / p.resistance
+        u_dot = (conduction + heat_generation(u, p) + (w - u) / p.resistance) / p.heat_capacity
+        w_dot = p.coolant_speed * sigma[:, None] * cells * (upstream - w) + (u - w) / p.resistance
         return np.stack([u_dot, w_dot], axis=1).reshape(-1)
 
     def advance(self, u: np.ndarray, w: np.ndarray, sigma: np.ndarray) -> Transition:

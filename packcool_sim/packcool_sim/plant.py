@@ -1,20 +1,28 @@
-"""The fluid-cooled battery-pack plant: parameters, semi-discrete dynamics and the stepper.
+"""The fluid-cooled battery-pack plant: parameters, semi-discrete dynamics, the stepper and its adjoint.
 
-    u_t = D u_xx + h(u) + (w - u)/R      u_x(0,t) = u_x(1,t) = 0      (pack temperature)
-    w_t = -sigma w_x + (u - w)/R         w(0,t) = U                   (coolant temperature)
+    C u_t = D u_xx + h(u) + (w - u)/R      u_x(0,t) = u_x(1,t) = 0      (pack temperature)
+    w_t = -v sigma w_x + (u - w)/R         w(0,t) = U                   (coolant temperature)
+    h(u) = a + exp(k u)  or  a + k u
 
-The paper (eq. PDE1) prints -D u_xx, which is anti-diffusion and ill-posed; the authors' code and
-the physics use +D u_xx, and so does everything here (stepper and HJB residual alike).
+C is the pack's heat capacity (its thermal time constant relative to the coolant's), a a heat
+offset (a constant load), v the coolant's speed at sigma = 1. The paper's plant is C = 1, a = 0,
+v = 1. The paper (eq. PDE1) prints -D u_xx, which is anti-diffusion and ill-posed; the authors'
+code and the physics use +D u_xx, and so does everything here (stepper and HJB residual alike).
 
 Scheme (paper appendix A, after Kato et al. 2021): Crank-Nicolson in time for diffusion, reaction
 and heat generation; advection by the method of characteristics with linear interpolation of the
-foot (l = sigma dt / dx <= 1). The nonlinear system A+ z' - h(z')/2 = A z + h(z)/2 is solved by
+foot (l = v sigma dt / dx <= 1). The nonlinear system A+ z' - h(z')/2 = A z + h(z)/2 is solved by
 Newton-Raphson. The w rows are diagonal in w', so w' is eliminated and each Newton iteration is a
-single tridiagonal (Thomas) solve in u': O(nx) per step instead of a dense (2 nx)^2 solve.
+single tridiagonal (Thomas) solve in u': O(nx) per step instead of a dense (2 nx)^2 solve. The
+adjoint of that step (``rollout``: exact cost gradients for the optimiser and MPC) sits beside it.
 
 Inlet: ``inlet="exact"`` (default) imposes w(0,t) = U whenever sigma > 0. ``inlet="reference"``
 reproduces the authors' inlet row (sign +l U/(2R) in the coupling term and no Dirichlet value),
 which matches their published trajectories to round-off.
+
+Adding a plant parameter: a field of PlantParameters (with its metadata), its slot in
+KernelParameters, and its terms in ``dynamics``, ``_step_one`` and ``_adjoint_step`` (the tests
+check the three against each other at non-default values of every parameter).
 
 No ROS and no torch import here: this module is the single source of the physics.
 """
@@ -22,9 +30,10 @@ No ROS and no torch import here: this module is the single source of the physics
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
-from dataclasses import InitVar, dataclass
-from typing import Any, Protocol
+from dataclasses import InitVar, dataclass, field
+from typing import Any, NamedTuple, Protocol
 
 import numba
 import numpy as np
@@ -37,66 +46,84 @@ class PlantConfigError(ValueError):
     """A plant parameter is invalid; the message names the parameter and the allowed range."""
 
 
+def parameter(default: Any, help: str, value_range: tuple[float, float] | None = None, *,
+              reported: bool = False, choices: tuple[str, ...] | None = None) -> Any:
+    """A PlantParameters field with its meaning, its allowed range (inclusive) or choices, and whether a plant
+    reports it in its states (the physical parameters a controller needs; not grid, dt or solver settings)."""
+    return field(default=default, metadata={"help": help, "range": value_range, "reported": reported,
+                                            "choices": choices})
+
+
 @dataclass(frozen=True)
 class PlantParameters:
-    """Every parameter of the plant, with the paper's defaults (appendix A)."""
+    """Every parameter of the plant, with the paper's defaults (appendix A); the one definition that the
+    stepper, the lumped plant, the optimum, MPC, the controllers, checkpoints and PackState share."""
 
-    nx: int = 101                      # grid nodes on [0, 1]
-    dt: float = 0.01                   # time step [s]
-    diffusion: float = 0.01            # D, thermal diffusion in the pack
-    resistance: float = 2.0            # R, thermal resistance pack <-> coolant
-    inlet_temperature: float = -5.0    # U, coolant temperature at the inlet x = 0
-    heat_generation: str = "exp"       # "exp": h(u) = exp(k u); "linear": h(u) = k u
-    heat_rate: float = 0.1             # k
-    episode_steps: int = 1000          # steps per episode (t in [0, 10])
-    fourier_modes: int = 10            # number of cosine modes C_0..C_{N-1} in the initial condition
-    ic_amplitude: float = 2.0          # C_n ~ U(-ic_amplitude, ic_amplitude)
-    inlet: str = "exact"               # "exact" or "reference" (the authors' inlet row)
-    newton_tolerance: float = 1e-12    # stop when max |update| <= tol * (1 + max |u|)
-    newton_max_iterations: int = 25
-    blowup_limit: float = 1.0e3        # |u| above this ends the episode as terminated
+    nx: int = parameter(101, "grid nodes on [0, 1]", (3, 100001))
+    dt: float = parameter(0.01, "time step [s]; v sigma dt / dx <= 1 for the stepper", (1e-9, 1e6))
+    diffusion: float = parameter(0.01, "D, thermal diffusion in the pack", (0.0, 1e6), reported=True)
+    resistance: float = parameter(2.0, "R, thermal resistance pack <-> coolant", (1e-9, 1e9), reported=True)
+    inlet_temperature: float = parameter(-5.0, "U, coolant temperature at the inlet x = 0", (-1e6, 1e6),
+                                         reported=True)
+    heat_generation: str = parameter("exp", "h(u) = a + exp(k u) (exp) or a + k u (linear)", reported=True,
+                                     choices=HEAT_GENERATION_KINDS)
+    heat_rate: float = parameter(0.1, "k in h(u)", (0.0, 1e3), reported=True)
+    heat_offset: float = parameter(0.0, "a in h(u): heat generated at u = 0 beyond exp(0) (a constant load)",
+                                   (-1e6, 1e6), reported=True)
+    heat_capacity: float = parameter(1.0, "C, the pack's heat capacity: C u_t = D u_xx + h(u) + (w - u)/R",
+                                     (1e-6, 1e6), reported=True)
+    coolant_speed: float = parameter(1.0, "v, the coolant's speed at sigma = 1: w_t = -v sigma w_x + ...",
+                                     (1e-6, 1e6), reported=True)
+    episode_steps: int = parameter(1000, "steps per episode (t in [0, 10])", (1, 10**9))
+    fourier_modes: int = parameter(10, "cosine modes C_0..C_{N-1} of the initial condition", (1, 100001))
+    ic_amplitude: float = parameter(2.0, "C_n ~ U(-a, a) in the initial condition", (0.0, 1e6))
+    inlet: str = parameter("exact", "exact (w(0) = U) or reference (the authors' inlet row)", reported=True,
+                           choices=INLET_KINDS)
+    newton_tolerance: float = parameter(1e-12, "Newton: stop when max |update| <= tol (1 + max |u|)", (1e-16, 1.0))
+    newton_max_iterations: int = parameter(25, "Newton iteration cap", (1, 1000))
+    blowup_limit: float = parameter(1.0e3, "|u| above this ends the episode as terminated", (1e-6, 1e12))
     # False: a plant description that no Stepper integrates (the controller's view of a plant)
     stepper_limit: InitVar[bool] = True
 
     def __post_init__(self, stepper_limit: bool) -> None:
-        def require(condition: bool, message: str) -> None:
-            if not condition:
-                raise PlantConfigError(message)
-
-        for name in ("dt", "diffusion", "resistance", "inlet_temperature", "heat_rate",
-                     "ic_amplitude", "newton_tolerance", "blowup_limit"):
-            value = getattr(self, name)
-            require(isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value),
-                    f"plant parameter {name} must be a finite number, got {value!r}")
-        for name in ("nx", "episode_steps", "fourier_modes", "newton_max_iterations"):
-            value = getattr(self, name)
-            require(isinstance(value, (int, np.integer)) and not isinstance(value, bool),
-                    f"plant parameter {name} must be an integer, got {value!r}")
-        require(self.nx >= 3, f"plant parameter nx must be >= 3, got {self.nx}")
-        require(self.dt > 0, f"plant parameter dt must be > 0, got {self.dt}")
-        require(self.diffusion >= 0, f"plant parameter diffusion (D) must be >= 0, got {self.diffusion}")
-        require(self.resistance > 0, f"plant parameter resistance (R) must be > 0, got {self.resistance}")
-        require(self.heat_rate >= 0, f"plant parameter heat_rate (k) must be >= 0, got {self.heat_rate}")
-        require(self.episode_steps >= 1, f"plant parameter episode_steps must be >= 1, got {self.episode_steps}")
-        require(1 <= self.fourier_modes <= self.nx,
-                f"plant parameter fourier_modes must be in [1, nx={self.nx}], got {self.fourier_modes}")
-        require(self.ic_amplitude >= 0, f"plant parameter ic_amplitude must be >= 0, got {self.ic_amplitude}")
-        require(self.heat_generation in HEAT_GENERATION_KINDS,
-                f"plant parameter heat_generation must be one of {HEAT_GENERATION_KINDS}, got {self.heat_generation!r}")
-        require(self.inlet in INLET_KINDS, f"plant parameter inlet must be one of {INLET_KINDS}, got {self.inlet!r}")
-        require(self.newton_tolerance > 0, f"plant parameter newton_tolerance must be > 0, got {self.newton_tolerance}")
-        require(self.newton_max_iterations >= 1,
-                f"plant parameter newton_max_iterations must be >= 1, got {self.newton_max_iterations}")
-        require(self.blowup_limit > 0, f"plant parameter blowup_limit must be > 0, got {self.blowup_limit}")
+        for item in dataclasses.fields(self):
+            value, meta = getattr(self, item.name), item.metadata
+            if meta["choices"] is not None:
+                if value not in meta["choices"]:
+                    raise PlantConfigError(f"plant parameter {item.name} must be one of {meta['choices']}, "
+                                           f"got {value!r}")
+                continue
+            if item.type == "int":
+                if not isinstance(value, (int, np.integer)) or isinstance(value, bool):
+                    raise PlantConfigError(f"plant parameter {item.name} must be an integer, got {value!r}")
+            elif not (isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value)):
+                raise PlantConfigError(f"plant parameter {item.name} must be a finite number, got {value!r}")
+            low, high = meta["range"]
+            if not low <= value <= high:
+                raise PlantConfigError(f"plant parameter {item.name} must lie in [{low:g}, {high:g}], got {value!r}")
+        if self.fourier_modes > self.nx:
+            raise PlantConfigError(f"plant parameter fourier_modes must be in [1, nx={self.nx}], "
+                                   f"got {self.fourier_modes}")
         if stepper_limit:
             self.check_stepper_limit()
 
+    @property
+    def courant_number(self) -> float:
+        """l = v sigma dt / dx at sigma = 1: the cells the coolant moves in one step."""
+        return self.coolant_speed * self.dt / self.dx
+
     def check_stepper_limit(self) -> None:
-        """The characteristic stepper's limit sigma dt / dx <= 1 at sigma = 1, a limit of the scheme, not the plant."""
-        courant = 1.0 * self.dt / self.dx
-        if courant > 1.0 + 1e-12:
-            raise PlantConfigError(f"sigma dt / dx = {courant:.4g} > 1 at sigma = 1: the characteristic foot leaves "
-                                   f"its cell; use dt <= dx = {self.dx:.4g}")
+        """The characteristic stepper's limit v sigma dt / dx <= 1 at sigma = 1, a limit of the scheme, not the
+        plant (``substeps`` says how many steps of dt / n a model of such a plant takes)."""
+        if self.courant_number > 1.0 + 1e-12:
+            raise PlantConfigError(f"v sigma dt / dx = {self.courant_number:.4g} > 1 at sigma = 1: the "
+                                   f"characteristic foot leaves its cell; use dt <= dx / v = "
+                                   f"{self.dx / self.coolant_speed:.4g}")
+
+    @property
+    def substeps(self) -> int:
+        """Steps of dt / substeps that keep the stepper within its limit (1 for every plant it takes as is)."""
+        return max(1, math.ceil(self.courant_number - 1e-9))
 
     @property
     def dx(self) -> float:
@@ -110,6 +137,18 @@ class PlantParameters:
     def equilibrium_coolant_temperature(self) -> float:
         """w at the paper's anchor state u = 0 (the paper writes w = -R)."""
         return -self.resistance
+
+    @property
+    def kernel(self) -> "KernelParameters":
+        """The record the compiled step and adjoint kernels take."""
+        return KernelParameters(
+            diffusion=float(self.diffusion), resistance=float(self.resistance),
+            inlet_temperature=float(self.inlet_temperature), heat_rate=float(self.heat_rate),
+            heat_offset=float(self.heat_offset), heat_capacity=float(self.heat_capacity),
+            coolant_speed=float(self.coolant_speed), linear=self.heat_generation == "linear",
+            dt=float(self.dt), dx=float(self.dx), exact_inlet=self.inlet == "exact",
+            newton_tolerance=float(self.newton_tolerance), newton_max_iterations=int(self.newton_max_iterations),
+            blowup_limit=float(self.blowup_limit))
 
     def replace(self, **changes: Any) -> "PlantParameters":
         """A copy with some fields changed (validated)."""
@@ -126,13 +165,84 @@ class PlantParameters:
         if unknown:
             raise PlantConfigError(f"unknown plant parameter(s) {unknown}; known: {sorted(known)}")
         coerced = {}
-        for field in dataclasses.fields(cls):
-            if field.name in values:
-                value = values[field.name]
-                if field.type == "float" and isinstance(value, int) and not isinstance(value, bool):
+        for item in dataclasses.fields(cls):
+            if item.name in values:
+                value = values[item.name]
+                if item.type == "float" and isinstance(value, int) and not isinstance(value, bool):
                     value = float(value)
-                coerced[field.name] = value
+                coerced[item.name] = value
         return cls(**coerced, stepper_limit=stepper_limit)
+
+    # ---- what a plant reports in its states, by name (PackState.parameter_names / parameter_values) ----
+
+    @classmethod
+    def reported_names(cls) -> tuple[str, ...]:
+        """The parameters a plant reports, in the order packcool's plants send them."""
+        return tuple(item.name for item in dataclasses.fields(cls) if item.metadata["reported"])
+
+    def report(self) -> tuple[tuple[str, ...], tuple[float, ...]]:
+        """(names, values) of the reported parameters; a kind (heat_generation, inlet) is its index in the choices."""
+        names = self.reported_names()
+        return names, tuple(float(encode_parameter(name, getattr(self, name))) for name in names)
+
+    def with_report(self, names: list[str] | tuple[str, ...], values: list[float] | tuple[float, ...]
+                    ) -> tuple["PlantParameters", tuple[str, ...]]:
+        """A copy with the reported values (by name) applied, and the names it does not know (ignored).
+
+        Raises PlantConfigError for values no plant can have (a kind's index out of range, a non-finite value)."""
+        if len(names) != len(values):
+            raise PlantConfigError(f"{len(names)} parameter names but {len(values)} values")
+        known = set(self.reported_names())
+        changes, unknown = {}, []
+        for name, value in zip(names, values):
+            if name in known:
+                changes[name] = decode_parameter(name, float(value))
+            else:
+                unknown.append(name)
+        return self.from_dict(self.to_dict() | changes, stepper_limit=False), tuple(unknown)
+
+
+# The positional report of earlier plants, PackState.plant_parameters = [D, R, U, k]: still read.
+POSITIONAL_PARAMETERS = ("diffusion", "resistance", "inlet_temperature", "heat_rate")
+
+
+def _choices(name: str) -> tuple[str, ...] | None:
+    return {item.name: item.metadata["choices"] for item in dataclasses.fields(PlantParameters)}[name]
+
+
+def encode_parameter(name: str, value: Any) -> float:
+    """A parameter's value as a number on the wire: a kind is its index in the field's choices."""
+    choices = _choices(name)
+    return float(choices.index(value)) if choices is not None else float(value)
+
+
+def decode_parameter(name: str, value: float) -> Any:
+    """The inverse of encode_parameter; PlantConfigError for a kind's index that names no choice."""
+    choices = _choices(name)
+    if choices is None:
+        return value
+    if not (np.isfinite(value) and value == int(value) and 0 <= int(value) < len(choices)):
+        raise PlantConfigError(f"plant parameter {name}: {value!r} is not one of the indices of {choices}")
+    return choices[int(value)]
+
+
+class KernelParameters(NamedTuple):
+    """The plant as the compiled kernels see it (numba takes a NamedTuple by its field names)."""
+
+    diffusion: float
+    resistance: float
+    inlet_temperature: float
+    heat_rate: float
+    heat_offset: float
+    heat_capacity: float
+    coolant_speed: float
+    linear: bool
+    dt: float
+    dx: float
+    exact_inlet: bool
+    newton_tolerance: float
+    newton_max_iterations: int
+    blowup_limit: float
 
 
 # --------------------------------------------------------------------------------------------
@@ -185,11 +295,11 @@ def _namespace(array: Any) -> tuple[Any, Any]:
 
 
 def heat_generation(u: Any, params: PlantParameters) -> Any:
-    """h(u): exp(k u) (paper default) or k u."""
+    """h(u): a + exp(k u) (paper default, a = 0) or a + k u."""
     exp, _ = _namespace(u)
     if params.heat_generation == "exp":
-        return exp(params.heat_rate * u)
-    return params.heat_rate * u
+        return params.heat_offset + exp(params.heat_rate * u)
+    return params.heat_offset + params.heat_rate * u
 
 
 def laplacian(u: Any, params: PlantParameters) -> Any:
@@ -201,7 +311,8 @@ def laplacian(u: Any, params: PlantParameters) -> Any:
 
 
 def coolant_gradient(w: Any, params: PlantParameters) -> Any:
-    """B W: first-order upwind w_x with the inlet value U upstream of node 0.
+    """B W, what sigma multiplies in -w_t: v times the first-order upwind w_x with the inlet value U upstream
+    of node 0.
 
     The paper's B is a central difference; upwind is what the characteristic scheme reduces to at
     l = 1, it respects the direction of flow and it uses the inlet value, so the greedy controller
@@ -209,40 +320,51 @@ def coolant_gradient(w: Any, params: PlantParameters) -> Any:
     """
     _, cat = _namespace(w)
     upstream = cat([w[..., :1] * 0.0 + params.inlet_temperature, w[..., :-1]])
-    return (w - upstream) / params.dx
+    return params.coolant_speed * (w - upstream) / params.dx
+
+
+def coolant_direction(w: Any, params: PlantParameters) -> Any:
+    """(0, B W): d(u, w)/dt per unit of -sigma, the direction along which the critic's derivative is the greedy
+    law's switching function grad_W V . B W."""
+    _, cat = _namespace(w)
+    slope = coolant_gradient(w, params)
+    return cat([slope * 0.0, slope])
 
 
 def dynamics(u: Any, w: Any, sigma: Any, params: PlantParameters) -> tuple[Any, Any]:
-    """f(u, w, sigma) of paper eqs. ODE1-ODE2 with +D u_xx: returns (du/dt, dw/dt).
+    """f(u, w, sigma) of paper eqs. ODE1-ODE2 with +D u_xx (and C, a, v): returns (du/dt, dw/dt).
 
     u, w: (..., nx); sigma: scalar or (...,). Differentiable by torch autograd in u and w.
     """
     if not isinstance(sigma, (int, float)):
         sigma = sigma[..., None]
     exchange = (w - u) / params.resistance
-    u_dot = params.diffusion * laplacian(u, params) + heat_generation(u, params) + exchange
+    u_dot = (params.diffusion * laplacian(u, params) + heat_generation(u, params) + exchange) / params.heat_capacity
     w_dot = -sigma * coolant_gradient(w, params) - exchange
     return u_dot, w_dot
 
 
 # --------------------------------------------------------------------------------------------
-# Stepper: Crank-Nicolson + characteristics + Newton, w eliminated, batched, compiled
+# The step: Crank-Nicolson + characteristics + Newton, w eliminated, batched, compiled
 # --------------------------------------------------------------------------------------------
 
 @numba.njit(cache=True, nogil=True)
-def _step_one(u, w, sigma, u_out, w_out, D, R, U, k, linear, dt, dx, exact_inlet, tol, max_iter):
-    """One step of one plant; returns the Newton iterations used (negative if not converged).
+def _step_one(u, w, sigma, u_out, w_out, p):
+    """One step of one plant (p: KernelParameters); returns the Newton iterations used (negative if not converged).
 
     Reduced system in u' (w' eliminated): M u' - h(u')/2 = b, M tridiagonal with diagonal
-    ``diag``, sub-diagonal -sub[i] and super-diagonal -sup[i] (Neumann rows carry 2c).
+    ``diag``, sub-diagonal -sub[i] and super-diagonal -sup[i] (Neumann rows carry 2c). The u rows
+    carry C / dt, the w rows 1 / dt.
     """
     n = u.shape[0]
-    l = sigma * dt / dx
-    c = D / (2.0 * dx * dx)
-    inv_dt = 1.0 / dt
-    half_r = 1.0 / (2.0 * R)
+    k, offset, linear, U = p.heat_rate, p.heat_offset, p.linear, p.inlet_temperature
+    l = p.coolant_speed * sigma * p.dt / p.dx
+    c = p.diffusion / (2.0 * p.dx * p.dx)
+    inv_dt = 1.0 / p.dt
+    capacity_dt = p.heat_capacity * inv_dt
+    half_r = 1.0 / (2.0 * p.resistance)
     a = 1.0 / (inv_dt + half_r)             # w' = a (rw + u'/(2R)) from the w rows
-    dirichlet = exact_inlet and l > 0.0
+    dirichlet = p.exact_inlet and l > 0.0
     work = np.empty((5, n))
     b, rw, diag, g, jd = work[0], work[1], work[2], work[3], work[4]
     # ---- right-hand sides: A z + h(z)/2 ----
@@ -253,10 +375,10 @@ def _step_one(u, w, sigma, u_out, w_out, D, R, U, k, linear, dt, dx, exact_inlet
             lap = 2.0 * (u[n - 2] - u[n - 1])
         else:
             lap = u[i - 1] - 2.0 * u[i] + u[i + 1]
-        h = k * u[i] if linear else np.exp(k * u[i])
-        ru = u[i] * inv_dt + c * lap + (w[i] - u[i]) * half_r + 0.5 * h
+        h = offset + (k * u[i] if linear else np.exp(k * u[i]))
+        ru = u[i] * capacity_dt + c * lap + (w[i] - u[i]) * half_r + 0.5 * h
         if i == 0:
-            if exact_inlet:
+            if p.exact_inlet:
                 w_foot = (1.0 - l) * w[0] + l * U
                 u_foot = (1.0 - l) * u[0] + l * u[1]
                 rw[0] = w_foot * inv_dt + (u_foot - w_foot) * half_r
@@ -270,26 +392,28 @@ def _step_one(u, w, sigma, u_out, w_out, D, R, U, k, linear, dt, dx, exact_inlet
             rw[i] = w_foot * inv_dt + (u_foot - w_foot) * half_r
         if i == 0 and dirichlet:
             b[i] = ru + U * half_r             # w'_0 = U is known
-            diag[i] = inv_dt + half_r + 2.0 * c
+            diag[i] = capacity_dt + half_r + 2.0 * c
         else:
             b[i] = ru + a * rw[i] * half_r
-            diag[i] = inv_dt + half_r - a * half_r * half_r + 2.0 * c
+            diag[i] = capacity_dt + half_r - a * half_r * half_r + 2.0 * c
     # ---- Newton-Raphson, one Thomas solve per iteration ----
     z = u_out
     for i in range(n):
         z[i] = u[i]
     c2 = 2.0 * c
+    max_iter = p.newton_max_iterations
     iterations = -max_iter
     previous_step = np.inf
     for it in range(1, max_iter + 1):
         scale = 0.0
         for i in range(n):
             if linear:
-                h = k * z[i]
+                h = offset + k * z[i]
                 hp = k
             else:
-                h = np.exp(k * z[i])
-                hp = k * h
+                e = np.exp(k * z[i])
+                h = offset + e
+                hp = k * e
             mz = diag[i] * z[i]
             if i == 0:
                 mz -= c2 * z[1]
@@ -317,7 +441,7 @@ def _step_one(u, w, sigma, u_out, w_out, D, R, U, k, linear, dt, dx, exact_inlet
             z[i] -= g[i]
         if not (step == step):               # NaN: give up at once
             break
-        threshold = tol * (1.0 + scale)
+        threshold = p.newton_tolerance * (1.0 + scale)
         # converged when this update, or the next one predicted from the quadratic rate, is below tol
         if linear or step <= threshold or (it > 1 and step < previous_step and step * step / previous_step <= threshold):
             iterations = it
@@ -348,22 +472,202 @@ def _finish_one(u_out, w_out, iterations, dx, limit):
 
 
 @numba.njit(cache=True, nogil=True)
-def _step_batch_serial(u, w, sigma, u_out, w_out, iterations, rewards, terminated, limit,
-                       D, R, U, k, linear, dt, dx, exact, tol, max_iter):
-    for p in range(u.shape[0]):
-        iterations[p] = _step_one(u[p], w[p], sigma[p], u_out[p], w_out[p],
-                                  D, R, U, k, linear, dt, dx, exact, tol, max_iter)
-        rewards[p], terminated[p] = _finish_one(u_out[p], w_out[p], iterations[p], dx, limit)
+def _step_batch_serial(u, w, sigma, u_out, w_out, iterations, rewards, terminated, p):
+    for b in range(u.shape[0]):
+        iterations[b] = _step_one(u[b], w[b], sigma[b], u_out[b], w_out[b], p)
+        rewards[b], terminated[b] = _finish_one(u_out[b], w_out[b], iterations[b], p.dx, p.blowup_limit)
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
-def _step_batch_parallel(u, w, sigma, u_out, w_out, iterations, rewards, terminated, limit,
-                         D, R, U, k, linear, dt, dx, exact, tol, max_iter):
-    for p in numba.prange(u.shape[0]):
-        iterations[p] = _step_one(u[p], w[p], sigma[p], u_out[p], w_out[p],
-                                  D, R, U, k, linear, dt, dx, exact, tol, max_iter)
-        rewards[p], terminated[p] = _finish_one(u_out[p], w_out[p], iterations[p], dx, limit)
+def _step_batch_parallel(u, w, sigma, u_out, w_out, iterations, rewards, terminated, p):
+    for b in numba.prange(u.shape[0]):
+        iterations[b] = _step_one(u[b], w[b], sigma[b], u_out[b], w_out[b], p)
+        rewards[b], terminated[b] = _finish_one(u_out[b], w_out[b], iterations[b], p.dx, p.blowup_limit)
 
+
+# --------------------------------------------------------------------------------------------
+# The adjoint of the step, beside it: exact cost gradients (optimal control, MPC)
+# --------------------------------------------------------------------------------------------
+
+@numba.njit(cache=True, nogil=True)
+def _adjoint_step(u, w, z, sigma, gu_next, gw_next, gu, gw, p):
+    """Pull the cost gradient (gu_next, gw_next) at the step's output back to its input (gu, gw); returns d/dsigma.
+
+    Mirrors _step_one: w' = a (rw + z/(2R)) per non-Dirichlet row, z solves M z - h(z)/2 = b(u, w, l)
+    (implicit function theorem: dz = J^-1 db with the tridiagonal Newton Jacobian J at the solution).
+    """
+    n = u.shape[0]
+    k, linear, U = p.heat_rate, p.linear, p.inlet_temperature
+    l = p.coolant_speed * sigma * p.dt / p.dx
+    c = p.diffusion / (2.0 * p.dx * p.dx)
+    c2 = 2.0 * c
+    inv_dt = 1.0 / p.dt
+    capacity_dt = p.heat_capacity * inv_dt
+    half_r = 1.0 / (2.0 * p.resistance)
+    a = 1.0 / (inv_dt + half_r)
+    dirichlet = p.exact_inlet and l > 0.0
+    work = np.empty((4, n))
+    gz, grw, pivot, mu = work[0], work[1], work[2], work[3]
+    for i in range(n):
+        if i == 0 and dirichlet:
+            gz[i] = gu_next[i]
+            grw[i] = 0.0
+        else:
+            gz[i] = gu_next[i] + a * half_r * gw_next[i]
+            grw[i] = a * gw_next[i]
+    # J^T mu = gz; J has sub-diagonal -c (-2c in the last row) and super-diagonal -c (-2c in row 0)
+    for i in range(n):
+        if i == 0 and dirichlet:
+            diagonal = capacity_dt + half_r + c2
+        else:
+            diagonal = capacity_dt + half_r - a * half_r * half_r + c2
+        hp = k if linear else k * np.exp(k * z[i])
+        pivot[i] = diagonal - 0.5 * hp
+    mu[0] = gz[0]
+    for i in range(1, n):
+        lower = c2 if i == 1 else c                 # -J^T[i, i-1] = -J[i-1, i]
+        upper_previous = c2 if i == n - 1 else c    # -J^T[i-1, i] = -J[i, i-1]
+        factor = -lower / pivot[i - 1]
+        pivot[i] = pivot[i] + factor * upper_previous
+        mu[i] = gz[i] - factor * mu[i - 1]
+    mu[n - 1] = mu[n - 1] / pivot[n - 1]
+    for i in range(n - 2, -1, -1):
+        upper = c2 if i + 1 == n - 1 else c
+        mu[i] = (mu[i] + upper * mu[i + 1]) / pivot[i]
+    for i in range(n):
+        gu[i] = 0.0
+        gw[i] = 0.0
+    explicit_u = capacity_dt - half_r          # d ru_i / d u_i without diffusion and h
+    explicit_w = inv_dt - half_r               # d rw_i / d w_foot
+    for i in range(n):
+        m = mu[i]
+        if not (i == 0 and dirichlet):
+            grw[i] += a * half_r * m
+        hpu = k if linear else k * np.exp(k * u[i])
+        gu[i] += m * (explicit_u + 0.5 * hpu)
+        gw[i] += m * half_r
+        cm = c * m
+        if i == 0:
+            gu[1] += 2.0 * cm
+            gu[0] -= 2.0 * cm
+        elif i == n - 1:
+            gu[n - 2] += 2.0 * cm
+            gu[n - 1] -= 2.0 * cm
+        else:
+            gu[i - 1] += cm
+            gu[i] -= 2.0 * cm
+            gu[i + 1] += cm
+    g_l = 0.0
+    for i in range(n):
+        g = grw[i]
+        if i == 0:
+            gw[0] += g * (1.0 - l) * explicit_w
+            gu[0] += g * (1.0 - l) * half_r
+            gu[1] += g * l * half_r
+            if p.exact_inlet:
+                g_l += g * ((U - w[0]) * explicit_w + (u[1] - u[0]) * half_r)
+            else:
+                g_l += g * ((U - w[0]) * inv_dt + (u[1] - u[0] + w[0] + U) * half_r)
+        else:
+            gw[i] += g * (1.0 - l) * explicit_w
+            gw[i - 1] += g * l * explicit_w
+            gu[i] += g * (1.0 - l) * half_r
+            gu[i - 1] += g * l * half_r
+            g_l += g * ((w[i - 1] - w[i]) * explicit_w + (u[i - 1] - u[i]) * half_r)
+    return g_l * p.coolant_speed * p.dt / p.dx
+
+
+@numba.njit(cache=True, nogil=True)
+def _forward_one(sigma, us, ws, weights, p):
+    """Roll one plant from us[0], ws[0] under sigma, filling us, ws; returns (weighted cost, converged)."""
+    cost = 0.0
+    converged = True
+    for t in range(sigma.shape[0]):
+        iterations = _step_one(us[t], ws[t], sigma[t], us[t + 1], ws[t + 1], p)
+        converged = converged and iterations > 0
+        total = 0.0
+        for i in range(us.shape[1]):
+            total += us[t + 1, i] * us[t + 1, i]
+        cost += weights[t] * p.dx * total
+    return cost, converged
+
+
+@numba.njit(cache=True, nogil=True)
+def _backward_one(sigma, us, ws, weights, grad_sigma, costates, p):
+    """Adjoint pass of one plant: d cost / d sigma[t] into grad_sigma, d cost / d (u_t, w_t) into costates[t].
+
+    costates has T+1 rows (the whole costate path) or one row (only t = 0 is kept).
+    """
+    n = us.shape[1]
+    whole_path = costates.shape[0] > 1
+    buffers = np.zeros((4, n))
+    gu, gw, gu_previous, gw_previous = buffers[0], buffers[1], buffers[2], buffers[3]
+    for t in range(sigma.shape[0] - 1, -1, -1):
+        if whole_path:                      # the cost from state t+1 on excludes step t's own cost
+            for i in range(n):
+                costates[t + 1, i] = gu[i]
+                costates[t + 1, n + i] = gw[i]
+        for i in range(n):
+            gu[i] += 2.0 * weights[t] * p.dx * us[t + 1, i]
+        grad_sigma[t] = _adjoint_step(us[t], ws[t], us[t + 1], sigma[t], gu, gw, gu_previous, gw_previous, p)
+        gu, gu_previous = gu_previous, gu
+        gw, gw_previous = gw_previous, gw
+    for i in range(n):
+        costates[0, i] = gu[i]
+        costates[0, n + i] = gw[i]
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _cost_gradient_batch(sigma, us, ws, weights, costs, converged, grad_sigma, costates, p, with_gradient):
+    for b in numba.prange(sigma.shape[0]):
+        costs[b], converged[b] = _forward_one(sigma[b], us[b], ws[b], weights, p)
+        if with_gradient:
+            _backward_one(sigma[b], us[b], ws[b], weights, grad_sigma[b], costates[b], p)
+
+
+@dataclass
+class Rollout:
+    """Cost, gradients and trajectory of a batch of plants under given sigma schedules."""
+
+    cost: np.ndarray          # (B,) sum_t weight_t dx |u(t+1)|^2 (minus the weighted cumulative reward)
+    grad_sigma: np.ndarray    # (B, T) d cost / d sigma[t]
+    costates: np.ndarray      # (B, T+1 or 1, 2 nx) d cost / d concat(u_t, w_t) (row 0: the initial state)
+    u: np.ndarray             # (B, T+1, nx)
+    w: np.ndarray             # (B, T+1, nx)
+    converged: np.ndarray     # (B,) every Newton solve converged
+
+    @property
+    def costate(self) -> np.ndarray:
+        """(B, 2 nx) d cost / d concat(u0, w0): minus the value gradient at the initial state."""
+        return self.costates[:, 0]
+
+
+def rollout(u0: np.ndarray, w0: np.ndarray, sigma: np.ndarray, params: PlantParameters,
+            discount: float = 1.0, gradient: bool = True, costate_path: bool = False) -> Rollout:
+    """Forward pass (and adjoint pass) of (B, nx) states under (B, T) schedules with cost weights discount^t;
+    ``costate_path`` keeps the costate at every step, not only at t = 0."""
+    params.check_stepper_limit()
+    u0, w0 = np.atleast_2d(np.asarray(u0, dtype=np.float64)), np.atleast_2d(np.asarray(w0, dtype=np.float64))
+    sigma = np.ascontiguousarray(np.atleast_2d(np.asarray(sigma, dtype=np.float64)))
+    batch, steps = sigma.shape
+    if u0.shape != (batch, params.nx) or w0.shape != u0.shape:
+        raise ValueError(f"expected states of shape ({batch}, {params.nx}), got {u0.shape} and {w0.shape}")
+    if not np.all((sigma >= 0.0) & (sigma <= 1.0)):
+        raise ValueError("sigma must lie in [0, 1]")
+    us = np.empty((batch, steps + 1, params.nx))
+    ws = np.empty_like(us)
+    us[:, 0], ws[:, 0] = u0, w0
+    weights = discount ** np.arange(steps, dtype=np.float64)
+    costs, converged = np.empty(batch), np.empty(batch, dtype=np.bool_)
+    grad_sigma = np.zeros((batch, steps))
+    costates = np.zeros((batch, steps + 1 if costate_path else 1, 2 * params.nx))
+    _cost_gradient_batch(sigma, us, ws, weights, costs, converged, grad_sigma, costates, params.kernel, gradient)
+    return Rollout(costs, grad_sigma, costates, us, ws, converged)
+
+
+# --------------------------------------------------------------------------------------------
+# Stepper and the Plant protocol
+# --------------------------------------------------------------------------------------------
 
 PARALLEL_BATCH_THRESHOLD = 64   # below this, thread start-up costs more than it saves
 
@@ -378,10 +682,7 @@ class Stepper:
     def __init__(self, params: PlantParameters) -> None:
         params.check_stepper_limit()
         self.params = params
-        self._scalars = (float(params.diffusion), float(params.resistance), float(params.inlet_temperature),
-                         float(params.heat_rate), params.heat_generation == "linear", float(params.dt),
-                         float(params.dx), params.inlet == "exact", float(params.newton_tolerance),
-                         int(params.newton_max_iterations))
+        self.kernel = params.kernel
 
     @property
     def x(self) -> np.ndarray:
@@ -418,8 +719,7 @@ class Stepper:
         rewards = np.empty(batch)
         terminated = np.empty(batch, dtype=np.bool_)
         kernel = _step_batch_parallel if batch >= PARALLEL_BATCH_THRESHOLD else _step_batch_serial
-        kernel(u, w, sigma, u_out, w_out, iterations, rewards, terminated, float(self.params.blowup_limit),
-               *self._scalars)
+        kernel(u, w, sigma, u_out, w_out, iterations, rewards, terminated, self.kernel)
         return Transition(u_out, w_out, rewards, terminated, iterations)
 
 
@@ -462,8 +762,3 @@ def finish_transition(u_next: np.ndarray, w_next: np.ndarray, converged: np.ndar
     for index in range(len(u_next)):
         rewards[index], terminated[index] = _finish_one(u_next[index], w_next[index], iterations[index], dx, limit)
     return Transition(u_next, w_next, rewards, terminated, iterations)
-
-
-def transition(stepper: Plant, u: np.ndarray, w: np.ndarray, sigma: np.ndarray) -> Transition:
-    """Step, then end blown-up or unconverged plants as terminated with a finite state and reward."""
-    return stepper.advance(u, w, sigma)

@@ -33,7 +33,7 @@ from packcool_ros.ros_common import (
     DIAGNOSTIC_OK,
     DIAGNOSTIC_WARN,
     DIAGNOSTICS_QOS,
-    LATCHED_QOS,
+    EPISODE_QOS,
     NODE_OPTIONS,
     STATE_QOS,
     NodeConfigError,
@@ -44,7 +44,7 @@ from packcool_ros.ros_common import (
     run_node,
 )
 from packcool_sim.lumped import LumpedPack, LumpedParameters
-from packcool_sim.plant import Stepper, sample_coefficients, transition
+from packcool_sim.plant import Plant, Stepper, sample_coefficients
 from packcool_sim.ros_plant import declare_plant_parameters
 
 MODES = ("lockstep", "realtime")
@@ -87,18 +87,19 @@ class SimNode(Node):
         conductance = declare(self, "conductance", 0.5, "lumped plant: cell-to-cell conductance [1/s]", (0.0, 1e6))
         if plant_model not in PLANT_MODELS:
             raise NodeConfigError(f"parameter plant_model must be one of {PLANT_MODELS}, got {plant_model!r}")
+        self.plant: Plant
         if plant_model == "lumped":
-            self.stepper = LumpedPack(self.params, LumpedParameters(cells=cells, conductance=conductance))
-            x0, dx = float(self.stepper.x[0]), self.stepper.dx
+            self.plant = LumpedPack(self.params, LumpedParameters(cells=cells, conductance=conductance))
+            x0, dx = float(self.plant.x[0]), self.plant.dx
         else:
-            self.stepper = Stepper(self.params)
+            self.plant = Stepper(self.params)
             x0, dx = 0.0, self.params.dx
+        parameter_names, parameter_values = self.params.report()
         self.state_message = PackState(dt=self.params.dt, x0=x0, dx=dx, plant=self.plant_name,
-                                       plant_parameters=[self.params.diffusion, self.params.resistance,
-                                                         self.params.inlet_temperature, self.params.heat_rate])
+                                       parameter_names=list(parameter_names), parameter_values=list(parameter_values))
         self.state_message.header.frame_id = self.plant_name
         self.state_publisher = self.create_publisher(PackState, "state", STATE_QOS)
-        self.episode_publisher = self.create_publisher(EpisodeSummary, "episode", LATCHED_QOS)
+        self.episode_publisher = self.create_publisher(EpisodeSummary, "episode", EPISODE_QOS)
         self.clock_publisher = self.create_publisher(Clock, self.clock_topic, CLOCK_QOS)
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
         self.command_subscription = self.create_subscription(CoolingCommand, "cooling_command", self.on_commands,
@@ -142,7 +143,7 @@ class SimNode(Node):
             self.tick_period = 1.0 / (self.rate * self.real_time_factor)
             self.realtime_origin, self.realtime_steps = time.monotonic(), 0
             self.create_timer(self.tick_period, self.realtime_tick)
-        self.get_logger().info(f"sim ready: plant {plant_model}, mode {self.mode}, nodes {self.stepper.params.nx}, "
+        self.get_logger().info(f"sim ready: plant {plant_model}, mode {self.mode}, nodes {self.plant.params.nx}, "
                                f"dt {self.params.dt}, "
                                f"inlet {self.params.inlet}, fail-safe sigma {self.fail_safe_sigma}")
 
@@ -164,7 +165,7 @@ class SimNode(Node):
         else:
             self.seed = -1
         self.coefficients = coefficients
-        self.u, self.w = self.stepper.initial_state(coefficients)
+        self.u, self.w = self.plant.initial_state(coefficients)
         self.step = 0
         self.cumulative_reward = 0.0
         self.u_min, self.u_max, self.u_sum = float(self.u.min()), float(self.u.max()), float(self.u.mean())
@@ -204,7 +205,7 @@ class SimNode(Node):
         """Step the plant with sigma; publish the state; end and restart episodes."""
         if self.finished:
             return
-        result = transition(self.stepper, self.u, self.w, np.array([sigma]))
+        result = self.plant.advance(self.u, self.w, np.array([sigma]))
         self.u, self.w = result.u[0], result.w[0]
         self.step += 1
         self.total_steps += 1

@@ -16,7 +16,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from packcool_sim.env import action_to_sigma
-from packcool_sim.plant import Plant, PlantParameters, Stepper, sample_coefficients, transition
+from packcool_sim.plant import Plant, PlantParameters, Stepper, sample_coefficients
 
 
 class PackCoolingVectorEnv(VectorEnv):
@@ -83,7 +83,7 @@ class PackCoolingVectorEnv(VectorEnv):
 
     def step_sigma(self, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """Step with coolant speeds sigma in [0, 1] directly (what controllers produce)."""
-        result = transition(self.stepper, self.u, self.w, sigma)
+        result = self.stepper.advance(self.u, self.w, sigma)
         self.u, self.w = result.u, result.w
         self.steps += 1
         terminated = result.terminated

@@ -34,16 +34,18 @@ import numpy as np
 import torch
 
 from packcool_controller.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
-from packcool_controller.evaluate import evaluate_policy, load_initial_conditions, validation_coefficients
+from packcool_controller.classical import PIPolicy, closed_loop
+from packcool_controller.evaluate import evaluate_policy
+from packcool_controller.greedy import greedy_sigma
+from packcool_controller.initial_conditions import load_initial_conditions, validation_coefficients
 from packcool_controller.networks import Critic, default_normalisation
-from packcool_controller.optimal import rollout
-from packcool_controller.policies import HJBGreedyPolicy, PIPolicy, greedy_sigma
+from packcool_controller.policies import HJBGreedyPolicy
 from packcool_sim.config import load_plant
-from packcool_sim.plant import PlantParameters, Stepper, coolant_gradient, initial_state, sample_coefficients
-from packcool_trainer.config import changed_options, describe_changes, option
+from packcool_sim.plant import PlantParameters, Stepper, coolant_gradient, initial_state, rollout, sample_coefficients
+from packcool_trainer.config import TrainConfig, changed_options, describe_changes, option
 
-GAMMA = 0.99            # the trainer's discount per step (TrainConfig.gamma)
-REWARD_SCALE = 0.01     # the trainer's critic units (TrainConfig.reward_scale)
+GAMMA = TrainConfig.gamma                # the trainer's discount per step: a critic made here serves HJBPPO
+REWARD_SCALE = TrainConfig.reward_scale  # the trainer's critic units
 BEHAVIOURS = ("greedy", "noisy-greedy", "pi", "zero-then-greedy", "pulses", "search")
 CHOICES = {"family": ("switch", "pulse"), "tail_policy": ("zero", "pi")}
 
@@ -122,15 +124,9 @@ def schedules(options: Options) -> tuple[np.ndarray, int]:
 
 def pi_tail_cost(u: np.ndarray, w: np.ndarray, params: PlantParameters, options: Options) -> np.ndarray:
     """Discounted cost (label_gamma, counted from the tail's start) of PI run for ``tail`` steps from (u, w)."""
-    stepper = Stepper(params)
     controller = PIPolicy(params.dt)
     controller.reset(len(u))
-    cost, weight = np.zeros(len(u)), 1.0
-    for _ in range(options.tail):
-        u, w, _ = stepper.step(u, w, controller(u, w))
-        cost += weight * params.dx * np.sum(u ** 2, axis=1)
-        weight *= options.label_gamma
-    return cost
+    return closed_loop(controller, Stepper(params), u, w, options.tail, options.label_gamma)[3]
 
 
 def label(u: np.ndarray, w: np.ndarray, params: PlantParameters, options: Options,
@@ -312,15 +308,15 @@ def fit(critic: Critic, data: dict[str, torch.Tensor], params: PlantParameters, 
 
 def score(critic: Critic, params: PlantParameters, coefficients: np.ndarray) -> tuple[float, np.ndarray]:
     """Mean cumulative reward of the greedy law on ``coefficients`` and its sigma(t) (for the hot-IC check)."""
-    checkpoint = Checkpoint(algorithm="hjb-vi", plant=params, critic=critic, actor=None, hidden=list(critic.hidden),
+    checkpoint = Checkpoint(algorithm="hjb-greedy", plant=params, critic=critic, actor=None, hidden=list(critic.hidden),
                             steps=0, seed=0, action_std=0.0, reward_scale=REWARD_SCALE)
     result = evaluate_policy(HJBGreedyPolicy(checkpoint), coefficients, params, keep_trajectories=True)
     return result.mean, result.sigma
 
 
 def save(path: Path, critic: Critic, params: PlantParameters, options: Options, report: dict) -> None:
-    """The critic alone in the one checkpoint format (hjb-vi, no actor, no optimiser state)."""
-    save_checkpoint(path, algorithm="hjb-vi", plant=params, critic=critic, actor=None, steps=0, seed=options.seed,
+    """The critic alone in the one checkpoint format (algorithm hjb-greedy, no actor, no optimiser state)."""
+    save_checkpoint(path, algorithm="hjb-greedy", plant=params, critic=critic, actor=None, steps=0, seed=options.seed,
                     action_std=0.0, reward_scale=REWARD_SCALE, extra={"greedy_dagger": report})
 
 

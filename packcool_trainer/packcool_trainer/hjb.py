@@ -35,8 +35,9 @@ import numba
 import numpy as np
 import torch
 
+from packcool_controller.greedy import switching_function
 from packcool_controller.mlp_math import FlatMLP
-from packcool_sim.plant import PlantParameters, coolant_gradient, dynamics
+from packcool_sim.plant import PlantParameters, coolant_direction, dynamics
 from packcool_trainer.algorithm import Algorithm, adam_step
 from packcool_trainer.mlp_kernels import backward, forward, layer_views
 from packcool_trainer.rollout import RolloutSamples
@@ -55,14 +56,6 @@ def physics_terms(observation: np.ndarray, params: PlantParameters) -> tuple[np.
     return drift, coolant_direction(w, params)
 
 
-def coolant_direction(w, params: PlantParameters):
-    """(0, B W): the direction in (u, w) along which grad V gives the switching function grad_W V . B W."""
-    slope = coolant_gradient(w, params)
-    if isinstance(slope, torch.Tensor):
-        return torch.cat([torch.zeros_like(slope), slope], dim=-1)
-    return np.concatenate([np.zeros_like(slope), slope], axis=-1)
-
-
 def anchor_state(params: PlantParameters, dtype: torch.dtype = torch.float64) -> torch.Tensor:
     """The paper's anchor state u = 0, w = -R as one observation row."""
     return torch.cat([torch.zeros(params.nx, dtype=dtype),
@@ -71,16 +64,12 @@ def anchor_state(params: PlantParameters, dtype: torch.dtype = torch.float64) ->
 
 def greedy_actions(critic: FlatMLP, observation: torch.Tensor, params: PlantParameters,
                    inputs: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """(V, a) with the greedy action a = +1 where grad_W V . B W < 0, else -1 (eq. OptimalControlExperiment).
+    """(V, a) with the greedy action a = +1 where the greedy law cools (packcool_controller.greedy), else -1.
 
     ``inputs``: the observations already in the critic's input units (collection shares them with the actor).
     """
-    nx = params.nx
-    direction = coolant_direction(observation[..., nx:], params) / critic.scale
-    if inputs is None:
-        inputs = critic.normalise(observation)[0]
-    value, switch, _ = critic.forward(inputs, direction[None], normalised=True)
-    return value, torch.where(switch[0] < 0.0, 1.0, -1.0).to(observation.dtype)
+    value, switch = switching_function(critic, observation, params, inputs=inputs)
+    return value, torch.where(switch < 0.0, 1.0, -1.0).to(observation.dtype)
 
 
 class HJBLoss:
@@ -134,7 +123,7 @@ class HJBLoss:
             critic.flat.numpy(), critic.grad.numpy(), critic.layer_sizes, inputs.numpy(), columns.numpy(),
             scaled_rewards.numpy(), returns.numpy(), critic.scale_squared.numpy(), self.gamma, self.params.dt,
             self.residual_scale, self.return_weight, gradient)
-        losses = {"total": total, "mse_f": mse_f, "mse_u": mse_u, "mse_n": mse_n, "hjb_residual": residual}
+        losses = {"total": total, "mse_f": mse_f, "mse_u": mse_u, "mse_n": mse_n, "hjb_residual_mean_abs": residual}
         return losses, (critic.grad if gradient else None)
 
 
@@ -214,7 +203,7 @@ class HJBCriticMixin:
                            loss.return_weight, self.config.minibatch_size, optimizer.lr, optimizer.betas[0],
                            optimizer.betas[1], optimizer.eps, self.config.max_grad_norm,
                            self.base_rates["critic"] > 0.0)
-        return dict(zip(("value_loss", "mse_f", "mse_u", "mse_n", "hjb_residual"), map(float, means)))
+        return dict(zip(("value_loss", "mse_f", "mse_u", "mse_n", "hjb_residual_mean_abs"), map(float, means)))
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")

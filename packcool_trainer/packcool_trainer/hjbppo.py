@@ -7,9 +7,11 @@ Choice (paper silent): the stored log-probability of a greedy action is that of 
 Gaussian N(mu, s) at collection time, so PPO's ratio treats it like any other sample.
 
 Options, off by default: ``greedy_decay_fraction`` lets P(greedy) fall to 0 early in the run,
-``critic_return_weight`` adds return regression to the critic's J, and ``mean_bound_penalty``
-bounds the actor mean; the shipped HJBPPO uses all three (README). ``greedy_imitation_weight``
-adds a regression of the actor mean on the greedy actions taken (an experiment, docs/findings.md).
+``critic_return_weight`` adds return regression to the critic's J, ``mean_bound_penalty`` bounds
+the actor mean, and ``greedy_imitation_weight`` adds a regression of the actor mean on the greedy
+actions taken. The shipped HJBPPO (scripts/reproduce.py, SHIPPED) is the HJB-critic distillation
+recipe: the critic is the shipped HJB-greedy critic held fixed (``init_checkpoint``, ``critic_lr``
+0), Algorithm 3's mixture as written, and ``greedy_imitation_weight`` 10.
 
 The update, top to bottom: advantages by GAE from the HJB-trained critic; then for each epoch and
 minibatch, (1) the clipped surrogate step on the actor (Algorithm 2 steps 4-6), (2) one step on

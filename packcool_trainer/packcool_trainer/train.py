@@ -29,7 +29,8 @@ import torch
 from tqdm import tqdm
 
 from packcool_controller.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from packcool_controller.evaluate import evaluate_policy, validation_coefficients
+from packcool_controller.evaluate import evaluate_policy
+from packcool_controller.initial_conditions import validation_coefficients
 from packcool_controller.networks import Actor, Critic, default_normalisation
 from packcool_controller.policies import make_policy
 from packcool_sim.config import ConfigError, load_plant
@@ -46,7 +47,7 @@ from packcool_trainer.rollout import RolloutBuffer
 
 ALGORITHM_CLASSES = {"ppo": PPO, "hjb-vi": HJBValueIteration, "hjbppo": HJBPPO}
 PROGRESS_FIELDS = ["update", "timesteps", "episodes", "mean_episode_reward", "action_std", "policy_loss",
-                   "value_loss", "mse_f", "mse_u", "mse_n", "hjb_residual", "entropy", "clip_fraction",
+                   "value_loss", "mse_f", "mse_u", "mse_n", "hjb_residual_mean_abs", "entropy", "clip_fraction",
                    "greedy_fraction", "learning_rate_fraction", "steps_per_second", "wall_seconds"]
 EPISODE_FIELDS = ["episode", "timesteps", "env", "reward"]
 VALIDATION_FIELDS = ["update", "timesteps", "validation_reward"]

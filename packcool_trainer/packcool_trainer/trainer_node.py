@@ -22,7 +22,14 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from packcool_controller.checkpoint import CheckpointError
-from packcool_ros.ros_common import LATCHED_QOS, NODE_OPTIONS, STATE_QOS, NodeConfigError, declare, prepare_node
+from packcool_ros.ros_common import (
+    CHECKPOINT_QOS,
+    NODE_OPTIONS,
+    TRAINING_STATS_QOS,
+    NodeConfigError,
+    declare,
+    prepare_node,
+)
 from packcool_sim.ros_plant import declare_plant_parameters
 from packcool_trainer.config import TrainConfig, config_fields
 from packcool_trainer.ros_source import RolloutError, RosRolloutSource
@@ -52,8 +59,8 @@ class TrainerNode(Node):
             self.config.validate()
         except (TypeError, ValueError) as error:
             raise NodeConfigError(str(error)) from None
-        self.stats_publisher = self.create_publisher(TrainingStats, "training_stats", STATE_QOS)
-        self.checkpoint_publisher = self.create_publisher(CheckpointAnnouncement, "checkpoint", LATCHED_QOS)
+        self.stats_publisher = self.create_publisher(TrainingStats, "training_stats", TRAINING_STATS_QOS)
+        self.checkpoint_publisher = self.create_publisher(CheckpointAnnouncement, "checkpoint", CHECKPOINT_QOS)
         self.source = RosRolloutSource(self, self.sims, self.params, timeout=self.timeout,
                                        policy_name=self.config.algorithm)
 

@@ -1,0 +1,99 @@
+"""The classical controllers (constant, bang-bang, PI) and the closed loop of any controller on a model.
+
+No torch import: the optimiser, MPC and the launcher use these without the learned policies.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Protocol
+
+import numpy as np
+
+from packcool_controller.options import DEFAULT_OPTIONS
+from packcool_sim.plant import Plant
+
+
+class Policy(Protocol):
+    """A controller: ``reset(batch_size)`` at the start of episodes, then ``policy(u, w) -> sigma`` per step.
+
+    It may carry ``adaptation``, one line on how it handles a plant other than its checkpoint's (the
+    controller node's mismatch warning quotes it)."""
+
+    name: str
+
+    def reset(self, batch_size: int) -> None: ...
+
+    def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray: ...
+
+
+class ConstantPolicy:
+    """sigma = constant."""
+
+    def __init__(self, sigma: float = DEFAULT_OPTIONS.constant_sigma) -> None:
+        if not (0.0 <= sigma <= 1.0):
+            raise ValueError(f"constant sigma must lie in [0, 1], got {sigma}")
+        self.name, self.sigma = "constant", float(sigma)
+        self.adaptation = "needs nothing of the plant"
+
+    def reset(self, batch_size: int) -> None:
+        pass
+
+    def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+        return np.full(np.shape(u)[0], self.sigma)
+
+
+class BangBangPolicy:
+    """sigma = 1 when the mean pack temperature is above zero, else 0."""
+
+    name = "bang-bang"
+    adaptation = "needs nothing of the plant"
+
+    def reset(self, batch_size: int) -> None:
+        pass
+
+    def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+        return (np.mean(u, axis=-1) > 0.0).astype(np.float64)
+
+
+class PIPolicy:
+    """sigma = clip(0.5 + kp m + ki I, 0, 1), m = mean(u), I = integral of m dt.
+
+    Anti-windup by conditional integration: each step tentatively adds m dt to I and keeps the
+    addition only if the unclipped output is not saturated in the direction of m.
+    """
+
+    name = "pi"
+
+    def __init__(self, dt: float, kp: float = DEFAULT_OPTIONS.kp, ki: float = DEFAULT_OPTIONS.ki) -> None:
+        self.dt, self.kp, self.ki = float(dt), float(kp), float(ki)
+        self.integral = np.zeros(1)
+        self.adaptation = f"integrates with the plant's dt = {self.dt:g} s"
+
+    def reset(self, batch_size: int) -> None:
+        self.integral = np.zeros(batch_size)
+
+    def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+        m = np.mean(u, axis=-1)
+        if self.integral.shape != m.shape:
+            self.reset(m.shape[0])
+        tentative = self.integral + m * self.dt
+        raw = 0.5 + self.kp * m + self.ki * tentative
+        saturated = ((raw > 1.0) & (m > 0.0)) | ((raw < 0.0) & (m < 0.0))
+        self.integral = np.where(saturated, self.integral, tentative)
+        return np.clip(0.5 + self.kp * m + self.ki * self.integral, 0.0, 1.0)
+
+
+def closed_loop(policy: Callable[[np.ndarray, np.ndarray], np.ndarray], plant: Plant, u: np.ndarray, w: np.ndarray,
+                steps: int, discount: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Run ``policy`` (already reset) for ``steps`` steps of ``plant`` from (B, nx) states.
+
+    Returns (sigma (B, steps), the final u, the final w, the discounted cost sum_t discount^t dx |u(t+1)|^2)."""
+    sigma = np.empty((len(u), steps))
+    cost, weight = np.zeros(len(u)), 1.0
+    for step in range(steps):
+        sigma[:, step] = np.clip(policy(u, w), 0.0, 1.0)
+        result = plant.advance(u, w, sigma[:, step])
+        u, w = result.u, result.w
+        cost -= weight * result.reward
+        weight *= discount
+    return sigma, u, w, cost

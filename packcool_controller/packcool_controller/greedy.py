@@ -1,0 +1,46 @@
+"""The HJB-greedy law, defined once: sigma = 1 where grad_W V . B W < 0, else 0 (paper corollary
+OptimalController, eq. OptimalControlExperiment).
+
+The switching function grad_W V . B W is the critic's directional derivative along (0, B W), one
+forward pass with a tangent (packcool_controller.mlp_math), B W the plant's own v w_x (upwind, with
+its inlet U: packcool_sim.plant.coolant_gradient). The HJB-greedy controller, the trainer's greedy
+actions (HJBPPO, HJB-VI) and the DAgger critic's behaviour all call ``switching_function``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from packcool_controller.mlp_math import FlatMLP
+from packcool_controller.networks import NormalisedMLP
+from packcool_sim.plant import PlantParameters, coolant_direction
+
+
+def switching_function(critic: FlatMLP | NormalisedMLP, observation: torch.Tensor, params: PlantParameters,
+                       resampling: torch.Tensor | None = None, inputs: torch.Tensor | None = None
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(V, grad_W V . B W) at observations concat(u, w) (B, 2 nx) on params' nodes.
+
+    ``resampling`` (M, params' nodes -> the critic's grid): V is evaluated at (M u, M w) and the
+    direction mapped by M too, which is the chain rule: the sign is that of d/dsigma dV/dt on the
+    plant's own dynamics. ``inputs``: the observations already in the critic's input units (the
+    trainer's collection shares them with the actor; no resampling then).
+    """
+    flat = critic if isinstance(critic, FlatMLP) else FlatMLP(critic)
+    nx = params.nx
+    direction = coolant_direction(observation[..., nx:], params)
+    if resampling is not None:
+        observation = torch.cat([observation[..., :nx] @ resampling.T, observation[..., nx:] @ resampling.T], dim=-1)
+        direction = torch.cat([direction[..., :nx] @ resampling.T, direction[..., nx:] @ resampling.T], dim=-1)
+    if inputs is None:
+        value, switch, _ = flat.forward(observation, direction[None])
+    else:
+        value, switch, _ = flat.forward(inputs, (direction / flat.scale)[None], normalised=True)
+    return value, switch[0]
+
+
+def greedy_sigma(critic: FlatMLP | NormalisedMLP, observation: torch.Tensor, params: PlantParameters,
+                 resampling: torch.Tensor | None = None) -> torch.Tensor:
+    """sigma in {0, 1} per observation: full cooling where grad_W V . B W < 0."""
+    _, switch = switching_function(critic, observation, params, resampling)
+    return (switch < 0.0).to(observation.dtype)

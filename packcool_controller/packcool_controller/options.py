@@ -1,0 +1,74 @@
+"""The options of the controllers, defined once: ControllerOptions is to the controllers what TrainConfig is
+to training. The controller node's parameters, evaluate's flags and run_system's flags are generated from
+its fields, and the policies take their defaults from it.
+
+Light on purpose (no torch import): the launcher's option parsing imports it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+
+def option(default: Any, help: str, value_range: tuple[float, float], aliases: tuple[str, ...] = ()) -> Any:
+    """A ControllerOptions field with its meaning, its allowed range (inclusive) and older flag spellings."""
+    return field(default=default, metadata={"help": help, "range": value_range, "aliases": aliases})
+
+
+@dataclass(frozen=True)
+class ControllerOptions:
+    """Every tunable option of the classical and model-predictive controllers."""
+
+    constant_sigma: float = option(0.18, "constant: the coolant speed (0.18 is the best constant on the default "
+                                   "plant)", (0.0, 1.0), aliases=("--sigma",))
+    kp: float = option(1.0, "pi: proportional gain on the mean pack temperature", (-1e6, 1e6))
+    ki: float = option(10.0, "pi: integral gain (conditional integration against wind-up)", (-1e6, 1e6))
+    mpc_horizon: int = option(200, "mpc: steps planned ahead (2 s at dt 0.01)", (1, 100000), aliases=("--horizon",))
+    mpc_replan_interval: int = option(10, "mpc: steps between re-plans", (1, 100000),
+                                      aliases=("--replan-interval",))
+    mpc_iterations: int = option(30, "mpc: L-BFGS-B iterations per re-plan", (1, 100000))
+    mpc_segment_steps: int = option(10, "mpc: steps sigma is held constant within a plan", (1, 100000))
+
+    def __post_init__(self) -> None:
+        for item in dataclasses.fields(self):
+            value, (low, high) = getattr(self, item.name), item.metadata["range"]
+            number_types = (int,) if item.type == "int" else (int, float)
+            if isinstance(value, bool) or not isinstance(value, number_types) or not low <= value <= high:
+                kind = "an integer" if item.type == "int" else "a number"
+                raise ValueError(f"controller option {item.name} must be {kind} in [{low:g}, {high:g}], "
+                                 f"got {value!r}")
+        if self.mpc_replan_interval > self.mpc_horizon:
+            raise ValueError(f"MPC replan_interval ({self.mpc_replan_interval}) must not exceed the horizon "
+                             f"({self.mpc_horizon})")
+
+    @classmethod
+    def fields(cls) -> tuple[dataclasses.Field, ...]:
+        return dataclasses.fields(cls)
+
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser, defaults: bool = True) -> None:
+        """One flag per option (--constant-sigma, --kp, ...; older spellings as aliases). ``defaults=False``:
+        a flag not given stays None (the launcher then leaves the node's parameter file in charge)."""
+        group = parser.add_argument_group("controller options")
+        for item in cls.fields():
+            flag = "--" + item.name.replace("_", "-")
+            kind = int if item.type == "int" else float
+            low, high = item.metadata["range"]
+            group.add_argument(flag, *item.metadata["aliases"], dest=item.name, type=kind,
+                               default=item.default if defaults else None,
+                               help=f"{item.metadata['help']} [{low:g}, {high:g}] (default {item.default})")
+
+    @classmethod
+    def from_arguments(cls, args: argparse.Namespace) -> "ControllerOptions":
+        """The options given on a command line built by add_arguments (defaults where a flag was not given)."""
+        given = {item.name: getattr(args, item.name) for item in cls.fields() if getattr(args, item.name) is not None}
+        return cls(**given)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+DEFAULT_OPTIONS = ControllerOptions()
