@@ -1,6 +1,6 @@
 # packcool: two commands do everything on a fresh machine.
 #   make run    set up (if needed) and run the main job
-#   make test   set up (if needed) and run the whole test suite
+#   make test   set up (if needed) and run the whole test suite (make test-core: the ROS-free tests)
 # Both are idempotent: a second run reuses .venv and the built interfaces.
 
 PYTHON ?= python3
@@ -10,7 +10,7 @@ PACKAGES := packcool_ros packcool_sim packcool_controller packcool_trainer packc
 MSG_SOURCES := $(wildcard packcool_msgs/msg/*.msg packcool_msgs/srv/*.srv) packcool_msgs/CMakeLists.txt packcool_msgs/package.xml
 SETUP_FILES := $(foreach p,$(PACKAGES),$(p)/setup.py $(p)/package.xml)
 
-.PHONY: setup run test lint bench bench-train clean
+.PHONY: setup run test test-core lint bench bench-train clean
 
 setup: $(VENV)/.deps-stamp $(VENV)/.msgs-stamp $(VENV)/.packages-stamp $(VENV)/.kernels-stamp
 
@@ -50,6 +50,10 @@ lint: setup
 
 test: lint
 	$(VPY) -m pytest tests
+
+# The ROS-free tests alone (numerics, learning, bags, CLIs): pytest markers in tests/conftest.py.
+test-core: lint
+	$(VPY) -m pytest -m "not ros" tests
 
 bench: setup
 	$(VPY) benchmarks/bench_plant.py

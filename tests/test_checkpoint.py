@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +15,8 @@ from packcool_controller.evaluate import evaluate_policy
 from packcool_controller.networks import Actor, Critic, default_normalisation
 from packcool_controller.policies import make_policy
 from packcool_sim.plant import PlantParameters
+
+DATA = Path(__file__).resolve().parent / "data"
 
 
 def make_networks(params: PlantParameters):
@@ -58,12 +61,13 @@ def test_corrupt_truncated_and_mismatched_files_give_one_line_errors(tmp_path):
     with pytest.raises(CheckpointError, match="expected hjbppo"):
         load_checkpoint(good, expect_algorithm="hjbppo")
     result = subprocess.run([sys.executable, "-m", "packcool_controller.evaluate", "--policy", "ppo", "--checkpoint",
-                             str(tmp_path / "truncated.pt"), "--ics", "tests/data/ics_public.npz"],
-                            capture_output=True, text=True)
+                             str(tmp_path / "truncated.pt"), "--ics", str(DATA / "ics_public.npz")],
+                            capture_output=True, text=True, cwd=tmp_path)    # paths do not depend on the cwd
     assert result.returncode == 2 and "Traceback" not in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1 and "corrupt or truncated" in result.stderr
 
 
+@pytest.mark.slow
 def test_shipped_checkpoints_are_trained_1m_steps_and_hjbppo_beats_pi_by_3_percent(data_dir):
     """The quality bars on the shipped files: >= 1M training steps each (issue 4); HJBPPO's actor costs
     at least 3% less than PI on ics_public (issue 11; so it beats bang-bang too). Scored here."""

@@ -15,6 +15,8 @@ from packcool_trainer.train import Trainer
 
 pytestmark = pytest.mark.skipif(usable_cpus() < 2, reason="the critic process needs two CPUs")
 
+pytestmark = pytest.mark.slow
+
 
 def run(config: TrainConfig, iterations: int) -> tuple[Trainer, list[dict[str, float]]]:
     trainer = Trainer(config, PlantParameters(episode_steps=40))

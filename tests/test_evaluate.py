@@ -12,6 +12,7 @@ import pytest
 from packcool_controller.classical import PIPolicy
 
 
+@pytest.mark.slow
 def test_evaluation_cli_anchors(data_dir):
     for policy, extra, mean, std in (("pi", [], -823.0, 273.0), ("constant", ["--sigma", "0.18"], -1749.0, 401.0)):
         result = subprocess.run([sys.executable, "-m", "packcool_controller.evaluate", "--policy", policy, *extra,

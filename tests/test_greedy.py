@@ -41,6 +41,7 @@ def test_dagger_labeller_prefers_cooling_a_hot_pack():
     assert decision.tolist() == [1.0, 0.0] and gap[0] > 0.0 > gap[1]
 
 
+@pytest.mark.slow
 def test_dagger_cli_writes_a_greedy_checkpoint_and_resumes(tmp_path):
     """One tiny round end to end: data cached per round, the critic in the one checkpoint format
     (hjb-vi, no actor) that --policy hjb-greedy runs; a second call finds the round done."""

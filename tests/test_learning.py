@@ -199,6 +199,7 @@ def test_greedy_controller_sign_on_constructed_case():
         assert float(greedy_actions(FlatMLP(critic), observation, params)[1]) == action
 
 
+@pytest.mark.slow
 def test_short_ppo_training_improves_on_its_initial_policy(tmp_path, data_dir):
     """40k PPO steps on random ICs beat the untrained actor (sigma ~ 0.5) on 6 fixed scoring ICs.
 

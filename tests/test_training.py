@@ -18,6 +18,7 @@ from packcool_trainer.config import TrainConfig
 from packcool_trainer.train import Trainer, train
 
 
+@pytest.mark.slow
 def test_resume_is_bit_identical(tmp_path):
     """A 256-step run resumed to 512 equals a straight 512-step run (fixed learning rates here: an
     annealed schedule spans the --steps of the run, which this extension changes)."""
@@ -48,6 +49,7 @@ def test_resume_is_bit_identical(tmp_path):
     assert best == pytest.approx(max(scores), abs=1e-6)
 
 
+@pytest.mark.slow
 def test_a_resume_with_other_learning_options_says_so_and_keeps_the_earlier_ones(tmp_path, capsys):
     """Resuming with another learning rate notes the change (not the longer --steps, which a resume
     is for) and config.json keeps the options the first updates used."""
@@ -75,6 +77,7 @@ def test_run_files_are_written_with_one_mode(tmp_path):
     assert len(set(modes.values())) == 1, modes
 
 
+@pytest.mark.slow
 def test_learning_rates_anneal_linearly_over_the_run(tmp_path):
     params = PlantParameters(episode_steps=100)
     config = TrainConfig(algorithm="ppo", steps=512, out=str(tmp_path), horizon=128, n_envs=4, epochs=1,
@@ -132,6 +135,7 @@ def test_a_critic_at_learning_rate_zero_stays_as_given():
     assert all(torch.equal(value, weights[key]) for key, value in trainer.algorithm.critic.state_dict().items())
 
 
+@pytest.mark.slow
 def test_ctrl_c_ends_training_with_one_line_and_no_process_left(tmp_path):
     """SIGINT to the training CLI's process group (a terminal's Ctrl-C): one line, exit 130, the critic process
     gone, and --resume continues from the last checkpoint."""
