@@ -1,7 +1,10 @@
 """An HJB critic from optimal-control data: value and costate targets, Sobolev fit (Nakamura-Zimmerer et al. 2021).
 
-    python -m packcool_trainer.costate generate --out runs/costate --trajectories 200
-    python -m packcool_trainer.costate fit --out runs/costate --checkpoint runs/costate/critic.pt
+An experiment with a negative result (its greedy law does not beat PI; docs/optimal-control.md and
+docs/findings.md), kept outside the product packages: nothing in packcool imports it.
+
+    .venv/bin/python experiments/costate.py generate --out runs/costate --trajectories 200
+    .venv/bin/python experiments/costate.py fit --out runs/costate --checkpoint runs/costate/critic.pt
 
 generate: from sampled states (random ICs, then a random stretch of PI or of random bang-bang
 coolant pulses, so w is not only U), solve the discounted (gamma per step, as the critic's)
@@ -200,7 +203,7 @@ def fit(out: Path, checkpoint: Path, params: PlantParameters, epochs: int = 300,
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m packcool_trainer.costate", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="experiments/costate.py", description=__doc__.splitlines()[0])
     parser.add_argument("command", choices=("generate", "fit"))
     parser.add_argument("--out", type=Path, default=Path("runs") / "costate", help="data folder (out/data)")
     parser.add_argument("--config", help="plant file or config folder (default config/plant.yaml)")
