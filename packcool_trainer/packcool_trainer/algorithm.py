@@ -183,7 +183,8 @@ class Algorithm:
     def critic_worker(self) -> CriticWorker | None:
         """The critic process (started at the first update), or None: no actor, ``critic_process`` off, or one CPU."""
         if self._worker is None and self.actor_net is not None and self.config.critic_process and usable_cpus() > 1:
-            self._worker = CriticWorker(self)
+            self._worker = CriticWorker(type(self), self.params, self.config, self.actor, self.critic,
+                                        self.optimizers["critic"].shared_state())
         return self._worker
 
     def close(self) -> None:

@@ -19,15 +19,14 @@ import signal
 import time
 import traceback
 import weakref
-from typing import TYPE_CHECKING
 
 import torch
 import torch.multiprocessing
 
+from packcool_controller.networks import Actor, Critic
+from packcool_sim.plant import PlantParameters
+from packcool_trainer.config import TrainConfig
 from packcool_trainer.rollout import RolloutSamples
-
-if TYPE_CHECKING:
-    from packcool_trainer.algorithm import Algorithm
 
 STARTUP_SECONDS = 120.0     # the worker imports torch and packcool before it answers its first update
 SPIN_SECONDS = 0.25         # how long a wait for the other process polls before it blocks (see receive)
@@ -39,15 +38,19 @@ def usable_cpus() -> int:
 
 
 class CriticWorker:
-    """A process that runs ``algorithm.critic_epochs`` on the algorithm's shared critic; ``start`` then ``result``."""
+    """A process that runs ``critic_epochs`` of an ``algorithm_class`` on a shared critic; ``start`` then ``result``.
 
-    def __init__(self, algorithm: Algorithm) -> None:
-        shared_state = algorithm.optimizers["critic"].shared_state()    # parameters, moments, step count
+    ``shared_state`` is the critic optimiser's parameters, moments and step count in shared memory; the
+    worker builds its own ``algorithm_class(params, config, actor, critic, ...)`` around them.
+    """
+
+    def __init__(self, algorithm_class: type, params: PlantParameters, config: TrainConfig, actor: Actor | None,
+                 critic: Critic, shared_state: tuple[torch.Tensor, ...]) -> None:
         context = torch.multiprocessing.get_context("spawn")            # no fork of a process with DDS threads
         self._connection, child = context.Pipe()
         self._process = context.Process(
             target=_serve, name="packcool-critic", daemon=True,
-            args=(child, algorithm.params, algorithm.config, algorithm.actor, algorithm.critic, shared_state))
+            args=(child, algorithm_class, params, config, actor, critic, shared_state))
         self._process.start()
         child.close()
         self._shared: RolloutSamples | None = None
@@ -129,13 +132,12 @@ def _stop(connection, process) -> None:
     connection.close()
 
 
-def _serve(connection, params, config, actor, critic, shared_state: tuple[torch.Tensor, ...]) -> None:
-    """The worker's loop: an algorithm of the same configuration whose critic steps the shared tensors."""
+def _serve(connection, algorithm_class: type, params: PlantParameters, config: TrainConfig, actor: Actor | None,
+           critic: Critic, shared_state: tuple[torch.Tensor, ...]) -> None:
+    """The worker's loop: an algorithm of the same class and configuration whose critic steps the shared tensors."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)      # Ctrl-C is the parent's to handle (it stops this process)
     config.apply_threads()
-    from packcool_trainer.train import ALGORITHM_CLASSES  # here: the algorithm modules import this one
-
-    algorithm = ALGORITHM_CLASSES[config.algorithm](params, config, actor, critic, torch.Generator())
+    algorithm = algorithm_class(params, config, actor, critic, torch.Generator())
     algorithm.critic_net.attach(shared_state[0])
     algorithm.optimizers["critic"].attach(*shared_state)
     samples = orders = None
