@@ -177,16 +177,20 @@ def wants_help(argv: list[str]) -> bool:
 def node_help(module: ModuleType) -> str:
     """Usage (the module docstring) and the parameters the module declares, read from its source."""
     rows: list[tuple[int, ParameterSpec]] = []
+    listed_modules: set[str] = set()     # a helper module's HELP_PARAMETERS once, however many of its names are called
     for call in ast.walk(ast.parse(inspect.getsource(module))):
         if not isinstance(call, ast.Call) or not isinstance(call.func, ast.Name):
             continue
         if call.func.id == "declare" and len(call.args) >= 4:
+            if not (isinstance(call.args[1], ast.Constant) and isinstance(call.args[1].value, str)):
+                continue                 # a name computed at run time: its module lists it in HELP_PARAMETERS
             values = [_value(argument, module) for argument in call.args[1:5]]
             rows.append((call.lineno, ParameterSpec(*values[:3], values[3] if len(values) > 3 else None)))
         else:
-            helper = getattr(module, call.func.id, None)
-            specs = getattr(sys.modules.get(getattr(helper, "__module__", ""), None), "HELP_PARAMETERS", None)
-            if callable(specs):
+            helper_module = getattr(getattr(module, call.func.id, None), "__module__", "")
+            specs = getattr(sys.modules.get(helper_module, None), "HELP_PARAMETERS", None)
+            if callable(specs) and helper_module not in listed_modules:
+                listed_modules.add(helper_module)
                 rows.extend((call.lineno, spec) for spec in specs())
     lines = [(module.__doc__ or "").strip(), "",
              "Parameters (--ros-args -p NAME:=VALUE or --params-file FILE; defaults shown):"]
