@@ -1,4 +1,4 @@
-"""Every shipped policy and PI on plants other than the one they were trained on (issue: deploy).
+"""Every shipped policy and PI on plants other than the one they were trained on.
 
     python scripts/robustness.py [--ics tests/data/ics_public.npz] [--json docs/robustness.json]
 

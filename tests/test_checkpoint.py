@@ -65,8 +65,8 @@ def test_corrupt_truncated_and_mismatched_files_give_one_line_errors(tmp_path):
 
 
 def test_shipped_checkpoints_are_trained_1m_steps_and_hjbppo_beats_pi_by_3_percent(data_dir):
-    """The quality bars on the shipped files: >= 1M training steps each (issue 4); HJBPPO's actor costs
-    at least 3% less than PI on ics_public (issue 11; so it beats bang-bang too). Scored here."""
+    """The quality bars on the shipped files: >= 1M training steps each; HJBPPO's actor costs
+    at least 3% less than PI on ics_public (so it beats bang-bang too). Scored here."""
     from packcool_controller.checkpoint import pretrained_path
     from packcool_controller.evaluate import load_initial_conditions
 

@@ -1,4 +1,4 @@
-"""Deploying the unchanged controller node on a plant packcool did not write (issue 14).
+"""Deploying the unchanged controller node on a plant packcool did not write.
 
 The plant here is written from docs/plant-interface.md alone, independent of packcool_sim: explicit
 finite differences with upwind advection (not Crank-Nicolson and characteristics), 21 nodes, dt 0.02,
@@ -434,7 +434,7 @@ def test_controller_node_refuses_a_checkpoint_of_another_algorithm(processes):
 def test_every_policy_runs_in_process_on_other_grids_and_parameters():
     """make_policy for the controlled plant: any nx, dt (sigma dt / dx > 1 too), D, R, U, k; PI takes the
     plant's dt; hjb-greedy's B W uses the plant's U: coolant resting at the plant's inlet temperature
-    has B W = 0, so no reason to pump (against the trained U = -5 it pumped, issue 14's sigma = 1)."""
+    has B W = 0, so no reason to pump (against the trained U = -5 it pumped at sigma = 1)."""
     for nx, dt in ((21, 0.02), (101, 0.02), (8, 0.01)):
         reported = ReportedPlant(nx=nx, x0=0.0, dx=1.0 / (nx - 1), dt=dt, name="other",
                                  parameters=(0.02, 1.5, -4.0, 0.12))

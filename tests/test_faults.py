@@ -397,7 +397,7 @@ def test_a_node_refuses_bad_parameters_with_one_line(tmp_path, parameters):
     one_error_line(result)
 
 
-# ---------------------------------------------------------------------------------------------- issue 13.5
+# ---------------------------------------------------------------------------------------------- --help
 @pytest.mark.parametrize("command,parameter", [("packcool-sim", "fail_safe_sigma"), ("packcool-controller", "policy"),
                                                ("packcool-trainer", "algorithm"), ("packcool-recorder", "bag_path")])
 def test_every_node_command_prints_help_and_starts_nothing(tmp_path, command, parameter):

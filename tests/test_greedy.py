@@ -1,4 +1,4 @@
-"""The shipped HJB-greedy controller (issue 11, points 4 and 6) and the DAgger module that trains it."""
+"""The shipped HJB-greedy controller and the DAgger module that trains it."""
 
 from __future__ import annotations
 
