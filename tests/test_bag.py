@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 import sys
@@ -17,11 +18,19 @@ from packcool_bag.recover import recover
 from packcool_bag.typestore import packcool_typestore
 from packcool_sim.plant import PlantParameters, Stepper, initial_state, sample_coefficients
 
+FAIL_SAFE_STEP = 10          # write_bag(commands=True): the step whose command never came (the watchdog's sigma 1)
+CONTROLLER = "/pack/controller pid 7"
 
-def write_bag(path, episodes: int = 2, steps: int = 50, retransmit: bool = True) -> list[float]:
-    """A bag as the recorder writes it (PackState with real plant fields); returns each episode's reward."""
+
+def write_bag(path, episodes: int = 2, steps: int = 50, retransmit: bool = True, commands: bool = False) -> list[float]:
+    """A bag as the recorder writes it (PackState with real plant fields); returns each episode's reward.
+
+    With ``commands``, also the controller's CoolingCommand answering each state (none for
+    FAIL_SAFE_STEP, which runs on the fail-safe sigma) and the sim's EpisodeSummary of each episode.
+    """
     store = packcool_typestore()
     PackState = store.types["packcool_msgs/msg/PackState"]
+    Command, Summary = store.types["packcool_msgs/msg/CoolingCommand"], store.types["packcool_msgs/msg/EpisodeSummary"]
     Header = store.types["std_msgs/msg/Header"]
     Time = store.types["builtin_interfaces/msg/Time"]
     params = PlantParameters()
@@ -30,15 +39,20 @@ def write_bag(path, episodes: int = 2, steps: int = 50, retransmit: bool = True)
     writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
     writer.open()
     connection = writer.add_connection("/pack/state", "packcool_msgs/msg/PackState", typestore=store)
-    stamp = 0
+    if commands:
+        command_connection = writer.add_connection("/pack/cooling_command", Command.__msgtype__, typestore=store)
+        summary_connection = writer.add_connection("/pack/episode", Summary.__msgtype__, typestore=store)
+    stamp, sim_steps = 0, 0
     for episode in range(episodes):
         u, w = initial_state(sample_coefficients(np.random.default_rng(episode), params), params)
-        sigma, reward, total = 0.0, 0.0, 0.0
+        sigma, reward, total, fail_safe = 0.0, 0.0, 0.0, False
         for step in range(steps + 1):
-            message = PackState(header=Header(stamp=Time(sec=0, nanosec=0), frame_id="pde"), episode=episode, step=step,
+            sim_time = Time(sec=sim_steps // 100, nanosec=(sim_steps % 100) * 10_000_000)
+            header = Header(stamp=sim_time, frame_id="pde")
+            message = PackState(header=header, episode=episode, step=step,
                                 t=step * params.dt, dt=params.dt, x0=0.0, dx=params.dx, u=u.copy(), w=w.copy(),
-                                sigma=sigma, reward=reward, terminated=False, truncated=step == steps, fail_safe=False,
-                                plant="pde", plant_parameters=np.array([0.01, 2.0, -5.0, 0.1]))
+                                sigma=sigma, reward=reward, terminated=False, truncated=step == steps,
+                                fail_safe=fail_safe, plant="pde", plant_parameters=np.array([0.01, 2.0, -5.0, 0.1]))
             data = store.serialize_cdr(message, "packcool_msgs/msg/PackState")
             writer.write(connection, stamp, data)
             if retransmit and step == 3:
@@ -46,12 +60,25 @@ def write_bag(path, episodes: int = 2, steps: int = 50, retransmit: bool = True)
             stamp += 10_000_000
             if step % 100 == 99:
                 writer.storage.close_chunk()          # the recorder closes a chunk every 0.25 s
-            sigma = (step % 7) / 7.0
+            sigma, fail_safe = (step % 7) / 7.0, False
+            if commands and step == FAIL_SAFE_STEP:
+                sigma, fail_safe = 1.0, True
+            elif commands and step < steps:
+                command = Command(header=header, episode=episode, step=step, sigma=sigma, policy="pi",
+                                  controller_id=CONTROLLER)
+                writer.write(command_connection, stamp - 5_000_000, store.serialize_cdr(command, Command.__msgtype__))
             result = stepper.advance(u, w, np.array([sigma]))
             u, w, reward = result.u[0], result.w[0], float(result.reward[0])
             if step < steps:
                 total += reward
+                sim_steps += 1
         totals.append(total)
+        if commands:
+            summary = Summary(header=header, episode=episode, seed=episode, coefficients=np.zeros(10), steps=steps,
+                              cumulative_reward=total, u_min=0.0, u_max=0.0, u_mean=0.0, sigma_mean=0.5,
+                              rejected_commands=episode, fail_safe_steps=1, terminated=False, truncated=True,
+                              policy="pi", controllers=[f"{CONTROLLER} (pi)"], run_id="r")
+            writer.write(summary_connection, stamp, store.serialize_cdr(summary, Summary.__msgtype__))
     writer.close()
     return totals
 
@@ -125,24 +152,76 @@ def test_truncated_bag_is_refused_then_recovered(tmp_path):
     shutil.rmtree(tmp_path / "recovered")
 
 
-def test_plot_export_compare(tmp_path):
-    import pyarrow.parquet as pq
-
-    totals = write_bag(tmp_path / "a", episodes=2, steps=40)
+def test_plot_and_compare(tmp_path):
+    write_bag(tmp_path / "a", episodes=2, steps=40)
     write_bag(tmp_path / "b", episodes=1, steps=40)
     assert main(["plot", str(tmp_path / "a"), "--out", str(tmp_path / "plots")]) == 0
     figures = sorted((tmp_path / "plots").glob("*.png"))
     assert len(figures) == 2 and all(f.stat().st_size > 10_000 for f in figures)
-    assert main(["export", str(tmp_path / "a"), str(tmp_path / "a.parquet")]) == 0
-    table = pq.read_table(tmp_path / "a.parquet")
-    assert table.num_rows == 2 * 41 and table.num_columns == 6 + 2 * 101
-    rewards = table.column("reward").to_numpy()
-    episode = table.column("episode").to_numpy()
-    assert np.nansum(rewards[episode == 1]) == pytest.approx(totals[1], rel=1e-12)
-    assert main(["export", str(tmp_path / "a"), str(tmp_path / "a.csv")]) == 0
-    assert len((tmp_path / "a.csv").read_text().splitlines()) == 1 + 2 * 41
     assert main(["compare", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "cmp.png")]) == 0
     assert (tmp_path / "cmp.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("suffix", [".parquet", ".csv"])
+def test_export_read_back_with_pandas_agrees_with_summary(tmp_path, suffix):
+    """One row per step with the applied command, stamps and node positions; the episode table is the summary's."""
+    import pandas as pd
+
+    totals = write_bag(tmp_path / "bag", episodes=2, steps=40, commands=True)
+    out = tmp_path / f"run{suffix}"
+    result = subprocess.run([sys.executable, "-m", "packcool_bag", "export", str(tmp_path / "bag"), str(out)],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0 and "82 step rows" in result.stdout, result.stderr
+    read = pd.read_parquet if suffix == ".parquet" else pd.read_csv
+    steps, episodes = read(out), read(tmp_path / f"run.episodes{suffix}")
+    summary = json.loads(subprocess.run([sys.executable, "-m", "packcool_bag", "summary", "--json", str(tmp_path / "bag")],
+                                        capture_output=True, text=True, timeout=120, check=True).stdout)
+    assert len(steps) == 2 * 41 and list(episodes["episode"]) == [row["episode"] for row in summary]
+    for row, (_, exported) in zip(summary, episodes.iterrows()):
+        for name in ("steps", "cumulative_reward", "recomputed_reward", "u_min", "u_max", "sigma_mean",
+                     "fail_safe_steps", "watchdog_trips", "ended", "partial"):
+            expected = pytest.approx(row[name], rel=1e-12) if isinstance(row[name], float) else row[name]
+            assert exported[name] == expected, name
+        assert exported["controllers"] == "; ".join(row["controllers"]) == f"{CONTROLLER} (pi)"
+        assert exported["sim_rejected_commands"] == row["episode"] and exported["sim_run_id"] == "r"
+        of_episode = steps[steps["episode"] == row["episode"]]
+        assert of_episode["reward"].sum() == pytest.approx(row["cumulative_reward"], rel=1e-12) == totals[row["episode"]]
+        assert of_episode["sigma"].mean() == pytest.approx(row["sigma_mean"], rel=1e-12)
+        assert int(of_episode["fail_safe"].sum()) == row["fail_safe_steps"] == 1
+    first = steps[steps["episode"] == 1].reset_index(drop=True)
+    assert list(first["step"]) == list(range(41)) and np.allclose(first["t"], np.arange(41) * 0.01)
+    assert list(first["stamp_ns"]) == [(40 + k) * 10_000_000 for k in range(41)]      # sim time since the sim started
+    assert first["log_time_ns"].is_monotonic_increasing and first["log_time_ns"].iloc[0] > 0
+    assert np.isnan(first["sigma"].iloc[0]) and first["controller_id"].fillna("").iloc[0] == ""
+    applied = first.iloc[1:]
+    fail_safe = applied["step"] == FAIL_SAFE_STEP + 1
+    assert list(applied["fail_safe"]) == list(fail_safe) and applied.loc[fail_safe, "sigma"].item() == 1.0
+    assert set(applied.loc[~fail_safe, "controller_id"]) == {CONTROLLER}
+    assert applied.loc[fail_safe, "controller_id"].fillna("").item() == ""
+    assert list(first["truncated"]) == [False] * 40 + [True] and not first["terminated"].any()
+    assert np.allclose(first[[f"x_{i}" for i in range(101)]].iloc[7], np.linspace(0, 1, 101))
+    assert list(first[[f"plant_parameters_{i}" for i in range(4)]].iloc[0]) == [0.01, 2.0, -5.0, 0.1]
+    episode = list(read_episodes(tmp_path / "bag"))[1]
+    assert np.array_equal(first[[f"u_{i}" for i in range(101)]].to_numpy(), episode.u)
+    assert np.array_equal(first[[f"w_{i}" for i in range(101)]].to_numpy(), episode.w)
+
+
+def test_export_selects_episodes_and_a_time_range(tmp_path, capsys):
+    import pyarrow.parquet as pq
+
+    write_bag(tmp_path / "bag", episodes=3, steps=30, commands=True)
+    out = tmp_path / "part.parquet"
+    assert main(["export", str(tmp_path / "bag"), str(out), "--episode", "0", "2", "--start", "0.1", "--end", "0.2"]) == 0
+    table = pq.read_table(out).to_pydict()
+    assert sorted(set(table["episode"])) == [0, 2] and table["step"] == list(range(10, 21)) * 2
+    assert pq.read_table(tmp_path / "part.episodes.parquet").column("episode").to_pylist() == [0, 2]
+    for bad in (["--episode", "7"], ["--start", "5"], ["--start", "0.2", "--end", "0.1"]):
+        capsys.readouterr()
+        assert main(["export", str(tmp_path / "bag"), str(tmp_path / "x.csv"), *bad]) == 1
+        error = capsys.readouterr().err
+        assert error.startswith("error:") and error.count("\n") == 1, bad
+    assert main(["export", str(tmp_path / "bag"), str(tmp_path / "x.txt")]) == 1
+    assert not (tmp_path / "x.csv").exists()
 
 
 def test_play_publishes_the_recorded_states(tmp_path):

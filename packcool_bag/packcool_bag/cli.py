@@ -1,14 +1,16 @@
-"""packcool-bag: read, summarise and salvage packcool bags without a running ROS graph.
+"""packcool-bag: read, summarise, export and salvage packcool bags without a running ROS graph.
 
     packcool-bag info BAG            topics, types, counts, duration, episodes (partial ones counted), policies
     packcool-bag summary BAG         per episode: reward recomputed from the states vs recorded, u and sigma
                                      statistics, fail-safe steps, who commanded it; partial episodes flagged
     packcool-bag plot BAG [--out DIR] [--format png|pdf]
                                      the paper's trajectory figure per episode
-    packcool-bag export BAG OUT.csv|OUT.parquet
-                                     one row per step: episode, step, t, sigma, reward, u_0.., w_0..
+    packcool-bag export BAG OUT.csv|OUT.parquet [--episode N ...] [--start T] [--end T]
+                                     one row per step (state, applied command, reward, stamps, node positions)
+                                     to OUT, one row per episode (the summary) to OUT.episodes.csv|.parquet
     packcool-bag compare BAG BAG ... [--out FIG] [--episode N]
-                                     cumulative reward and sigma(t) overlaid, and a table
+                                     cumulative reward and sigma(t) of one episode overlaid in FIG
+                                     (default compare.png), and a table on stdout
     packcool-bag play BAG [--rate F] [--loop] [--start S]
                                      publish the bag's messages on their topics, with /clock
     packcool-bag recover BAG OUT     salvage a bag whose writer was killed into the new bag OUT
@@ -24,13 +26,11 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
-from packcool_bag.reader import BagError, open_bag, read_episodes
+from packcool_bag.export import __doc__ as EXPORT_DOC
+from packcool_bag.export import episodes_path, export_bag
+from packcool_bag.reader import COMMAND_TYPE, SUMMARY_TYPE, BagError, open_bag, read_episodes
 from packcool_bag.recover import recover
-
-SUMMARY_TYPE = "packcool_msgs/msg/EpisodeSummary"
-COMMAND_TYPE = "packcool_msgs/msg/CoolingCommand"
+from packcool_bag.summary import bag_summary
 
 
 def bag_info(path: Path) -> dict:
@@ -58,49 +58,6 @@ def bag_info(path: Path) -> dict:
             "policies": sorted(p for p in policies if p)}
 
 
-def commanders(path: Path) -> dict[tuple[str, int], dict[str, list[str]]]:
-    """Per (namespace, episode): the senders the sim applied (its EpisodeSummary) and every sender in the bag."""
-    result: dict[tuple[str, int], dict[str, list[str]]] = {}
-    with open_bag(path) as reader:
-        wanted = [c for c in reader.connections if c.msgtype in (SUMMARY_TYPE, COMMAND_TYPE)]
-        for connection, _, raw in reader.messages(connections=wanted) if wanted else ():
-            message = reader.deserialize(raw, connection.msgtype)
-            namespace = connection.topic.rpartition("/")[0]
-            entry = result.setdefault((namespace, int(message.episode)), {"applied": [], "senders": []})
-            if connection.msgtype == SUMMARY_TYPE:
-                entry["applied"] = list(message.controllers)
-            else:
-                sender = f"{getattr(message, 'controller_id', '')} ({message.policy})"
-                if sender not in entry["senders"]:
-                    entry["senders"].append(sender)
-    return result
-
-
-def bag_summary(path: Path) -> list[dict]:
-    """One row per episode of every state topic, partial ones included and flagged."""
-    rows = []
-    episodes = list(read_episodes(path))
-    who = commanders(path) if episodes else {}
-    for episode in episodes:
-        recomputed = episode.recomputed_reward
-        commanded = who.get((episode.topic.rpartition("/")[0], episode.episode), {"applied": [], "senders": []})
-        rows.append({
-            "topic": episode.topic, "episode": episode.episode, "steps": episode.steps,
-            "first_step": int(episode.step[0]), "last_step": int(episode.step[-1]),
-            "missing_steps": episode.missing_steps, "partial": episode.partial,
-            "controllers": commanded["applied"], "senders": commanded["senders"],
-            "cumulative_reward": episode.cumulative_reward, "recomputed_reward": float(recomputed.sum()),
-            "rewards_match": bool(np.allclose(recomputed, episode.reward, rtol=1e-9, atol=1e-12)),
-            "u_min": float(episode.u.min()), "u_max": float(episode.u.max()), "u_mean": float(episode.u.mean()),
-            "sigma_mean": float(episode.sigma.mean()) if episode.steps else float("nan"),
-            "sigma_std": float(episode.sigma.std()) if episode.steps else float("nan"),
-            "fail_safe_steps": int(episode.fail_safe.sum()),
-            "watchdog_trips": int(np.sum(np.diff(np.concatenate([[False], episode.fail_safe]).astype(int)) == 1)),
-            "ended": "terminated" if episode.terminated else "truncated" if episode.truncated else "cut off",
-        })
-    return rows
-
-
 def plot_bag(path: Path, out: Path, fmt: str = "png") -> list[Path]:
     from packcool_sim.plotting import save_figure, trajectory_figure
 
@@ -113,35 +70,6 @@ def plot_bag(path: Path, out: Path, fmt: str = "png") -> list[Path]:
                                          f"cumulative reward {episode.cumulative_reward:.2f}")
         written.append(save_figure(figure, out / f"{name}_episode{episode.episode}.{fmt}"))
     return written
-
-
-def export_bag(path: Path, out: Path) -> int:
-    """Per-step table; the state after each step with the sigma and reward of that step (step 0: NaN)."""
-    import pyarrow as pa
-    import pyarrow.csv as pa_csv
-    import pyarrow.parquet as pq
-
-    columns: dict[str, list[np.ndarray]] = {}
-    for episode in read_episodes(path):
-        steps = episode.steps + 1
-        nan = np.array([np.nan])
-        parts = {"topic": np.full(steps, episode.topic), "episode": np.full(steps, episode.episode),
-                 "step": episode.step, "t": episode.t, "sigma": np.concatenate([nan, episode.sigma]),
-                 "reward": np.concatenate([nan, episode.reward])}
-        parts.update({f"u_{i}": episode.u[:, i] for i in range(episode.u.shape[1])})
-        parts.update({f"w_{i}": episode.w[:, i] for i in range(episode.w.shape[1])})
-        for key, value in parts.items():
-            columns.setdefault(key, []).append(value)
-    if not columns:
-        raise BagError(f"{path}: no complete episode to export")
-    table = pa.table({key: np.concatenate(values) for key, values in columns.items()})
-    if out.suffix == ".parquet":
-        pq.write_table(table, out)
-    elif out.suffix == ".csv":
-        pa_csv.write_csv(table, out)
-    else:
-        raise BagError(f"{out}: export writes .csv or .parquet")
-    return table.num_rows
 
 
 def compare_bags(paths: list[Path], out: Path, episode_number: int) -> list[dict]:
@@ -161,24 +89,36 @@ def compare_bags(paths: list[Path], out: Path, episode_number: int) -> list[dict
     return rows
 
 
+HELP = {"info": "Topics, types, message counts, duration, episodes (partial ones counted) and policies of a bag.",
+        "summary": "One row per episode: steps, cumulative reward (recorded and recomputed from the states), u and "
+                   "sigma statistics, fail-safe steps and watchdog trips, how it ended, who commanded it. The "
+                   "fields are described in docs/system.md (Bags)."}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="packcool-bag", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
     for name in ("info", "summary"):
-        sub = commands.add_parser(name)
+        sub = commands.add_parser(name, description=HELP[name])
         sub.add_argument("bag", type=Path)
         sub.add_argument("--json", action="store_true", help="print JSON instead of a table")
     sub = commands.add_parser("plot")
     sub.add_argument("bag", type=Path)
     sub.add_argument("--out", type=Path, help="folder for the figures (default: next to the bag)")
     sub.add_argument("--format", choices=["png", "pdf"], default="png")
-    sub = commands.add_parser("export")
+    sub = commands.add_parser("export", description=EXPORT_DOC.split("\n\n")[0], epilog=EXPORT_DOC.partition("\n\n")[2],
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
     sub.add_argument("bag", type=Path)
-    sub.add_argument("output", type=Path, help="OUT.csv or OUT.parquet")
-    sub = commands.add_parser("compare")
+    sub.add_argument("output", type=Path, help="OUT.csv or OUT.parquet: the steps; the episodes go to "
+                                               "OUT.episodes.csv or OUT.episodes.parquet")
+    sub.add_argument("--episode", type=int, nargs="+", metavar="N", help="only these episodes (default: all)")
+    sub.add_argument("--start", type=float, metavar="T", help="only steps with t >= T (simulation time in the episode, s)")
+    sub.add_argument("--end", type=float, metavar="T", help="only steps with t <= T")
+    sub = commands.add_parser("compare", description="One episode of several bags: cumulative reward and sigma(t) "
+                                                     "overlaid in one figure, and a table on stdout.")
     sub.add_argument("bags", type=Path, nargs="+")
-    sub.add_argument("--out", type=Path, default=Path("compare.png"))
-    sub.add_argument("--episode", type=int, default=0)
+    sub.add_argument("--out", type=Path, default=Path("compare.png"), help="the figure (default compare.png; .pdf too)")
+    sub.add_argument("--episode", type=int, default=0, help="the episode number to compare (default 0)")
     sub = commands.add_parser("play")
     sub.add_argument("bag", type=Path)
     sub.add_argument("--rate", type=float, default=1.0, help="speed factor over the recorded timing")
@@ -219,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
             for written in plot_bag(args.bag, args.out or args.bag.parent / "plots", args.format):
                 print(written)
         elif args.command == "export":
-            print(f"wrote {export_bag(args.bag, args.output)} rows to {args.output}")
+            steps, episodes = export_bag(args.bag, args.output, args.episode, args.start, args.end)
+            print(f"wrote {steps} step rows to {args.output} and {episodes} episode rows to {episodes_path(args.output)}")
         elif args.command == "compare":
             rows = compare_bags(args.bags, args.out, args.episode)
             for r in rows:

@@ -12,7 +12,7 @@ the bag (a recorder started late or stopped early) is kept and marked ``partial`
 from __future__ import annotations
 
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
@@ -22,6 +22,8 @@ from rosbags.highlevel import AnyReader
 from packcool_bag.typestore import packcool_typestore
 
 STATE_TYPE = "packcool_msgs/msg/PackState"
+COMMAND_TYPE = "packcool_msgs/msg/CoolingCommand"
+SUMMARY_TYPE = "packcool_msgs/msg/EpisodeSummary"
 RECOVER_HINT = "a bag whose recording was killed or cut can be salvaged with `packcool-bag recover BAG OUT`"
 
 
@@ -78,6 +80,9 @@ class Episode:
     fail_safe: np.ndarray  # (T,) the step ran on the watchdog's fail-safe sigma
     terminated: bool
     truncated: bool
+    log_time: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (T + 1,) bag time [ns]
+    stamp: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))     # (T + 1,) header stamp [ns]
+    messages: list = field(default_factory=list, repr=False)   # (T + 1,) the PackState messages themselves
 
     @property
     def steps(self) -> int:
@@ -113,19 +118,20 @@ def read_episodes(bag: str | Path, topic: str | None = None) -> Iterator[Episode
         if not connections:
             raise BagError(f"{path}: no {STATE_TYPE} topic{'' if topic is None else ' ' + topic} in the bag")
         open_episodes: dict[tuple[str, int], dict[int, object]] = {}
-        for connection, _, raw in reader.messages(connections=connections):
+        for connection, log_time, raw in reader.messages(connections=connections):
             message = reader.deserialize(raw, connection.msgtype)
             key = (connection.topic, int(message.episode))
             states = open_episodes.setdefault(key, {})
-            states.setdefault(int(message.step), message)          # a retransmission keeps the first
+            states.setdefault(int(message.step), (log_time, message))   # a retransmission keeps the first
             if message.terminated or message.truncated:
                 yield _episode(connection.topic, key[1], open_episodes.pop(key))
         for (name, number), states in open_episodes.items():       # cut off by the end of the bag
             yield _episode(name, number, states)
 
 
-def _episode(topic: str, number: int, states: dict[int, object]) -> Episode:
-    messages = [states[step] for step in sorted(states)]
+def _episode(topic: str, number: int, states: dict[int, tuple[int, object]]) -> Episode:
+    log_times = np.array([states[step][0] for step in sorted(states)], dtype=np.int64)
+    messages = [states[step][1] for step in sorted(states)]
     u = np.stack([np.asarray(m.u, dtype=np.float64) for m in messages])
     w = np.stack([np.asarray(m.w, dtype=np.float64) for m in messages])
     first = messages[0]
@@ -133,4 +139,30 @@ def _episode(topic: str, number: int, states: dict[int, object]) -> Episode:
                    t=np.array([m.t for m in messages]), x=first.x0 + first.dx * np.arange(u.shape[1]), u=u, w=w,
                    sigma=np.array([m.sigma for m in messages[1:]]), reward=np.array([m.reward for m in messages[1:]]),
                    fail_safe=np.array([bool(m.fail_safe) for m in messages[1:]], dtype=bool),
-                   terminated=bool(messages[-1].terminated), truncated=bool(messages[-1].truncated))
+                   terminated=bool(messages[-1].terminated), truncated=bool(messages[-1].truncated),
+                   log_time=log_times, messages=messages,
+                   stamp=np.array([m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in messages],
+                                  dtype=np.int64))
+
+
+@dataclass
+class Commands:
+    """The CoolingCommand and EpisodeSummary messages of a bag, per (namespace, episode)."""
+
+    commands: dict[tuple[str, int], list]   # in bag order
+    summaries: dict[tuple[str, int], object]
+
+
+def read_commands(bag: str | Path) -> Commands:
+    """Every command and every episode summary in the bag (the last summary of an episode wins)."""
+    result = Commands({}, {})
+    with open_bag(bag) as reader:
+        wanted = [c for c in reader.connections if c.msgtype in (SUMMARY_TYPE, COMMAND_TYPE)]
+        for connection, _, raw in reader.messages(connections=wanted) if wanted else ():   # [] means all
+            message = reader.deserialize(raw, connection.msgtype)
+            key = (connection.topic.rpartition("/")[0], int(message.episode))
+            if connection.msgtype == SUMMARY_TYPE:
+                result.summaries[key] = message
+            else:
+                result.commands.setdefault(key, []).append(message)
+    return result
