@@ -30,6 +30,7 @@ DEFAULT_DOMAIN_ID = "42"
 NAMESPACE = re.compile(r"^(/[A-Za-z_][A-Za-z0-9_]*)+$")
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 STARTUP_SECONDS = 120.0  # the longest the nodes may take to start and match each other
+LIVE_PORT = 8765         # the Foxglove WebSocket default
 
 
 def use_project_python() -> None:
@@ -64,6 +65,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--rate", type=float, help="realtime: steps per second at real-time factor 1 (default 1/dt)")
     parser.add_argument("--real-time-factor", type=float, default=1.0)
     parser.add_argument("--no-record", action="store_true", help="do not start the recorder")
+    parser.add_argument("--live", nargs="?", type=int, const=LIVE_PORT, metavar="PORT",
+                        help=f"serve the run live to Foxglove (WebSocket, default port {LIVE_PORT}; 0: any free "
+                             f"port, see RUN/live.log); layout: config/foxglove_layout.json")
     parser.add_argument("--train", choices=ALGORITHMS, help="run the trainer node instead of a controller")
     parser.add_argument("--train-steps", type=int, default=20480, help="with --train: timesteps to train")
     parser.add_argument("--train-out", type=Path, help="with --train: the trainer's folder (default RUN/training)")
@@ -86,6 +90,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parser.error(f"--rate must be > 0, got {args.rate}")
     if not args.real_time_factor > 0:
         parser.error(f"--real-time-factor must be > 0, got {args.real_time_factor}")
+    if args.live is not None and not 0 <= args.live <= 65535:
+        parser.error(f"--live PORT must lie in 0..65535, got {args.live}")
     if not args.timeout >= 0:
         parser.error(f"--timeout must be >= 0 (0 = never), got {args.timeout}")
     if not args.namespace.startswith("/"):
@@ -175,7 +181,8 @@ class SystemLauncher:
         only once the recorder and the sim are matched to its commands; for training, the trainer before
         the sim (it resets the episodes itself)."""
         args = self.args
-        listeners = 2 + (0 if args.no_record else 1)      # this launcher, the controller/trainer, the recorder
+        # this launcher, the controller/trainer, the recorder, the live view
+        listeners = 2 + (0 if args.no_record else 1) + (0 if args.live is None else 1)
         sim = {"episodes": 0 if args.train else args.episodes, "seed": args.seed, "mode": args.mode,
                "plant_model": args.plant, "run_id": self.run_id, "wait_for_subscribers": listeners,
                "real_time_factor": float(args.real_time_factor)}
@@ -190,6 +197,11 @@ class SystemLauncher:
         if not args.no_record:
             self.nodes.start("recorder", self.node_command("packcool_bag.recorder_node", None,
                                                            {"bag_path": str(self.run_dir / "bag")}))
+        if args.live is not None:
+            self.nodes.start("live", self.node_command("packcool_bag.live_node", None, {"port": args.live}))
+            if args.live:
+                print(f"live view: ws://127.0.0.1:{args.live} (Foxglove: Open connection, Foxglove WebSocket; "
+                      f"layout {REPO / 'config' / 'foxglove_layout.json'})", flush=True)
         if args.train:
             self.nodes.start("trainer", self.node_command("packcool_trainer.trainer_node", "trainer.yaml", {
                 "algorithm": args.train, "steps": args.train_steps, "out": str(self.training_dir.resolve()),

@@ -18,7 +18,10 @@
   <exec_depend>python3-mcap-ros2-support</exec_depend>
   <exec_depend>python3-rosbags</exec_depend>
   <exec_depend>python3-pyarrow</exec_depend>
+  <exec_depend>python3-pandas</exec_depend>
+  <exec_depend>foxglove-sdk</exec_depend>
   <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-websockets</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

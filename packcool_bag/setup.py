@@ -14,8 +14,9 @@ setup(
     zip_safe=True,
     maintainer="packcool developers",
     maintainer_email="dev@packcool.org",
-    description="MCAP recorder node and bag tools.",
+    description="MCAP recorder node, bag tools and the Foxglove live view.",
     license="Apache-2.0",
     entry_points={"console_scripts": ["packcool-bag = packcool_bag.cli:main",
-                                      "packcool-recorder = packcool_bag.recorder_node:main"]},
+                                      "packcool-recorder = packcool_bag.recorder_node:main",
+                                      "packcool-live = packcool_bag.live_node:main"]},
 )
