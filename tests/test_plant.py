@@ -18,7 +18,7 @@ from packcool_sim.plant import (
 )
 
 # Documented difference between the exact inlet (default) and the authors' inlet row over 300 steps,
-# max abs over the 4 ICs and the stored steps of the trimmed file (README, "Inlet"): sequence -> (u, w).
+# max abs over the 4 ICs and the stored steps of the trimmed file (docs/plant-interface.md, "Inlet"): sequence -> (u, w).
 # Over every step of the full golden file it is (8.72e-3, 2.14e-2) and (2.61e-2, 1.48e-1).
 EXACT_INLET_DIFFERENCE = {"const_p1": (8.718e-03, 2.127e-02), "rand_seed7": (2.603e-02, 1.174e-01)}
 

@@ -48,7 +48,7 @@ class TrainConfig:
     # hyperparameters
     gamma: float = option(0.99, "discount per step (paper: 0.99)")
     gae_lambda: float = option(1.0, "GAE lambda (paper: 0.95; ours 1.0: with 0.95 PPO drifted to sigma = 1 on 2 "
-                                    "of 3 seeds, see the README's choices)")
+                                    "of 3 seeds, docs/findings.md)")
     actor_lr: float = option(3e-4, "actor learning rate (Adam)")
     critic_lr: float = option(1e-3, "critic learning rate (Adam); 0: the critic is not trained (one given by "
                                     "--init-checkpoint stays as it is)")

@@ -1,6 +1,6 @@
 """HJB losses for a critic treated as a PINN (paper section 5, eqs. HJBLoss2, HJBInitLoss, HJBNeumannLoss).
 
-Choices where the paper is inconsistent (also listed in the README):
+Choices where the paper is inconsistent (the findings in docs/findings.md):
 - Residual (eq. HJBLoss2): we use the form of Theorem 1 (eq. HJB1), with gamma dt on every
   gradient term: (gamma - 1) V + L + gamma dt [grad_u V . u_dot + grad_w V . (u - w)/R
   + max(0, -grad_w V . B W)]. The paper's eq. HJBLoss2 drops gamma, puts dt on two of the three

@@ -8,8 +8,9 @@ Gaussian N(mu, s) at collection time, so PPO's ratio treats it like any other sa
 
 Options, off by default: ``greedy_decay_fraction`` lets P(greedy) fall to 0 early in the run,
 ``critic_return_weight`` adds return regression to the critic's J, and ``mean_bound_penalty``
-bounds the actor mean; the shipped HJBPPO uses all three (README). ``greedy_imitation_weight``
-adds a regression of the actor mean on the greedy actions taken (an experiment, docs/findings.md).
+bounds the actor mean; the previous shipped HJBPPO used all three (docs/changelog.md).
+``greedy_imitation_weight`` adds a regression of the actor mean on the greedy actions taken: the
+shipped HJBPPO uses it, with the HJB-greedy critic held fixed (README, "Results").
 
 The update, top to bottom: advantages by GAE from the HJB-trained critic; then for each epoch and
 minibatch, (1) the clipped surrogate step on the actor (Algorithm 2 steps 4-6), (2) one step on
