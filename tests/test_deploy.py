@@ -1,4 +1,4 @@
-"""Deploying the unchanged controller node on a plant packcool did not write (issue 14).
+"""Deploying the unchanged controller node on a plant packcool did not write.
 
 The plant here is written from docs/plant-interface.md alone, independent of packcool_sim: explicit
 finite differences with upwind advection (not Crank-Nicolson and characteristics), 21 nodes, dt 0.02,
@@ -468,7 +468,7 @@ def test_controller_node_refuses_a_checkpoint_of_another_algorithm(processes):
 def test_every_policy_runs_in_process_on_other_grids_and_parameters():
     """make_policy for the controlled plant: any nx, dt (sigma dt / dx > 1 too), D, R, U, k; PI takes the
     plant's dt; hjb-greedy's B W uses the plant's U: coolant resting at the plant's inlet temperature
-    has B W = 0, so no reason to pump (against the trained U = -5 it pumped, issue 14's sigma = 1)."""
+    has B W = 0, so no reason to pump (against the trained U = -5 it pumped at sigma = 1)."""
     named = {"diffusion": 0.02, "resistance": 1.5, "inlet_temperature": -4.0, "heat_rate": 0.12,
              "heat_offset": 0.3, "heat_capacity": 2.0, "coolant_speed": 1.5}
     for nx, dt in ((21, 0.02), (101, 0.02), (8, 0.01)):
