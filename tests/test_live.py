@@ -62,6 +62,7 @@ async def watch(port: int, states_wanted: int, timeout: float) -> tuple[dict, li
         return channels, states, summaries
 
 
+@pytest.mark.ros
 def test_run_system_live_serves_states_and_summaries_to_a_websocket_client(tmp_path):
     run = subprocess.Popen([sys.executable, "run_system.py", "--policy", "pi", "--episodes", "20", "--mode", "realtime",
                             "--real-time-factor", "4", "--no-record", "--live", "0", "--out", str(tmp_path)],
