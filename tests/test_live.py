@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 import websockets
 
 REPO = Path(__file__).resolve().parent.parent
