@@ -21,7 +21,7 @@ reproduces the authors' inlet row (sign +l U/(2R) in the coupling term and no Di
 which matches their published trajectories to round-off.
 
 Adding a plant parameter: a field of PlantParameters (with its metadata), its slot in
-KernelParameters, and its terms in ``dynamics``, ``_step_one`` and ``_adjoint_step`` (the tests
+KERNEL_FIELDS, and its terms in ``dynamics``, ``_step_one`` and ``_adjoint_step`` (the tests
 check the three against each other at non-default values of every parameter).
 
 No ROS and no torch import here: this module is the single source of the physics.
@@ -33,7 +33,7 @@ import dataclasses
 import math
 import sys
 from dataclasses import InitVar, dataclass, field
-from typing import Any, NamedTuple, Protocol
+from typing import Any, Protocol
 
 import numba
 import numpy as np
@@ -139,16 +139,13 @@ class PlantParameters:
         return -self.resistance
 
     @property
-    def kernel(self) -> "KernelParameters":
-        """The record the compiled step and adjoint kernels take."""
-        return KernelParameters(
-            diffusion=float(self.diffusion), resistance=float(self.resistance),
-            inlet_temperature=float(self.inlet_temperature), heat_rate=float(self.heat_rate),
-            heat_offset=float(self.heat_offset), heat_capacity=float(self.heat_capacity),
-            coolant_speed=float(self.coolant_speed), linear=self.heat_generation == "linear",
-            dt=float(self.dt), dx=float(self.dx), exact_inlet=self.inlet == "exact",
-            newton_tolerance=float(self.newton_tolerance), newton_max_iterations=int(self.newton_max_iterations),
-            blowup_limit=float(self.blowup_limit))
+    def kernel(self) -> np.ndarray:
+        """The record the compiled step and adjoint kernels take: shape (1,), dtype KERNEL_DTYPE."""
+        record = np.zeros(1, dtype=KERNEL_DTYPE)
+        values = {"linear": self.heat_generation == "linear", "dx": self.dx, "exact_inlet": self.inlet == "exact"}
+        for name, _ in KERNEL_FIELDS:
+            record[name] = values[name] if name in values else getattr(self, name)
+        return record
 
     def replace(self, **changes: Any) -> "PlantParameters":
         """A copy with some fields changed (validated)."""
@@ -226,23 +223,14 @@ def decode_parameter(name: str, value: float) -> Any:
     return choices[int(value)]
 
 
-class KernelParameters(NamedTuple):
-    """The plant as the compiled kernels see it (numba takes a NamedTuple by its field names)."""
-
-    diffusion: float
-    resistance: float
-    inlet_temperature: float
-    heat_rate: float
-    heat_offset: float
-    heat_capacity: float
-    coolant_speed: float
-    linear: bool
-    dt: float
-    dx: float
-    exact_inlet: bool
-    newton_tolerance: float
-    newton_max_iterations: int
-    blowup_limit: float
+# The plant as the compiled kernels see it: one numpy record with named fields (numba reads them by name,
+# p.diffusion; a record crosses into a kernel in 0.4 us, a NamedTuple of the same fields in 2.2 us).
+KERNEL_FIELDS = (("diffusion", np.float64), ("resistance", np.float64), ("inlet_temperature", np.float64),
+                 ("heat_rate", np.float64), ("heat_offset", np.float64), ("heat_capacity", np.float64),
+                 ("coolant_speed", np.float64), ("linear", np.bool_), ("dt", np.float64), ("dx", np.float64),
+                 ("exact_inlet", np.bool_), ("newton_tolerance", np.float64), ("newton_max_iterations", np.int64),
+                 ("blowup_limit", np.float64))
+KERNEL_DTYPE = np.dtype(list(KERNEL_FIELDS))
 
 
 # --------------------------------------------------------------------------------------------
@@ -350,7 +338,7 @@ def dynamics(u: Any, w: Any, sigma: Any, params: PlantParameters) -> tuple[Any, 
 
 @numba.njit(cache=True, nogil=True)
 def _step_one(u, w, sigma, u_out, w_out, p):
-    """One step of one plant (p: KernelParameters); returns the Newton iterations used (negative if not converged).
+    """One step of one plant (p: a KERNEL_DTYPE record); returns the Newton iterations used (negative if not converged).
 
     Reduced system in u' (w' eliminated): M u' - h(u')/2 = b, M tridiagonal with diagonal
     ``diag``, sub-diagonal -sub[i] and super-diagonal -sup[i] (Neumann rows carry 2c). The u rows
@@ -472,15 +460,17 @@ def _finish_one(u_out, w_out, iterations, dx, limit):
 
 
 @numba.njit(cache=True, nogil=True)
-def _step_batch_serial(u, w, sigma, u_out, w_out, iterations, rewards, terminated, p):
+def _step_batch_serial(u, w, sigma, u_out, w_out, iterations, rewards, terminated, record):
+    p = record[0]
     for b in range(u.shape[0]):
         iterations[b] = _step_one(u[b], w[b], sigma[b], u_out[b], w_out[b], p)
         rewards[b], terminated[b] = _finish_one(u_out[b], w_out[b], iterations[b], p.dx, p.blowup_limit)
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
-def _step_batch_parallel(u, w, sigma, u_out, w_out, iterations, rewards, terminated, p):
-    for b in numba.prange(u.shape[0]):
+def _step_batch_parallel(u, w, sigma, u_out, w_out, iterations, rewards, terminated, record):
+    for b in numba.prange(u.shape[0]):       # the record is read inside the loop: numba cannot share it across threads
+        p = record[0]
         iterations[b] = _step_one(u[b], w[b], sigma[b], u_out[b], w_out[b], p)
         rewards[b], terminated[b] = _finish_one(u_out[b], w_out[b], iterations[b], p.dx, p.blowup_limit)
 
@@ -618,8 +608,9 @@ def _backward_one(sigma, us, ws, weights, grad_sigma, costates, p):
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
-def _cost_gradient_batch(sigma, us, ws, weights, costs, converged, grad_sigma, costates, p, with_gradient):
-    for b in numba.prange(sigma.shape[0]):
+def _cost_gradient_batch(sigma, us, ws, weights, costs, converged, grad_sigma, costates, record, with_gradient):
+    for b in numba.prange(sigma.shape[0]):   # the record is read inside the loop: numba cannot share it across threads
+        p = record[0]
         costs[b], converged[b] = _forward_one(sigma[b], us[b], ws[b], weights, p)
         if with_gradient:
             _backward_one(sigma[b], us[b], ws[b], weights, grad_sigma[b], costates[b], p)
