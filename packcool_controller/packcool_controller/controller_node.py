@@ -41,6 +41,7 @@ from packcool_ros.ros_common import (
     diagnostic_array,
     run_node,
 )
+from packcool_sim.authenticity import RunKey
 from packcool_sim.plant import PlantConfigError, PlantParameters
 from packcool_sim.ros_plant import declare_plant_parameters
 
@@ -81,6 +82,8 @@ class ControllerNode(Node):
         self.plant: ReportedPlant | None = None
         self.command_publisher = self.create_publisher(CoolingCommand, "cooling_command", COMMAND_QOS)
         self.command = CoolingCommand(controller_id=f"{self.get_fully_qualified_name()} pid {os.getpid()}")   # reused
+        self.run_key = RunKey.from_environment()   # run_system.py's: answer only its sim's states, sign the commands
+        self.unauthenticated = 0
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
         self.wait_for_command_subscribers = declare(
             self, "wait_for_command_subscribers", 0, "listen for states only once this many subscribers (the "
@@ -150,6 +153,9 @@ class ControllerNode(Node):
         start = time.perf_counter()
         if message.terminated or message.truncated:
             return  # the episode is over: nothing to answer
+        if self.run_key is not None and not self.run_key.state_is_authentic(message):
+            self.unauthenticated += 1   # another publisher on the domain: no answer, no log line per message
+            return
         episode, step = self.last_answered
         if message.episode == episode and message.step == step:
             self.resent += 1        # the plant did not hear the answer: the same command again, no new decision
@@ -181,6 +187,9 @@ class ControllerNode(Node):
         command.episode, command.step = message.episode, message.step
         command.sigma = min(max(sigma, 0.0), 1.0)
         command.policy = self.policy_name
+        if self.run_key is not None:
+            command.authenticator = self.run_key.command_tag(command.episode, command.step, command.sigma,
+                                                             command.policy, command.controller_id)
         self.command_publisher.publish(command)
         self.answered += 1
         self.last_answered = (message.episode, message.step)
@@ -216,7 +225,8 @@ class ControllerNode(Node):
         problem = "; ".join(text for text in (self.reload_problem, rejected, self.order_problem) if text)
         level = DIAGNOSTIC_ERROR if self.reload_problem else DIAGNOSTIC_WARN if problem else DIAGNOSTIC_OK
         values = {"policy": self.policy_name, "answered": self.answered, "rejected_states": self.rejected,
-                  "ignored_states": self.ignored, "resent_commands": self.resent, "reloads": self.reloads,
+                  "ignored_states": self.ignored,
+                  "unauthenticated_states": self.unauthenticated, "resent_commands": self.resent, "reloads": self.reloads,
                   "plant": self.plant_note,
                   "latency_p50_ms": f"{np.percentile(latencies, 50):.3f}" if latencies.size else "nan",
                   "latency_p99_ms": f"{np.percentile(latencies, 99):.3f}" if latencies.size else "nan"}

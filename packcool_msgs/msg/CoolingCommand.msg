@@ -5,3 +5,4 @@ uint32 step                 # step of the state this command answers (lockstep: 
 float64 sigma               # commanded coolant speed [normalised, must lie in 0..1]
 string policy               # name of the policy that produced it, e.g. "hjbppo", "pi"
 string controller_id        # who sent it: node name and process, e.g. "/pack/controller pid 4242" (self-declared)
+string authenticator        # HMAC of the fields with the run's key (run_system.py runs; "" otherwise)

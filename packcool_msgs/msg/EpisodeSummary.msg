@@ -16,3 +16,4 @@ bool truncated              # ended by the step limit
 string policy               # policy seen in the commands (last one)
 string[] controllers        # every sender whose commands were applied: "<controller_id> (<policy>)"
 string run_id               # the sim's run_id parameter (run_system.py sets one per run; "" otherwise)
+string authenticator        # HMAC of the fields with the run's key (run_system.py runs; "" otherwise)

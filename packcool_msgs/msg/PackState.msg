@@ -13,5 +13,6 @@ float64 reward              # reward of the last step: -dx * sum(u^2) [temperatu
 bool terminated             # episode ended by a blow-up (non-finite or |u| above the limit)
 bool truncated              # episode ended by its step limit
 bool fail_safe              # the last step used the fail-safe sigma (no valid command in time)
+string authenticator        # HMAC of the fields with the run's key (run_system.py runs; "" otherwise)
 string plant                # plant model name, e.g. "pde" or "lumped"
 float64[] plant_parameters  # [D, R, U, k] of the plant, empty if they do not apply

@@ -43,6 +43,7 @@ from packcool_ros.ros_common import (
     float_array,
     run_node,
 )
+from packcool_sim.authenticity import RunKey
 from packcool_sim.lumped import LumpedPack, LumpedParameters
 from packcool_sim.plant import Stepper, sample_coefficients, transition
 from packcool_sim.ros_plant import declare_plant_parameters
@@ -82,6 +83,7 @@ class SimNode(Node):
         self.max_command_lag = declare(self, "max_command_lag", 5,
                                        "realtime: steps a command's state may lag the current step", (0, 10**6))
         self.run_id = declare(self, "run_id", "", "copied into every EpisodeSummary (run_system.py sets one per run)")
+        self.run_key = RunKey.from_environment()    # run_system.py's: sign what is published, apply only signed commands
         plant_model = declare(self, "plant_model", "pde", "pde (the PDE stepper) or lumped (N cells, scipy ODEs)")
         cells = declare(self, "cells", 8, "lumped plant: number of cells", (2, 1000))
         conductance = declare(self, "conductance", 0.5, "lumped plant: cell-to-cell conductance [1/s]", (0.0, 1e6))
@@ -188,6 +190,10 @@ class SimNode(Node):
         message.u, message.w = float_array(self.u), float_array(self.w)
         message.sigma, message.reward = self.last_sigma, self.last_reward
         message.terminated, message.truncated, message.fail_safe = self.terminated, self.truncated, self.last_fail_safe
+        if self.run_key is not None:
+            message.authenticator = self.run_key.state_tag(
+                message.episode, message.step, message.t, message.dt, message.x0, message.dx, self.u, self.w,
+                message.sigma, message.reward, (message.terminated, message.truncated, message.fail_safe))
         return message
 
     def publish_state(self) -> PackState:
@@ -238,6 +244,8 @@ class SimNode(Node):
         summary.rejected_commands, summary.fail_safe_steps = self.rejected_episode, self.fail_safe_episode
         summary.terminated, summary.truncated, summary.policy = self.terminated, self.truncated, self.latest_policy
         summary.controllers, summary.run_id = list(self.episode_controllers), self.run_id
+        if self.run_key is not None:
+            summary.authenticator = self.run_key.summary_tag(summary)
         self.episode_publisher.publish(summary)
         self.get_logger().info(f"episode {self.episode} ended after {self.step} steps: "
                                f"cumulative reward {self.cumulative_reward:.3f}")
@@ -276,6 +284,8 @@ class SimNode(Node):
             return self.reject(f"answers step {message.step}, current is step {self.step} (realtime accepts steps "
                                f"{max(self.step - self.max_command_lag, self.latest_command_step)}..{self.step})",
                                message)
+        if self.run_key is not None and not self.run_key.command_is_authentic(message):
+            return self.reject("not signed with this run's key (another process on the domain)", message)
         now = time.monotonic()
         if message.controller_id != self.owner:
             if self.owner is not None and now - self.last_command_wall <= self.command_timeout:

@@ -21,6 +21,7 @@ from packcool_msgs.srv import ResetEpisode
 from rclpy.node import Node
 
 from packcool_ros.ros_common import COMMAND_QOS, STATE_QOS
+from packcool_sim.authenticity import RunKey
 from packcool_sim.plant import PlantParameters
 
 
@@ -35,6 +36,7 @@ class RosRolloutSource:
         self.num_envs = len(namespaces)
         self.policy_name = policy_name
         self.controller_id = f"{node.get_fully_qualified_name()} pid {os.getpid()}"   # who commands, in summaries
+        self.run_key = RunKey.from_environment()     # run_system.py's: its sims' states only, commands signed
         self.inbox: list[dict[tuple[int, int], PackState]] = [{} for _ in namespaces]
         self.current: list[PackState | None] = [None] * self.num_envs
         self.log: list[tuple[int, int, int]] = []        # (sim index, episode, step) of every state taken
@@ -48,6 +50,8 @@ class RosRolloutSource:
 
     def _receiver(self, index: int):
         def receive(message: PackState) -> None:
+            if self.run_key is not None and not self.run_key.state_is_authentic(message):
+                return                                 # another publisher on the domain
             sent = self.sent[index]
             if sent is not None and (message.episode, message.step) == (sent.episode, sent.step):
                 self.publishers[index].publish(sent)   # a re-send: the sim did not hear the command, so again
@@ -110,6 +114,9 @@ class RosRolloutSource:
             command = CoolingCommand(controller_id=self.controller_id)
             command.episode, command.step = state.episode, state.step
             command.sigma, command.policy = float(sigma[index]), self.policy_name
+            if self.run_key is not None:
+                command.authenticator = self.run_key.command_tag(command.episode, command.step, command.sigma,
+                                                                 command.policy, command.controller_id)
             publisher.publish(command)
             self.sent[index] = command
         results = [self._take(i, self.current[i].episode, self.current[i].step + 1) for i in range(self.num_envs)]
