@@ -28,6 +28,7 @@ import numpy as np
 
 from packcool_bag.reader import BagError, open_bag, read_episodes
 from packcool_bag.recover import recover
+from packcool_sim.authenticity import key_for_bag
 
 SUMMARY_TYPE = "packcool_msgs/msg/EpisodeSummary"
 COMMAND_TYPE = "packcool_msgs/msg/CoolingCommand"
@@ -42,13 +43,17 @@ def bag_info(path: Path) -> dict:
         summarised: set[tuple[str, int]] = set()
         summaries = [c for c in reader.connections if c.msgtype == SUMMARY_TYPE]
         for connection, _, raw in reader.messages(connections=summaries) if summaries else ():   # [] means all
-            message = reader.deserialize(raw, connection.msgtype)
+            message = authentic_message(reader, raw, connection.msgtype, key_for_bag(path))
+            if message is None:
+                continue
             policies.add(message.policy)
             summarised.add((connection.topic, int(message.episode)))
         commands = [c for c in reader.connections if c.msgtype == COMMAND_TYPE]
         for connection, _, raw in reader.messages(connections=commands) if commands else ():
-            policies.add(reader.deserialize(raw, connection.msgtype).policy)
-            break
+            message = authentic_message(reader, raw, connection.msgtype, key_for_bag(path))
+            if message is not None:
+                policies.add(message.policy)
+                break
     if not any(t["type"].startswith("packcool_msgs/") for t in topics.values()):
         raise BagError(f"{path}: no packcool topics in the bag")
     episodes = list(read_episodes(path)) if any(t["type"] == "packcool_msgs/msg/PackState"
@@ -58,13 +63,29 @@ def bag_info(path: Path) -> dict:
             "policies": sorted(p for p in policies if p)}
 
 
+def authentic_message(reader, raw: bytes, msgtype: str, key):
+    """A summary or command, deserialised; None for one that does not deserialise or, with the run's key,
+    is not signed with it (another publisher's forgery)."""
+    try:
+        message = reader.deserialize(raw, msgtype)
+    except Exception:  # not this type's CDR: skipped, as read_episodes skips such states
+        return None
+    if key is not None and not (key.summary_is_authentic(message) if msgtype == SUMMARY_TYPE
+                                else key.command_is_authentic(message)):
+        return None
+    return message
+
+
 def commanders(path: Path) -> dict[tuple[str, int], dict[str, list[str]]]:
     """Per (namespace, episode): the senders the sim applied (its EpisodeSummary) and every sender in the bag."""
     result: dict[tuple[str, int], dict[str, list[str]]] = {}
     with open_bag(path) as reader:
         wanted = [c for c in reader.connections if c.msgtype in (SUMMARY_TYPE, COMMAND_TYPE)]
+        key = key_for_bag(path)
         for connection, _, raw in reader.messages(connections=wanted) if wanted else ():
-            message = reader.deserialize(raw, connection.msgtype)
+            message = authentic_message(reader, raw, connection.msgtype, key)
+            if message is None:
+                continue
             namespace = connection.topic.rpartition("/")[0]
             entry = result.setdefault((namespace, int(message.episode)), {"applied": [], "senders": []})
             if connection.msgtype == SUMMARY_TYPE:
@@ -144,7 +165,13 @@ def export_bag(path: Path, out: Path) -> int:
     return table.num_rows
 
 
-def compare_bags(paths: list[Path], out: Path, episode_number: int) -> list[dict]:
+def figure_path(out: Path, default_name: str) -> Path:
+    """Where a figure asked for with --out goes: OUT itself (.png or .pdf), else OUT/default_name (a folder)."""
+    return out if out.suffix in (".png", ".pdf") and not out.is_dir() else out / default_name
+
+
+def compare_bags(paths: list[Path], out: Path, episode_number: int) -> tuple[list[dict], Path]:
+    """The table of each bag's episode ``episode_number`` and the overlay figure's path (see figure_path)."""
     from packcool_sim.plotting import overlay_figure, save_figure
 
     series, rows = [], []
@@ -157,8 +184,8 @@ def compare_bags(paths: list[Path], out: Path, episode_number: int) -> list[dict
         series.append((label, episode.t[1:], episode.sigma, episode.reward))
         rows.append({"bag": label, "episode": episode_number, "cumulative_reward": episode.cumulative_reward,
                      "u_max": float(episode.u.max()), "sigma_mean": float(episode.sigma.mean())})
-    save_figure(overlay_figure(series, title=f"episode {episode_number}"), out)
-    return rows
+    written = save_figure(overlay_figure(series, title=f"episode {episode_number}"), figure_path(out, "compare.png"))
+    return rows, written
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -221,11 +248,11 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "export":
             print(f"wrote {export_bag(args.bag, args.output)} rows to {args.output}")
         elif args.command == "compare":
-            rows = compare_bags(args.bags, args.out, args.episode)
+            rows, written = compare_bags(args.bags, args.out, args.episode)
             for r in rows:
                 print(f"{r['bag']:40s} episode {r['episode']}: cumulative reward {r['cumulative_reward']:10.3f}, "
                       f"u max {r['u_max']:6.2f}, sigma mean {r['sigma_mean']:.3f}")
-            print(f"figure: {args.out}")
+            print(f"figure: {written}")
         elif args.command == "play":
             from packcool_bag.play import play
 

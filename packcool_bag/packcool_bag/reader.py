@@ -7,12 +7,18 @@
 Retransmitted states (lockstep re-sends an unanswered state) are dropped: an episode keeps the
 first message of each step. An episode whose first or last steps, or some in between, are not in
 the bag (a recorder started late or stopped early) is kept and marked ``partial``.
+
+What cannot be used is skipped and counted, never fatal: a message that does not deserialise, a
+state whose u and w differ in length or whose grid is not that of most of its episode's states
+(another publisher's forgery), and, in a run_system.py bag (its ``run_key`` beside the bag), a
+state not signed with the run's key. ``SkipCounts`` says how many of each.
 """
 
 from __future__ import annotations
 
+import sys
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
@@ -20,6 +26,7 @@ import numpy as np
 from rosbags.highlevel import AnyReader
 
 from packcool_bag.typestore import packcool_typestore
+from packcool_sim.authenticity import RunKey, key_for_bag
 
 STATE_TYPE = "packcool_msgs/msg/PackState"
 RECOVER_HINT = "a bag whose recording was killed or cut can be salvaged with `packcool-bag recover BAG OUT`"
@@ -105,23 +112,79 @@ class Episode:
         return -dx * np.square(self.u[1:]).sum(axis=1)
 
 
-def read_episodes(bag: str | Path, topic: str | None = None) -> Iterator[Episode]:
-    """Episodes of every PackState topic in the bag (or of ``topic``), in the order they end; partial ones last."""
+@dataclass
+class SkipCounts:
+    """Messages a reader could not use: what it skipped, by reason."""
+
+    malformed: int = 0           # not deserialisable, u and w of different lengths, or another grid
+    unauthenticated: int = 0     # not signed with the run's key: another publisher on the domain
+    notes: list[str] = field(default_factory=list)
+
+    def lines(self) -> list[str]:
+        """One line per reason with a non-zero count, e.g. "12 malformed messages skipped"."""
+        lines = [f"{self.malformed} malformed messages skipped"] if self.malformed else []
+        if self.unauthenticated:
+            lines.append(f"{self.unauthenticated} states not signed with the run's key skipped (another publisher)")
+        return lines
+
+
+def report_skipped(path: Path, skipped: SkipCounts) -> None:
+    """The skip counts on stderr, one line each (the bag tools' note; not an error)."""
+    for line in skipped.lines():
+        print(f"note: {path}: {line}", file=sys.stderr, flush=True)
+
+
+def read_episodes(bag: str | Path, topic: str | None = None, skipped: SkipCounts | None = None,
+                  key: RunKey | None = None) -> Iterator[Episode]:
+    """Episodes of every PackState topic in the bag (or of ``topic``), in the order they end; partial ones last.
+
+    ``key``: the run's key (default: ``run_key`` beside the bag, if there); states not signed with it
+    are skipped. Skipped messages are counted in ``skipped``, or, without one, reported on stderr at the end.
+    """
     path = Path(bag)
+    counts = skipped if skipped is not None else SkipCounts()
+    key = key or key_for_bag(path)
     with open_bag(path) as reader:
         connections = [c for c in reader.connections if c.msgtype == STATE_TYPE and (topic is None or c.topic == topic)]
         if not connections:
             raise BagError(f"{path}: no {STATE_TYPE} topic{'' if topic is None else ' ' + topic} in the bag")
-        open_episodes: dict[tuple[str, int], dict[int, object]] = {}
+        open_episodes: dict[tuple[str, int], dict[int, dict[int, object]]] = {}   # -> nodes -> step -> state
         for connection, _, raw in reader.messages(connections=connections):
-            message = reader.deserialize(raw, connection.msgtype)
-            key = (connection.topic, int(message.episode))
-            states = open_episodes.setdefault(key, {})
+            message = _usable_state(reader, raw, connection.msgtype, key, counts)
+            if message is None:
+                continue
+            number = (connection.topic, int(message.episode))
+            states = open_episodes.setdefault(number, {}).setdefault(len(message.u), {})
             states.setdefault(int(message.step), message)          # a retransmission keeps the first
             if message.terminated or message.truncated:
-                yield _episode(connection.topic, key[1], open_episodes.pop(key))
-        for (name, number), states in open_episodes.items():       # cut off by the end of the bag
-            yield _episode(name, number, states)
+                yield _episode(connection.topic, number[1], _main_grid(open_episodes.pop(number), counts))
+        for (name, number), grids in open_episodes.items():       # cut off by the end of the bag
+            yield _episode(name, number, _main_grid(grids, counts))
+    if skipped is None:
+        report_skipped(path, counts)
+
+
+def _usable_state(reader: AnyReader, raw: bytes, msgtype: str, key: RunKey | None, counts: SkipCounts):
+    """The deserialised state, or None (counted) for one that cannot be used."""
+    try:
+        message = reader.deserialize(raw, msgtype)
+    except Exception:  # rosbags raises several types on bytes that are not this message's CDR
+        counts.malformed += 1
+        return None
+    if len(message.u) != len(message.w) or len(message.u) == 0:
+        counts.malformed += 1
+        return None
+    if key is not None and not key.state_is_authentic(message):
+        counts.unauthenticated += 1
+        return None
+    return message
+
+
+def _main_grid(grids: dict[int, dict[int, object]], counts: SkipCounts) -> dict[int, object]:
+    """An episode's states on the grid most of them have; the others are counted as malformed."""
+    main = max(grids, key=lambda nodes: len(grids[nodes]))
+    counts.malformed += sum(len(states) for nodes, states in grids.items() if nodes != main)
+    return grids[main]
 
 
 def _episode(topic: str, number: int, states: dict[int, object]) -> Episode:

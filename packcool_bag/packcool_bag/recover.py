@@ -18,6 +18,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 
 from packcool_bag.reader import BagError
 from packcool_bag.typestore import packcool_typestore
+from packcool_sim.authenticity import key_for_bag, write_key_file
 
 
 @dataclass
@@ -55,7 +56,8 @@ def recover(source: str | Path, output: str | Path) -> Recovery:
                     channels[record.id] = record
                 elif isinstance(record, Message):
                     messages.append(record)
-        except (McapError, EOFError, ValueError) as error:     # the cut: a partial record
+        except (McapError, EOFError, ValueError, OverflowError, MemoryError) as error:   # the cut, or damage:
+            # a partial record, or random bytes whose length fields overflow or ask for more than exists
             stopped_by = f"{type(error).__name__} at the cut" if not str(error) else str(error).splitlines()[0]
     if not channels:
         raise BagError(f"{mcap_path}: no readable channel in the file")
@@ -77,4 +79,7 @@ def recover(source: str | Path, output: str | Path) -> Recovery:
                 per_topic[connection.topic] += 1
     finally:
         writer.close()
+    key = key_for_bag(mcap_path if mcap_path.parent.name != Path(source).name else Path(source))
+    if key is not None:              # the run's key comes along, so the readers still tell its states apart
+        write_key_file(key, output)
     return Recovery(output, sum(per_topic.values()), per_topic, stopped_by)
