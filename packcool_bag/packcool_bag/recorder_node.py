@@ -5,6 +5,9 @@ Subscriptions are raw: the CDR bytes received are written unchanged (no re-seria
 open chunk is flushed to disk every ``flush_interval`` seconds (and whenever it passes 1 MiB), so
 a SIGKILL loses at most about that much; SIGINT / SIGTERM finalise the bag (MCAP summary and
 metadata.yaml with the offered QoS profiles). ``packcool-bag recover`` salvages a killed bag.
+A bag_path that cannot be created is refused at start (one `error:` line, exit 2); a write that
+fails later (a full disk) prints one `error:` line and ends the node with exit 1, keeping what
+was flushed before it (recoverable).
 
     packcool-recorder --ros-args -r __ns:=/pack -p bag_path:=runs/x/bag
 
@@ -85,9 +88,13 @@ class RecorderNode(Node):
             raise NodeConfigError(f"parameter topics: unknown topic(s) {unknown}; known: {list(TOPICS)}")
         if self.bag_path.exists():
             raise NodeConfigError(f"bag_path {self.bag_path} already exists; choose a new folder")
-        self.bag_path.parent.mkdir(parents=True, exist_ok=True)
-        self.writer = Writer(self.bag_path, version=9, storage_plugin=StoragePlugin.MCAP)
-        self.writer.open()
+        self.closed = True                  # until the writer is open: nothing to finalise
+        try:
+            self.bag_path.parent.mkdir(parents=True, exist_ok=True)
+            self.writer = Writer(self.bag_path, version=9, storage_plugin=StoragePlugin.MCAP)
+            self.writer.open()
+        except OSError as error:
+            raise NodeConfigError(f"bag_path {self.bag_path}: cannot create it: {error.strerror or error}") from None
         typestore = packcool_typestore()
         self.counts: dict[str, int] = {}
         self.drains: dict[str, object] = {}       # topic -> its subscription, whose backlog each callback writes
@@ -105,11 +112,17 @@ class RecorderNode(Node):
             self.drains[topic] = subscription
         self.create_timer(self.flush_interval, self.flush)
         self.closed = False
+        self.write_failed = False
         self.get_logger().info(f"recording {len(names)} topics to {self.bag_path}")
 
     def _writer_for(self, connection, topic: str):
         def write_one(data: bytes) -> None:
-            self.writer.write(connection, time.time_ns(), data)
+            if self.write_failed:
+                return
+            try:
+                self.writer.write(connection, time.time_ns(), data)
+            except OSError as error:
+                self._write_failed(error)
             self.counts[topic] += 1
 
         def write(data: bytes) -> None:
@@ -121,16 +134,34 @@ class RecorderNode(Node):
     def flush(self) -> None:
         """Close the open chunk and push it to the OS, bounding what a SIGKILL can lose."""
         storage = self.writer.storage
-        if self.pending and storage is not None:
-            storage.close_chunk()
-            storage.bio.flush()
+        if self.pending and storage is not None and not self.write_failed:
+            try:
+                storage.close_chunk()
+                storage.bio.flush()
+            except OSError as error:
+                self._write_failed(error)
             self.pending = False
+
+    def _write_failed(self, error: OSError) -> None:
+        """A full disk (or a vanished folder): one `error:` line, then end the node (exit 1); the bag keeps
+        what was flushed before (``packcool-bag recover``)."""
+        self.write_failed = True
+        print(f"error: recorder: cannot write to {self.bag_path}: {error.strerror or error}; the messages flushed "
+              f"before are kept (salvage them with `packcool-bag recover {self.bag_path} OUT`)",
+              file=sys.stderr, flush=True)
+        raise SystemExit(1)
 
     def close(self) -> None:
         """Finalise: MCAP summary, metadata.yaml. Called on SIGINT/SIGTERM by run_node."""
         if not self.closed:
             self.closed = True
-            self.writer.close()
+            try:
+                self.writer.close()
+            except OSError as error:
+                if not self.write_failed:
+                    print(f"error: recorder: cannot finalise {self.bag_path}: {error.strerror or error}; salvage "
+                          f"it with `packcool-bag recover {self.bag_path} OUT`", file=sys.stderr, flush=True)
+                return
             total = sum(self.counts.values())
             print(f"recorder: wrote {total} messages to {self.bag_path}", file=sys.stderr, flush=True)
 
