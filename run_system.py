@@ -30,6 +30,9 @@ DEFAULT_DOMAIN_ID = "42"
 NAMESPACE = re.compile(r"^(/[A-Za-z_][A-Za-z0-9_]*)+$")
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 STARTUP_SECONDS = 120.0  # the longest the nodes may take to start and match each other
+DISCOVERY_SECONDS = 1.0  # listening for the nodes of another run in the namespace before starting ours
+FORGED_LINES = 5         # forged episode summaries printed one by one; the rest are only counted
+NODE_NAMES = ("sim", "controller", "trainer", "recorder")
 
 
 def use_project_python() -> None:
@@ -60,12 +63,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--checkpoint", help="checkpoint for a learned policy (default: the shipped one)")
     parser.add_argument("--episodes", type=int, default=1, help="episodes to run (default 1)")
     parser.add_argument("--seed", type=int, default=0, help="episode k starts from the IC drawn with seed + k")
-    parser.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
+    parser.add_argument("--mode", choices=["lockstep", "realtime"],
+                        help="default: sim.yaml's mode, else lockstep")
     parser.add_argument("--rate", type=float, help="realtime: steps per second at real-time factor 1 (default 1/dt)")
     parser.add_argument("--real-time-factor", type=float, default=1.0)
     parser.add_argument("--no-record", action="store_true", help="do not start the recorder")
     parser.add_argument("--train", choices=ALGORITHMS, help="run the trainer node instead of a controller")
-    parser.add_argument("--train-steps", type=int, default=20480, help="with --train: timesteps to train")
+    parser.add_argument("--train-steps", type=int, default=20480,
+                        help="with --train: timesteps to train (default 20480; trainer.yaml's steps are overridden)")
     parser.add_argument("--train-out", type=Path, help="with --train: the trainer's folder (default RUN/training)")
     parser.add_argument("--resume", action="store_true", help="with --train: continue from TRAIN_OUT/checkpoint.pt")
     parser.add_argument("--config", type=Path, default=REPO / "config", help="folder with plant.yaml, sim.yaml, ...")
@@ -77,11 +82,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--mpc-replan-interval", type=int, help="mpc: steps between re-plans")
     parser.add_argument("--out", type=Path, default=REPO / "runs", help="parent folder of the run folder")
     parser.add_argument("--timeout", type=float, default=0.0, help="give up after this many wall seconds (0 = never)")
+    parser.add_argument("--figures", type=int, default=3,
+                        help="trajectory figures for the first N episodes, drawn from the bag (default 3; 0 = none)")
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error("--episodes must be >= 1")
     if args.train_steps < 1:
         parser.error("--train-steps must be >= 1")
+    if args.figures < 0:
+        parser.error(f"--figures must be >= 0, got {args.figures}")
     if args.rate is not None and not args.rate > 0:
         parser.error(f"--rate must be > 0, got {args.rate}")
     if not args.real_time_factor > 0:
@@ -112,8 +121,17 @@ def main(argv: list[str] | None = None) -> int:
         for name, file in node_files.items():
             if (args.config / file).exists():
                 read_parameters(args.config / file)
+        overridden = flag_overrides(args, read_parameters(args.config / "sim.yaml") if (args.config / "sim.yaml").exists()
+                                    else {}, read_parameters(args.config / "trainer.yaml")
+                                    if (args.config / "trainer.yaml").exists() else {})
     except ConfigError as error:
         return fail_config(str(error))
+    for note in overridden:
+        print(f"note: {note}", file=sys.stderr)
+    if args.train and args.resume and args.train_out is None:
+        return fail_config("--resume continues from TRAIN_OUT/checkpoint.pt: give --train-out DIR")
+    if args.train and args.resume and not (args.train_out / "checkpoint.pt").is_file():
+        return fail_config(f"--resume continues from TRAIN_OUT/checkpoint.pt: there is none in {args.train_out}")
     if args.checkpoint and not args.train:   # checked before any node starts: no run folder for a bad one
         from packcool_controller.checkpoint import POLICY_ALGORITHMS, CheckpointError, load_for_policy
 
@@ -125,32 +143,56 @@ def main(argv: list[str] | None = None) -> int:
         except CheckpointError as error:
             return fail_config(str(error))
 
-    label = f"train-{args.train}" if args.train else args.policy
-    run_dir = args.out / f"{datetime.now().strftime('%Y%m%d-%H%M%S')}-{label}"
-    suffix = 1
-    while run_dir.exists():
-        run_dir = args.out / f"{datetime.now().strftime('%Y%m%d-%H%M%S')}-{label}-{suffix}"
-        suffix += 1
-    (run_dir / "config").mkdir(parents=True)
-    for file in ["plant.yaml", *node_files.values()]:
-        if (args.config / file).exists():
-            shutil.copy(args.config / file, run_dir / "config" / file)
-    (run_dir / "config" / "command_line.json").write_text(json.dumps(vars(args), default=str, indent=2))
+    from packcool_sim.authenticity import RUN_KEY_ENV, RunKey, write_key_file
 
-    return SystemLauncher(args, params, run_dir).run()
+    label = f"train-{args.train}" if args.train else args.policy
+    key = RunKey.generate()
+    try:    # before any node starts: an --out that cannot be written is refused here
+        run_dir = args.out / f"{datetime.now().strftime('%Y%m%d-%H%M%S')}-{label}"
+        suffix = 1
+        while run_dir.exists():
+            run_dir = args.out / f"{datetime.now().strftime('%Y%m%d-%H%M%S')}-{label}-{suffix}"
+            suffix += 1
+        (run_dir / "config").mkdir(parents=True)
+        for file in ["plant.yaml", *node_files.values()]:
+            if (args.config / file).exists():
+                shutil.copy(args.config / file, run_dir / "config" / file)
+        (run_dir / "config" / "command_line.json").write_text(json.dumps(vars(args), default=str, indent=2))
+        write_key_file(key, run_dir)
+    except OSError as error:
+        return fail_config(f"--out {args.out}: cannot write the run folder there: {error.strerror or error}")
+    os.environ[RUN_KEY_ENV] = key.hex()      # the nodes inherit it: never on a topic or a command line
+    return SystemLauncher(args, params, run_dir, key).run()
+
+
+def flag_overrides(args: argparse.Namespace, sim_file: dict, trainer_file: dict) -> list[str]:
+    """Fill --mode from sim.yaml when not given; one note per YAML value that a launcher flag overrides."""
+    notes = []
+    if args.mode is None:
+        args.mode = sim_file.get("mode", "lockstep")
+    elif "mode" in sim_file and sim_file["mode"] != args.mode:
+        notes.append(f"--mode {args.mode} overrides mode: {sim_file['mode']} of {args.config / 'sim.yaml'}")
+    if args.train:
+        for name, value in (("algorithm", args.train), ("steps", args.train_steps)):
+            if name in trainer_file and trainer_file[name] != value:
+                flag = "--train" if name == "algorithm" else "--train-steps"
+                notes.append(f"{flag} {value} overrides {name}: {trainer_file[name]} of {args.config / 'trainer.yaml'}")
+    return notes
 
 
 class SystemLauncher:
     """Starts the node processes, follows the episodes over ROS, writes the run folder, shuts down."""
 
-    def __init__(self, args: argparse.Namespace, params, run_dir: Path) -> None:
+    def __init__(self, args: argparse.Namespace, params, run_dir: Path, key) -> None:
         from packcool_ros.processes import NodeProcesses
 
-        self.args, self.params, self.run_dir = args, params, run_dir
+        self.args, self.params, self.run_dir, self.key = args, params, run_dir, key
         self.nodes = NodeProcesses(run_dir, cwd=REPO)
         self.run_id = f"{run_dir.name}-{os.getpid()}"     # in every EpisodeSummary of this run's sim
-        self.summaries: list = []
-        self.trajectories: dict[int, dict[str, list]] = {}
+        self.episodes: dict[int, dict] = {}                # episode -> its summary.json entry, written as they come
+        self.forged = 0                                    # summaries with this run_id not signed with its key
+        self.refused = False                               # another run holds the namespace: nothing started
+        self.output_failed = False                         # summary.json could not be written: said once
         self.training_dir = args.train_out or run_dir / "training"
         self.reported: set[str] = set()                    # nodes whose failure was already printed
         self.stopping = False                              # shutting down: a further signal is only noted
@@ -175,7 +217,7 @@ class SystemLauncher:
         only once the recorder and the sim are matched to its commands; for training, the trainer before
         the sim (it resets the episodes itself)."""
         args = self.args
-        listeners = 2 + (0 if args.no_record else 1)      # this launcher, the controller/trainer, the recorder
+        listeners = 1 + (0 if args.no_record else 1)      # the controller/trainer, the recorder
         sim = {"episodes": 0 if args.train else args.episodes, "seed": args.seed, "mode": args.mode,
                "plant_model": args.plant, "run_id": self.run_id, "wait_for_subscribers": listeners,
                "real_time_factor": float(args.real_time_factor)}
@@ -229,39 +271,24 @@ class SystemLauncher:
 
     def follow(self) -> int:
         """Spin a listener until every episode has been summarised, a node dies or the user stops."""
-        import numpy as np
         import rclpy
-        from packcool_msgs.msg import EpisodeSummary, PackState
+        from packcool_msgs.msg import EpisodeSummary
         from rclpy.signals import SignalHandlerOptions
 
-        from packcool_ros.ros_common import LATCHED_QOS, NODE_OPTIONS, STATE_QOS
+        from packcool_ros.ros_common import LATCHED_QOS, NODE_OPTIONS
 
         rclpy.init(signal_handler_options=SignalHandlerOptions.NO)     # this launcher handles the signals
         node = rclpy.create_node("run_system", namespace=self.args.namespace, **NODE_OPTIONS)
-
-        def on_state(message: PackState) -> None:
-            record = self.trajectories.setdefault(message.episode, {"u": [], "w": [], "sigma": [], "reward": []})
-            if message.step != len(record["u"]):
-                return  # a retransmission, or a state before the first one seen
-            record["u"].append(np.frombuffer(message.u, dtype=np.float64).copy())
-            record["w"].append(np.frombuffer(message.w, dtype=np.float64).copy())
-            if message.step > 0:
-                record["sigma"].append(message.sigma)
-                record["reward"].append(message.reward)
-
-        def on_summary(message: EpisodeSummary) -> None:
-            if message.run_id != self.run_id:
-                return  # another run's sim on this domain and namespace
-            if all(s.episode != message.episode for s in self.summaries):
-                self.summaries.append(message)
-                print(f"episode {message.episode} (seed {message.seed}): cumulative reward "
-                      f"{message.cumulative_reward:.3f} over {message.steps} steps, "
-                      f"u in [{message.u_min:.2f}, {message.u_max:.2f}], {message.rejected_commands} rejected "
-                      f"commands, {message.fail_safe_steps} fail-safe steps, "
-                      f"commanded by {', '.join(message.controllers) or '-'}", flush=True)
-
-        node.create_subscription(PackState, "state", on_state, STATE_QOS)
-        node.create_subscription(EpisodeSummary, "episode", on_summary, LATCHED_QOS)
+        node.create_subscription(EpisodeSummary, "episode", self.on_summary, LATCHED_QOS)
+        occupied = self.namespace_in_use(node, rclpy)
+        if occupied:
+            self.refused = True
+            print(f"error: another packcool system runs in namespace {self.args.namespace} on ROS domain "
+                  f"{os.environ['ROS_DOMAIN_ID']} (nodes {', '.join(occupied)}); stop it, or give this run its own "
+                  f"--namespace or ROS_DOMAIN_ID", file=sys.stderr)
+            node.destroy_node()
+            rclpy.try_shutdown()
+            return 2
         code = 0
         start = time.monotonic()
         try:
@@ -273,8 +300,7 @@ class SystemLauncher:
                     code = 128 + self.stop_signal
                     break
                 rclpy.spin_once(node, timeout_sec=0.1)
-                if wanted is not None and len(self.summaries) >= wanted:
-                    self._drain(node, rclpy)
+                if wanted is not None and len(self.episodes) >= wanted:
                     break
                 dead = self.nodes.failed()
                 if dead is not None:
@@ -292,14 +318,59 @@ class SystemLauncher:
             rclpy.try_shutdown()
         return code
 
-    def _drain(self, node, rclpy, seconds: float = 2.0) -> None:
-        """States and summaries travel on different topics: wait for the last states to arrive."""
-        deadline = time.monotonic() + seconds
-        while time.monotonic() < deadline:
-            complete = all(len(self.trajectories.get(s.episode, {"u": []})["u"]) >= s.steps + 1 for s in self.summaries)
-            if complete:
-                return
+    def namespace_in_use(self, node, rclpy) -> list[str]:
+        """The packcool nodes of another run in this namespace, after DISCOVERY_SECONDS of listening."""
+        deadline = time.monotonic() + DISCOVERY_SECONDS
+        while time.monotonic() < deadline and self.stop_signal is None:
             rclpy.spin_once(node, timeout_sec=0.05)
+        namespace = self.args.namespace
+        return sorted(f"{space.rstrip('/')}/{name}" for name, space in node.get_node_names_and_namespaces()
+                      if space == namespace and name in NODE_NAMES)
+
+    def on_summary(self, message) -> None:
+        """Take a summary of this run's own sim: its run_id and, the proof, its authenticator (run key)."""
+        if message.run_id != self.run_id:
+            return  # another run's sim on this domain and namespace
+        if not self.key.summary_is_authentic(message):
+            self.forged += 1
+            if self.forged <= FORGED_LINES:
+                print(f"warning: forged episode summary ignored (episode {message.episode}, cumulative reward "
+                      f"{message.cumulative_reward:.3f}, policy {message.policy!r}: not signed with this run's key)"
+                      + ("; further ones are only counted" if self.forged == FORGED_LINES else ""),
+                      file=sys.stderr, flush=True)
+            return
+        if message.episode in self.episodes:
+            return
+        self.episodes[message.episode] = {
+            "episode": message.episode, "seed": message.seed, "steps": message.steps,
+            "cumulative_reward": message.cumulative_reward, "u_min": message.u_min, "u_max": message.u_max,
+            "u_mean": message.u_mean, "sigma_mean": message.sigma_mean,
+            "rejected_commands": message.rejected_commands, "fail_safe_steps": message.fail_safe_steps,
+            "terminated": message.terminated, "truncated": message.truncated, "policy": message.policy,
+            "controllers": list(message.controllers)}
+        print(f"episode {message.episode} (seed {message.seed}): cumulative reward "
+              f"{message.cumulative_reward:.3f} over {message.steps} steps, "
+              f"u in [{message.u_min:.2f}, {message.u_max:.2f}], {message.rejected_commands} rejected "
+              f"commands, {message.fail_safe_steps} fail-safe steps, "
+              f"commanded by {', '.join(message.controllers) or '-'}", flush=True)
+        self.write_summary()
+
+    def write_summary(self, extra: dict | None = None) -> None:
+        """summary.json with the episodes so far (replaced atomically); a failure is said once, in one line."""
+        summary = {"policy": self.args.train and f"train-{self.args.train}" or self.args.policy,
+                   "mode": self.args.mode, "seed": self.args.seed,
+                   "episodes": [self.episodes[number] for number in sorted(self.episodes)],
+                   "forged_summaries": self.forged,
+                   "bag": None if self.args.no_record else str(self.run_dir / "bag"), **(extra or {})}
+        path = self.run_dir / "summary.json"
+        try:
+            partial = path.with_suffix(".json.partial")
+            partial.write_text(json.dumps(summary, indent=2))
+            partial.replace(path)
+        except OSError as error:
+            if not self.output_failed:
+                self.output_failed = True
+                print(f"error: cannot write {path}: {error.strerror or error}", file=sys.stderr, flush=True)
 
     def shutdown(self) -> int:
         """SIGINT every node (recorder last, so it records to the end), wait, escalate if needed."""
@@ -314,47 +385,46 @@ class SystemLauncher:
         return code
 
     def write_outputs(self) -> None:
-        import numpy as np
+        """The trajectory figures of the first --figures episodes, from the bag; summary.json once more."""
+        figures, skipped = self.draw_figures()
+        for number, path in figures.items():
+            self.episodes[number]["figure"] = str(path)
+        self.write_summary({"skipped_states": skipped})
 
+    def draw_figures(self) -> tuple[dict[int, Path], dict[str, int]]:
+        """Read the bag only as far as the episodes to draw (memory and time stay those of a few episodes);
+        states the reader cannot use (malformed, or not signed with the run's key) are skipped and counted."""
+        wanted = {number for number in self.episodes if number < self.args.figures}
+        bag = self.run_dir / "bag"
+        if self.args.no_record or not wanted or not (bag / "metadata.yaml").exists():
+            return {}, {}
+        if self.stop_signal is not None:
+            print(f"figures skipped (stopped by a signal): packcool-bag plot {bag}", file=sys.stderr)
+            return {}, {}
+        from packcool_bag.reader import BagError, SkipCounts, read_episodes
         from packcool_sim.plotting import save_figure, trajectory_figure
 
-        self._trajectories_from_bag()
-        episodes = []
-        for summary in sorted(self.summaries, key=lambda s: s.episode):
-            record = self.trajectories.get(summary.episode)
-            entry = {"episode": summary.episode, "seed": summary.seed, "steps": summary.steps,
-                     "cumulative_reward": summary.cumulative_reward, "u_min": summary.u_min, "u_max": summary.u_max,
-                     "u_mean": summary.u_mean, "sigma_mean": summary.sigma_mean,
-                     "rejected_commands": summary.rejected_commands, "fail_safe_steps": summary.fail_safe_steps,
-                     "terminated": summary.terminated, "truncated": summary.truncated, "policy": summary.policy,
-                     "controllers": list(summary.controllers)}
-            if record and len(record["u"]) == summary.steps + 1:
-                t = np.arange(summary.steps + 1) * self.params.dt
-                figure = trajectory_figure(t, self.params.x if len(record["u"][0]) == self.params.nx
-                                           else np.linspace(0, 1, len(record["u"][0])),
-                                           np.asarray(record["sigma"]), np.asarray(record["u"]), np.asarray(record["w"]),
-                                           title=f"{summary.policy or self.args.policy}, episode {summary.episode}: "
-                                                 f"cumulative reward {summary.cumulative_reward:.2f}")
-                entry["figure"] = str(save_figure(figure, self.run_dir / f"trajectory_episode{summary.episode}.png"))
-            episodes.append(entry)
-        summary = {"policy": self.args.train and f"train-{self.args.train}" or self.args.policy,
-                   "mode": self.args.mode, "seed": self.args.seed, "episodes": episodes,
-                   "bag": None if self.args.no_record else str(self.run_dir / "bag")}
-        (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-
-    def _trajectories_from_bag(self) -> None:
-        """The finalised bag is the complete record: prefer it to what this listener caught live."""
-        bag = self.run_dir / "bag"
-        if self.args.no_record or not (bag / "metadata.yaml").exists():
-            return
-        from packcool_bag.reader import BagError, read_episodes
-
+        written: dict[int, Path] = {}
+        counts = SkipCounts()
         try:
-            for episode in read_episodes(bag, topic=f"{self.args.namespace}/state"):
-                self.trajectories[episode.episode] = {"u": list(episode.u), "w": list(episode.w),
-                                                      "sigma": list(episode.sigma), "reward": list(episode.reward)}
+            for episode in read_episodes(bag, topic=f"{self.args.namespace}/state", skipped=counts, key=self.key):
+                summary = self.episodes.get(episode.episode)
+                if episode.episode in wanted and not episode.partial and summary is not None:
+                    figure = trajectory_figure(episode.t, episode.x, episode.sigma, episode.u, episode.w,
+                                               title=f"{summary['policy'] or self.args.policy}, episode "
+                                                     f"{episode.episode}: cumulative reward "
+                                                     f"{summary['cumulative_reward']:.2f}")
+                    written[episode.episode] = save_figure(figure, self.run_dir /
+                                                           f"trajectory_episode{episode.episode}.png")
+                if wanted <= set(written):
+                    break
         except BagError as error:
             print(f"could not read the bag back for the figures: {error}", file=sys.stderr)
+        except OSError as error:
+            print(f"error: cannot write the figures in {self.run_dir}: {error.strerror or error}", file=sys.stderr)
+        for line in counts.lines():
+            print(f"bag: {line}", file=sys.stderr)
+        return written, {"malformed": counts.malformed, "unauthenticated": counts.unauthenticated}
 
     def run(self) -> int:
         for signum in STOP_SIGNALS:
@@ -362,14 +432,17 @@ class SystemLauncher:
         code = self.follow()
         self.stopping = True
         shutdown_code = self.shutdown()
+        if self.refused:
+            shutil.rmtree(self.run_dir, ignore_errors=True)
+            return code
         self.write_outputs()
         code = code or shutdown_code
-        if not self.args.no_record and (self.summaries or code == 0):   # a run that failed at start-up recorded nothing
+        if not self.args.no_record and (self.episodes or code == 0):   # a run that failed at start-up recorded nothing
             print(f"bag: {self.run_dir / 'bag'}")
         if self.args.train and (self.training_dir / "final.pt").exists():
             print(f"trained checkpoint: {self.training_dir / 'final.pt'} "
                   f"(run it: python run_system.py --policy {self.args.train} --checkpoint {self.training_dir / 'final.pt'})")
-        print(f"run folder: {self.run_dir}" + (" (the nodes' logs)" if code and not self.summaries else ""))
+        print(f"run folder: {self.run_dir}" + (" (the nodes' logs)" if code and not self.episodes else ""))
         return code
 
 

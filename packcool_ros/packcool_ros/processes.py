@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 PARENT_PID_ENV = "PACKCOOL_PARENT_PID"
-ERROR_PREFIXES = ("error:", "configuration error:")
+ERROR_PREFIXES = ("error:",)
 
 
 def node_command(module: str, namespace: str, config: Path, node_file: str | None = None,

@@ -99,13 +99,13 @@ def main(args: list[str] | None = None) -> None:
         node = TrainerNode()
         node.train()
     except NodeConfigError as error:
-        print(f"configuration error: {error}", file=sys.stderr)
+        print(f"error: {error}", file=sys.stderr)
         code = 2
     except CheckpointError as error:
-        print(f"trainer: {error}", file=sys.stderr)
+        print(f"error: trainer: {error}", file=sys.stderr)
         code = 2
     except RolloutError as error:
-        print(f"trainer: {error}", file=sys.stderr)
+        print(f"error: trainer: {error}", file=sys.stderr)
         code = 1
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
