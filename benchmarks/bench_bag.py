@@ -41,7 +41,7 @@ def write_bag(path: Path, steps: int) -> int:
             message = PackState(header=Header(stamp=Time(sec=0, nanosec=0), frame_id="pde"), episode=episode, step=step,
                                 t=step * params.dt, dt=params.dt, x0=0.0, dx=params.dx, u=u, w=w, sigma=sigma,
                                 reward=reward, terminated=False, truncated=step == params.episode_steps,
-                                fail_safe=False, plant="pde", plant_parameters=np.array([0.01, 2.0, -5.0, 0.1]))
+                                fail_safe=False, authenticator="", plant="pde", plant_parameters=np.array([0.01, 2.0, -5.0, 0.1]))
             writer.write(connection, written * 10_000_000, store.serialize_cdr(message, "packcool_msgs/msg/PackState"))
             written += 1
             if written % 250 == 0:

@@ -38,6 +38,7 @@ def write_bag(path, episodes: int = 2, steps: int = 50, retransmit: bool = True)
             message = PackState(header=Header(stamp=Time(sec=0, nanosec=0), frame_id="pde"), episode=episode, step=step,
                                 t=step * params.dt, dt=params.dt, x0=0.0, dx=params.dx, u=u.copy(), w=w.copy(),
                                 sigma=sigma, reward=reward, terminated=False, truncated=step == steps, fail_safe=False,
+                                authenticator="",
                                 plant="pde", plant_parameters=np.array([0.01, 2.0, -5.0, 0.1]))
             data = store.serialize_cdr(message, "packcool_msgs/msg/PackState")
             writer.write(connection, stamp, data)
@@ -234,12 +235,13 @@ def test_summary_names_who_commanded_each_episode(tmp_path, capsys):
     for _, stamp, raw in records:
         writer.write(states, stamp, raw)
         for sender in ("/pack/controller pid 7", "stray"):
-            command = Command(header=header, episode=0, step=0, sigma=0.5, policy="pi", controller_id=sender)
+            command = Command(header=header, episode=0, step=0, sigma=0.5, policy="pi", controller_id=sender,
+                              authenticator="")
             writer.write(commands, stamp, store.serialize_cdr(command, Command.__msgtype__))
     summary = Summary(header=header, episode=0, seed=0, coefficients=np.zeros(2), steps=5, cumulative_reward=-1.0,
                       u_min=0.0, u_max=0.0, u_mean=0.0, sigma_mean=0.5, rejected_commands=6, fail_safe_steps=0,
                       terminated=False, truncated=True, policy="pi", controllers=["/pack/controller pid 7 (pi)"],
-                      run_id="r")
+                      run_id="r", authenticator="")
     writer.write(summaries, records[-1][1] + 1, store.serialize_cdr(summary, Summary.__msgtype__))
     writer.close()
     (row,) = bag_summary(tmp_path / "commanded")

@@ -41,6 +41,13 @@ def play(path: Path, rate: float = 1.0, loop: bool = False, start: float = 0.0, 
         return _publish(path, reader, connections, classes, first, records, rate, loop, start, wait)
 
 
+def states_first(connections, publishers: dict) -> list:
+    """The publishers whose subscribers play waits for: those of the state topics (what a listener of a
+    plant wants; a recorder elsewhere on /diagnostics must not start the playback), else every one."""
+    states = [publishers[c.id] for c in connections if c.msgtype == "packcool_msgs/msg/PackState"]
+    return states or list(publishers.values())
+
+
 def _publish(path: Path, reader, connections, classes, first, records, rate: float, loop: bool, start: float,
              wait: float) -> int:
     """The ROS part of play: publishers, the wait for subscribers, the timed loop, the wait for acknowledgements."""
@@ -55,8 +62,9 @@ def _publish(path: Path, reader, connections, classes, first, records, rate: flo
     publishers = {c.id: node.create_publisher(classes[c.msgtype][0], c.topic, classes[c.msgtype][1])
                   for c in connections}
     clock_publisher = node.create_publisher(Clock, "/clock", CLOCK_QOS)
+    listened = states_first(connections, publishers)
     deadline = time.monotonic() + wait
-    while time.monotonic() < deadline and not any(p.get_subscription_count() for p in publishers.values()):
+    while time.monotonic() < deadline and not all(p.get_subscription_count() for p in listened):
         time.sleep(0.02)            # polling the match count; nothing is published before a match or the deadline
     begin = reader.start_time + int(start * 1e9)
     published, code = 0, 0

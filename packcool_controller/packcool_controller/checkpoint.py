@@ -8,6 +8,7 @@ and (for --resume) the optimiser, RNG and environment state. Writes are atomic (
 from __future__ import annotations
 
 import io
+import math
 import os
 import tempfile
 from dataclasses import dataclass, field
@@ -29,6 +30,7 @@ PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
 # packcool_trainer.greedy_dagger fits to the switching function; the HJB-trained critics of hjbppo
 # and hjb-vi run too, and a ppo critic (fitted to returns) is accepted, but both make a poor
 # switching function (docs/optimal-control.md).
+CRITIC_POLICIES = ("hjb-vi", "hjb-greedy")   # run the critic's greedy law where there is no actor
 POLICY_ALGORITHMS: dict[str, tuple[str, ...]] = {"hjbppo": ("hjbppo",), "ppo": ("ppo",), "hjb-vi": ("hjb-vi",),
                                                  "hjb-greedy": ("hjbppo", "hjb-vi", "ppo")}
 
@@ -125,6 +127,7 @@ def load_checkpoint(path: str | Path, expect_algorithm: str | tuple[str, ...] | 
         network = payload["network"]
         obs_dim, hidden = int(network["obs_dim"]), [int(h) for h in network["hidden"]]
         _require(obs_dim == 2 * plant.nx, path, f"network input {obs_dim} does not match the plant grid 2 x {plant.nx}")
+        _check_grid(payload.get("grid"), plant, path)
         critic_state = payload["critic"]
         critic = Critic(obs_dim, hidden, critic_state["centre"], critic_state["scale"])
         critic.load_state_dict(critic_state)
@@ -150,6 +153,18 @@ def load_checkpoint(path: str | Path, expect_algorithm: str | tuple[str, ...] | 
                       extra=payload.get("extra") or {}, path=path)
 
 
+def _check_grid(grid: object, plant: PlantParameters, path: Path) -> None:
+    """The stored grid, where there is one, is the plant's: nx nodes from a finite x0 at spacing dx > 0."""
+    if grid is None:
+        return
+    _require(isinstance(grid, dict), path, "grid must be a mapping of nx, x0 and dx")
+    nx, x0, dx = int(grid["nx"]), float(grid["x0"]), float(grid["dx"])
+    _require(nx == plant.nx, path, f"grid has {nx} nodes, its plant {plant.nx}")
+    _require(math.isfinite(x0) and math.isfinite(dx) and dx > 0, path,
+             f"grid x0 {x0} and dx {dx}: need finite values and dx > 0")
+    _require(math.isclose(dx, plant.dx, rel_tol=1e-9), path, f"grid dx {dx} is not its plant's {plant.dx}")
+
+
 def check_algorithm(checkpoint: Checkpoint, policy: str) -> Checkpoint:
     """The checkpoint itself if ``policy`` runs its algorithm (POLICY_ALGORITHMS), else a one-line CheckpointError."""
     expected = POLICY_ALGORITHMS.get(policy)
@@ -157,6 +172,8 @@ def check_algorithm(checkpoint: Checkpoint, policy: str) -> Checkpoint:
         raise CheckpointError(f"policy {policy!r} takes no checkpoint")
     _require(checkpoint.algorithm in expected, checkpoint.path or Path("<checkpoint>"),
              f"is a {checkpoint.algorithm} checkpoint; policy {policy} runs {' or '.join(expected)} checkpoints only")
+    _require(checkpoint.actor is not None or policy in CRITIC_POLICIES, checkpoint.path or Path("<checkpoint>"),
+             f"{checkpoint.algorithm} checkpoint has no actor; policy {policy} runs its actor")
     return checkpoint
 
 

@@ -232,7 +232,7 @@ def prepare_node(module: ModuleType, argv: list[str]) -> int | None:
         return 0
     die_with_parent()
     _COMMAND_LINE[:] = argv
-    problem = _parameter_file_problem(argv)
+    problem = _own_argument_problem(argv) or _parameter_file_problem(argv)
     if problem:                      # rcl would log its own error line first, then raise
         print(f"error: {problem}", file=sys.stderr, flush=True)
         return 2
@@ -242,6 +242,19 @@ def prepare_node(module: ModuleType, argv: list[str]) -> int | None:
         print(f"error: {str(error).splitlines()[0]}", file=sys.stderr, flush=True)
         return 2
     return None
+
+
+def _own_argument_problem(argv: list[str]) -> str | None:
+    """The nodes take no arguments of their own but -h/--help (parameters go after --ros-args)."""
+    own = argv[1:argv.index("--ros-args")] if "--ros-args" in argv else argv[1:]
+    return f"unknown argument {own[0]!r}: parameters go after --ros-args (-p NAME:=VALUE); see --help" if own else None
+
+
+def check_command_line_parameters(node: Node) -> None:
+    """A -p NAME:=VALUE the node does not declare (a typo) is refused, not silently ignored."""
+    unknown = sorted(name for name in _command_line_overrides() if not node.has_parameter(name))
+    if unknown:
+        raise NodeConfigError(f"unknown parameter(s) {', '.join(unknown)} for {node.get_name()}; see --help")
 
 
 def _parameter_file_problem(argv: list[str]) -> str | None:
@@ -278,6 +291,7 @@ def run_node(factory: Callable[[], Node], args: Iterable[str] | None = None) -> 
     node = None
     try:
         node = factory()
+        check_command_line_parameters(node)
         warn_root_namespace(node)
         executor = SingleThreadedExecutor()
         executor.add_node(node)
@@ -287,6 +301,11 @@ def run_node(factory: Callable[[], Node], args: Iterable[str] | None = None) -> 
         code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        if rclpy.ok():
+            raise
+        # SIGINT shut the context down while a callback ran (rclpy then fails to convert its handles,
+        # "Unable to convert call argument"): the node was stopping anyway, so this is a clean stop
     finally:
         if node is not None:
             close = getattr(node, "close", None)

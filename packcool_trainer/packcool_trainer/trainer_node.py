@@ -22,7 +22,15 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from packcool_controller.checkpoint import CheckpointError
-from packcool_ros.ros_common import LATCHED_QOS, NODE_OPTIONS, STATE_QOS, NodeConfigError, declare, prepare_node
+from packcool_ros.ros_common import (
+    LATCHED_QOS,
+    NODE_OPTIONS,
+    STATE_QOS,
+    NodeConfigError,
+    check_command_line_parameters,
+    declare,
+    prepare_node,
+)
 from packcool_sim.ros_plant import declare_plant_parameters
 from packcool_trainer.config import TrainConfig, config_fields
 from packcool_trainer.ros_source import RolloutError, RosRolloutSource
@@ -97,6 +105,7 @@ def main(args: list[str] | None = None) -> None:
     code = 0
     try:
         node = TrainerNode()
+        check_command_line_parameters(node)
         node.train()
     except NodeConfigError as error:
         print(f"error: {error}", file=sys.stderr)
