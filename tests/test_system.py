@@ -71,7 +71,7 @@ def test_run_system_episode_matches_in_process_evaluation(tmp_path):
     from packcool_bag.typestore import packcool_typestore
     with AnyReader([run_dir / "bag"], default_typestore=packcool_typestore()) as reader:
         topics = {c.topic: c.msgcount for c in reader.connections}
-        connections = [c for c in reader.connections if c.topic == "/pack/cooling_command"]
+        connections = [c for c in reader.connections if c.topic.startswith("/pack/cooling_command_")]   # the run's
         commands = [(m.episode, m.step, m.sigma) for m in (reader.deserialize(raw, c.msgtype) for c, _, raw in
                                                            reader.messages(connections=connections))]
     assert topics["/pack/state"] >= 2002 and topics["/pack/episode"] == 2

@@ -44,6 +44,7 @@ from packcool_ros.ros_common import (
     drain,
     run_node,
 )
+from packcool_sim.authenticity import RunKey, command_topic
 
 # relative topic name -> (message class, ROS type name, QoS the publishers offer)
 TOPICS = {
@@ -101,6 +102,8 @@ class RecorderNode(Node):
         self.pending = False
         for name in names:
             message_class, type_name, qos = TOPICS[name]
+            if name == "cooling_command":          # a run_system.py run's commands travel on the run's own topic
+                name = command_topic(RunKey.from_environment())
             topic = self.resolve_topic_name(name)
             connection = self.writer.add_connection(topic, type_name, typestore=typestore,
                                                     offered_qos_profiles=[bag_qos(qos)])

@@ -41,7 +41,7 @@ from packcool_ros.ros_common import (
     diagnostic_array,
     run_node,
 )
-from packcool_sim.authenticity import RunKey
+from packcool_sim.authenticity import RunKey, command_topic
 from packcool_sim.plant import PlantConfigError, PlantParameters
 from packcool_sim.ros_plant import declare_plant_parameters
 
@@ -80,9 +80,9 @@ class ControllerNode(Node):
         except ValueError as error:
             raise NodeConfigError(str(error)) from None
         self.plant: ReportedPlant | None = None
-        self.command_publisher = self.create_publisher(CoolingCommand, "cooling_command", COMMAND_QOS)
-        self.command = CoolingCommand(controller_id=f"{self.get_fully_qualified_name()} pid {os.getpid()}")   # reused
         self.run_key = RunKey.from_environment()   # run_system.py's: answer only its sim's states, sign the commands
+        self.command_publisher = self.create_publisher(CoolingCommand, command_topic(self.run_key), COMMAND_QOS)
+        self.command = CoolingCommand(controller_id=f"{self.get_fully_qualified_name()} pid {os.getpid()}")   # reused
         self.unauthenticated = 0
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
         self.wait_for_command_subscribers = declare(

@@ -236,12 +236,33 @@ def prepare_node(module: ModuleType, argv: list[str]) -> int | None:
     if problem:                      # rcl would log its own error line first, then raise
         print(f"error: {problem}", file=sys.stderr, flush=True)
         return 2
+    for signum in (signal.SIGINT, signal.SIGTERM):   # before rclpy.init: rclpy's handlers chain to these
+        signal.signal(signum, _stop_requested)
     try:
         rclpy.init(args=argv)
     except Exception as error:       # RCLError: a malformed --params-file or remapping
         print(f"error: {str(error).splitlines()[0]}", file=sys.stderr, flush=True)
         return 2
     return None
+
+
+_STOP_SIGNALS: list[int] = []
+
+
+def _stop_requested(signum: int, _frame) -> None:
+    """SIGINT or SIGTERM: note it, then stop as Python's SIGINT does (KeyboardInterrupt).
+
+    The interrupt can land inside rclpy's conversion of a message, which then raises a RuntimeError
+    ("Unable to convert call argument") in place of the KeyboardInterrupt: run_node knows from the note
+    that this was a stop, not a fault (it killed a realtime sim in 1 of 5 SIGINTs, and one under a flood).
+    """
+    _STOP_SIGNALS.append(signum)
+    raise KeyboardInterrupt
+
+
+def stopped_by_signal() -> bool:
+    """SIGINT or SIGTERM has arrived (or rclpy's context is down): an exception now is the stop's, not a fault."""
+    return bool(_STOP_SIGNALS) or not rclpy.ok()
 
 
 def _own_argument_problem(argv: list[str]) -> str | None:
@@ -302,10 +323,8 @@ def run_node(factory: Callable[[], Node], args: Iterable[str] | None = None) -> 
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:
-        if rclpy.ok():
-            raise
-        # SIGINT shut the context down while a callback ran (rclpy then fails to convert its handles,
-        # "Unable to convert call argument"): the node was stopping anyway, so this is a clean stop
+        if not stopped_by_signal():
+            raise       # a fault; after a stop signal it is the interrupted conversion (see _stop_requested)
     finally:
         if node is not None:
             close = getattr(node, "close", None)

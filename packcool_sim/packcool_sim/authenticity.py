@@ -23,6 +23,12 @@ import numpy as np
 RUN_KEY_ENV = "PACKCOOL_RUN_KEY"
 RUN_KEY_FILE = "run_key"
 TAG_BYTES = 16
+COMMAND_TOPIC = "cooling_command"
+
+
+def command_topic(key: RunKey | None) -> str:
+    """Where commands travel: the run's own topic with a run key, else the plain ``cooling_command``."""
+    return key.command_topic() if key is not None else COMMAND_TOPIC
 
 
 class RunKey:
@@ -49,6 +55,11 @@ class RunKey:
 
     def hex(self) -> str:
         return self.secret.hex()
+
+    def command_topic(self) -> str:
+        """The run's own command topic, ``cooling_command_<tag>``: its sim reads no other, so a flood on
+        ``cooling_command`` (or on another run's topic) never queues before this run's commands."""
+        return f"{COMMAND_TOPIC}_{hmac.new(self.secret, b'command topic', hashlib.sha256).hexdigest()[:12]}"
 
     def _tag(self, kind: bytes, parts: Iterable[bytes]) -> str:
         digest = hmac.new(self.secret, kind, hashlib.sha256)

@@ -43,7 +43,7 @@ from packcool_ros.ros_common import (
     float_array,
     run_node,
 )
-from packcool_sim.authenticity import RunKey
+from packcool_sim.authenticity import RunKey, command_topic
 from packcool_sim.lumped import LumpedPack, LumpedParameters
 from packcool_sim.plant import Stepper, sample_coefficients, transition
 from packcool_sim.ros_plant import declare_plant_parameters
@@ -103,7 +103,8 @@ class SimNode(Node):
         self.episode_publisher = self.create_publisher(EpisodeSummary, "episode", LATCHED_QOS)
         self.clock_publisher = self.create_publisher(Clock, self.clock_topic, CLOCK_QOS)
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
-        self.command_subscription = self.create_subscription(CoolingCommand, "cooling_command", self.on_commands,
+        self.command_subscription = self.create_subscription(CoolingCommand, command_topic(self.run_key),
+                                                             self.on_commands,
                                                              COMMAND_SUBSCRIPTION_QOS)
         self.create_service(ResetEpisode, "reset", self.on_reset)
         self.episode = -1

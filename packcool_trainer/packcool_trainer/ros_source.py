@@ -21,7 +21,7 @@ from packcool_msgs.srv import ResetEpisode
 from rclpy.node import Node
 
 from packcool_ros.ros_common import COMMAND_QOS, STATE_QOS
-from packcool_sim.authenticity import RunKey
+from packcool_sim.authenticity import RunKey, command_topic
 from packcool_sim.plant import PlantParameters
 
 
@@ -45,7 +45,8 @@ class RosRolloutSource:
         self.clients = []
         for index, namespace in enumerate(namespaces):
             node.create_subscription(PackState, f"{namespace}/state", self._receiver(index), STATE_QOS)
-            self.publishers.append(node.create_publisher(CoolingCommand, f"{namespace}/cooling_command", COMMAND_QOS))
+            self.publishers.append(node.create_publisher(CoolingCommand, f"{namespace}/{command_topic(self.run_key)}",
+                                                         COMMAND_QOS))
             self.clients.append(node.create_client(ResetEpisode, f"{namespace}/reset"))
 
     def _receiver(self, index: int):

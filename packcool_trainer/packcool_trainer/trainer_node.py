@@ -30,6 +30,7 @@ from packcool_ros.ros_common import (
     check_command_line_parameters,
     declare,
     prepare_node,
+    stopped_by_signal,
 )
 from packcool_sim.ros_plant import declare_plant_parameters
 from packcool_trainer.config import TrainConfig, config_fields
@@ -118,6 +119,9 @@ def main(args: list[str] | None = None) -> None:
         code = 1
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        if not stopped_by_signal():
+            raise      # a fault; after SIGINT/SIGTERM it is an interrupted rclpy call (ros_common._stop_requested)
     finally:
         if node is not None:
             node.destroy_node()
