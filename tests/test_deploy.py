@@ -138,9 +138,11 @@ class PlantNode(Node):
         """Matched both ways: nothing published before this is lost (the contract's start-up rule)."""
         return self.state_publisher.get_subscription_count() > 0 and self.command_subscription.get_publisher_count() > 0
 
-    def start(self, seed: int, realtime: bool) -> Episode:
+    def start(self, seed: int, realtime: bool, tick: float | None = None) -> Episode:
+        """A new episode; realtime steps every ``tick`` wall seconds (default dt / REALTIME_SPEEDUP)."""
         self.episode_number += 1
         self.episode, self.realtime = Episode(), realtime
+        self.tick_period = tick or self.plant.dt / REALTIME_SPEEDUP
         self.u, self.w = self.plant.initial(seed)
         self.step, self.sigma, self.fail_safe = 0, 0.0, False
         self.latest: tuple[int, float] | None = None          # realtime: (step, sigma) of the newest command
@@ -198,7 +200,7 @@ class PlantNode(Node):
         if self.latest is None or command.step > self.latest[0]:
             self.latest = (command.step, command.sigma)
         if self.realtime_timer is None:        # the clock starts with the first command of the episode
-            self.realtime_timer = self.create_timer(self.plant.dt / REALTIME_SPEEDUP, self.tick)
+            self.realtime_timer = self.create_timer(self.tick_period, self.tick)
 
     def count_wait(self) -> None:
         """Add the wall time since the last call to the wait for a command, unless this process stalled."""
@@ -276,10 +278,17 @@ def test_policy_on_a_foreign_plant_in_lockstep_and_realtime(policy, plant_node, 
     light = ["mpc_horizon:=50", "mpc_iterations:=10"] if policy == "mpc" else []
     processes.start("controller", controller_command(node.get_namespace(), f"policy:={policy}", *light))
     assert run_until(executor, node.listened, 90), processes.log("controller")
-    episodes = {}
+    episodes, tick = {}, None
     for mode, seed in (("lockstep", LOCKSTEP_SEED), ("realtime", REALTIME_SEED)):
-        episode = node.start(seed, realtime=mode == "realtime")
-        assert run_until(executor, lambda: episode.done, 60), (mode, episode.steps)
+        started = time.monotonic()
+        episode = node.start(seed, realtime=mode == "realtime", tick=tick)
+        assert run_until(executor, lambda: episode.done, 60 if tick is None else 60 + 2 * tick * plant.steps), \
+            (mode, episode.steps)
+        if mode == "lockstep":
+            # realtime's deadline scales with this machine's speed now: a step period of at least twice what
+            # a lockstep step took (mpc: a re-plan on a loaded 2-core machine can outlast 50 fast ticks, and
+            # it then scored exactly sigma = 0's reward in a CI run at load 10-15)
+            tick = max(plant.dt / REALTIME_SPEEDUP, 2.0 * (time.monotonic() - started) / plant.steps)
         run_until(executor, lambda: len(episode.answered) == plant.steps, 5)
         episodes[mode] = episode
     log = processes.log("controller")

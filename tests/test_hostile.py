@@ -60,7 +60,7 @@ def test_intruders_change_no_episode_and_cannot_falsify_the_record(tmp_path):
     a clean run, summary.json holds only the sim's episodes, and every bag command reads the bag."""
     namespace = "/hostile"
     intruders = [subprocess.Popen([sys.executable, str(Path(__file__).with_name("ros_intruder.py")), namespace,
-                                   str(COMMAND_RATE), str(STATE_RATE)], stdout=subprocess.PIPE, text=True, cwd=REPO)
+                                   str(COMMAND_RATE), str(STATE_RATE), "plain"], stdout=subprocess.PIPE, text=True, cwd=REPO)
                  for _ in range(INTRUDERS)]
     try:
         result = subprocess.run([sys.executable, "run_system.py", "--policy", "pi", "--episodes", "2", "--seed", "0",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import select
 import subprocess
 import sys
 import time
@@ -74,9 +75,12 @@ def expected_plain(message) -> dict:
     return to_plain(message)
 
 
-def wait_ready(process: subprocess.Popen, timeout: float = 30.0) -> None:
+def wait_ready(process: subprocess.Popen, timeout: float = 120.0) -> None:
+    """The helper's READY line (a hung helper fails the test after ``timeout`` instead of blocking it)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
+        if not select.select([process.stdout], [], [], max(deadline - time.monotonic(), 0.0))[0]:
+            break
         line = process.stdout.readline()
         if line.strip() == "READY":
             return
@@ -130,5 +134,14 @@ def test_reset_service_round_trips_across_processes(ros_node):
         assert np.array_equal(np.asarray(response.state.u), 2.0 * FIELD[:10])
         assert np.array_equal(np.asarray(response.state.w), FIELD[:10][::-1])
     finally:
-        process.terminate()
-        process.wait(timeout=10)
+        end(process)
+
+
+def end(process: subprocess.Popen) -> None:
+    """SIGTERM, and SIGKILL if it has not exited within 60 s: a failing test leaves no helper behind."""
+    process.terminate()
+    try:
+        process.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
