@@ -368,6 +368,7 @@ class SystemLauncher:
             partial.write_text(json.dumps(summary, indent=2))
             partial.replace(path)
         except OSError as error:
+            partial.unlink(missing_ok=True)
             if not self.output_failed:
                 self.output_failed = True
                 print(f"error: cannot write {path}: {error.strerror or error}", file=sys.stderr, flush=True)

@@ -26,6 +26,7 @@ INTRUDERS = 2                  # processes, each at COMMAND_RATE commands/s
 COMMAND_RATE = 6000.0
 MIN_TOTAL_RATE = 10000.0       # what the intruders together must reach for the test to count
 STATE_RATE = 500.0             # forged states per second and intruder
+RUN_TOPIC_RATE = 2000.0        # commands/s of an intruder on the run's own command topic (its limit: docs/system.md)
 
 
 def one_error_line(stderr: str) -> str:
@@ -53,21 +54,27 @@ def stop(process: subprocess.Popen) -> str:
         return process.communicate()[0]
 
 
+def intruders(namespace: str, count: int, command_rate: float, state_rate: float,
+              target: str) -> list[subprocess.Popen]:
+    return [subprocess.Popen([sys.executable, str(Path(__file__).with_name("ros_intruder.py")), namespace,
+                              str(command_rate), str(state_rate), target], stdout=subprocess.PIPE, text=True, cwd=REPO)
+            for _ in range(count)]
+
+
 def test_intruders_change_no_episode_and_cannot_falsify_the_record(tmp_path):
-    """Two intruders on the run's namespace: >= 10k commands/s together (copying the controller's id: valid
-    sigmas for the current and the next step, NaN, inf, a stale step), forged states of wrong shapes and
-    new episode numbers, forged summaries with the run's run_id. Rewards and fail-safe steps are those of
-    a clean run, summary.json holds only the sim's episodes, and every bag command reads the bag."""
+    """Two intruders on the run's namespace: >= 10k commands/s together on cooling_command (copying the
+    controller's id: valid sigmas for the current and the next step, NaN, inf, a stale step), forged states
+    of wrong shapes and new episode numbers, forged summaries with the run's run_id. Rewards and fail-safe
+    steps are those of a clean run (no flood command reaches the sim: the run's commands have a topic of
+    their own), summary.json holds only the sim's episodes, and every bag command reads the bag."""
     namespace = "/hostile"
-    intruders = [subprocess.Popen([sys.executable, str(Path(__file__).with_name("ros_intruder.py")), namespace,
-                                   str(COMMAND_RATE), str(STATE_RATE), "plain"], stdout=subprocess.PIPE, text=True, cwd=REPO)
-                 for _ in range(INTRUDERS)]
+    processes = intruders(namespace, INTRUDERS, COMMAND_RATE, STATE_RATE, "plain")
     try:
         result = subprocess.run([sys.executable, "run_system.py", "--policy", "pi", "--episodes", "2", "--seed", "0",
                                  "--namespace", namespace, "--out", str(tmp_path), "--timeout", "400"], cwd=REPO,
                                 capture_output=True, text=True, timeout=460)
     finally:
-        reports = [stop(intruder) for intruder in intruders]
+        reports = [stop(intruder) for intruder in processes]
     assert result.returncode == 0, result.stdout + result.stderr
     assert "Traceback" not in result.stderr
     sent = [json.loads(report.strip().splitlines()[-1]) for report in reports]
@@ -81,7 +88,7 @@ def test_intruders_change_no_episode_and_cannot_falsify_the_record(tmp_path):
     episodes = summary["episodes"]
     assert [e["episode"] for e in episodes] == [0, 1]
     assert [e["cumulative_reward"] for e in episodes] == pytest.approx(clean_rewards([0, 1]), rel=1e-9)
-    assert all(e["fail_safe_steps"] == 0 and e["rejected_commands"] > 0 for e in episodes)
+    assert all(e["fail_safe_steps"] == 0 and e["rejected_commands"] == 0 for e in episodes)
     assert all(e["controllers"] == episodes[0]["controllers"] and len(e["controllers"]) == 1 for e in episodes)
     assert result.stdout.count("episode ") == 2 and "12345" not in result.stdout
     if sum(s["summaries"] for s in sent):
@@ -102,6 +109,27 @@ def test_intruders_change_no_episode_and_cannot_falsify_the_record(tmp_path):
     rows = json.loads(rows_json.read_text())
     assert [(r["episode"], r["partial"], r["rewards_match"]) for r in rows] == [(0, False, True), (1, False, True)]
     assert [r["cumulative_reward"] for r in rows] == pytest.approx(clean_rewards([0, 1]), rel=1e-9)
+
+
+def test_an_intruder_on_the_run_command_topic_commands_nothing(tmp_path):
+    """An intruder that finds the run's own command topic in the graph and floods it (the controller's id
+    copied): every command refused (not signed with the run's key), the rewards those of a clean run."""
+    namespace = "/hostile_topic"
+    processes = intruders(namespace, 1, RUN_TOPIC_RATE, 0.0, "run")
+    try:
+        result = subprocess.run([sys.executable, "run_system.py", "--policy", "pi", "--episodes", "2", "--seed", "0",
+                                 "--namespace", namespace, "--out", str(tmp_path), "--timeout", "400",
+                                 "--figures", "0"], cwd=REPO, capture_output=True, text=True, timeout=460)
+    finally:
+        (report,) = [stop(intruder) for intruder in processes]
+    assert result.returncode == 0 and "Traceback" not in result.stderr, result.stdout + result.stderr
+    sent = json.loads(report.strip().splitlines()[-1])
+    print(f"intruder on the run's topic: {sent['commands'] / sent['seconds']:.0f} commands/s")
+    (run_dir,) = tmp_path.iterdir()
+    episodes = json.loads((run_dir / "summary.json").read_text())["episodes"]
+    assert [e["cumulative_reward"] for e in episodes] == pytest.approx(clean_rewards([0, 1]), rel=1e-9)
+    assert all(e["fail_safe_steps"] == 0 and e["rejected_commands"] > 0 for e in episodes)
+    assert all(len(e["controllers"]) == 1 and e["controllers"] == episodes[0]["controllers"] for e in episodes)
 
 
 def limit_file_size(limit: int):
