@@ -301,3 +301,47 @@ def test_compare_prints_the_figure_it_wrote(tmp_path, capsys):
     assert bag_main(["compare", str(tmp_path / "a"), "--out", str(tmp_path / "figures")]) == 0
     written = tmp_path / "figures" / "compare.png"
     assert written.stat().st_size > 1000 and f"figure: {written}" in capsys.readouterr().out
+
+
+def test_sigint_while_a_realtime_sim_takes_a_flood_stops_it_cleanly(tmp_path):
+    """SIGINT can land inside rclpy's conversion of a message (it killed a realtime sim with `RuntimeError:
+    Unable to convert call argument` in 1 of 5 runs): five times, a realtime sim draining a flood of
+    commands gets SIGINT mid-flood, and exits 0 without a traceback."""
+    import rclpy
+    from packcool_msgs.msg import CoolingCommand
+    from ros_util import node_command
+
+    from packcool_ros.processes import NodeProcesses
+    from packcool_ros.ros_common import COMMAND_SUBSCRIPTION_QOS
+
+    rclpy.init()
+    node = rclpy.create_node("sigint_flooder")
+    try:
+        for attempt in range(5):
+            namespace = f"/sigint_rt{attempt}"
+            nodes = NodeProcesses(tmp_path, cwd=REPO)
+            publisher = node.create_publisher(CoolingCommand, f"{namespace}/cooling_command", COMMAND_SUBSCRIPTION_QOS)
+            sim = nodes.start("sim", node_command("packcool_sim.sim_node", namespace, "mode:=realtime",
+                                                  "real_time_factor:=5.0", "startup_grace:=0.0", node_file="sim.yaml"))
+            try:
+                while publisher.get_subscription_count() < 1:
+                    assert sim.poll() is None, nodes.log("sim")
+                    rclpy.spin_once(node, timeout_sec=0.05)
+                flood = [CoolingCommand(episode=0, step=0, sigma=sigma, controller_id="flood")
+                         for sigma in (float("nan"), 0.5, 7.0)]
+                for index in range(3000):
+                    publisher.publish(flood[index % 3])
+                sim.send_signal(signal.SIGINT)
+                for index in range(3000):            # still flooding while the sim stops
+                    publisher.publish(flood[index % 3])
+                returncode = sim.wait(timeout=60)
+            finally:
+                if sim.poll() is None:
+                    sim.kill()
+                    sim.wait()
+                node.destroy_publisher(publisher)
+            log = nodes.log("sim")
+            assert returncode == 0 and "Traceback" not in log, (attempt, returncode, log[-3000:])
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
