@@ -26,6 +26,7 @@ INTRUDERS = 2                  # processes, each at COMMAND_RATE commands/s
 COMMAND_RATE = 6000.0
 MIN_TOTAL_RATE = 10000.0       # what the intruders together must reach for the test to count
 STATE_RATE = 500.0             # forged states per second and intruder
+SIGINT_ATTEMPTS = 5           # SIGINTs to a flooded realtime sim
 RUN_TOPIC_RATE = 2000.0        # commands/s of an intruder on the run's own command topic (its limit: docs/system.md)
 
 
@@ -305,43 +306,40 @@ def test_compare_prints_the_figure_it_wrote(tmp_path, capsys):
 
 def test_sigint_while_a_realtime_sim_takes_a_flood_stops_it_cleanly(tmp_path):
     """SIGINT can land inside rclpy's conversion of a message (it killed a realtime sim with `RuntimeError:
-    Unable to convert call argument` in 1 of 5 runs): five times, a realtime sim draining a flood of
-    commands gets SIGINT mid-flood, and exits 0 without a traceback."""
-    import rclpy
-    from packcool_msgs.msg import CoolingCommand
+    Unable to convert call argument` in 1 of 5 runs, and a sim under a flood): ATTEMPTS times, a realtime
+    sim draining a flood from another process gets SIGINT mid-flood, and exits 0 without a traceback."""
     from ros_util import node_command
 
     from packcool_ros.processes import NodeProcesses
-    from packcool_ros.ros_common import COMMAND_SUBSCRIPTION_QOS
 
-    rclpy.init()
-    node = rclpy.create_node("sigint_flooder")
-    try:
-        for attempt in range(5):
-            namespace = f"/sigint_rt{attempt}"
-            nodes = NodeProcesses(tmp_path, cwd=REPO)
-            publisher = node.create_publisher(CoolingCommand, f"{namespace}/cooling_command", COMMAND_SUBSCRIPTION_QOS)
+    for attempt in range(SIGINT_ATTEMPTS):
+        namespace = f"/sigint_rt{attempt}"
+        nodes = NodeProcesses(tmp_path, cwd=REPO)
+        flooder = subprocess.Popen([sys.executable, str(Path(__file__).with_name("ros_flood.py")), namespace,
+                                    "20000", "30", "1"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                   stderr=subprocess.DEVNULL, text=True)
+        try:
+            assert flooder.stdout.readline().strip() == "READY"
             sim = nodes.start("sim", node_command("packcool_sim.sim_node", namespace, "mode:=realtime",
                                                   "real_time_factor:=5.0", "startup_grace:=0.0", node_file="sim.yaml"))
-            try:
-                while publisher.get_subscription_count() < 1:
-                    assert sim.poll() is None, nodes.log("sim")
-                    rclpy.spin_once(node, timeout_sec=0.05)
-                flood = [CoolingCommand(episode=0, step=0, sigma=sigma, controller_id="flood")
-                         for sigma in (float("nan"), 0.5, 7.0)]
-                for index in range(3000):
-                    publisher.publish(flood[index % 3])
-                sim.send_signal(signal.SIGINT)
-                for index in range(3000):            # still flooding while the sim stops
-                    publisher.publish(flood[index % 3])
-                returncode = sim.wait(timeout=60)
-            finally:
-                if sim.poll() is None:
-                    sim.kill()
-                    sim.wait()
-                node.destroy_publisher(publisher)
-            log = nodes.log("sim")
-            assert returncode == 0 and "Traceback" not in log, (attempt, returncode, log[-3000:])
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+            flooder.stdin.write("go\n")
+            flooder.stdin.flush()
+            assert wait_for_log(nodes, "sim", "rejected command", 120), nodes.log("sim")   # the flood has arrived
+            sim.send_signal(signal.SIGINT)
+            returncode = sim.wait(timeout=60)
+        finally:
+            nodes.stop_all()
+            flooder.kill()
+            flooder.communicate()
+        log = nodes.log("sim")
+        assert returncode == 0 and "Traceback" not in log, (attempt, returncode, log[-3000:])
+
+
+def wait_for_log(nodes, name: str, fragment: str, timeout: float) -> bool:
+    """Until the node's log holds ``fragment`` (its own report that it has got that far)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if fragment in nodes.log(name):
+            return True
+        time.sleep(0.05)          # polling a file, not standing in for a message
+    return fragment in nodes.log(name)
