@@ -247,17 +247,26 @@ def prepare_node(module: ModuleType, argv: list[str]) -> int | None:
 
 
 _STOP_SIGNALS: list[int] = []
+_CLOSING: list[bool] = []
 
 
 def _stop_requested(signum: int, _frame) -> None:
-    """SIGINT or SIGTERM: note it, then stop as Python's SIGINT does (KeyboardInterrupt).
+    """SIGINT or SIGTERM: note it; SIGINT then stops the spin as Python's own handler does (KeyboardInterrupt),
+    SIGTERM by rclpy's shutdown of the context, as before. Never raised once the node is closing: the
+    recorder's finalising of the bag must not be cut (rclpy's shutdown and this handler race).
 
     The interrupt can land inside rclpy's conversion of a message, which then raises a RuntimeError
     ("Unable to convert call argument") in place of the KeyboardInterrupt: run_node knows from the note
     that this was a stop, not a fault (it killed a realtime sim in 1 of 5 SIGINTs, and one under a flood).
     """
     _STOP_SIGNALS.append(signum)
-    raise KeyboardInterrupt
+    if signum == signal.SIGINT and not _CLOSING:
+        raise KeyboardInterrupt
+
+
+def begin_closing() -> None:
+    """From here on a stop signal is only noted: the node is shutting down already."""
+    _CLOSING.append(True)
 
 
 def stopped_by_signal() -> bool:
@@ -326,6 +335,7 @@ def run_node(factory: Callable[[], Node], args: Iterable[str] | None = None) -> 
         if not stopped_by_signal():
             raise       # a fault; after a stop signal it is the interrupted conversion (see _stop_requested)
     finally:
+        begin_closing()
         if node is not None:
             close = getattr(node, "close", None)
             if close is not None:

@@ -27,6 +27,7 @@ from packcool_ros.ros_common import (
     NODE_OPTIONS,
     STATE_QOS,
     NodeConfigError,
+    begin_closing,
     check_command_line_parameters,
     declare,
     prepare_node,
@@ -123,6 +124,7 @@ def main(args: list[str] | None = None) -> None:
         if not stopped_by_signal():
             raise      # a fault; after SIGINT/SIGTERM it is an interrupted rclpy call (ros_common._stop_requested)
     finally:
+        begin_closing()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
