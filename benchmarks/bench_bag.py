@@ -43,7 +43,7 @@ def write_bag(path: Path, steps: int) -> int:
             message = PackState(header=Header(stamp=Time(sec=0, nanosec=0), frame_id="pde"), episode=episode, step=step,
                                 t=step * params.dt, dt=params.dt, x0=0.0, dx=params.dx, u=u, w=w, sigma=sigma,
                                 reward=reward, terminated=False, truncated=step == params.episode_steps,
-                                fail_safe=False, plant="pde", parameter_names=list(NAMES),
+                                fail_safe=False, authenticator="", plant="pde", parameter_names=list(NAMES),
                                 parameter_values=np.array(VALUES), plant_parameters=np.zeros(0))
             writer.write(connection, written * 10_000_000, store.serialize_cdr(message, "packcool_msgs/msg/PackState"))
             written += 1

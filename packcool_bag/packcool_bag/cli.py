@@ -28,9 +28,10 @@ from pathlib import Path
 
 from packcool_bag.export import __doc__ as EXPORT_DOC
 from packcool_bag.export import episodes_path, export_bag
-from packcool_bag.reader import COMMAND_TYPE, SUMMARY_TYPE, BagError, open_bag, read_episodes
+from packcool_bag.reader import COMMAND_TYPE, SUMMARY_TYPE, BagError, authentic_message, open_bag, read_episodes
 from packcool_bag.recover import recover
 from packcool_bag.summary import bag_summary
+from packcool_sim.authenticity import key_for_bag
 
 
 def bag_info(path: Path) -> dict:
@@ -42,13 +43,17 @@ def bag_info(path: Path) -> dict:
         summarised: set[tuple[str, int]] = set()
         summaries = [c for c in reader.connections if c.msgtype == SUMMARY_TYPE]
         for connection, _, raw in reader.messages(connections=summaries) if summaries else ():   # [] means all
-            message = reader.deserialize(raw, connection.msgtype)
+            message = authentic_message(reader, raw, connection.msgtype, key_for_bag(path))
+            if message is None:
+                continue
             policies.add(message.policy)
             summarised.add((connection.topic, int(message.episode)))
         commands = [c for c in reader.connections if c.msgtype == COMMAND_TYPE]
         for connection, _, raw in reader.messages(connections=commands) if commands else ():
-            policies.add(reader.deserialize(raw, connection.msgtype).policy)
-            break
+            message = authentic_message(reader, raw, connection.msgtype, key_for_bag(path))
+            if message is not None:
+                policies.add(message.policy)
+                break
     if not any(t["type"].startswith("packcool_msgs/") for t in topics.values()):
         raise BagError(f"{path}: no packcool topics in the bag")
     episodes = list(read_episodes(path)) if any(t["type"] == "packcool_msgs/msg/PackState"
@@ -72,7 +77,13 @@ def plot_bag(path: Path, out: Path, fmt: str = "png") -> list[Path]:
     return written
 
 
-def compare_bags(paths: list[Path], out: Path, episode_number: int) -> list[dict]:
+def figure_path(out: Path, default_name: str) -> Path:
+    """Where a figure asked for with --out goes: OUT itself (.png or .pdf), else OUT/default_name (a folder)."""
+    return out if out.suffix in (".png", ".pdf") and not out.is_dir() else out / default_name
+
+
+def compare_bags(paths: list[Path], out: Path, episode_number: int) -> tuple[list[dict], Path]:
+    """The table of each bag's episode ``episode_number`` and the overlay figure's path (see figure_path)."""
     from packcool_sim.plotting import overlay_figure, save_figure
 
     series, rows = [], []
@@ -85,8 +96,8 @@ def compare_bags(paths: list[Path], out: Path, episode_number: int) -> list[dict
         series.append((label, episode.t[1:], episode.sigma, episode.reward))
         rows.append({"bag": label, "episode": episode_number, "cumulative_reward": episode.cumulative_reward,
                      "u_max": float(episode.u.max()), "sigma_mean": float(episode.sigma.mean())})
-    save_figure(overlay_figure(series, title=f"episode {episode_number}"), out)
-    return rows
+    written = save_figure(overlay_figure(series, title=f"episode {episode_number}"), figure_path(out, "compare.png"))
+    return rows, written
 
 
 HELP = {"info": "Topics, types, message counts, duration, episodes (partial ones counted) and policies of a bag.",
@@ -162,11 +173,11 @@ def main(argv: list[str] | None = None) -> int:
             steps, episodes = export_bag(args.bag, args.output, args.episode, args.start, args.end)
             print(f"wrote {steps} step rows to {args.output} and {episodes} episode rows to {episodes_path(args.output)}")
         elif args.command == "compare":
-            rows = compare_bags(args.bags, args.out, args.episode)
+            rows, written = compare_bags(args.bags, args.out, args.episode)
             for r in rows:
                 print(f"{r['bag']:40s} episode {r['episode']}: cumulative reward {r['cumulative_reward']:10.3f}, "
                       f"u max {r['u_max']:6.2f}, sigma mean {r['sigma_mean']:.3f}")
-            print(f"figure: {args.out}")
+            print(f"figure: {written}")
         elif args.command == "play":
             from packcool_bag.play import play
 

@@ -31,6 +31,7 @@ from packcool_msgs.msg import CoolingCommand, EpisodeSummary, PackState
 from rclpy.node import Node
 
 from packcool_ros.ros_common import EPISODE_QOS, NODE_OPTIONS, VIEWER_QOS, NodeConfigError, declare, run_node
+from packcool_sim.authenticity import RunKey, command_topic
 
 LAYOUT = Path(__file__).resolve().parents[2] / "config" / "foxglove_layout.json"
 NUMBER, INTEGER, BOOLEAN, STRING = ({"type": kind} for kind in ("number", "integer", "boolean", "string"))
@@ -109,14 +110,18 @@ class LiveNode(Node):
         self.state_limit, self.command_limit = RateLimit(max_rate), RateLimit(max_rate)
         self.episode_rewards: dict[int, float] = {}
         self.forwarded = 0
+        # in a run_system.py run (its key in the environment): the run's own command topic, and only its signed states
+        self.key = RunKey.from_environment()
         self.create_subscription(PackState, "state", self.on_state, VIEWER_QOS)
-        self.create_subscription(CoolingCommand, "cooling_command", self.on_command, VIEWER_QOS)
+        self.create_subscription(CoolingCommand, command_topic(self.key), self.on_command, VIEWER_QOS)
         self.create_subscription(EpisodeSummary, "episode", self.on_summary, EPISODE_QOS)
         self.get_logger().info(f"serving the Foxglove WebSocket protocol on ws://{host}:{self.server.port} "
                                f"(channels {prefix}/state, {prefix}/cooling_command, {prefix}/episode; "
                                f"layout {LAYOUT})")
 
     def on_state(self, message: PackState) -> None:
+        if self.key is not None and not self.key.state_is_authentic(message):
+            return  # another publisher's state: not shown as the run's
         if message.step == 0:
             self.episode_rewards = {message.episode: 0.0}
         else:
@@ -127,6 +132,8 @@ class LiveNode(Node):
             self.forwarded += 1
 
     def on_command(self, message: CoolingCommand) -> None:
+        if self.key is not None and not self.key.command_is_authentic(message):
+            return
         if self.command_limit.allow():
             self.channels["cooling_command"].log(message_fields(message))
 

@@ -13,6 +13,7 @@ float64 reward              # reward of the last step: -dx * sum(u^2) [temperatu
 bool terminated             # episode ended by a blow-up (non-finite or |u| above the limit)
 bool truncated              # episode ended by its step limit
 bool fail_safe              # the last step used the fail-safe sigma (no valid command in time)
+string authenticator        # HMAC of the fields with the run's key (run_system.py runs; "" otherwise)
 string plant                # plant model name, e.g. "pde" or "lumped"
 string[] parameter_names    # the plant's parameters by name, the ones it has (docs/plant-interface.md), e.g.
                             # "diffusion", "resistance", "inlet_temperature", "heat_rate", "heat_offset", ...

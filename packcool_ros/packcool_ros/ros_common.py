@@ -272,16 +272,59 @@ def prepare_node(module: ModuleType, argv: list[str]) -> int | None:
         return 0
     die_with_parent()
     _COMMAND_LINE[:] = argv
-    problem = _parameter_file_problem(argv)
+    problem = _own_argument_problem(argv) or _parameter_file_problem(argv)
     if problem:                      # rcl would log its own error line first, then raise
         print(f"error: {problem}", file=sys.stderr, flush=True)
         return 2
+    for signum in (signal.SIGINT, signal.SIGTERM):   # before rclpy.init: rclpy's handlers chain to these
+        signal.signal(signum, _stop_requested)
     try:
         rclpy.init(args=argv)
     except Exception as error:       # RCLError: a malformed --params-file or remapping
         print(f"error: {str(error).splitlines()[0]}", file=sys.stderr, flush=True)
         return 2
     return None
+
+
+_STOP_SIGNALS: list[int] = []
+_CLOSING: list[bool] = []
+
+
+def _stop_requested(signum: int, _frame) -> None:
+    """SIGINT or SIGTERM: note it; SIGINT then stops the spin as Python's own handler does (KeyboardInterrupt),
+    SIGTERM by rclpy's shutdown of the context, as before. Never raised once the node is closing: the
+    recorder's finalising of the bag must not be cut (rclpy's shutdown and this handler race).
+
+    The interrupt can land inside rclpy's conversion of a message, which then raises a RuntimeError
+    ("Unable to convert call argument") in place of the KeyboardInterrupt: run_node knows from the note
+    that this was a stop, not a fault (it killed a realtime sim in 1 of 5 SIGINTs, and one under a flood).
+    """
+    _STOP_SIGNALS.append(signum)
+    if signum == signal.SIGINT and not _CLOSING:
+        raise KeyboardInterrupt
+
+
+def begin_closing() -> None:
+    """From here on a stop signal is only noted: the node is shutting down already."""
+    _CLOSING.append(True)
+
+
+def stopped_by_signal() -> bool:
+    """SIGINT or SIGTERM has arrived (or rclpy's context is down): an exception now is the stop's, not a fault."""
+    return bool(_STOP_SIGNALS) or not rclpy.ok()
+
+
+def _own_argument_problem(argv: list[str]) -> str | None:
+    """The nodes take no arguments of their own but -h/--help (parameters go after --ros-args)."""
+    own = argv[1:argv.index("--ros-args")] if "--ros-args" in argv else argv[1:]
+    return f"unknown argument {own[0]!r}: parameters go after --ros-args (-p NAME:=VALUE); see --help" if own else None
+
+
+def check_command_line_parameters(node: Node) -> None:
+    """A -p NAME:=VALUE the node does not declare (a typo) is refused, not silently ignored."""
+    unknown = sorted(name for name in _command_line_overrides() if not node.has_parameter(name))
+    if unknown:
+        raise NodeConfigError(f"unknown parameter(s) {', '.join(unknown)} for {node.get_name()}; see --help")
 
 
 def _parameter_file_problem(argv: list[str]) -> str | None:
@@ -318,6 +361,7 @@ def run_node(factory: Callable[[], Node], args: Iterable[str] | None = None) -> 
     node = None
     try:
         node = factory()
+        check_command_line_parameters(node)
         warn_root_namespace(node)
         executor = SingleThreadedExecutor()
         executor.add_node(node)
@@ -327,7 +371,11 @@ def run_node(factory: Callable[[], Node], args: Iterable[str] | None = None) -> 
         code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        if not stopped_by_signal():
+            raise       # a fault; after a stop signal it is the interrupted conversion (see _stop_requested)
     finally:
+        begin_closing()
         if node is not None:
             close = getattr(node, "close", None)
             if close is not None:

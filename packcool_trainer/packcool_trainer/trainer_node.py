@@ -27,8 +27,11 @@ from packcool_ros.ros_common import (
     NODE_OPTIONS,
     TRAINING_STATS_QOS,
     NodeConfigError,
+    begin_closing,
+    check_command_line_parameters,
     declare,
     prepare_node,
+    stopped_by_signal,
 )
 from packcool_sim.ros_plant import declare_plant_parameters
 from packcool_trainer.config import TrainConfig, config_fields
@@ -104,19 +107,24 @@ def main(args: list[str] | None = None) -> None:
     code = 0
     try:
         node = TrainerNode()
+        check_command_line_parameters(node)
         node.train()
     except NodeConfigError as error:
-        print(f"configuration error: {error}", file=sys.stderr)
+        print(f"error: {error}", file=sys.stderr)
         code = 2
     except CheckpointError as error:
-        print(f"trainer: {error}", file=sys.stderr)
+        print(f"error: trainer: {error}", file=sys.stderr)
         code = 2
     except RolloutError as error:
-        print(f"trainer: {error}", file=sys.stderr)
+        print(f"error: trainer: {error}", file=sys.stderr)
         code = 1
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        if not stopped_by_signal():
+            raise      # a fault; after SIGINT/SIGTERM it is an interrupted rclpy call (ros_common._stop_requested)
     finally:
+        begin_closing()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
