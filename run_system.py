@@ -104,6 +104,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parser.error(f"--real-time-factor must be > 0, got {args.real_time_factor}")
     if args.live is not None and not 0 <= args.live <= 65535:
         parser.error(f"--live PORT must lie in 0..65535, got {args.live}")
+    if args.live and not port_free(args.live):
+        parser.error(f"--live {args.live}: the port is in use on 127.0.0.1 (choose another, or 0 for any free one)")
+    if not args.config.is_dir():
+        parser.error(f"--config {args.config}: not a folder (it holds plant.yaml, sim.yaml, controller.yaml, "
+                     f"trainer.yaml; the defaults are in {REPO / 'config'})")
     if not args.timeout >= 0:
         parser.error(f"--timeout must be >= 0 (0 = never), got {args.timeout}")
     if not args.namespace.startswith("/"):
@@ -111,6 +116,18 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     if not NAMESPACE.match(args.namespace):
         parser.error(f"--namespace {args.namespace!r} is not a ROS namespace (/name/name, letters, digits, _)")
     return args
+
+
+def port_free(port: int) -> bool:
+    """Whether a TCP server could bind 127.0.0.1:port now (checked before any node starts)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        try:
+            probe.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
 
 
 def given_controller_options(args: argparse.Namespace) -> dict[str, object]:

@@ -25,7 +25,7 @@ import numpy as np
 import rclpy
 from packcool_msgs.msg import CoolingCommand, EpisodeSummary, PackState
 
-from packcool_ros.ros_common import COMMAND_QOS, LATCHED_QOS, NODE_OPTIONS, STATE_QOS
+from packcool_ros.ros_common import COMMAND_QOS, EPISODE_QOS, NODE_OPTIONS, STATE_QOS
 
 SHAPES = ((101, 50), (2, 2), (0, 0), (101, 102), (101, 101))
 
@@ -61,10 +61,10 @@ def main(namespace: str, command_rate: float, state_rate: float, target: str) ->
     node.create_subscription(PackState, "state", lambda m: seen.__setitem__("state", (m.episode, m.step)), STATE_QOS)
     listener = node.create_subscription(CoolingCommand, run_topics[0], lambda m: seen.setdefault("command", m),
                                         COMMAND_QOS)
-    node.create_subscription(EpisodeSummary, "episode", lambda m: seen.setdefault("run_id", m.run_id), LATCHED_QOS)
+    node.create_subscription(EpisodeSummary, "episode", lambda m: seen.setdefault("run_id", m.run_id), EPISODE_QOS)
     commands = node.create_publisher(CoolingCommand, command_topic, COMMAND_QOS)
     states = node.create_publisher(PackState, "state", STATE_QOS)
-    summaries = node.create_publisher(EpisodeSummary, "episode", LATCHED_QOS)
+    summaries = node.create_publisher(EpisodeSummary, "episode", EPISODE_QOS)
     while not stop and not ("state" in seen and "command" in seen):
         rclpy.spin_once(node, timeout_sec=0.05)
     run_id = sim_run_id(namespace)

@@ -7,6 +7,7 @@ import shutil
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -67,7 +68,7 @@ def write_bag(path, episodes: int = 2, steps: int = 50, retransmit: bool = True,
                 sigma, fail_safe = 1.0, True
             elif commands and step < steps:
                 command = Command(header=header, episode=episode, step=step, sigma=sigma, policy="pi",
-                                  controller_id=CONTROLLER)
+                                  controller_id=CONTROLLER, authenticator="")
                 writer.write(command_connection, stamp - 5_000_000, store.serialize_cdr(command, Command.__msgtype__))
             result = stepper.advance(u, w, np.array([sigma]))
             u, w, reward = result.u[0], result.w[0], float(result.reward[0])
@@ -79,7 +80,7 @@ def write_bag(path, episodes: int = 2, steps: int = 50, retransmit: bool = True,
             summary = Summary(header=header, episode=episode, seed=episode, coefficients=np.zeros(10), steps=steps,
                               cumulative_reward=total, u_min=0.0, u_max=0.0, u_mean=0.0, sigma_mean=0.5,
                               rejected_commands=episode, fail_safe_steps=1, terminated=False, truncated=True,
-                              policy="pi", controllers=[f"{CONTROLLER} (pi)"], run_id="r")
+                              policy="pi", controllers=[f"{CONTROLLER} (pi)"], run_id="r", authenticator="")
             writer.write(summary_connection, stamp, store.serialize_cdr(summary, Summary.__msgtype__))
     writer.close()
     return totals
@@ -218,13 +219,19 @@ def test_export_selects_episodes_and_a_time_range(tmp_path, capsys):
     table = pq.read_table(out).to_pydict()
     assert sorted(set(table["episode"])) == [0, 2] and table["step"] == list(range(10, 21)) * 2
     assert pq.read_table(tmp_path / "part.episodes.parquet").column("episode").to_pylist() == [0, 2]
-    for bad in (["--episode", "7"], ["--start", "5"], ["--start", "0.2", "--end", "0.1"]):
+    for bad in (["--episode", "7"], ["--start", "5"], ["--start", "0.2", "--end", "0.1"], ["--start", "nan"]):
         capsys.readouterr()
         assert main(["export", str(tmp_path / "bag"), str(tmp_path / "x.csv"), *bad]) == 1
         error = capsys.readouterr().err
         assert error.startswith("error:") and error.count("\n") == 1, bad
     assert main(["export", str(tmp_path / "bag"), str(tmp_path / "x.txt")]) == 1
     assert not (tmp_path / "x.csv").exists()
+    for unwritable in (tmp_path / "no_such_folder" / "x.csv", Path("/proc/packcool.parquet")):
+        capsys.readouterr()
+        assert main(["export", str(tmp_path / "bag"), str(unwritable)]) == 1
+        error = capsys.readouterr().err
+        assert error.startswith("error:") and error.count("\n") == 1 and "Traceback" not in error, error
+    assert not (tmp_path / "no_such_folder").exists()
 
 
 @pytest.mark.ros

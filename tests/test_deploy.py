@@ -26,6 +26,7 @@ from rclpy.node import Node
 from ros_util import REPO, spin_until
 
 from packcool_controller.checkpoint import PRETRAINED_DIR, CheckpointError, load_checkpoint
+from packcool_controller.classical import PIPolicy
 from packcool_controller.policies import POLICY_NAMES, HJBGreedyPolicy, ReportedPlant, make_policy
 from packcool_ros.ros_common import CHECKPOINT_QOS, COMMAND_QOS, DIAGNOSTICS_QOS, STATE_QOS
 from packcool_sim.plant import PlantParameters
@@ -464,6 +465,44 @@ def test_controller_uses_the_parameters_a_plant_reports_by_name_and_ignores_unkn
                           "heat_capacity, inlet_temperature)") == 1
     assert one_line_count(log, "does not know, ignored: pump_efficiency") == 1
     assert one_line_count(log, "differs from") == 1 and "heat_capacity 2.5 vs 1.0" in log and "Traceback" not in log
+
+
+def test_parameters_that_change_within_an_episode_are_taken_at_the_next_and_pi_keeps_its_integral(ros_node,
+                                                                                                   processes):
+    """A plant whose reported R drifts every step: PI keeps its integral (its sigmas equal PI in process with
+    kp 2 given as the whole number 2), the log says once per episode that the change waits for the next one,
+    and the next episode adopts it (one source note for each plant seen at an episode start)."""
+    namespace = "/deploy_drift"
+    commands: list[CoolingCommand] = []
+    listener = ros_node.create_subscription(CoolingCommand, f"{namespace}/cooling_command", commands.append,
+                                            COMMAND_QOS)
+    publisher = ros_node.create_publisher(PackState, f"{namespace}/state", STATE_QOS)
+    processes.start("controller", controller_command(namespace, "policy:=pi", "kp:=2"))
+    assert spin_until(ros_node, lambda: publisher.get_subscription_count() > 0 and listener.get_publisher_count() > 0,
+                      90), processes.log("controller")
+    u = np.linspace(0.2, 1.4, 101)
+
+    def state(episode: int, step: int) -> PackState:
+        return PackState(episode=episode, step=step, dt=0.01, dx=0.01, u=(u + 0.05 * step).tolist(), w=[-5.0] * 101,
+                         plant="drifting", parameter_names=["resistance"],
+                         parameter_values=[2.0 + 0.01 * step + 0.5 * episode])
+
+    deadline = time.monotonic() + 60
+    while not commands and time.monotonic() < deadline:   # until the controller's reader has matched ours
+        publisher.publish(state(0, 0))
+        spin_until(ros_node, lambda: bool(commands), 0.5)
+    for step in range(1, 20):
+        publisher.publish(state(0, step))
+        assert spin_until(ros_node, lambda: commands[-1].step == step, 20), processes.log("controller")
+    publisher.publish(state(1, 0))
+    assert spin_until(ros_node, lambda: commands[-1].episode == 1, 20)
+    pi = PIPolicy(0.01, kp=2.0)
+    pi.reset(1)
+    expected = [float(pi((u + 0.05 * step)[None], np.full((1, 101), -5.0))[0]) for step in range(20)]
+    assert [c.sigma for c in commands[:20]] == pytest.approx(expected, abs=1e-12)
+    log = processes.log("controller")
+    assert one_line_count(log, "reports other parameters within episode 0") == 1
+    assert one_line_count(log, "plant parameters as the plant reports them") == 2 and "Traceback" not in log
 
 
 def test_controller_node_refuses_a_checkpoint_of_another_algorithm(processes):

@@ -352,9 +352,17 @@ def run_system(*arguments: str, python: str = sys.executable, script: Path = REP
 @pytest.mark.parametrize("arguments,expected", [
     (["--rate", "0"], "--rate"), (["--timeout", "-1"], "--timeout"), (["--namespace", "bad//ns"], "namespace"),
     (["--real-time-factor", "0"], "--real-time-factor"), (["--train", "ppo", "--train-steps", "0"], "--train-steps"),
-    (["--episodes", "0"], "--episodes"), (["--policy", "nope"], "--policy")])
+    (["--episodes", "0"], "--episodes"), (["--policy", "nope"], "--policy"),
+    (["--config", str(REPO / "config" / "plant.yaml")], "not a folder"), (["--kp", "nan"], "kp"),
+    (["--live", "BUSY"], "in use")])
 def test_run_system_refuses_bad_options_with_one_line(arguments, expected):
-    result = run_system(*arguments)
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as busy:       # a port another server holds
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        arguments = [str(busy.getsockname()[1]) if item == "BUSY" else item for item in arguments]
+        result = run_system(*arguments)
     assert result.returncode == 2 and expected in one_error_line(result)
 
 

@@ -46,8 +46,8 @@ def flatten(message: object, skip: set[str] = frozenset(), prefix: str = "") -> 
     the plant parameters reported by name (parameter_names, parameter_values) as parameter.NAME."""
     columns: dict[str, object] = {}
     names = getattr(message, "parameter_names", None)
-    if names is not None:
-        values = np.asarray(getattr(message, "parameter_values", ()), dtype=np.float64).tolist()
+    values = np.asarray(getattr(message, "parameter_values", ()), dtype=np.float64).tolist()
+    if names is not None and len(names) == len(values):      # else both are exported as they are
         columns.update({f"{prefix}parameter.{name}": value for name, value in zip(names, values)})
         skip = set(skip) | {"parameter_names", "parameter_values"}
     for name in getattr(message, "__dataclass_fields__", {}):
@@ -153,8 +153,13 @@ def export_bag(path: Path, out: Path, episodes: list[int] | None = None, start: 
     """Write the steps table to ``out`` and the episodes table beside it; (step rows, episode rows)."""
     if out.suffix not in FORMATS:
         raise BagError(f"{out}: export writes .csv or .parquet")
+    for name, value in (("--start", start), ("--end", end)):
+        if value is not None and not np.isfinite(value):
+            raise BagError(f"{name} {value}: need a finite time in seconds")
     if start is not None and end is not None and end < start:
         raise BagError(f"--end {end} is before --start {start}")
+    if not out.parent.is_dir():
+        raise BagError(f"{out}: the folder {out.parent} does not exist")
     chosen = [e for e in read_episodes(path) if episodes is None or e.episode in episodes]
     if not chosen:
         raise BagError(f"{path}: no episode {' '.join(map(str, episodes))} in the bag" if episodes
@@ -167,7 +172,9 @@ def export_bag(path: Path, out: Path, episodes: list[int] | None = None, start: 
         raise BagError(f"{path}: no step with {start if start is not None else '-inf'} <= t <= "
                        f"{end if end is not None else 'inf'} in the chosen episodes")
     step_table, episode_table = table(steps), table(episode_rows(chosen, commands))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    write_table(step_table, out)
-    write_table(episode_table, episodes_path(out))
+    try:
+        write_table(step_table, out)
+        write_table(episode_table, episodes_path(out))
+    except OSError as error:          # pyarrow's and the OS's: read-only, full disk, no permission
+        raise BagError(f"{out}: cannot write it: {str(error).splitlines()[0]}") from None
     return step_table.num_rows, episode_table.num_rows

@@ -77,6 +77,7 @@ class ControllerNode(Node):
         except ValueError as error:
             raise NodeConfigError(str(error)) from None
         self.plant: ReportedPlant | None = None
+        self.deferred_episode = -1      # the episode in which reported parameters changed (adopted at the next)
         self.run_key = RunKey.from_environment()   # run_system.py's: answer only its sim's states, sign the commands
         self.command_publisher = self.create_publisher(CoolingCommand, command_topic(self.run_key), COMMAND_QOS)
         self.command = CoolingCommand(controller_id=f"{self.get_fully_qualified_name()} pid {os.getpid()}")   # reused
@@ -127,6 +128,25 @@ class ControllerNode(Node):
     def _build(self, plant: PlantParameters, grid: np.ndarray | None) -> Policy:
         return make_policy(self.policy_name, plant, self.loaded, grid=grid, options=self.options)
 
+    def _take(self, plant: ReportedPlant, new_episode: bool) -> str | None:
+        """A plant description that differs from the one the policy was built for: adopted now at the start of
+        an episode or when the grid or dt changed; parameters that change within an episode are adopted at the
+        next one, so that the policy keeps its state (PI's integral, MPC's plan) and a plant whose reported
+        values drift is not rebuilt every step. The reason if the description is invalid."""
+        same_grid = self.plant is not None and (plant.nx, plant.x0, plant.dx, plant.dt) == (
+            self.plant.nx, self.plant.x0, self.plant.dx, self.plant.dt)
+        if new_episode or not same_grid:
+            return self._adopt(plant)
+        try:
+            plant.parameters_for(self.configured)
+        except (PlantConfigError, ValueError) as error:
+            return f"plant description: {error}"
+        if self.deferred_episode != self.last_answered[0]:
+            self.deferred_episode = self.last_answered[0]
+            self.get_logger().info(f"plant '{plant.name}' reports other parameters within episode "
+                                   f"{self.deferred_episode}; the policy takes them at the next episode")
+        return None
+
     def _adopt(self, plant: ReportedPlant) -> str | None:
         """Rebuild the policy for a plant seen for the first time; the reason if its description is invalid."""
         try:
@@ -176,7 +196,7 @@ class ControllerNode(Node):
                               parameter_values=tuple(message.parameter_values),
                               positional=tuple(message.plant_parameters))
         if plant != self.plant:
-            problem = plant.problem() or self._adopt(plant)
+            problem = plant.problem() or self._take(plant, message.episode != episode)
             if problem is not None:
                 return self._reject(problem)
         if message.episode != episode:

@@ -220,7 +220,8 @@ class ReportedPlant:
         """One line on where the controller's plant parameters come from."""
         names = [name for name in self.named[0] if name not in self.unknown_parameters]
         if not names:
-            return "the plant reports no parameters: using the plant.* parameters (plant.yaml or the defaults)"
+            known = "no parameters" if not self.named[0] else "no parameters this controller knows"
+            return f"the plant reports {known}: using the plant.* parameters (plant.yaml or the defaults)"
         kind = "by name" if self.parameter_names else "positionally as [D, R, U, k]"
         return (f"plant parameters as the plant reports them ({kind}: {', '.join(names)}); the rest from the "
                 "plant.* parameters")

@@ -22,7 +22,7 @@ import numpy as np
 import rclpy
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -109,25 +109,30 @@ def declare_dataclass(node: Node, cls: type, prefix: str = "") -> dict[str, obje
 
 
 def descriptor(description: str, value_range: tuple[float, float] | None, default: object) -> ParameterDescriptor:
-    """A ParameterDescriptor with an enforced integer or floating-point range."""
+    """A ParameterDescriptor with an enforced integer range; a float parameter is dynamically typed, so that a
+    whole number (``kp:=1``, ``heat_capacity: 2`` in a YAML file) is taken as the float it means, and its range
+    is checked by ``declare``."""
     result = ParameterDescriptor(description=description)
-    if value_range is not None and isinstance(default, bool):
-        return result
-    if value_range is not None and isinstance(default, int):
+    if isinstance(default, float):
+        result.dynamic_typing = True
+    elif value_range is not None and isinstance(default, int) and not isinstance(default, bool):
         result.integer_range = [IntegerRange(from_value=int(value_range[0]), to_value=int(value_range[1]), step=1)]
-    elif value_range is not None and isinstance(default, float):
-        result.floating_point_range = [FloatingPointRange(from_value=float(value_range[0]),
-                                                          to_value=float(value_range[1]), step=0.0)]
     return result
 
 
 def declare(node: Node, name: str, default: object, description: str,
             value_range: tuple[float, float] | None = None) -> object:
-    """Declare one parameter (range enforced by rclpy) and return its value; errors -> NodeConfigError."""
+    """Declare one parameter (ranges enforced) and return its value; errors -> NodeConfigError."""
     try:
         value = node.declare_parameter(name, default, descriptor(description, value_range, default)).value
     except Exception as error:  # rclpy raises several exception types for bad overrides
         raise NodeConfigError(f"parameter {name}: {error}".splitlines()[0]) from None
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise NodeConfigError(f"parameter {name}: {value!r} is not a number")
+        value = float(value)
+        if value_range is not None and not value_range[0] <= value <= value_range[1]:
+            raise NodeConfigError(f"parameter {name}: {value!r} is outside [{value_range[0]:g}, {value_range[1]:g}]")
     given = _command_line_overrides().get(name)
     if given is not None and not _same_value(value, given[1]):
         # rcl drops a -p value whose type differs from the same parameter's in a --params-file
