@@ -118,6 +118,23 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
+def namespace_lock(namespace: str):
+    """An exclusive lock on (ROS domain, namespace) on this host, held while this launcher lives (released by the
+    OS at any exit, SIGKILL included; the nodes do not inherit it); None when another run holds it. Exact for
+    runs on one host, where discovery can take longer than DISCOVERY_SECONDS on a loaded machine."""
+    import fcntl
+    import tempfile
+
+    name = f"packcool-domain{os.environ.get('ROS_DOMAIN_ID', '0')}{namespace.replace('/', '_')}.lock"
+    handle = open(Path(tempfile.gettempdir()) / name, "a")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        handle.close()
+        return None
+    return handle
+
+
 def port_free(port: int) -> bool:
     """Whether a TCP server could bind 127.0.0.1:port now (checked before any node starts)."""
     import socket
@@ -316,11 +333,14 @@ class SystemLauncher:
         rclpy.init(signal_handler_options=SignalHandlerOptions.NO)     # this launcher handles the signals
         node = rclpy.create_node("run_system", namespace=self.args.namespace, **NODE_OPTIONS)
         node.create_subscription(EpisodeSummary, "episode", self.on_summary, EPISODE_QOS)
-        occupied = self.namespace_in_use(node, rclpy)
+        self.lock = namespace_lock(self.args.namespace)
+        occupied = ["the namespace's lock is held by another run_system.py on this host"] if self.lock is None \
+            else [f"nodes {', '.join(self.namespace_in_use(node, rclpy))}"]
+        occupied = [] if occupied == ["nodes "] else occupied
         if occupied:
             self.refused = True
             print(f"error: another packcool system runs in namespace {self.args.namespace} on ROS domain "
-                  f"{os.environ['ROS_DOMAIN_ID']} (nodes {', '.join(occupied)}); stop it, or give this run its own "
+                  f"{os.environ['ROS_DOMAIN_ID']} ({occupied[0]}); stop it, or give this run its own "
                   f"--namespace or ROS_DOMAIN_ID", file=sys.stderr)
             node.destroy_node()
             rclpy.try_shutdown()
