@@ -38,6 +38,7 @@ from packcool_controller.classical import PIPolicy, closed_loop
 from packcool_controller.evaluate import evaluate_policy
 from packcool_controller.greedy import greedy_sigma
 from packcool_controller.initial_conditions import load_initial_conditions, validation_coefficients
+from packcool_controller.mlp_math import FlatMLP
 from packcool_controller.networks import Critic, default_normalisation
 from packcool_controller.policies import HJBGreedyPolicy
 from packcool_sim.config import load_plant
@@ -173,6 +174,7 @@ def collect(critic: Critic | None, params: PlantParameters, options: Options, rn
     discounted cost to go in critic units (NaN elsewhere). Episodes run value_steps past the end so that every
     kept state's cost to go is complete to gamma^value_steps."""
     steps = params.episode_steps
+    law = FlatMLP(critic) if critic is not None else None    # the behaviour critic's passes, built once
     kinds = np.concatenate([rng.integers(0 if critic is not None else 2, 5, options.episodes),
                             np.full(options.search_episodes, 5)])
     episodes = len(kinds)
@@ -193,7 +195,7 @@ def collect(critic: Critic | None, params: PlantParameters, options: Options, rn
         pi_sigma = pi(u, w)
         if critic is not None:
             observation = torch.from_numpy(np.concatenate([u, w], axis=1))
-            greedy = greedy_sigma(critic, observation, params).detach().numpy()
+            greedy = greedy_sigma(law, observation, params).detach().numpy()
         else:
             greedy = pi_sigma
         renew = pulse_left <= 0
