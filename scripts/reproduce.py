@@ -3,11 +3,14 @@
     python scripts/reproduce.py [--steps 1000000] [--seeds 5] [--jobs 2] [--out runs/reproduce] [--figures-only]
                                 [--docs DIR]
     python scripts/reproduce.py --recipe shipped --ship      # train and ship the pretrained checkpoints
+    python scripts/reproduce.py --recipe family              # the plant-aware critic and actor (not shipped yet)
 
 ``--recipe paper`` (default) is the paper's protocol with our defaults. ``--recipe shipped`` trains
-what ``packcool_controller/pretrained`` holds (``SHIPPED``: longer runs, and for HJBPPO the
-options that keep its actor from collapsing) into runs/pretrained, and draws their validation
-curves and the shipped HJBPPO's trajectory (docs/*_shipped.png).
+what ``packcool_controller/pretrained`` holds into runs/pretrained: PPO and HJB-VI with the trainer
+(``SHIPPED``), and draws
+the validation curves and the shipped HJBPPO's trajectory (docs/*_shipped.png). ``--recipe family``
+trains the plant-aware critic and actor (``FAMILY``; docs/findings.md has what they score so far;
+they do not ship yet).
 
 Runs are independent processes (``--jobs`` at a time, one per core), each resumable: rerunning the
 command after a kill continues every unfinished run from its last checkpoint and skips finished
@@ -70,6 +73,37 @@ SHIPPED: dict[str, tuple[tuple[int, ...], int, list[str]]] = {
     "hjbppo": ((0, 1, 2, 3, 4), 1_000_000, ["--init-checkpoint", "packcool_controller/packcool_controller/pretrained/"
                                             "hjb-greedy.pt", "--critic-lr", "0", "--greedy-imitation-weight", "10"]),
 }
+
+
+# The plant-aware controllers: run folder under OUT -> the module and its flags. The critic (greedy_dagger over
+# 12 plants a round); the actor taught by the model search on each plant (distill --teacher search), which
+# scored better than the critic's greedy law in the first runs (docs/findings.md).
+FAMILY: dict[str, tuple[str, list[str]]] = {
+    "hjb-greedy": ("packcool_trainer.greedy_dagger", ["--rounds", "10", "--plants", "12", "--episodes", "4",
+                                                      "--search-episodes", "2", "--hidden", "128", "128",
+                                                      "--fit-steps", "2000", "--batch-size", "256"]),
+    "hjbppo": ("packcool_trainer.distill", ["--rounds", "8", "--plants", "12", "--episodes", "4", "--stride", "4",
+                                            "--teacher", "search", "--hidden", "128", "128", "--fit-steps", "2000",
+                                            "--batch-size", "256"]),
+}
+
+
+def family_dir(out: Path, policy: str) -> Path:
+    return out / f"family-{policy}"
+
+
+def train_family(out: Path) -> None:
+    """The plant-aware critic, then the actor taught by it; each resumes where it stopped (a finished one
+    returns at once)."""
+    for policy, (module, flags) in FAMILY.items():
+        path = family_dir(out, policy)
+        extra = ["--critic", str(family_dir(out, "hjb-greedy") / "best.pt")] if policy == "hjbppo" else []
+        command = [sys.executable, "-m", module, "--out", str(path), *flags, *extra]
+        print(f"training {policy}: {' '.join(command[1:])}", flush=True)
+        start = time.time()
+        if subprocess.run(command, cwd=REPO).returncode != 0:
+            raise SystemExit(f"{policy} failed")
+        print(f"{policy} done in {time.time() - start:.0f} s", flush=True)
 
 
 def paper_runs(steps: int, seeds: int) -> list[tuple[str, int, int, list[str]]]:
@@ -277,9 +311,10 @@ def main() -> None:
                              "--no-critic-process (no second process per run), so that the runs do not compete "
                              "for the cores")
     parser.add_argument("--out", type=Path, help="runs folder (default runs/reproduce, or runs/pretrained for --recipe shipped)")
-    parser.add_argument("--recipe", choices=("paper", "shipped"), default="paper",
+    parser.add_argument("--recipe", choices=("paper", "shipped", "family"), default="paper",
                         help="paper: the paper's protocol with our defaults; shipped: the recipes of what "
-                             "packcool_controller/pretrained holds (SHIPPED in this script)")
+                             "packcool_controller/pretrained holds (SHIPPED and FAMILY in this script); family: "
+                             "the plant-aware hjb-greedy and hjbppo alone")
     parser.add_argument("--figures-only", action="store_true",
                         help="train nothing: draw the figures and scores from the finished runs in OUT")
     parser.add_argument("--docs", type=Path, help="folder for the figures and reproduction.json (see below)")
@@ -287,7 +322,13 @@ def main() -> None:
                         help="copy the best seed (held-out validation ICs) to packcool_controller/pretrained")
     args = parser.parse_args()
     shipped = args.recipe == "shipped"
-    out = args.out or REPO / "runs" / ("pretrained" if shipped else "reproduce")
+    out = args.out or REPO / "runs" / ("pretrained" if args.recipe != "paper" else "reproduce")
+    if args.recipe == "family":
+        if args.ship:
+            parser.error("--recipe family: the plant-aware controllers do not ship yet (see docs/findings.md)")
+        if not args.figures_only:
+            train_family(out)
+        return
     docs = figures_folder(args.docs, out, shipped, args.steps, args.seeds)
     if not args.figures_only:
         train_all(out, shipped_runs() if shipped else paper_runs(args.steps, args.seeds), args.jobs)

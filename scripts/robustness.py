@@ -1,13 +1,18 @@
-"""Every shipped policy and PI on plants other than the one they were trained on.
+"""Every shipped policy and PI on plants other than the one they were trained on, beside each plant's optimum.
 
-    python scripts/robustness.py [--ics tests/data/ics_public.npz] [--json docs/robustness.json]
+    python scripts/robustness.py [--ics tests/data/ics_public.npz] [--family 8] [--optimum-ics 20]
+                                 [--checkpoint hjb-greedy=runs/family-greedy/best.pt] [--json docs/robustness.json]
 
 Plants: the default; D, R, U and the heat-generation rate k at +-50%; the PDE on nx = 51 and 201
-(dt = 0.005 on 201 so that sigma dt / dx <= 1); the 8-cell lumped plant. States on another grid
-are resampled to the policy's 101 nodes by linear interpolation, as the controller node does
-(``make_policy(..., grid=...)``). Rewards are per 0.01 s of plant time, so every row is on the default's
-scale. Prints a markdown table: cumulative reward (mean over the ICs), max pack temperature, and
-how many episodes stayed bounded (no blow-up, |u| < 10 throughout).
+(dt = 0.005 on 201 so that v dt / dx <= 1); the 8-cell lumped plant; and ``--family`` plants drawn
+from the family the plant-aware controllers are trained over (packcool_sim.plant.family_member, with
+a seed no training or selection uses). States on another grid are resampled to the policy's 101 nodes
+by linear interpolation, as the controller node does; a plant-aware policy also reads the plant's
+parameters. Rewards are per 0.01 s of plant time, so every row is on the default's scale. PI is
+built for each plant (its dt). The optimum (packcool_controller.optimal, cached under runs/cache) is
+computed for the PDE plants on the first ``--optimum-ics`` ICs; "gap" is the policies' mean gap to it
+on those ICs. Prints a markdown table: mean cumulative reward (higher is better), its change against
+PI, the gap to the optimum, and how many episodes stayed bounded (|u| < 10 throughout).
 """
 
 from __future__ import annotations
@@ -24,14 +29,16 @@ from packcool_controller.initial_conditions import load_initial_conditions
 from packcool_controller.policies import make_policy
 from packcool_sim.config import load_plant
 from packcool_sim.lumped import LumpedPack
-from packcool_sim.plant import Plant, PlantParameters, Stepper
+from packcool_sim.plant import Plant, PlantParameters, Stepper, family_member
 
 REPO = Path(__file__).resolve().parent.parent
 POLICIES = ("hjbppo", "hjb-greedy", "ppo", "hjb-vi", "pi")
+LEARNED = ("hjbppo", "hjb-greedy", "ppo", "hjb-vi")
 BOUND = 10.0
+FAMILY_SEED = 2026        # the family plants scored here; training draws with its run's seed, selection with 999
 
 
-def plants(default: PlantParameters) -> dict[str, Plant]:
+def plants(default: PlantParameters, family: int = 0) -> dict[str, Plant]:
     variants: dict[str, Plant] = {"default": Stepper(default)}
     for field, label in (("diffusion", "D"), ("resistance", "R"), ("inlet_temperature", "U"), ("heat_rate", "k")):
         for factor in (0.5, 1.5):
@@ -39,13 +46,31 @@ def plants(default: PlantParameters) -> dict[str, Plant]:
     variants["nx = 51"] = Stepper(dataclasses.replace(default, nx=51))
     variants["nx = 201"] = Stepper(dataclasses.replace(default, nx=201, dt=0.005, episode_steps=2000))
     variants["lumped, 8 cells"] = LumpedPack(default)
+    rng = np.random.default_rng(FAMILY_SEED)
+    for index in range(family):
+        member = family_member(rng, default)
+        variants[f"family {index}"] = Stepper(member)
     return variants
 
 
-def controller(name: str, plant: Plant):
-    """The policy for the plant it controls: its dt and parameters, its grid (learned policies resample
-    its states onto their checkpoint's grid themselves)."""
-    return make_policy(name, plant.params, grid=plant.x)
+def describe(params: PlantParameters, default: PlantParameters) -> str:
+    """The parameters of a family plant that differ from the default, compactly."""
+    short = {"diffusion": "D", "resistance": "R", "inlet_temperature": "U", "heat_rate": "k", "heat_offset": "a",
+             "heat_capacity": "C", "coolant_speed": "v", "nx": "nx", "dt": "dt", "heat_generation": "h"}
+    return ", ".join(f"{label} {getattr(params, name):.3g}" if not isinstance(getattr(params, name), str)
+                     else f"{label} {getattr(params, name)}" for name, label in short.items()
+                     if getattr(params, name) != getattr(default, name))
+
+
+def checkpoint_overrides(items: list[str]) -> dict[str, Path]:
+    """--checkpoint NAME=PATH pairs: score that checkpoint in place of the shipped one."""
+    overrides = {}
+    for item in items:
+        name, _, path = item.partition("=")
+        if name not in LEARNED or not path:
+            raise SystemExit(f"error: --checkpoint {item!r}: need NAME=PATH with NAME one of {', '.join(LEARNED)}")
+        overrides[name] = Path(path)
+    return overrides
 
 
 def main() -> None:
@@ -54,27 +79,61 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=REPO / "docs" / "robustness.json")
     parser.add_argument("--policies", nargs="+", choices=POLICIES, default=list(POLICIES),
                         help="score only these (default: all); a subset's table is not docs/robustness.json's")
+    parser.add_argument("--family", type=int, default=8, help="plants drawn from the family (0: none)")
+    parser.add_argument("--optimum-ics", type=int, default=20,
+                        help="ICs per PDE plant whose open-loop optimum is computed (0: no optimum; minutes per IC)")
+    parser.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
+                        help="score this checkpoint for policy NAME in place of the shipped one (repeatable)")
     args = parser.parse_args()
+    if args.family < 0 or args.optimum_ics < 0:
+        parser.error("--family and --optimum-ics must be >= 0")
+    overrides = checkpoint_overrides(args.checkpoint)
     policies = tuple(args.policies)
     default = load_plant()
     coefficients = load_initial_conditions(args.ics)
-    report: dict[str, dict[str, dict[str, float]]] = {}
-    for plant_name, plant in plants(default).items():
-        report[plant_name] = {}
+    optimum_count = min(args.optimum_ics, len(coefficients))
+    report: dict[str, dict] = {}
+    for plant_name, plant in plants(default, args.family).items():
+        row: dict = {"plant": describe(plant.params, default) if plant_name.startswith("family") else plant_name}
+        scale = plant.params.dt / default.dt
         for name in policies:
-            policy = controller(name, plant)
+            policy = make_policy(name, plant.params, overrides.get(name), grid=plant.x)
             result = evaluate_policy(policy, coefficients, plant.params, plant=plant)
-            total = result.per_ic * plant.params.dt / default.dt
+            total = result.per_ic * scale
             max_u = np.where(result.bounded, result.max_abs_temperature, np.inf)
-            report[plant_name][name] = {"mean": float(total.mean()), "max_u": float(np.max(max_u)),
-                                        "bounded": int(np.sum(max_u < BOUND)), "n": len(total)}
-            print(f"{plant_name:16s} {name:11s} {total.mean():10.1f}  max u {np.max(max_u):8.2f}", flush=True)
-    args.json.write_text(json.dumps(report, indent=2))
-    header = "| plant | " + " | ".join(policies) + " |"
-    print("\n" + header + "\n|" + "---|" * (len(policies) + 1))
+            row[name] = {"mean": float(total.mean()), "per_ic": total.tolist(), "max_u": float(np.max(max_u)),
+                         "bounded": int(np.sum(max_u < BOUND)), "n": len(total)}
+        if optimum_count and isinstance(plant, Stepper):
+            from packcool_controller.optimal import optimal_control
+
+            optimum = optimal_control(coefficients[:optimum_count], plant.params).per_ic * scale
+            row["optimum"] = {"mean": float(optimum.mean()), "per_ic": optimum.tolist(), "n": optimum_count}
+            for name in policies:
+                ours = np.array(row[name]["per_ic"][:optimum_count])
+                row[name]["gap"] = float(np.mean((optimum - ours) / np.abs(optimum)))
+        if "pi" in row:
+            for name in policies:
+                row[name]["vs_pi"] = float(row[name]["mean"] / row["pi"]["mean"] - 1.0)
+        report[plant_name] = row
+        cells = "  ".join(f"{name} {row[name]['mean']:8.1f}" for name in policies)
+        print(f"{plant_name:16s} {cells}" + (f"  optimum {row['optimum']['mean']:8.1f}" if "optimum" in row else ""),
+              flush=True)
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=1))       # as it goes: a long run keeps what it scored
+    print("\nmean reward (change against PI, gap to the optimum), bounded episodes of n\n")
+    header = "| plant | " + " | ".join(policies) + " | optimum |"
+    print(header + "\n|" + "---|" * (len(policies) + 2))
     for plant_name, row in report.items():
-        cells = [f"{row[n]['mean']:.0f} / {row[n]['max_u']:.1f} / {row[n]['bounded']}" for n in policies]
-        print(f"| {plant_name} | " + " | ".join(cells) + " |")
+        cells = []
+        for name in policies:
+            entry = row[name]
+            notes = [f"{100 * entry['vs_pi']:+.1f}% vs PI"] if name != "pi" and "vs_pi" in entry else []
+            notes += [f"gap {100 * entry['gap']:.1f}%"] if "gap" in entry else []
+            cells.append(f"{entry['mean']:.0f}" + (f" ({', '.join(notes)})" if notes else "")
+                         + ("" if entry["bounded"] == entry["n"] else f" {entry['bounded']}/{entry['n']} bounded"))
+        optimum = f"{row['optimum']['mean']:.0f} ({row['optimum']['n']} ICs)" if "optimum" in row else "n/a"
+        label = plant_name if not plant_name.startswith("family") else f"{plant_name}: {row['plant']}"
+        print(f"| {label} | " + " | ".join(cells) + f" | {optimum} |")
 
 
 if __name__ == "__main__":

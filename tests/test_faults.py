@@ -218,8 +218,8 @@ def test_a_controller_restarted_mid_run_leaves_no_gap_in_the_bag(ros_node, proce
     restarted = processes.start("controller", node_command(*controller, node_file="controller.yaml"))
     restart_index = len(states)
     assert spin_until(ros_node, lambda: sum(not s.fail_safe for s in states[restart_index:]) > 500, 120)
+    processes.stop("sim")              # the flow ends first: the recorder then has every command in flight
     processes.stop("recorder")
-    processes.stop("sim")
     ros_node.destroy_subscription(subscription)
     from rosbags.highlevel import AnyReader
 

@@ -3,8 +3,9 @@ namespace to a rosbag2 folder with MCAP storage.
 
 Subscriptions are raw: the CDR bytes received are written unchanged (no re-serialisation). The
 open chunk is flushed to disk every ``flush_interval`` seconds (and whenever it passes 1 MiB), so
-a SIGKILL loses at most about that much; SIGINT / SIGTERM finalise the bag (MCAP summary and
-metadata.yaml with the offered QoS profiles). ``packcool-bag recover`` salvages a killed bag.
+a SIGKILL loses at most about that much; SIGINT / SIGTERM write what had arrived but was not yet
+taken, then finalise the bag (MCAP summary and metadata.yaml with the offered QoS profiles).
+``packcool-bag recover`` salvages a killed bag.
 A bag_path that cannot be created is refused at start (one `error:` line, exit 2); a write that
 fails later (a full disk) prints one `error:` line and ends the node with exit 1, keeping what
 was flushed before it (recoverable).
@@ -21,6 +22,7 @@ import sys
 import time
 from datetime import datetime
 from pathlib import Path
+from typing import Callable
 
 from diagnostic_msgs.msg import DiagnosticArray
 from packcool_msgs.msg import CheckpointAnnouncement, CoolingCommand, EpisodeSummary, PackState, TrainingStats
@@ -101,6 +103,7 @@ class RecorderNode(Node):
         typestore = packcool_typestore()
         self.counts: dict[str, int] = {}
         self.drains: dict[str, object] = {}       # topic -> its subscription, whose backlog each callback writes
+        self.writers: dict[str, Callable[[bytes], None]] = {}    # topic -> what writes one of its messages
         self.pending = False
         for name in names:
             message_class, type_name, qos = TOPICS[name]
@@ -133,7 +136,17 @@ class RecorderNode(Node):
             write_one(data)
             drain(self.drains[topic], write_one)
             self.pending = True
+        self.writers[topic] = write_one
         return write
+
+    def drain_all(self) -> None:
+        """Write what has arrived but not been taken yet, on every topic: a stop must not lose a message
+        that reached the recorder before it (a command whose state was already written, say)."""
+        for topic, subscription in self.drains.items():
+            try:
+                drain(subscription, self.writers[topic], limit=100_000)
+            except Exception:          # the subscription or the context is already gone: nothing left to take
+                continue
 
     def flush(self) -> None:
         """Close the open chunk and push it to the OS, bounding what a SIGKILL can lose."""
@@ -158,6 +171,8 @@ class RecorderNode(Node):
     def close(self) -> None:
         """Finalise: MCAP summary, metadata.yaml. Called on SIGINT/SIGTERM by run_node."""
         if not self.closed:
+            if not self.write_failed:
+                self.drain_all()
             self.closed = True
             try:
                 self.writer.close()

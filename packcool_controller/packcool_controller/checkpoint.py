@@ -3,6 +3,9 @@
 Contents: format tag and version, algorithm, network shapes, actor/critic weights (with their
 observation normalisation buffers), the plant parameters and grid trained on, steps trained, seed,
 and (for --resume) the optimiser, RNG and environment state. Writes are atomic (temp + rename).
+
+A plant-aware checkpoint names its ``plant_inputs``: the plant parameters its networks read after
+the state (networks.PLANT_INPUTS); a file without the key (every file before them) has none.
 """
 
 from __future__ import annotations
@@ -11,7 +14,7 @@ import io
 import math
 import os
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -55,14 +58,16 @@ class Checkpoint:
     reward_scale: float
     extra: dict[str, Any] = field(default_factory=dict)
     path: Path | None = None
+    plant_inputs: tuple[str, ...] = ()      # plant parameters the networks read after the state (plant-aware)
 
 
 def save_checkpoint(path: str | Path, *, algorithm: str, plant: PlantParameters, critic: Critic,
                     actor: Actor | None, steps: int, seed: int, action_std: float, reward_scale: float,
-                    extra: dict[str, Any] | None = None) -> Path:
+                    extra: dict[str, Any] | None = None, plant_inputs: tuple[str, ...] = ()) -> Path:
     """Write atomically: a crash mid-write leaves the previous file intact."""
     if algorithm not in CHECKPOINT_ALGORITHMS:
         raise ValueError(f"algorithm must be one of {CHECKPOINT_ALGORITHMS}, got {algorithm!r}")
+    _check_plant_inputs(plant_inputs, critic.obs_dim, plant, Path(path))
     payload = {
         "format": FORMAT,
         "version": VERSION,
@@ -78,6 +83,8 @@ def save_checkpoint(path: str | Path, *, algorithm: str, plant: PlantParameters,
         "reward_scale": float(reward_scale),
         "extra": extra or {},
     }
+    if plant_inputs:
+        payload["plant_inputs"] = list(plant_inputs)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     buffer = io.BytesIO()
@@ -127,7 +134,8 @@ def load_checkpoint(path: str | Path, expect_algorithm: str | tuple[str, ...] | 
         plant = PlantParameters.from_dict(payload["plant"])
         network = payload["network"]
         obs_dim, hidden = int(network["obs_dim"]), [int(h) for h in network["hidden"]]
-        _require(obs_dim == 2 * plant.nx, path, f"network input {obs_dim} does not match the plant grid 2 x {plant.nx}")
+        plant_inputs = tuple(payload.get("plant_inputs") or ())
+        _check_plant_inputs(plant_inputs, obs_dim, plant, path)
         _check_grid(payload.get("grid"), plant, path)
         critic_state = payload["critic"]
         critic = Critic(obs_dim, hidden, critic_state["centre"], critic_state["scale"])
@@ -151,7 +159,18 @@ def load_checkpoint(path: str | Path, expect_algorithm: str | tuple[str, ...] | 
                       steps=int(payload.get("steps", 0)), seed=int(payload.get("seed", -1)),
                       action_std=float(payload.get("action_std", 0.0)),
                       reward_scale=float(payload.get("reward_scale", 1.0)),
-                      extra=payload.get("extra") or {}, path=path)
+                      extra=payload.get("extra") or {}, path=path, plant_inputs=plant_inputs)
+
+
+def _check_plant_inputs(plant_inputs: tuple[str, ...], obs_dim: int, plant: PlantParameters, path: Path) -> None:
+    """Plant inputs are PlantParameters fields, each once, and the network reads 2 nx states plus them."""
+    known = {item.name for item in fields(PlantParameters)}
+    _require(all(isinstance(name, str) and name in known for name in plant_inputs) and
+             len(set(plant_inputs)) == len(plant_inputs), path,
+             f"plant_inputs {list(plant_inputs)}: need distinct plant parameter names")
+    _require(obs_dim == 2 * plant.nx + len(plant_inputs), path,
+             f"network input {obs_dim} does not match the plant grid 2 x {plant.nx}"
+             + (f" plus {len(plant_inputs)} plant inputs" if plant_inputs else ""))
 
 
 def _check_grid(grid: object, plant: PlantParameters, path: Path) -> None:
@@ -197,4 +216,4 @@ def save_for_inference(source: str | Path, destination: str | Path) -> Path:
     return save_checkpoint(destination, algorithm=checkpoint.algorithm, plant=checkpoint.plant,
                            critic=checkpoint.critic, actor=checkpoint.actor, steps=checkpoint.steps,
                            seed=checkpoint.seed, action_std=checkpoint.action_std,
-                           reward_scale=checkpoint.reward_scale)
+                           reward_scale=checkpoint.reward_scale, plant_inputs=checkpoint.plant_inputs)

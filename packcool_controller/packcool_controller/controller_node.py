@@ -29,7 +29,7 @@ from rclpy.node import Node
 from packcool_controller.checkpoint import POLICY_ALGORITHMS, CheckpointError, load_for_policy
 from packcool_controller.classical import Policy
 from packcool_controller.names import POLICY_NAMES
-from packcool_controller.policies import ReportedPlant, make_policy, mismatch_warning
+from packcool_controller.policies import ReportedPlant, make_policy, mismatch_warning, unreported_inputs
 from packcool_controller.ros_options import declare_controller_options
 from packcool_ros.ros_common import (
     CHECKPOINT_QOS,
@@ -158,6 +158,10 @@ class ControllerNode(Node):
         if plant.unknown_parameters:
             self.get_logger().warn(f"plant '{plant.name}' reports parameters this controller does not know, "
                                    f"ignored: {', '.join(plant.unknown_parameters)}")
+        if unreported := unreported_inputs(self.policy, plant):
+            self.get_logger().warn(f"plant '{plant.name}' does not report {', '.join(unreported)}, which the "
+                                   f"plant-aware {self.policy_name} reads: it uses the plant.* values for them "
+                                   "(plant.yaml or the defaults)")
         warning = mismatch_warning(self.policy, plant, self.configured)
         self.plant_note = "matches the checkpoint and plant.*" if warning is None else "differs (see the log)"
         if warning is not None:

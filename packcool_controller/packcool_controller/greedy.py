@@ -17,14 +17,16 @@ from packcool_sim.plant import PlantParameters, coolant_direction
 
 
 def switching_function(critic: FlatMLP | NormalisedMLP, observation: torch.Tensor, params: PlantParameters,
-                       resampling: torch.Tensor | None = None, inputs: torch.Tensor | None = None
-                       ) -> tuple[torch.Tensor, torch.Tensor]:
+                       resampling: torch.Tensor | None = None, inputs: torch.Tensor | None = None,
+                       features: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(V, grad_W V . B W) at observations concat(u, w) (B, 2 nx) on params' nodes.
 
     ``resampling`` (M, params' nodes -> the critic's grid): V is evaluated at (M u, M w) and the
     direction mapped by M too, which is the chain rule: the sign is that of d/dsigma dV/dt on the
-    plant's own dynamics. ``inputs``: the observations already in the critic's input units (the
-    trainer's collection shares them with the actor; no resampling then).
+    plant's own dynamics. ``features``: a plant-aware critic's plant inputs (networks.plant_features),
+    appended to every observation; the direction has no component along them. ``inputs``: the
+    observations already in the critic's input units (the trainer's collection shares them with the
+    actor; no resampling then).
     """
     flat = critic if isinstance(critic, FlatMLP) else FlatMLP(critic)
     nx = params.nx
@@ -32,6 +34,9 @@ def switching_function(critic: FlatMLP | NormalisedMLP, observation: torch.Tenso
     if resampling is not None:
         observation = torch.cat([observation[..., :nx] @ resampling.T, observation[..., nx:] @ resampling.T], dim=-1)
         direction = torch.cat([direction[..., :nx] @ resampling.T, direction[..., nx:] @ resampling.T], dim=-1)
+    if features is not None:
+        observation = torch.cat([observation, features.expand(*observation.shape[:-1], len(features))], dim=-1)
+        direction = torch.cat([direction, torch.zeros_like(observation[..., direction.shape[-1]:])], dim=-1)
     if inputs is None:
         value, switch, _ = flat.forward(observation, direction[None])
     else:
@@ -40,7 +45,7 @@ def switching_function(critic: FlatMLP | NormalisedMLP, observation: torch.Tenso
 
 
 def greedy_sigma(critic: FlatMLP | NormalisedMLP, observation: torch.Tensor, params: PlantParameters,
-                 resampling: torch.Tensor | None = None) -> torch.Tensor:
+                 resampling: torch.Tensor | None = None, features: torch.Tensor | None = None) -> torch.Tensor:
     """sigma in {0, 1} per observation: full cooling where grad_W V . B W < 0."""
-    _, switch = switching_function(critic, observation, params, resampling)
+    _, switch = switching_function(critic, observation, params, resampling, features=features)
     return (switch < 0.0).to(observation.dtype)

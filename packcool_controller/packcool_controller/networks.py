@@ -1,7 +1,9 @@
 """Actor and critic MLPs (2 x 64 tanh, as the authors') with a fixed observation normalisation.
 
 The normalisation is part of each network, so V(u, w) is a function of the raw plant state and
-autograd gives dV/du and dV/dw directly (the HJB loss and the greedy controller need them).
+autograd gives dV/du and dV/dw directly (the HJB loss and the greedy controller need them). A
+plant-aware network reads the plant's parameters (``plant_inputs``) after the state: its input is
+concat(u, w, features) on its own grid, one network for a family of plants.
 """
 
 from __future__ import annotations
@@ -9,17 +11,44 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from packcool_sim.plant import PlantParameters
+from packcool_sim.plant import FAMILY_DT, FAMILY_HEAT_OFFSET, PlantParameters, encode_parameter
+
+# What a plant-aware network reads of its plant, after the state (checkpoint "plant_inputs"). The grid is
+# not among them: states reach the network resampled onto its own grid.
+PLANT_INPUTS = ("diffusion", "resistance", "inlet_temperature", "heat_rate", "heat_offset", "heat_capacity",
+                "coolant_speed", "heat_generation", "dt")
 
 
-def default_normalisation(params: PlantParameters) -> tuple[torch.Tensor, torch.Tensor]:
-    """Centre and scale per observation entry: u around 0 with the IC amplitude, w around U/2."""
+def default_normalisation(params: PlantParameters, plant_inputs: tuple[str, ...] = ()
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Centre and scale per observation entry: u around 0 with the IC amplitude, w around U/2, and each plant
+    input so that the family (packcool_sim.plant.family_member around ``params``) spans about [-1, 1]."""
     nx = params.nx
     centre = torch.cat([torch.zeros(nx), torch.full((nx,), params.inlet_temperature / 2.0)])
     u_scale = max(params.ic_amplitude, 1.0)
     w_scale = max(abs(params.inlet_temperature) / 2.0, 1.0)
     scale = torch.cat([torch.full((nx,), u_scale), torch.full((nx,), w_scale)])
+    input_centre, input_scale = [], []
+    for name in plant_inputs:
+        if name == "heat_offset":
+            low, high = params.heat_offset + FAMILY_HEAT_OFFSET[0], params.heat_offset + FAMILY_HEAT_OFFSET[1]
+        elif name == "dt":
+            low, high = FAMILY_DT
+        elif name == "heat_generation":
+            low, high = 0.0, 1.0
+        else:                                       # a factor 0.5-1.5 on the plant's value
+            low, high = sorted((0.5 * getattr(params, name), 1.5 * getattr(params, name)))
+        input_centre.append((low + high) / 2.0)
+        input_scale.append(max((high - low) / 2.0, 1e-6))
+    centre = torch.cat([centre, torch.tensor(input_centre, dtype=torch.float64)])
+    scale = torch.cat([scale, torch.tensor(input_scale, dtype=torch.float64)])
     return centre.double(), scale.double()
+
+
+def plant_features(params: PlantParameters, plant_inputs: tuple[str, ...]) -> torch.Tensor:
+    """The plant inputs of a network, raw (the network normalises them): shape (len(plant_inputs),)."""
+    return torch.tensor([encode_parameter(name, getattr(params, name)) for name in plant_inputs],
+                        dtype=torch.float64)
 
 
 def mlp(in_features: int, hidden: list[int], out_features: int) -> nn.Sequential:

@@ -26,6 +26,7 @@ from packcool_controller.classical import BangBangPolicy, ConstantPolicy, PIPoli
 from packcool_controller.greedy import greedy_sigma
 from packcool_controller.mlp_math import FlatMLP
 from packcool_controller.names import POLICY_NAMES
+from packcool_controller.networks import plant_features
 from packcool_controller.options import DEFAULT_OPTIONS, ControllerOptions
 from packcool_sim.plant import (
     POSITIONAL_PARAMETERS,
@@ -58,6 +59,13 @@ def _grid_note(matrix: torch.Tensor | None, source_nodes: int, checkpoint: Check
             f"by linear interpolation")
 
 
+def _input_note(checkpoint: Checkpoint, network: str) -> str:
+    """What the network knows of the plant, for the adaptation line."""
+    if checkpoint.plant_inputs:
+        return f"{network} reads the plant's {', '.join(checkpoint.plant_inputs)} (plant-aware)"
+    return f"{network} runs as trained (it reads no plant parameters)"
+
+
 class ActorPolicy:
     """Deterministic mean of a trained actor (PPO or HJBPPO): sigma = (mu + 1)/2.
 
@@ -65,13 +73,16 @@ class ActorPolicy:
     other nodes are resampled onto the checkpoint's grid first.
     """
 
-    def __init__(self, checkpoint: Checkpoint, name: str, grid: np.ndarray | None = None) -> None:
+    def __init__(self, checkpoint: Checkpoint, name: str, grid: np.ndarray | None = None,
+                 plant: PlantParameters | None = None) -> None:
         if checkpoint.actor is None:
             raise CheckpointError(f"{checkpoint.path}: {checkpoint.algorithm} checkpoint has no actor")
         self.name, self.checkpoint, self.actor = name, checkpoint, checkpoint.actor
+        self.plant = checkpoint.plant if plant is None else plant
         grid = checkpoint.plant.x if grid is None else np.asarray(grid, dtype=np.float64)
         self.matrix = grid_map(grid, checkpoint.plant.x)
-        self.adaptation = f"{_grid_note(self.matrix, len(grid), checkpoint)}; the actor runs as trained"
+        self.features = plant_features(self.plant, checkpoint.plant_inputs)
+        self.adaptation = f"{_grid_note(self.matrix, len(grid), checkpoint)}; {_input_note(checkpoint, 'the actor')}"
 
     def reset(self, batch_size: int) -> None:
         pass
@@ -81,7 +92,8 @@ class ActorPolicy:
         u, w = torch.from_numpy(np.asarray(u, dtype=np.float64)), torch.from_numpy(np.asarray(w, dtype=np.float64))
         if self.matrix is not None:
             u, w = u @ self.matrix.T, w @ self.matrix.T
-        mean = self.actor(torch.cat([u, w], dim=-1)).squeeze(-1).numpy()
+        features = self.features.expand(*u.shape[:-1], len(self.features))
+        mean = self.actor(torch.cat([u, w, features], dim=-1)).squeeze(-1).numpy()
         return np.clip((mean + 1.0) / 2.0, 0.0, 1.0)
 
 
@@ -101,9 +113,10 @@ class HJBGreedyPolicy:
         if len(grid) != self.plant.nx:
             raise ValueError(f"grid has {len(grid)} nodes, the plant {self.plant.nx}")
         self.matrix = grid_map(grid, checkpoint.plant.x)
+        self.features = plant_features(self.plant, checkpoint.plant_inputs) if checkpoint.plant_inputs else None
         self.adaptation = (f"{_grid_note(self.matrix, len(grid), checkpoint)} for V; B W is the plant's v w_x on "
                            f"its {self.plant.nx} nodes (v = {self.plant.coolant_speed:g}, inlet U = "
-                           f"{self.plant.inlet_temperature:g})")
+                           f"{self.plant.inlet_temperature:g}); {_input_note(checkpoint, 'V')}")
 
     def reset(self, batch_size: int) -> None:
         pass
@@ -111,7 +124,7 @@ class HJBGreedyPolicy:
     @torch.no_grad()
     def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
         observation = torch.from_numpy(np.concatenate([u, w], axis=-1))
-        return greedy_sigma(self.critic, observation, self.plant, self.matrix).numpy()
+        return greedy_sigma(self.critic, observation, self.plant, self.matrix, self.features).numpy()
 
 
 def make_policy(name: str, plant: PlantParameters, checkpoint: str | Path | Checkpoint | None = None, *,
@@ -146,7 +159,7 @@ def make_policy(name: str, plant: PlantParameters, checkpoint: str | Path | Chec
             loaded = load_for_policy(checkpoint, name)
         if name == "hjb-greedy" or (name == "hjb-vi" and loaded.actor is None):
             return HJBGreedyPolicy(loaded, name, plant, grid)
-        return ActorPolicy(loaded, name, plant.x if grid is None else grid)
+        return ActorPolicy(loaded, name, plant.x if grid is None else grid, plant)
     raise ValueError(f"unknown policy {name!r}; choose from {', '.join(POLICY_NAMES)}")
 
 
@@ -254,6 +267,14 @@ def decode_or_value(name: str, value: float) -> object:
         return decode_parameter(name, value)
     except PlantConfigError:
         return value
+
+
+def unreported_inputs(policy: Policy, reported: ReportedPlant) -> tuple[str, ...]:
+    """The plant inputs of a plant-aware policy's checkpoint that the plant does not report (dt always comes
+    with its states): the policy reads the plant.* values for them."""
+    checkpoint = getattr(policy, "checkpoint", None)
+    inputs = checkpoint.plant_inputs if checkpoint is not None else ()
+    return tuple(name for name in inputs if name != "dt" and name not in reported.named[0])
 
 
 def mismatch_warning(policy: Policy, reported: ReportedPlant, configured: PlantParameters) -> str | None:

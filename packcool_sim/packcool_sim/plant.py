@@ -753,3 +753,44 @@ def finish_transition(u_next: np.ndarray, w_next: np.ndarray, converged: np.ndar
     for index in range(len(u_next)):
         rewards[index], terminated[index] = _finish_one(u_next[index], w_next[index], iterations[index], dx, limit)
     return Transition(u_next, w_next, rewards, terminated, iterations)
+
+
+# --------------------------------------------------------------------------------------------
+# The plant family the plant-aware controllers are trained over and scored on
+# --------------------------------------------------------------------------------------------
+
+# Each physical parameter's factor on the base plant, uniform in the range (the issue's +-50%).
+FAMILY_FACTORS = {"diffusion": (0.5, 1.5), "resistance": (0.5, 1.5), "inlet_temperature": (0.5, 1.5),
+                  "heat_rate": (0.5, 1.5), "heat_capacity": (0.5, 1.5), "coolant_speed": (0.5, 1.5)}
+FAMILY_HEAT_OFFSET = (-0.5, 0.5)       # a around the base's (0): a constant load or sink of up to half of exp(0)
+# The linear kind a + k u carries no load at u = 0 where the exp kind carries exp(0) = 1: its offset is drawn
+# around base + 1, the same base load (a + k u is then exp's first-order expansion). Drawn around base, a
+# linear member has a pack that the coolant holds far below the set point: costs 10-100 times the others'.
+LINEAR_BASE_LOAD = 1.0
+FAMILY_NODES = (21, 201)               # nx, log-uniform
+FAMILY_DT = (0.005, 0.05)              # dt [s], log-uniform, within the stepper limit v dt / dx <= 1
+FAMILY_EPISODE_SECONDS = 10.0          # every member's episode lasts 10 s of plant time (t in [0, 10])
+
+
+def family_member(rng: np.random.Generator, base: PlantParameters | None = None) -> PlantParameters:
+    """One plant of the family around ``base`` (default: the paper's plant): D, R, U, k, C, v at 0.5-1.5 times
+    base, a within FAMILY_HEAT_OFFSET of base's (plus the base load LINEAR_BASE_LOAD for the other kind: a
+    linear member of an exp base), h exp or linear (even odds), nx and dt log-uniform in their ranges, drawn
+    again until v dt / dx <= 1 (the stepper's limit: at nx = 201 and v = 1.5, dt <= 0.0033 is out of range,
+    so fine grids come with the smaller dt and v)."""
+    base = PlantParameters() if base is None else base
+    changes: dict[str, Any] = {name: getattr(base, name) * rng.uniform(*factors)
+                               for name, factors in FAMILY_FACTORS.items()}
+    changes["heat_offset"] = base.heat_offset + rng.uniform(*FAMILY_HEAT_OFFSET)
+    changes["heat_generation"] = HEAT_GENERATION_KINDS[int(rng.integers(2))]
+    if changes["heat_generation"] != base.heat_generation:
+        changes["heat_offset"] += LINEAR_BASE_LOAD if changes["heat_generation"] == "linear" else -LINEAR_BASE_LOAD
+    for _ in range(1000):
+        nx = int(round(math.exp(rng.uniform(math.log(FAMILY_NODES[0]), math.log(FAMILY_NODES[1])))))
+        dt = math.exp(rng.uniform(math.log(FAMILY_DT[0]), math.log(FAMILY_DT[1])))
+        if changes["coolant_speed"] * dt * (nx - 1) <= 1.0:
+            break
+    else:
+        raise PlantConfigError("no (nx, dt) of the family within the stepper limit for this coolant speed")
+    return base.replace(**changes, nx=nx, dt=dt, episode_steps=int(round(FAMILY_EPISODE_SECONDS / dt)),
+                        fourier_modes=min(base.fourier_modes, nx))

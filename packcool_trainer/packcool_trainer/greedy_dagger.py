@@ -18,31 +18,50 @@ fits the project's Critic on all rounds' data: normalised value error plus a mar
 loss on the sign of -S against the label, weighted by the branch gap (a wrong sign costs what the
 gap says); (5) scores the greedy law on the validation ICs (seed 999) and keeps the best critic.
 Everything a round produces is cached under --out: a run resumes where it stopped.
+
+Plant-aware (``--plants N``): each round draws N plants of the family around the --config plant
+(packcool_sim.plant.family_member: D, R, U, k, C, v at 0.5-1.5 x, a, h's kind, nx, dt) and runs the
+behaviours and the labeller on each; the critic reads the state resampled onto the --config plant's
+grid and the plant's parameters (networks.PLANT_INPUTS). The labeller's horizon and holds are times
+(steps of the --config plant's dt), and costs to go count each step's cost in units of that dt and
+discount by gamma per that dt, so that one value scale serves every plant. Validation is then the
+mean over validation plants (the --config plant and plants drawn with the validation seed) of the
+greedy law's reward relative to PI's on the same plant (-1: PI's; -0.9: 10% better).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
 import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
 
 from packcool_controller.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
-from packcool_controller.classical import PIPolicy, closed_loop
+from packcool_controller.classical import PIPolicy, Policy, closed_loop
 from packcool_controller.evaluate import evaluate_policy
 from packcool_controller.greedy import greedy_sigma
-from packcool_controller.initial_conditions import load_initial_conditions, validation_coefficients
+from packcool_controller.initial_conditions import VALIDATION_SEED, load_initial_conditions, validation_coefficients
 from packcool_controller.mlp_math import FlatMLP
-from packcool_controller.networks import Critic, default_normalisation
-from packcool_controller.policies import HJBGreedyPolicy
+from packcool_controller.networks import PLANT_INPUTS, Critic, default_normalisation, plant_features
+from packcool_controller.policies import HJBGreedyPolicy, grid_map
 from packcool_sim.config import load_plant
-from packcool_sim.plant import PlantParameters, Stepper, coolant_gradient, initial_state, rollout, sample_coefficients
+from packcool_sim.plant import (
+    PlantParameters,
+    Stepper,
+    coolant_gradient,
+    family_member,
+    initial_state,
+    rollout,
+    sample_coefficients,
+)
 from packcool_trainer.config import TrainConfig, changed_options, describe_changes, option
 
 GAMMA = TrainConfig.gamma                # the trainer's discount per step: a critic made here serves HJBPPO
@@ -73,11 +92,17 @@ class Options:
     value_weight: float = option(1.0, "fit: weight of the normalised value error")
     sign_weight: float = option(1.0, "fit: weight of the gap-weighted logistic loss on the sign of the switching function")
     seed: int = option(0, "seed of the behaviour ICs, the exploration and the fit")
+    plants: int = option(0, "plants of the family per round (a plant-aware critic; episodes are then per plant); "
+                            "0: the --config plant alone")
+    hidden: tuple[int, ...] = option((64, 64), "the critic's hidden layer widths")
+    validation_plants: int = option(8, "plant-aware: validation plants (the --config plant and family members)")
+    validation_ics: int = option(5, "plant-aware: validation ICs per validation plant")
 
     def validate(self) -> None:
         """A ValueError naming the first option no run can use."""
         at_least = {"rounds": 1, "episodes": 1, "search_episodes": 0, "stride": 1, "horizon": 1, "tail": 0,
-                    "value_steps": 0, "fit_steps": 1, "batch_size": 1}
+                    "value_steps": 0, "fit_steps": 1, "batch_size": 1, "plants": 0, "validation_plants": 1,
+                    "validation_ics": 1}
         for name, lowest in at_least.items():
             if getattr(self, name) < lowest:
                 raise ValueError(f"{name} must be >= {lowest}, got {getattr(self, name)}")
@@ -89,6 +114,46 @@ class Options:
             raise ValueError(f"lr must be > 0 and label_gamma in (0, 1], got {self.lr} and {self.label_gamma}")
         if max(self.switches) > self.horizon or min(self.switches) < 1:
             raise ValueError(f"switches must lie in [1, horizon = {self.horizon}], got {self.switches}")
+        if not self.hidden or min(self.hidden) < 1:
+            raise ValueError(f"hidden must be one or more widths >= 1, got {self.hidden}")
+
+
+def in_steps_of(options: Options, plant: PlantParameters, base: PlantParameters) -> Options:
+    """The labeller's options for ``plant``: its horizon, holds and tail are times in steps of base.dt, here
+    counted in the plant's own steps, and its discount is per base.dt (the same options where dt is base's)."""
+    if plant.dt == base.dt:
+        return options
+    ratio = base.dt / plant.dt
+    horizon = max(1, round(options.horizon * ratio))
+    switches = tuple(sorted({min(horizon, max(1, round(hold * ratio))) for hold in options.switches}))
+    return dataclasses.replace(options, horizon=horizon, switches=switches, tail=round(options.tail * ratio),
+                               label_gamma=options.label_gamma ** (1.0 / ratio))
+
+
+@dataclass(frozen=True)
+class CriticInputs:
+    """How a plant's states reach the critic: resampled onto the critic's grid, the plant's features after them."""
+
+    matrix: torch.Tensor | None           # plant nodes -> the critic's grid (None: the same nodes)
+    features: torch.Tensor | None         # the plant inputs (None: a critic of one plant)
+
+    @classmethod
+    def of(cls, plant: PlantParameters, base: PlantParameters, plant_inputs: tuple[str, ...]) -> "CriticInputs":
+        return cls(grid_map(plant.x, base.x), plant_features(plant, plant_inputs) if plant_inputs else None)
+
+    def observation(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """concat(M u, M w, features) per row: the critic's input."""
+        if self.matrix is not None:
+            matrix = self.matrix.numpy()
+            u, w = u @ matrix.T, w @ matrix.T
+        parts = [u, w] + ([np.broadcast_to(self.features.numpy(), (len(u), len(self.features)))]
+                          if self.features is not None else [])
+        return np.concatenate(parts, axis=1)
+
+    def direction(self, w: np.ndarray, plant: PlantParameters) -> np.ndarray:
+        """M B W: the plant's coolant gradient on the critic's grid (the switching function's w part)."""
+        slope = coolant_gradient(w, plant)
+        return slope @ self.matrix.numpy().T if self.matrix is not None else slope
 
 
 def schedules(options: Options) -> tuple[np.ndarray, int]:
@@ -167,12 +232,13 @@ class SearchPolicy:
         return label(np.atleast_2d(u), np.atleast_2d(w), self.params, self.options)[0]
 
 
-def collect(critic: Critic | None, params: PlantParameters, options: Options, rng: np.random.Generator
-            ) -> dict[str, np.ndarray]:
+def collect(critic: Critic | None, params: PlantParameters, options: Options, rng: np.random.Generator,
+            inputs: CriticInputs = CriticInputs(None, None), cost_weight: float = 1.0) -> dict[str, np.ndarray]:
     """Episodes of the behaviour mix from random ICs: every stride-th state of the first episode_steps, its
     behaviour index and, where the behaviour is the greedy law (PI before there is one) or the labeller, its
     discounted cost to go in critic units (NaN elsewhere). Episodes run value_steps past the end so that every
-    kept state's cost to go is complete to gamma^value_steps."""
+    kept state's cost to go is complete to gamma^value_steps. ``cost_weight``: each step's cost in units of
+    the critic's step (its dt / the critic plant's dt); the discount per step is gamma^cost_weight."""
     steps = params.episode_steps
     law = FlatMLP(critic) if critic is not None else None    # the behaviour critic's passes, built once
     kinds = np.concatenate([rng.integers(0 if critic is not None else 2, 5, options.episodes),
@@ -195,7 +261,7 @@ def collect(critic: Critic | None, params: PlantParameters, options: Options, rn
         pi_sigma = pi(u, w)
         if critic is not None:
             observation = torch.from_numpy(np.concatenate([u, w], axis=1))
-            greedy = greedy_sigma(law, observation, params).detach().numpy()
+            greedy = greedy_sigma(law, observation, params, inputs.matrix, inputs.features).detach().numpy()
         else:
             greedy = pi_sigma
         renew = pulse_left <= 0
@@ -208,10 +274,11 @@ def collect(critic: Critic | None, params: PlantParameters, options: Options, rn
         sigma = np.select([kinds == 0, kinds == 1, kinds == 2, kinds == 3, kinds == 5],
                           [greedy, flipped, pi_sigma, np.where(step < zero_until, 0.0, greedy), search], pulse)
         u, w, _ = stepper.step(u, w, sigma)
-        costs[:, step] = params.dx * np.sum(u ** 2, axis=1)
+        costs[:, step] = cost_weight * params.dx * np.sum(u ** 2, axis=1)
     to_go = np.zeros((episodes, costs.shape[1] + 1))
+    discount = GAMMA ** cost_weight
     for step in range(costs.shape[1] - 1, -1, -1):
-        to_go[:, step] = costs[:, step] + GAMMA * to_go[:, step + 1]
+        to_go[:, step] = costs[:, step] + discount * to_go[:, step + 1]
     on_policy = (kinds == (0 if critic is not None else 2)) | searching
     value = np.where(on_policy[None], -REWARD_SCALE * to_go[:, :steps:options.stride].T, np.nan)
     return {"u": np.concatenate(kept_u), "w": np.concatenate(kept_w), "kind": np.tile(kinds, len(kept_u)),
@@ -232,41 +299,76 @@ def write_round(path: Path, data: dict[str, np.ndarray]) -> None:
     temporary.replace(path)
 
 
-def run_round(index: int, critic: Critic | None, params: PlantParameters, options: Options, out: Path) -> Path:
-    """Collect and label one round's data (cached: an existing file is reused, relabelled if the labeller changed)."""
+def round_plants(index: int, params: PlantParameters, options: Options) -> list[PlantParameters]:
+    """The plants a round runs on: the --config plant, or ``plants`` family members drawn for this round."""
+    if options.plants == 0:
+        return [params]
+    rng = np.random.default_rng([options.seed, index, 1])
+    return [family_member(rng, params) for _ in range(options.plants)]
+
+
+def validation_plants(params: PlantParameters, options: Options) -> list[PlantParameters]:
+    """What selects the best round: the --config plant, and for a plant-aware critic family members drawn with
+    the validation seed (never trained on: rounds draw theirs from the run's seed)."""
+    if options.plants == 0:
+        return [params]
+    rng = np.random.default_rng([VALIDATION_SEED, 1])
+    return [params] + [family_member(rng, params) for _ in range(options.validation_plants - 1)]
+
+
+def run_round(index: int, critic: Critic | None, params: PlantParameters, options: Options, out: Path,
+              plant_inputs: tuple[str, ...] = ()) -> Path:
+    """Collect and label one round's data (cached: an existing file is reused, relabelled if the labeller
+    changed; a plant-aware round, whose states are kept on the critic's grid only, is collected again)."""
     path = out / "data" / f"round-{index:02d}.npz"
     if path.is_file():
         with np.load(path) as sample:
             data = dict(sample)
-        if str(data.get("labeller", "")) != labeller_key(options):
+        if str(data.get("labeller", "")) == labeller_key(options):
+            return path
+        if options.plants == 0:
             nx = params.nx
-            data["decision"], data["gap"] = label(data["observation"][:, :nx], data["observation"][:, nx:], params,
-                                                  options)
+            data["decision"], data["gap"] = label(data["observation"][:, :nx], data["observation"][:, nx:2 * nx],
+                                                  params, options)
             data["labeller"] = np.array(labeller_key(options))
             write_round(path, data)
-        return path
-    rng = np.random.default_rng([options.seed, index])
-    visited = collect(critic, params, options, rng)
-    decision, gap = label(visited["u"], visited["w"], params, options)
-    write_round(path, {"observation": np.concatenate([visited["u"], visited["w"]], axis=1), "decision": decision,
-                       "gap": gap, "value": visited["value"], "kind": visited["kind"],
-                       "labeller": np.array(labeller_key(options))})
+            return path
+        print(f"note: {path} was labelled with other labeller options: collecting the round again", file=sys.stderr)
+    parts: dict[str, list[np.ndarray]] = {}
+    for number, plant in enumerate(round_plants(index, params, options)):
+        rng = np.random.default_rng([options.seed, index] if options.plants == 0 else [options.seed, index, 2, number])
+        inputs = CriticInputs.of(plant, params, plant_inputs)
+        plant_options = in_steps_of(options, plant, params)
+        visited = collect(critic, plant, options, rng, inputs, cost_weight=plant.dt / params.dt)
+        decision, gap = label(visited["u"], visited["w"], plant, plant_options)
+        for key, value in (("observation", inputs.observation(visited["u"], visited["w"])),
+                           ("direction", inputs.direction(visited["w"], plant)), ("decision", decision),
+                           ("gap", gap), ("value", visited["value"]), ("kind", visited["kind"]),
+                           ("plant", np.full(len(gap), number))):
+            parts.setdefault(key, []).append(value)
+    data = {key: np.concatenate(value) for key, value in parts.items()}
+    write_round(path, data | {"labeller": np.array(labeller_key(options))})
     return path
 
 
-def load_rounds(out: Path, count: int) -> dict[str, torch.Tensor]:
-    """The first ``count`` rounds' data, stacked (DAgger aggregates)."""
+def load_rounds(out: Path, count: int, params: PlantParameters) -> dict[str, torch.Tensor]:
+    """The first ``count`` rounds' data, stacked (DAgger aggregates). Files from before the switching function's
+    direction was stored get it from their states (one plant: the critic's own nodes)."""
     parts: dict[str, list[np.ndarray]] = {}
     for index in range(count):
         with np.load(out / "data" / f"round-{index:02d}.npz") as sample:
             for key in ("observation", "decision", "gap", "value", "kind"):
                 parts.setdefault(key, []).append(sample[key])
+            direction = (sample["direction"] if "direction" in sample else
+                         coolant_gradient(sample["observation"][:, params.nx:2 * params.nx], params))
+            parts.setdefault("direction", []).append(direction)
     return {key: torch.from_numpy(np.concatenate(value)) for key, value in parts.items()}
 
 
 def fit(critic: Critic, data: dict[str, torch.Tensor], params: PlantParameters, options: Options,
         generator: torch.Generator) -> dict[str, float]:
-    """Value error on the rows with a value target + gap-weighted logistic loss on sign(-S) against the decision."""
+    """Value error on the rows with a value target + gap-weighted logistic loss on sign(-S) against the decision,
+    S = grad_W V . M B W with the direction stored per row (each row's own plant)."""
     nx = params.nx
     has_value = torch.isfinite(data["value"])
     value_rows = torch.nonzero(has_value).squeeze(-1)
@@ -287,7 +389,7 @@ def fit(critic: Critic, data: dict[str, torch.Tensor], params: PlantParameters, 
         observation = data["observation"][batch].clone().requires_grad_(True)
         value = critic(observation)
         (gradient,) = torch.autograd.grad(value.sum(), observation, create_graph=True)
-        switch = (gradient[:, nx:] * coolant_gradient(observation[:, nx:].detach(), params)).sum(dim=-1)
+        switch = (gradient[:, nx:2 * nx] * data["direction"][batch]).sum(dim=-1)
         sign_loss = (weight[batch] * torch.nn.functional.softplus(target[batch] * switch / temperature)).mean()
         value_loss = (critic(data["observation"][value_batch]) - data["value"][value_batch]).square().mean()
         loss = options.sign_weight * sign_loss + options.value_weight * value_loss / value_scale
@@ -299,8 +401,8 @@ def fit(critic: Critic, data: dict[str, torch.Tensor], params: PlantParameters, 
     observation = data["observation"].clone().requires_grad_(True)
     value = critic(observation)
     (gradient,) = torch.autograd.grad(value.sum(), observation)
-    value, observation = value.detach(), observation.detach()
-    switch = (gradient[:, nx:] * coolant_gradient(observation[:, nx:], params)).sum(dim=-1)
+    value = value.detach()
+    switch = (gradient[:, nx:2 * nx] * data["direction"]).sum(dim=-1)
     agree = ((switch < 0.0).double() == data["decision"]).double()
     return {"states": count, "value_nmse": float((value[has_value] - data["value"][has_value]).square().mean()
                                                  / value_scale),
@@ -308,29 +410,70 @@ def fit(critic: Critic, data: dict[str, torch.Tensor], params: PlantParameters, 
             "weighted_sign_agreement": float((agree * weight).sum() / weight.sum())}
 
 
-def score(critic: Critic, params: PlantParameters, coefficients: np.ndarray) -> tuple[float, np.ndarray]:
-    """Mean cumulative reward of the greedy law on ``coefficients`` and its sigma(t) (for the hot-IC check)."""
-    checkpoint = Checkpoint(algorithm="hjb-greedy", plant=params, critic=critic, actor=None, hidden=list(critic.hidden),
-                            steps=0, seed=0, action_std=0.0, reward_scale=REWARD_SCALE)
-    result = evaluate_policy(HJBGreedyPolicy(checkpoint), coefficients, params, keep_trajectories=True)
+def as_checkpoint(critic: Critic, params: PlantParameters, plant_inputs: tuple[str, ...] = ()) -> Checkpoint:
+    """The critic as a loaded hjb-greedy checkpoint (what the controllers run)."""
+    return Checkpoint(algorithm="hjb-greedy", plant=params, critic=critic, actor=None, hidden=list(critic.hidden),
+                      steps=0, seed=0, action_std=0.0, reward_scale=REWARD_SCALE, plant_inputs=plant_inputs)
+
+
+def score(critic: Critic, params: PlantParameters, coefficients: np.ndarray, plant: PlantParameters | None = None,
+          plant_inputs: tuple[str, ...] = ()) -> tuple[float, np.ndarray]:
+    """Mean cumulative reward of the greedy law on ``coefficients`` on ``plant`` (default: params, the critic's)
+    and its sigma(t) (for the hot-IC check)."""
+    plant = params if plant is None else plant
+    policy = HJBGreedyPolicy(as_checkpoint(critic, params, plant_inputs), plant=plant)
+    result = evaluate_policy(policy, coefficients, plant, keep_trajectories=True)
     return result.mean, result.sigma
 
 
-def save(path: Path, critic: Critic, params: PlantParameters, options: Options, report: dict) -> None:
+class Validation:
+    """Scores a critic on the validation plants: the --config plant's mean reward (one plant), or the mean over
+    plants of the reward relative to PI's on that plant (plant-aware; PI scored once here)."""
+
+    def __init__(self, params: PlantParameters, options: Options) -> None:
+        self.params, self.plants = params, validation_plants(params, options)
+        if options.plants == 0:
+            self.coefficients = [validation_coefficients(params)]
+            self.pi = None
+        else:
+            self.coefficients = [validation_coefficients(plant, options.validation_ics) for plant in self.plants]
+            self.pi = np.array([abs(evaluate_policy(PIPolicy(plant.dt), ics, plant).mean)
+                                for plant, ics in zip(self.plants, self.coefficients)])
+
+    def __call__(self, critic: Critic, plant_inputs: tuple[str, ...]) -> float:
+        """The greedy law on ``critic``."""
+        return self.score(lambda plant: HJBGreedyPolicy(as_checkpoint(critic, self.params, plant_inputs), plant=plant))
+
+    def score(self, policy_for: Callable[[PlantParameters], Policy]) -> float:
+        """Any controller, built per plant by ``policy_for``."""
+        means = np.array([evaluate_policy(policy_for(plant), ics, plant).mean
+                          for plant, ics in zip(self.plants, self.coefficients)])
+        return float(means[0] if self.pi is None else np.mean(means / self.pi))
+
+
+def save(path: Path, critic: Critic, params: PlantParameters, options: Options, report: dict,
+         plant_inputs: tuple[str, ...] = ()) -> None:
     """The critic alone in the one checkpoint format (algorithm hjb-greedy, no actor, no optimiser state)."""
     save_checkpoint(path, algorithm="hjb-greedy", plant=params, critic=critic, actor=None, steps=0, seed=options.seed,
-                    action_std=0.0, reward_scale=REWARD_SCALE, extra={"greedy_dagger": report})
+                    action_std=0.0, reward_scale=REWARD_SCALE, extra={"greedy_dagger": report},
+                    plant_inputs=plant_inputs)
 
 
 def note_changed_options(path: Path, options: Options, rounds_done: int) -> None:
     """Write ``options`` to ``path``; when a resumed run changes options (other than ``rounds``), say which
-    on stderr and keep the earlier sets in the file's "earlier" list with the round they applied up to."""
+    on stderr and keep the earlier sets in the file's "earlier" list with the round they applied up to.
+    A change of what the critic is (plants 0 or not, hidden) cannot resume: a ValueError."""
     current = json.loads(json.dumps(asdict(options)))      # as stored (tuples become lists)
     earlier: list[dict] = []
     if path.is_file() and rounds_done:
         stored = json.loads(path.read_text())
         earlier = stored.pop("earlier", [])
         changed = changed_options(stored, current, ignored=("rounds",))
+        shape = {"plants": bool, "hidden": list}
+        for name, kind in shape.items():
+            if name in stored and kind(stored[name]) != kind(current[name]):
+                raise ValueError(f"{path.parent} holds a critic trained with {name} {stored[name]}; --{name} "
+                                 f"{current[name]} needs another --out")
         if changed:
             print(f"note: resuming {path.parent} after round {rounds_done - 1} with changed options: "
                   f"{describe_changes(changed)}; the earlier set is kept in {path.name}", file=sys.stderr)
@@ -345,12 +488,13 @@ def train(out: Path, params: PlantParameters, options: Options, public: np.ndarr
     torch.set_num_threads(1)        # small batches: threads only contend
     torch.manual_seed(options.seed)
     out.mkdir(parents=True, exist_ok=True)
-    validation = validation_coefficients(params)
     report_path = out / "report.json"
     report = json.loads(report_path.read_text()) if report_path.is_file() else {"rounds": [], "seconds": 0.0}
     note_changed_options(out / "options.json", options, len(report["rounds"]))
-    centre, scale = default_normalisation(params)
-    critic = Critic(2 * params.nx, [64, 64], centre, scale)
+    plant_inputs = PLANT_INPUTS if options.plants else ()
+    validation = Validation(params, options)
+    centre, scale = default_normalisation(params, plant_inputs)
+    critic = Critic(2 * params.nx + len(plant_inputs), list(options.hidden), centre, scale)
     done = len(report["rounds"])
     if done:
         critic = load_checkpoint(out / f"round-{done - 1:02d}.pt").critic
@@ -359,21 +503,22 @@ def train(out: Path, params: PlantParameters, options: Options, public: np.ndarr
     for index in tqdm(range(done, options.rounds), desc="greedy-dagger", unit="round", file=sys.stderr,
                       initial=done, total=options.rounds):
         start = time.time()
-        run_round(index, critic if index > 0 else None, params, options, out)
+        run_round(index, critic if index > 0 else None, params, options, out, plant_inputs)
         data_seconds = time.time() - start
-        fitted = fit(critic, load_rounds(out, index + 1), params, options, generator)
-        mean, _ = score(critic, params, validation)
+        fitted = fit(critic, load_rounds(out, index + 1, params), params, options, generator)
+        mean = validation(critic, plant_inputs)
         entry = {"round": index, "validation": mean, **fitted, "data_seconds": data_seconds,
                  "seconds": time.time() - start}
         if public is not None:
-            entry["public"], sigma = score(critic, params, public)
+            entry["public"], sigma = score(critic, params, public, plant_inputs=plant_inputs)
             entry["public_hot_ic_sigma_first_100"] = float(sigma[1, :100].mean()) if len(public) > 1 else None
         report["rounds"].append(entry)
         report["seconds"] += entry["seconds"]
-        save(out / f"round-{index:02d}.pt", critic, params, options, entry)
+        save(out / f"round-{index:02d}.pt", critic, params, options, entry, plant_inputs)
         if mean > best:
             best = mean
-            save(out / "best.pt", critic, params, options, entry | {"training_seconds": report["seconds"]})
+            save(out / "best.pt", critic, params, options, entry | {"training_seconds": report["seconds"]},
+                 plant_inputs)
         report_path.write_text(json.dumps(report, indent=1))
         print(json.dumps(entry), file=sys.stderr, flush=True)
     return report
@@ -388,7 +533,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--public", type=Path, help="also score every round on this IC file (reporting only)")
     for entry in fields(Options):
         flag, text = f"--{entry.name.replace('_', '-')}", entry.metadata["help"]
-        if entry.name == "switches":
+        if entry.name in ("switches", "hidden"):
             parser.add_argument(flag, type=int, nargs="+", default=list(entry.default), help=text)
         elif entry.name in CHOICES:
             parser.add_argument(flag, choices=CHOICES[entry.name], default=entry.default, help=text)
@@ -397,7 +542,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--search-ics", type=Path, help="only score the labeller itself on this IC file and exit")
     args = parser.parse_args(argv)
     values = {entry.name: getattr(args, entry.name) for entry in fields(Options)}
-    values["switches"] = tuple(values["switches"])
+    values["switches"], values["hidden"] = tuple(values["switches"]), tuple(values["hidden"])
     options = Options(**values)
     try:
         options.validate()

@@ -1,0 +1,275 @@
+"""A plant-aware actor for HJBPPO by distillation: the HJB critic's greedy law, taught to the actor over the family.
+
+    python -m packcool_trainer.distill --critic runs/family-greedy/best.pt --out runs/family-hjbppo --rounds 8
+    python -m packcool_controller.evaluate --policy hjbppo --checkpoint runs/family-hjbppo/best.pt --ics FILE
+
+The shipped single-plant HJBPPO is PPO with the HJB critic held fixed and a regression of the actor's
+mean on the greedy actions that dominates its loss (scripts/reproduce.py, SHIPPED). Over a family of
+plants the trainer's PPO would need a vector env of many plants; this module takes the regression
+alone, as DAgger: each round (1) draws plants of the family (packcool_sim.plant.family_member) and runs
+whole episodes under the current actor (part of them with random flips, and round 0 under the greedy law
+itself), (2) labels every visited state with the greedy law of the plant-aware critic on that plant
+(sigma = 1 where grad_W V . B W < 0, greedy.switching_function) or, with ``--teacher search``, with
+greedy_dagger's model search on the plant itself (the first action of the best of its bang-bang
+schedules; the behaviour of round 0 is then PI), (3) fits the actor's mean to 2 sigma - 1
+on all rounds' states (mean squared error, Adam), (4) scores the actor on the validation plants (reward
+relative to PI's, as greedy_dagger) and keeps the best. The checkpoint is algorithm hjbppo with the
+critic it was taught by and the plant inputs of both networks. Rounds are cached under --out: a run
+resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from packcool_controller.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
+from packcool_controller.classical import PIPolicy
+from packcool_controller.greedy import greedy_sigma
+from packcool_controller.mlp_math import FlatMLP
+from packcool_controller.networks import Actor, default_normalisation
+from packcool_controller.policies import ActorPolicy
+from packcool_sim.plant import PlantParameters, Stepper, initial_state, sample_coefficients
+from packcool_trainer.config import option
+from packcool_trainer.greedy_dagger import CriticInputs, Validation, in_steps_of, label, round_plants, write_round
+
+
+TEACHERS = ("greedy", "search")
+
+
+@dataclass
+class Options:
+    """What a run does (written to out/options.json)."""
+
+    rounds: int = option(8, "DAgger rounds (each: collect, label, fit, score)")
+    plants: int = option(12, "plants of the family per round")
+    episodes: int = option(4, "episodes per plant and round")
+    flip_probability: float = option(0.1, "probability per step that the behaviour takes the other action")
+    stride: int = option(2, "keep every stride-th visited state")
+    fit_steps: int = option(3000, "Adam steps per round (warm-started from the previous round's actor)")
+    batch_size: int = option(512, "states per Adam step")
+    lr: float = option(1e-3, "Adam learning rate (cosine-annealed over each round)")
+    hidden: tuple[int, ...] = option((128, 128), "the actor's hidden layer widths")
+    validation_plants: int = option(8, "validation plants (the --config plant and family members)")
+    validation_ics: int = option(5, "validation ICs per validation plant")
+    seed: int = option(0, "seed of the plants, the ICs, the exploration and the fit")
+    teacher: str = option("greedy", "what labels the states: the critic's greedy law (greedy) or greedy_dagger's "
+                                    "model search on the plant itself (search)")
+    search_horizon: int = option(60, "teacher search: horizon in steps of the critic plant's dt")
+    search_switches: tuple[int, ...] = option((1, 3, 10, 30, 60), "teacher search: steps the first action is held")
+
+    def validate(self) -> None:
+        """A ValueError naming the first option no run can use."""
+        for name in ("rounds", "plants", "episodes", "stride", "fit_steps", "batch_size", "validation_plants",
+                     "validation_ics"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not (math.isfinite(self.lr) and self.lr > 0.0 and 0.0 <= self.flip_probability <= 1.0):
+            raise ValueError(f"lr must be > 0 and flip_probability in [0, 1], got {self.lr}, {self.flip_probability}")
+        if not self.hidden or min(self.hidden) < 1:
+            raise ValueError(f"hidden must be one or more widths >= 1, got {self.hidden}")
+        if self.teacher not in TEACHERS:
+            raise ValueError(f"teacher must be one of {TEACHERS}, got {self.teacher!r}")
+        self.search_options().validate()
+
+    def search_options(self):
+        """The labeller of greedy_dagger that teacher 'search' runs."""
+        from packcool_trainer.greedy_dagger import Options as DaggerOptions
+
+        return DaggerOptions(horizon=self.search_horizon, switches=self.search_switches)
+
+
+def greedy_options(options: Options):
+    """The family draw of greedy_dagger for this run's plants (its Options with plants and seed set)."""
+    from packcool_trainer.greedy_dagger import Options as DaggerOptions
+
+    return DaggerOptions(plants=options.plants, seed=options.seed, validation_plants=options.validation_plants,
+                         validation_ics=options.validation_ics)
+
+
+def collect(actor: Actor | None, critic: FlatMLP, teacher: Checkpoint, plant: PlantParameters, options: Options,
+            rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Episodes on ``plant`` under the actor (before there is one: the greedy law, or PI for teacher search),
+    with random flips: every stride-th state in the networks' input units and the teacher's decision there."""
+    inputs = CriticInputs.of(plant, teacher.plant, teacher.plant_inputs)
+    stepper = Stepper(plant)
+    u, w = initial_state(sample_coefficients(rng, plant, options.episodes), plant)
+    kept, labels, kept_u, kept_w = [], [], [], []
+    pi = PIPolicy(plant.dt)
+    pi.reset(len(u))
+    for step in range(plant.episode_steps):
+        if options.teacher == "greedy":
+            observation = torch.from_numpy(np.concatenate([u, w], axis=1))
+            greedy = greedy_sigma(critic, observation, plant, inputs.matrix, inputs.features).numpy()
+        pi_sigma = pi(u, w)
+        if actor is None:
+            sigma = greedy if options.teacher == "greedy" else pi_sigma
+        else:
+            with torch.no_grad():
+                mean = actor(torch.from_numpy(inputs.observation(u, w))).squeeze(-1).numpy()
+            sigma = np.clip((mean + 1.0) / 2.0, 0.0, 1.0)
+        flip = rng.random(len(u)) < options.flip_probability
+        sigma = np.where(flip, 1.0 - np.round(sigma), sigma)
+        if step % options.stride == 0:
+            kept.append(inputs.observation(u, w))
+            if options.teacher == "greedy":
+                labels.append(greedy)
+            else:
+                kept_u.append(u)
+                kept_w.append(w)
+        u, w, _ = stepper.step(u, w, sigma)
+    if options.teacher == "search":              # one batched search over every kept state
+        search = in_steps_of(options.search_options(), plant, teacher.plant)
+        labels = [label(np.concatenate(kept_u), np.concatenate(kept_w), plant, search)[0]]
+    return {"observation": np.concatenate(kept), "label": np.concatenate(labels)}
+
+
+def run_round(index: int, actor: Actor | None, teacher: Checkpoint, params: PlantParameters, options: Options,
+              out: Path) -> Path:
+    """Collect and label one round's states (cached)."""
+    path = out / "data" / f"round-{index:02d}.npz"
+    if path.is_file():
+        return path
+    critic = FlatMLP(teacher.critic)
+    parts: dict[str, list[np.ndarray]] = {}
+    for number, plant in enumerate(round_plants(index, params, greedy_options(options))):
+        rng = np.random.default_rng([options.seed, index, 3, number])
+        for key, value in collect(actor if index > 0 else None, critic, teacher, plant, options, rng).items():
+            parts.setdefault(key, []).append(value)
+    write_round(path, {key: np.concatenate(value) for key, value in parts.items()})
+    return path
+
+
+def load_rounds(out: Path, count: int) -> dict[str, torch.Tensor]:
+    """The first ``count`` rounds' states and labels, stacked (DAgger aggregates)."""
+    parts: dict[str, list[np.ndarray]] = {}
+    for index in range(count):
+        with np.load(out / "data" / f"round-{index:02d}.npz") as sample:
+            for key in ("observation", "label"):
+                parts.setdefault(key, []).append(sample[key])
+    return {key: torch.from_numpy(np.concatenate(value)) for key, value in parts.items()}
+
+
+def fit(actor: Actor, data: dict[str, torch.Tensor], options: Options, generator: torch.Generator) -> dict[str, float]:
+    """The actor's mean regressed on 2 sigma_greedy - 1 (the greedy actions in the actor's units)."""
+    target = 2.0 * data["label"] - 1.0
+    optimizer = torch.optim.Adam(actor.parameters(), lr=options.lr)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, options.fit_steps)
+    count = len(target)
+    actor.train()
+    for _ in range(options.fit_steps):
+        batch = torch.randint(count, (options.batch_size,), generator=generator)
+        loss = (actor(data["observation"][batch]).squeeze(-1) - target[batch]).square().mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        schedule.step()
+    actor.eval()
+    with torch.no_grad():
+        mean = actor(data["observation"]).squeeze(-1)
+    return {"states": count, "mse": float((mean - target).square().mean()),
+            "agreement": float(((mean > 0.0).double() == data["label"]).double().mean())}
+
+
+def save(path: Path, actor: Actor, teacher: Checkpoint, options: Options, report: dict) -> None:
+    """Actor and the critic it was taught by, in the one checkpoint format (algorithm hjbppo)."""
+    save_checkpoint(path, algorithm="hjbppo", plant=teacher.plant, critic=teacher.critic, actor=actor, steps=0,
+                    seed=options.seed, action_std=0.0, reward_scale=teacher.reward_scale,
+                    extra={"distill": report}, plant_inputs=teacher.plant_inputs)
+
+
+def policy_of(actor: Actor, teacher: Checkpoint) -> Callable[[PlantParameters], ActorPolicy]:
+    """The actor as the controller of a plant (what validation scores)."""
+    checkpoint = Checkpoint(algorithm="hjbppo", plant=teacher.plant, critic=teacher.critic, actor=actor,
+                            hidden=list(actor.hidden), steps=0, seed=0, action_std=0.0,
+                            reward_scale=teacher.reward_scale, plant_inputs=teacher.plant_inputs)
+    return lambda plant: ActorPolicy(checkpoint, "hjbppo", plant.x, plant)
+
+
+def train(out: Path, teacher: Checkpoint, options: Options) -> dict:
+    """All rounds; returns the report (also out/report.json). Resumes from out/round-NN.pt."""
+    from tqdm import tqdm
+
+    torch.set_num_threads(1)
+    torch.manual_seed(options.seed)
+    out.mkdir(parents=True, exist_ok=True)
+    params = teacher.plant
+    report_path = out / "report.json"
+    report = json.loads(report_path.read_text()) if report_path.is_file() else {"rounds": [], "seconds": 0.0}
+    (out / "options.json").write_text(json.dumps(asdict(options)))
+    validation = Validation(params, greedy_options(options))
+    centre, scale = default_normalisation(params, teacher.plant_inputs)
+    actor = Actor(2 * params.nx + len(teacher.plant_inputs), list(options.hidden), centre, scale)
+    done = len(report["rounds"])
+    if done:
+        actor = load_checkpoint(out / f"round-{done - 1:02d}.pt").actor
+    generator = torch.Generator().manual_seed(options.seed)
+    best = max((entry["validation"] for entry in report["rounds"]), default=-np.inf)
+    for index in tqdm(range(done, options.rounds), desc="distill", unit="round", file=sys.stderr, initial=done,
+                      total=options.rounds):
+        start = time.time()
+        run_round(index, actor, teacher, params, options, out)
+        data_seconds = time.time() - start
+        fitted = fit(actor, load_rounds(out, index + 1), options, generator)
+        mean = validation.score(policy_of(actor, teacher))
+        entry = {"round": index, "validation": mean, **fitted, "data_seconds": data_seconds,
+                 "seconds": time.time() - start}
+        report["rounds"].append(entry)
+        report["seconds"] += entry["seconds"]
+        save(out / f"round-{index:02d}.pt", actor, teacher, options, entry)
+        if mean > best:
+            best = mean
+            save(out / "best.pt", actor, teacher, options, entry | {"training_seconds": report["seconds"]})
+        report_path.write_text(json.dumps(report, indent=1))
+        print(json.dumps(entry), file=sys.stderr, flush=True)
+    return report
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m packcool_trainer.distill", description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--critic", type=Path, required=True,
+                        help="the plant-aware hjb-greedy checkpoint whose greedy law is taught (greedy_dagger --plants)")
+    parser.add_argument("--out", type=Path, default=Path("runs") / "distill",
+                        help="output folder: data/round-NN.npz, round-NN.pt, best.pt, report.json (resumable)")
+    for entry in fields(Options):
+        flag, text = f"--{entry.name.replace('_', '-')}", entry.metadata["help"]
+        if entry.name in ("hidden", "search_switches"):
+            parser.add_argument(flag, type=int, nargs="+", default=list(entry.default), help=text)
+        elif entry.name == "teacher":
+            parser.add_argument(flag, choices=TEACHERS, default=entry.default, help=text)
+        else:
+            parser.add_argument(flag, type=type(entry.default), default=entry.default, help=text)
+    args = parser.parse_args(argv)
+    values = {entry.name: getattr(args, entry.name) for entry in fields(Options)}
+    values["hidden"], values["search_switches"] = tuple(values["hidden"]), tuple(values["search_switches"])
+    options = Options(**values)
+    try:
+        options.validate()
+        teacher = load_checkpoint(args.critic)
+        if not teacher.plant_inputs:
+            raise ValueError(f"{args.critic}: the critic reads no plant parameters; train a plant-aware one with "
+                             "python -m packcool_trainer.greedy_dagger --plants N")
+        report = train(args.out, teacher, options)
+        print(json.dumps({"best_validation": max(entry["validation"] for entry in report["rounds"]),
+                          "seconds": report["seconds"]}))
+    except (ValueError, CheckpointError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    except OSError as error:
+        print(f"error: {error.filename or args.out}: {error.strerror or error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,231 @@
+"""Plant-aware controllers: the plant family, networks that read the plant's parameters, their checkpoint,
+the greedy law and the controller node feeding them what the plant reports."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from packcool_controller.checkpoint import CheckpointError, load_checkpoint, load_for_policy, save_checkpoint
+from packcool_controller.greedy import switching_function
+from packcool_controller.mlp_math import FlatMLP
+from packcool_controller.networks import PLANT_INPUTS, Critic, default_normalisation, plant_features
+from packcool_controller.policies import POLICY_ALGORITHMS, make_policy
+from packcool_sim.plant import (
+    FAMILY_DT,
+    FAMILY_EPISODE_SECONDS,
+    FAMILY_NODES,
+    LINEAR_BASE_LOAD,
+    PlantParameters,
+    Stepper,
+    coolant_direction,
+    family_member,
+    initial_state,
+)
+
+DEFAULT = PlantParameters()
+
+
+def test_family_members_lie_in_the_stated_ranges_and_the_stepper_takes_them():
+    rng = np.random.default_rng(7)
+    members = [family_member(rng) for _ in range(200)]
+    for member in members:
+        for name in ("diffusion", "resistance", "inlet_temperature", "heat_rate", "heat_capacity", "coolant_speed"):
+            ratio = getattr(member, name) / getattr(DEFAULT, name)
+            assert 0.5 <= ratio <= 1.5, (name, ratio)
+        load = LINEAR_BASE_LOAD if member.heat_generation == "linear" else 0.0      # h(0) about exp(0) for both
+        assert -0.5 <= member.heat_offset - load <= 0.5
+        assert FAMILY_NODES[0] <= member.nx <= FAMILY_NODES[1] and FAMILY_DT[0] <= member.dt <= FAMILY_DT[1]
+        assert member.courant_number <= 1.0
+        assert member.episode_steps * member.dt == pytest.approx(FAMILY_EPISODE_SECONDS, rel=0.06)
+        Stepper(member)
+    assert {member.heat_generation for member in members} == {"exp", "linear"}
+    assert min(m.nx for m in members) < 30 and max(m.nx for m in members) > 150     # the ends of the range are drawn
+    again = np.random.default_rng(7)
+    assert family_member(again) == members[0]
+
+
+def plant_aware_critic(seed: int = 0, hidden: tuple[int, ...] = (16, 16)) -> Critic:
+    torch.manual_seed(seed)
+    centre, scale = default_normalisation(DEFAULT, PLANT_INPUTS)
+    return Critic(2 * DEFAULT.nx + len(PLANT_INPUTS), list(hidden), centre, scale)
+
+
+def test_a_plant_aware_checkpoint_round_trips_and_a_bad_one_is_refused(tmp_path):
+    critic = plant_aware_critic()
+    path = save_checkpoint(tmp_path / "aware.pt", algorithm="hjb-greedy", plant=DEFAULT, critic=critic, actor=None,
+                           steps=0, seed=0, action_std=0.0, reward_scale=0.01, plant_inputs=PLANT_INPUTS)
+    loaded = load_checkpoint(path)
+    assert loaded.plant_inputs == PLANT_INPUTS
+    inputs = torch.randn(5, critic.obs_dim, dtype=torch.float64)
+    assert torch.equal(loaded.critic(inputs), critic(inputs))
+    payload = torch.load(path, weights_only=True)
+    payload["plant_inputs"] = list(PLANT_INPUTS[:-1])           # one input fewer than the network reads
+    torch.save(payload, tmp_path / "short.pt")
+    with pytest.raises(CheckpointError, match="plus 8 plant inputs"):
+        load_checkpoint(tmp_path / "short.pt")
+    payload["plant_inputs"] = list(PLANT_INPUTS[:-1]) + ["pump_efficiency"]
+    torch.save(payload, tmp_path / "unknown.pt")
+    with pytest.raises(CheckpointError, match="need distinct plant parameter names"):
+        load_checkpoint(tmp_path / "unknown.pt")
+
+
+@pytest.mark.parametrize("policy", sorted(POLICY_ALGORITHMS))
+def test_checkpoints_of_todays_format_still_load_and_run_without_plant_inputs(policy):
+    """The shipped files carry no plant_inputs key: they load as networks of the state alone and run."""
+    checkpoint = load_for_policy(None, policy)
+    assert checkpoint.plant_inputs == ()
+    assert checkpoint.critic.obs_dim == 2 * checkpoint.plant.nx
+    u, w = initial_state(np.random.default_rng(0).uniform(-2, 2, (3, 10)), DEFAULT)
+    sigma = make_policy(policy, DEFAULT, checkpoint)(u, w)
+    assert sigma.shape == (3,) and np.all((sigma >= 0.0) & (sigma <= 1.0))
+
+
+def test_the_switching_function_with_plant_inputs_is_the_critics_derivative_along_the_coolant_direction():
+    """grad_W V . M B W by autograd on the critic of (M u, M w, features), against the closed-form pass."""
+    critic = plant_aware_critic(1)
+    plant = family_member(np.random.default_rng(3))
+    from packcool_controller.policies import grid_map
+
+    matrix = grid_map(plant.x, DEFAULT.x)
+    features = plant_features(plant, PLANT_INPUTS)
+    u, w = initial_state(np.random.default_rng(1).uniform(-2, 2, (4, 10)), plant)
+    w = w + np.random.default_rng(2).normal(0.0, 0.5, w.shape)
+    observation = torch.from_numpy(np.concatenate([u, w], axis=1))
+    _, switch = switching_function(FlatMLP(critic), observation, plant, matrix, features=features)
+    grid_u, grid_w = observation[:, :plant.nx] @ matrix.T, observation[:, plant.nx:] @ matrix.T
+    inputs = torch.cat([grid_u, grid_w, features.expand(4, -1)], dim=1).requires_grad_(True)
+    (gradient,) = torch.autograd.grad(critic(inputs).sum(), inputs)
+    direction = coolant_direction(observation[:, plant.nx:], plant)
+    expected = (gradient[:, DEFAULT.nx:2 * DEFAULT.nx] * (direction[:, plant.nx:] @ matrix.T)).sum(dim=1)
+    assert torch.allclose(switch, expected, rtol=1e-10, atol=1e-12)
+
+
+def sign_critic(tmp_path: Path) -> Path:
+    """A plant-aware critic built so that its switching function's sign is the sign of the resistance input:
+    V = tanh(a s + b r) - tanh(a s - b r) with s the mean coolant input and r the resistance input, so
+    dV/ds = a (tanh'(a s + b r) - tanh'(a s - b r)) changes sign with r wherever s != 0."""
+    centre, scale = default_normalisation(DEFAULT, PLANT_INPUTS)
+    critic = Critic(2 * DEFAULT.nx + len(PLANT_INPUTS), [2], centre, scale)
+    resistance = 2 * DEFAULT.nx + PLANT_INPUTS.index("resistance")
+    with torch.no_grad():
+        first, last = critic.body[0], critic.body[2]
+        first.weight.zero_()
+        first.bias.zero_()
+        first.weight[:, DEFAULT.nx:2 * DEFAULT.nx] = 1.0 / DEFAULT.nx
+        first.weight[0, resistance], first.weight[1, resistance] = 1.0, -1.0
+        last.weight[:] = torch.tensor([[1.0, -1.0]], dtype=torch.float64)
+        last.bias.zero_()
+    return save_checkpoint(tmp_path / "sign.pt", algorithm="hjb-greedy", plant=DEFAULT, critic=critic, actor=None,
+                           steps=0, seed=0, action_std=0.0, reward_scale=0.01, plant_inputs=PLANT_INPUTS)
+
+
+def test_a_plant_aware_greedy_law_decides_by_the_plants_parameters(tmp_path):
+    """The same state, two plants that differ only in R (which B W does not contain): opposite decisions."""
+    path = sign_critic(tmp_path)
+    u = np.zeros((1, DEFAULT.nx))
+    w = np.linspace(-5.0, 3.0, DEFAULT.nx)[None]                # warm coolant downstream: B W > 0
+    low, high = DEFAULT.replace(resistance=1.5), DEFAULT.replace(resistance=2.5)
+    decisions = [make_policy("hjb-greedy", plant, path)(u, w)[0] for plant in (low, high)]
+    assert sorted(decisions) == [0.0, 1.0]
+
+
+@pytest.mark.slow
+def test_the_plant_aware_dagger_trains_over_plants_and_refuses_to_resume_as_one_plant(tmp_path):
+    """One tiny round over two family plants: the data hold both, best.pt is plant-aware and runs on a
+    family plant; resuming the folder as a one-plant run is refused in one line."""
+    import subprocess
+
+    command = [sys.executable, "-m", "packcool_trainer.greedy_dagger", "--out", str(tmp_path), "--rounds", "1",
+               "--plants", "2", "--episodes", "1", "--search-episodes", "1", "--fit-steps", "3", "--value-steps", "5",
+               "--hidden", "8", "8", "--validation-plants", "2", "--validation-ics", "1"]
+    subprocess.run(command, capture_output=True, text=True, check=True)
+    with np.load(tmp_path / "data" / "round-00.npz") as data:
+        assert set(np.unique(data["plant"]).tolist()) == {0, 1}
+        assert data["observation"].shape[1] == 2 * DEFAULT.nx + len(PLANT_INPUTS)
+        assert data["direction"].shape == (len(data["gap"]), DEFAULT.nx)
+    checkpoint = load_for_policy(tmp_path / "best.pt", "hjb-greedy")
+    assert checkpoint.plant_inputs == PLANT_INPUTS and checkpoint.hidden == [8, 8]
+    plant = family_member(np.random.default_rng(11))
+    u, w = initial_state(np.ones((2, 10)), plant)
+    assert make_policy("hjb-greedy", plant, checkpoint, grid=plant.x)(u, w).shape == (2,)
+    again = command[:command.index("--plants")] + command[command.index("--plants") + 2:]
+    again[again.index("--rounds") + 1] = "2"
+    refused = subprocess.run(again, capture_output=True, text=True)
+    assert refused.returncode == 2 and refused.stderr.strip().splitlines()[-1].startswith("error:")
+    assert "plants 2" in refused.stderr
+
+
+def test_the_controller_node_feeds_a_plant_aware_policy_what_the_plant_reports(ros_node, processes, tmp_path):
+    """Over DDS: a plant that reports R = 2.5 gets the decision of the policy built for R = 2.5, then one that
+    reports nothing is warned about once and gets the decision for the plant.* values (R = 2)."""
+    from packcool_msgs.msg import CoolingCommand, PackState
+    from ros_util import spin_until
+
+    from packcool_ros.ros_common import COMMAND_QOS, STATE_QOS
+
+    path = sign_critic(tmp_path)
+    namespace = "/plant_aware"
+    commands: list[CoolingCommand] = []
+    listener = ros_node.create_subscription(CoolingCommand, f"{namespace}/cooling_command", commands.append,
+                                            COMMAND_QOS)
+    publisher = ros_node.create_publisher(PackState, f"{namespace}/state", STATE_QOS)
+    processes.start("controller", [sys.executable, "-m", "packcool_controller.controller_node", "--ros-args", "-r",
+                                   f"__ns:={namespace}", "-p", "policy:=hjb-greedy", "-p", f"checkpoint:={path}"])
+    assert spin_until(ros_node, lambda: publisher.get_subscription_count() > 0 and listener.get_publisher_count() > 0,
+                      90), processes.log("controller")
+    w = np.linspace(-5.0, 3.0, DEFAULT.nx).tolist()
+    names, values = list(DEFAULT.report()[0]), list(DEFAULT.replace(resistance=2.5).report()[1])
+
+    def send(episode: int, step: int, **report) -> None:
+        publisher.publish(PackState(episode=episode, step=step, dt=0.01, dx=0.01, u=[0.0] * 101, w=w,
+                                    plant="aware", **report))
+
+    deadline = time.monotonic() + 60
+    while not commands and time.monotonic() < deadline:       # until the controller's reader has matched ours
+        send(0, 0, parameter_names=names, parameter_values=values)
+        spin_until(ros_node, lambda: bool(commands), 0.5)
+    assert commands, processes.log("controller")
+    send(1, 0)                                               # a new episode of a plant that reports nothing
+    assert spin_until(ros_node, lambda: any(c.episode == 1 for c in commands), 20), processes.log("controller")
+    reported = make_policy("hjb-greedy", DEFAULT.replace(resistance=2.5), path)(np.zeros((1, 101)), np.array([w]))
+    configured = make_policy("hjb-greedy", DEFAULT, path)(np.zeros((1, 101)), np.array([w]))
+    assert reported[0] != configured[0]
+    assert commands[0].sigma == reported[0]
+    assert next(c for c in commands if c.episode == 1).sigma == configured[0]
+    log = processes.log("controller")
+    assert sum("does not report" in line and "plant-aware hjb-greedy reads" in line for line in log.splitlines()) == 1
+    assert "Traceback" not in log
+
+
+def test_the_labeller_of_another_dt_searches_the_same_times():
+    """Horizon and holds are times (steps of the critic plant's dt); the discount is per that dt."""
+    from packcool_trainer.greedy_dagger import Options, in_steps_of
+
+    options = Options()
+    assert in_steps_of(options, DEFAULT, DEFAULT) is options
+    finer = in_steps_of(options, DEFAULT.replace(dt=0.005), DEFAULT)
+    assert finer.horizon == 2 * options.horizon and finer.switches == tuple(2 * s for s in options.switches)
+    assert finer.label_gamma ** 2 == pytest.approx(options.label_gamma)
+    coarser = in_steps_of(options, DEFAULT.replace(dt=0.05, nx=21), DEFAULT)
+    assert coarser.horizon == 6 and coarser.switches == (1, 2, 6) and max(coarser.switches) <= coarser.horizon
+
+
+def test_family_members_cost_pi_the_same_order_as_the_default_plant():
+    """No member is a plant of another regime (the linear kind without its base load cost PI 10-100 times
+    the default's: a pack held far below the set point), so one value scale and one PI bar serve them all."""
+    from packcool_controller.classical import PIPolicy
+    from packcool_controller.evaluate import evaluate_policy
+
+    coefficients = np.random.default_rng(5).uniform(-2.0, 2.0, (2, 10))
+    default = evaluate_policy(PIPolicy(DEFAULT.dt), coefficients, DEFAULT).mean
+    rng = np.random.default_rng(8)
+    for _ in range(8):
+        member = family_member(rng).replace(nx=41, dt=0.015, episode_steps=667)     # coarse: the test's cost
+        cost = evaluate_policy(PIPolicy(member.dt), coefficients, member).mean * member.dt / DEFAULT.dt
+        assert cost / default < 8.0, member
