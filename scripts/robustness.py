@@ -113,21 +113,22 @@ def main() -> None:
                 row[name]["gap"] = float(np.mean((optimum - ours) / np.abs(optimum)))
         if "pi" in row:
             for name in policies:
-                row[name]["vs_pi"] = float(row[name]["mean"] / row["pi"]["mean"] - 1.0)
+                row[name]["vs_pi"] = float((row[name]["mean"] - row["pi"]["mean"]) / abs(row["pi"]["mean"]))
         report[plant_name] = row
         cells = "  ".join(f"{name} {row[name]['mean']:8.1f}" for name in policies)
         print(f"{plant_name:16s} {cells}" + (f"  optimum {row['optimum']['mean']:8.1f}" if "optimum" in row else ""),
               flush=True)
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=1))       # as it goes: a long run keeps what it scored
-    print("\nmean reward (change against PI, gap to the optimum), bounded episodes of n\n")
+    print("\nmean reward (higher is better; against PI; gap to the optimum), bounded episodes of n\n")
     header = "| plant | " + " | ".join(policies) + " | optimum |"
     print(header + "\n|" + "---|" * (len(policies) + 2))
     for plant_name, row in report.items():
         cells = []
         for name in policies:
             entry = row[name]
-            notes = [f"{100 * entry['vs_pi']:+.1f}% vs PI"] if name != "pi" and "vs_pi" in entry else []
+            better = "better" if entry.get("vs_pi", 0.0) >= 0.0 else "worse"
+            notes = [f"{100 * abs(entry['vs_pi']):.1f}% {better} than PI"] if name != "pi" and "vs_pi" in entry else []
             notes += [f"gap {100 * entry['gap']:.1f}%"] if "gap" in entry else []
             cells.append(f"{entry['mean']:.0f}" + (f" ({', '.join(notes)})" if notes else "")
                          + ("" if entry["bounded"] == entry["n"] else f" {entry['bounded']}/{entry['n']} bounded"))
