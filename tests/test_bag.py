@@ -166,19 +166,19 @@ def test_plot_and_compare(tmp_path):
 
 
 @pytest.mark.parametrize("suffix", [".parquet", ".csv"])
-def test_export_read_back_with_pandas_agrees_with_summary(tmp_path, suffix):
+def test_export_read_back_with_pandas_agrees_with_summary(tmp_path, capsys, suffix):
     """One row per step with the applied command, stamps and node positions; the episode table is the summary's."""
     import pandas as pd
 
     totals = write_bag(tmp_path / "bag", episodes=2, steps=40, commands=True)
     out = tmp_path / f"run{suffix}"
-    result = subprocess.run([sys.executable, "-m", "packcool_bag", "export", str(tmp_path / "bag"), str(out)],
-                            capture_output=True, text=True, timeout=120)
-    assert result.returncode == 0 and "82 step rows" in result.stdout, result.stderr
+    assert main(["export", str(tmp_path / "bag"), str(out)]) == 0      # the CLI in this process
+    printed = capsys.readouterr()
+    assert "82 step rows" in printed.out, printed.err
     read = pd.read_parquet if suffix == ".parquet" else pd.read_csv
     steps, episodes = read(out), read(tmp_path / f"run.episodes{suffix}")
-    summary = json.loads(subprocess.run([sys.executable, "-m", "packcool_bag", "summary", "--json", str(tmp_path / "bag")],
-                                        capture_output=True, text=True, timeout=120, check=True).stdout)
+    assert main(["summary", "--json", str(tmp_path / "bag")]) == 0
+    summary = json.loads(capsys.readouterr().out)
     assert len(steps) == 2 * 41 and list(episodes["episode"]) == [row["episode"] for row in summary]
     for row, (_, exported) in zip(summary, episodes.iterrows()):
         for name in ("steps", "cumulative_reward", "recomputed_reward", "u_min", "u_max", "sigma_mean",

@@ -67,7 +67,6 @@ def test_corrupt_truncated_and_mismatched_files_give_one_line_errors(tmp_path):
     assert len(result.stderr.strip().splitlines()) == 1 and "corrupt or truncated" in result.stderr
 
 
-@pytest.mark.slow
 def test_shipped_checkpoints_are_trained_1m_steps_and_hjbppo_beats_pi_by_3_percent(data_dir):
     """The quality bars on the shipped files: >= 1M training steps each; HJBPPO's actor costs
     at least 3% less than PI on ics_public (so it beats bang-bang too). Scored here."""

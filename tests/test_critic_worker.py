@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import signal
+from typing import Any, NamedTuple
 
 import pytest
 import torch
@@ -15,23 +17,38 @@ from packcool_trainer.train import Trainer
 
 pytestmark = pytest.mark.skipif(usable_cpus() < 2, reason="the critic process needs two CPUs")
 
-pytestmark = pytest.mark.slow
+
+class Run(NamedTuple):
+    trainer: Trainer
+    stats: list[dict[str, float]]
+    process: Any                  # the critic process (None without one)
+    alive: bool                   # whether it was running after the last iteration, before trainer.close()
 
 
-def run(config: TrainConfig, iterations: int) -> tuple[Trainer, list[dict[str, float]]]:
+def run(config: TrainConfig, iterations: int) -> Run:
     trainer = Trainer(config, PlantParameters(episode_steps=40))
+    process, alive = None, False
     try:
         stats = [trainer.iterate()[0] for _ in range(iterations)]
+        if trainer.algorithm._worker is not None:
+            process = trainer.algorithm._worker._process
+            alive = process.is_alive()
     finally:
         trainer.close()
-    return trainer, stats
+    return Run(trainer, stats, process, alive)
 
 
-@pytest.mark.parametrize("algorithm, extra", [("hjbppo", {}), ("ppo", {}), ("hjbppo", {"critic_lr": 0.0})])
+@functools.cache
+def serial_and_parallel(algorithm: str, extra: tuple[tuple[str, float], ...]) -> tuple[Run, Run]:
+    """Three iterations of one configuration in one process and with the critic process, once per test session
+    (the hjbppo pair serves two tests: a critic process costs a torch import)."""
+    config = dict(algorithm=algorithm, seed=4, horizon=256, n_envs=4, minibatch_size=32, epochs=3, **dict(extra))
+    return run(TrainConfig(critic_process=False, **config), 3), run(TrainConfig(critic_process=True, **config), 3)
+
+
+@pytest.mark.parametrize("algorithm, extra", [("hjbppo", ()), ("ppo", ()), ("hjbppo", (("critic_lr", 0.0),))])
 def test_the_critic_process_gives_the_networks_of_one_process_bit_for_bit(algorithm, extra):
-    config = dict(algorithm=algorithm, seed=4, horizon=256, n_envs=4, minibatch_size=32, epochs=3, **extra)
-    serial, serial_stats = run(TrainConfig(critic_process=False, **config), 3)
-    parallel, parallel_stats = run(TrainConfig(critic_process=True, **config), 3)
+    (serial, serial_stats, *_), (parallel, parallel_stats, *_) = serial_and_parallel(algorithm, extra)
     assert serial.algorithm._worker is None
     for mine, theirs in zip(serial.algorithm.networks(), parallel.algorithm.networks()):
         assert torch.equal(mine.flat, theirs.flat)
@@ -45,12 +62,10 @@ def test_the_critic_process_gives_the_networks_of_one_process_bit_for_bit(algori
 
 
 def test_the_critic_process_runs_during_training_and_stops_with_the_trainer():
-    trainer = Trainer(TrainConfig(algorithm="hjbppo", horizon=256, n_envs=4), PlantParameters(episode_steps=40))
-    trainer.iterate()
-    process = trainer.algorithm._worker._process
-    assert process.is_alive() and process.pid != os.getpid()
-    trainer.close()
-    assert not process.is_alive()
+    serial, parallel = serial_and_parallel("hjbppo", ())
+    assert serial.process is None
+    assert parallel.process is not None and parallel.alive and parallel.process.pid != os.getpid()
+    assert not parallel.process.is_alive()                  # trainer.close() stopped it
 
 
 def test_a_critic_process_that_dies_is_a_clear_error_not_a_hang():

@@ -3,22 +3,19 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from packcool_controller.classical import PIPolicy
+from packcool_controller.evaluate import main as evaluate_main
 
 
-@pytest.mark.slow
-def test_evaluation_cli_anchors(data_dir):
+def test_evaluation_cli_anchors(data_dir, capsys):
+    """The CLI (main(argv), in this process) reproduces the measured anchors of PI and sigma = 0.18."""
     for policy, extra, mean, std in (("pi", [], -823.0, 273.0), ("constant", ["--sigma", "0.18"], -1749.0, 401.0)):
-        result = subprocess.run([sys.executable, "-m", "packcool_controller.evaluate", "--policy", policy, *extra,
-                                 "--ics", str(data_dir / "ics_public.npz"), "--json"],
-                                capture_output=True, text=True, check=True)
-        report = json.loads(result.stdout.strip().splitlines()[-1])
+        assert evaluate_main(["--policy", policy, *extra, "--ics", str(data_dir / "ics_public.npz"), "--json"]) == 0
+        report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
         assert report["policy"] == policy and len(report["per_ic"]) == 20
         assert report["mean"] == pytest.approx(mean, rel=0.01) and report["std"] == pytest.approx(std, rel=0.01)
 

@@ -407,18 +407,31 @@ def test_a_node_refuses_bad_parameters_with_one_line(tmp_path, parameters):
 
 
 # ---------------------------------------------------------------------------------------------- --help
+NODE_MODULES = {"packcool-sim": "packcool_sim.sim_node", "packcool-controller": "packcool_controller.controller_node",
+                "packcool-trainer": "packcool_trainer.trainer_node", "packcool-recorder": "packcool_bag.recorder_node"}
+
+
+def help_invocations(command: str) -> list[list[str]]:
+    return [[str(Path(sys.executable).with_name(command)), "--help"], [sys.executable, "-m", NODE_MODULES[command], "-h"]]
+
+
+@pytest.fixture(scope="module")
+def node_help(help_output):
+    """help_output with all eight node help launches started (two at a time) at the first help test."""
+    help_output.prefetch(invocation for node in NODE_MODULES for invocation in help_invocations(node))
+    yield help_output
+    help_output.drain()
+
+
 @pytest.mark.parametrize("command,parameter", [("packcool-sim", "fail_safe_sigma"), ("packcool-controller", "policy"),
                                                ("packcool-trainer", "algorithm"), ("packcool-recorder", "bag_path")])
-def test_every_node_command_prints_help_and_starts_nothing(tmp_path, command, parameter):
-    executable = Path(sys.executable).with_name(command)
-    for invocation in ([str(executable), "--help"],
-                       [sys.executable, "-m", {"packcool-sim": "packcool_sim.sim_node",
-                                               "packcool-controller": "packcool_controller.controller_node",
-                                               "packcool-trainer": "packcool_trainer.trainer_node",
-                                               "packcool-recorder": "packcool_bag.recorder_node"}[command], "-h"]):
-        result = subprocess.run(invocation, capture_output=True, text=True, timeout=60, cwd=tmp_path)
+def test_every_node_command_prints_help_and_starts_nothing(node_help, command, parameter):
+    """Both ways in (the console command's --help, python -m's -h), each a process in an empty folder of its own
+    (the --help launches are shared with tests/test_help.py)."""
+    for invocation in help_invocations(command):
+        result, folder = node_help(*invocation)
         assert result.returncode == 0 and result.stderr == "", result.stderr
         assert result.stdout.startswith(("Simulator", "Controller", "Trainer", "Recorder"))
         assert "Parameters" in result.stdout and f"  {parameter} = " in result.stdout
         assert ("plant.nx = 101" in result.stdout) == (command != "packcool-recorder")
-    assert list(tmp_path.iterdir()) == []                      # no bag, no runs folder, nothing written
+        assert list(folder.iterdir()) == []                  # no bag, no runs folder, nothing written

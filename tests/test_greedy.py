@@ -41,25 +41,36 @@ def test_dagger_labeller_prefers_cooling_a_hot_pack():
     assert decision.tolist() == [1.0, 0.0] and gap[0] > 0.0 > gap[1]
 
 
-@pytest.mark.slow
-def test_dagger_cli_writes_a_greedy_checkpoint_and_resumes(tmp_path):
+def test_dagger_cli_writes_a_greedy_checkpoint_and_resumes(tmp_path, capsys):
     """One tiny round end to end: data cached per round, the critic in the one checkpoint format
-    (hjb-vi, no actor) that --policy hjb-greedy runs; a second call finds the round done."""
+    (hjb-vi, no actor) that --policy hjb-greedy runs; a second call finds the round done. The CLI runs
+    in this process (main(argv)), on 100-step episodes (a plant file): the round's mechanics are those
+    of the 1000-step ones."""
     import json
-    import subprocess
-    import sys
 
-    command = [sys.executable, "-m", "packcool_trainer.greedy_dagger", "--out", str(tmp_path), "--rounds", "1",
-               "--episodes", "2", "--search-episodes", "1", "--fit-steps", "5", "--value-steps", "10"]
-    first = subprocess.run(command, capture_output=True, text=True, check=True)
-    assert (tmp_path / "data" / "round-00.npz").is_file() and "greedy-dagger" in first.stderr
-    checkpoint = load_for_policy(tmp_path / "best.pt", "hjb-greedy")
+    from packcool_trainer.greedy_dagger import main
+
+    plant = tmp_path / "plant.yaml"
+    plant.write_text("/**:\n  ros__parameters:\n    plant:\n      episode_steps: 100\n")
+    out = tmp_path / "run"
+    command = ["--out", str(out), "--config", str(plant), "--rounds", "1", "--episodes", "2", "--search-episodes", "1",
+               "--fit-steps", "5", "--value-steps", "10"]
+
+    def run(arguments: list[str]) -> tuple[str, str]:
+        assert main(arguments) == 0
+        captured = capsys.readouterr()
+        return captured.out, captured.err
+
+    first_out, first_err = run(command)
+    assert (out / "data" / "round-00.npz").is_file() and "greedy-dagger" in first_err
+    checkpoint = load_for_policy(out / "best.pt", "hjb-greedy")
     assert checkpoint.actor is None and checkpoint.extra["greedy_dagger"]["round"] == 0
-    second = subprocess.run(command, capture_output=True, text=True, check=True)
-    assert json.loads(second.stdout.strip().splitlines()[-1])["seconds"] == pytest.approx(
-        json.loads(first.stdout.strip().splitlines()[-1])["seconds"])
+    assert checkpoint.plant.episode_steps == 100
+    second_out, _ = run(command)
+    assert json.loads(second_out.strip().splitlines()[-1])["seconds"] == pytest.approx(
+        json.loads(first_out.strip().splitlines()[-1])["seconds"])
     changed = command[:command.index("--fit-steps") + 1] + ["6"] + command[command.index("--fit-steps") + 2:]
-    third = subprocess.run(changed, capture_output=True, text=True, check=True)   # resumed with another option
-    assert "changed options: fit_steps 5 -> 6" in third.stderr
-    stored = json.loads((tmp_path / "options.json").read_text())
+    _, third_err = run(changed)                                                  # resumed with another option
+    assert "changed options: fit_steps 5 -> 6" in third_err
+    stored = json.loads((out / "options.json").read_text())
     assert stored["fit_steps"] == 6 and stored["earlier"][0]["fit_steps"] == 5

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import re
-import subprocess
 import sys
 from pathlib import Path
 
@@ -13,22 +12,32 @@ REPO = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
 NODE_COMMANDS = ["packcool-sim", "packcool-controller", "packcool-trainer", "packcool-recorder", "packcool-live"]
 CLIS = [[sys.executable, "-m", "packcool_trainer.train"], [sys.executable, "-m", "packcool_controller.evaluate"],
-        [sys.executable, "-m", "packcool_trainer.greedy_dagger"], [sys.executable, "run_system.py"],
-        [sys.executable, "scripts/robustness.py"], [sys.executable, "scripts/reproduce.py"],
+        [sys.executable, "-m", "packcool_trainer.greedy_dagger"], [sys.executable, str(REPO / "run_system.py")],
+        [sys.executable, str(REPO / "scripts" / "robustness.py")], [sys.executable, str(REPO / "scripts" / "reproduce.py")],
         *([str(BIN / "packcool-bag"), command] for command in ("info", "summary", "plot", "export", "compare", "play",
                                                                  "recover"))]
 FORBIDDEN = re.compile(r"issue|item\.|metadata\[|\{[a-z_]+\}")
 
 
-def help_text(command: list[str]) -> str:
-    result = subprocess.run([*command, "--help"], capture_output=True, text=True, timeout=120, cwd=REPO)
+@pytest.fixture(scope="module", autouse=True)
+def _launch_all(help_output):
+    """Start every --help of this module, two at a time, before the first test reads its own."""
+    help_output.prefetch([[str(BIN / command), "--help"] for command in NODE_COMMANDS] + [[*command, "--help"]
+                                                                                        for command in CLIS])
+    yield
+    help_output.drain()
+
+
+def help_text(help_output, command: list[str]) -> str:
+    """``command --help``'s stdout (one launch per session, shared with the other tests that read it)."""
+    result, _ = help_output(*command, "--help")
     assert result.returncode == 0 and result.stderr == "", result.stderr
     return result.stdout
 
 
 @pytest.mark.parametrize("command", NODE_COMMANDS)
-def test_node_help_lists_each_parameter_once(command):
-    text = help_text([str(BIN / command)])
+def test_node_help_lists_each_parameter_once(help_output, command):
+    text = help_text(help_output, [str(BIN / command)])
     names = re.findall(r"^  ([\w.]+) = ", text, flags=re.MULTILINE)
     assert names and len(names) == len(set(names)), sorted(n for n in names if names.count(n) > 1)
     assert not FORBIDDEN.search(text), FORBIDDEN.search(text)
@@ -37,8 +46,8 @@ def test_node_help_lists_each_parameter_once(command):
 
 
 @pytest.mark.parametrize("command", CLIS, ids=lambda command: " ".join(Path(part).name for part in command[1:]))
-def test_cli_help_lists_each_option_once(command):
-    text = help_text(command)
+def test_cli_help_lists_each_option_once(help_output, command):
+    text = help_text(help_output, command)
     options = re.findall(r"^  (--[\w-]+)", text, flags=re.MULTILINE)
     assert len(options) == len(set(options)), options
     assert not FORBIDDEN.search(text), FORBIDDEN.search(text)

@@ -199,16 +199,17 @@ def test_greedy_controller_sign_on_constructed_case():
         assert float(greedy_actions(FlatMLP(critic), observation, params)[1]) == action
 
 
-@pytest.mark.slow
 def test_short_ppo_training_improves_on_its_initial_policy(tmp_path, data_dir):
     """40k PPO steps on random ICs beat the untrained actor (sigma ~ 0.5) on 6 fixed scoring ICs.
 
     With the paper's lambda = 0.95, whose short-horizon advantages improve fastest at first (our
-    default lambda = 1 dips before it climbs, around 100k steps): this checks the update machinery."""
+    default lambda = 1 dips before it climbs, around 100k steps): this checks the update machinery. The critic
+    steps in this process (the critic process gives the same networks, tests/test_critic_worker.py, and on a busy
+    2-CPU machine it doubled this test's time)."""
     params = PlantParameters()
     ics = load_initial_conditions(data_dir / "ics_public.npz")[:6]
     config = TrainConfig(algorithm="ppo", seed=0, steps=40_960, out=str(tmp_path / "trained"), checkpoint_interval=1,
-                         gae_lambda=0.95, tensorboard=False, validation=False)
+                         gae_lambda=0.95, tensorboard=False, validation=False, critic_process=False)
     Trainer(config, params).save(tmp_path / "start.pt")                       # the untrained networks
     initial = evaluate_policy(ActorPolicy(load_checkpoint(tmp_path / "start.pt"), "ppo"), ics, params).mean
     trained_run = train(config, params, progress=False)

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from ros_util import REPO
@@ -20,16 +20,17 @@ from packcool_sim.plant import PlantParameters
 FIELDS = [item.name for item in dataclasses.fields(ControllerOptions)]
 
 
-def help_text(*command: str) -> str:
-    result = subprocess.run([sys.executable, *command, "--help"], capture_output=True, text=True, cwd=REPO, timeout=120)
+def help_text(help_output, *command: str) -> str:
+    """``command --help``'s stdout (one launch per session, shared with tests/test_help.py)."""
+    result, _ = help_output(*command, "--help")
     assert result.returncode == 0, result.stderr
     return result.stdout
 
 
-def test_every_option_is_a_node_parameter_and_a_flag_once():
-    node = help_text("-m", "packcool_controller.controller_node")
-    evaluate = help_text("-m", "packcool_controller.evaluate")
-    launcher = help_text("run_system.py")
+def test_every_option_is_a_node_parameter_and_a_flag_once(help_output):
+    node = help_text(help_output, str(Path(sys.executable).with_name("packcool-controller")))
+    evaluate = help_text(help_output, sys.executable, "-m", "packcool_controller.evaluate")
+    launcher = help_text(help_output, sys.executable, str(REPO / "run_system.py"))
     for name in FIELDS:
         default = getattr(DEFAULT_OPTIONS, name)
         assert sum(line.strip().startswith(f"{name} = {default!r}:") for line in node.splitlines()) == 1, name

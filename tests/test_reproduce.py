@@ -21,7 +21,7 @@ def load_reproduce():
 def test_a_run_finished_at_fewer_steps_is_not_finished(tmp_path):
     reproduce = load_reproduce()
     config = TrainConfig(algorithm="ppo", steps=128, out=str(tmp_path), horizon=128, n_envs=4, epochs=1,
-                         tensorboard=False, validation=False)
+                         tensorboard=False, validation=False, critic_process=False)      # no second process to start
     assert not reproduce.finished(tmp_path, 128)
     train(config, PlantParameters(episode_steps=50), progress=False)
     assert reproduce.finished(tmp_path, 128)

@@ -62,9 +62,8 @@ def test_every_flag_reaches_the_config():
     assert config != TrainConfig()
 
 
-def test_help_lists_every_option_with_its_text():
-    result = subprocess.run([sys.executable, "-m", "packcool_trainer.train", "--help"], capture_output=True,
-                            text=True, cwd=REPO, timeout=60)
+def test_help_lists_every_option_with_its_text(help_output):
+    result, _ = help_output(sys.executable, "-m", "packcool_trainer.train", "--help")     # shared with test_help
     assert result.returncode == 0
     for item, _ in config_fields():
         assert flag(item.name) in result.stdout

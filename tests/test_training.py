@@ -1,4 +1,8 @@
-"""The training loop: bit-identical resume, schedules over the run, checkpoints that load as policies."""
+"""The training loop: bit-identical resume, schedules over the run, checkpoints that load as policies.
+
+The tests not about the critic process run without it (critic_process=False): its start, a second process that
+imports torch, costs about 3 s, and tests/test_critic_worker.py pins its networks to those of one process.
+"""
 
 from __future__ import annotations
 
@@ -18,17 +22,19 @@ from packcool_trainer.config import TrainConfig
 from packcool_trainer.train import Trainer, train
 
 
-@pytest.mark.slow
 def test_resume_is_bit_identical(tmp_path):
     """A 256-step run resumed to 512 equals a straight 512-step run (fixed learning rates here: an
-    annealed schedule spans the --steps of the run, which this extension changes)."""
+    annealed schedule spans the --steps of the run, which this extension changes). The resumed half
+    restores into the critic process (where there are two CPUs); the other runs keep the critic in this
+    process, which gives the same networks and optimiser state bit for bit (tests/test_critic_worker.py)."""
     params = PlantParameters(episode_steps=100)
     config = TrainConfig(algorithm="hjbppo", seed=3, steps=512, out=str(tmp_path / "straight"), horizon=128, n_envs=4,
-                         epochs=2, minibatch_size=32, checkpoint_interval=2, anneal_lr=False, tensorboard=False)
+                         epochs=2, minibatch_size=32, checkpoint_interval=2, anneal_lr=False, tensorboard=False,
+                         critic_process=False)
     straight = train(config, params, progress=False)
     resumed_config = dataclasses.replace(config, out=str(tmp_path / "resumed"))
     train(dataclasses.replace(resumed_config, steps=256), params, progress=False)
-    resumed = train(resumed_config, params, resume=True, progress=False)
+    resumed = train(dataclasses.replace(resumed_config, critic_process=True), params, resume=True, progress=False)
     for a, b in zip(straight.algorithm.actor.parameters(), resumed.algorithm.actor.parameters()):
         assert torch.equal(a, b)
     for a, b in zip(straight.algorithm.critic.parameters(), resumed.algorithm.critic.parameters()):
@@ -49,13 +55,13 @@ def test_resume_is_bit_identical(tmp_path):
     assert best == pytest.approx(max(scores), abs=1e-6)
 
 
-@pytest.mark.slow
 def test_a_resume_with_other_learning_options_says_so_and_keeps_the_earlier_ones(tmp_path, capsys):
     """Resuming with another learning rate notes the change (not the longer --steps, which a resume
     is for) and config.json keeps the options the first updates used."""
     params = PlantParameters(episode_steps=100)
     config = TrainConfig(algorithm="ppo", seed=1, steps=256, out=str(tmp_path), horizon=128, n_envs=2, epochs=1,
-                         minibatch_size=64, checkpoint_interval=1, validation=False, tensorboard=False)
+                         minibatch_size=64, checkpoint_interval=1, validation=False, tensorboard=False,
+                         critic_process=False)
     train(config, params, progress=False)
     train(dataclasses.replace(config, steps=512), params, resume=True, progress=False)
     assert "changed options" not in capsys.readouterr().err
@@ -70,18 +76,18 @@ def test_a_resume_with_other_learning_options_says_so_and_keeps_the_earlier_ones
 def test_run_files_are_written_with_one_mode(tmp_path):
     params = PlantParameters(episode_steps=50)
     config = TrainConfig(algorithm="ppo", steps=128, out=str(tmp_path), horizon=128, n_envs=4, epochs=1,
-                         checkpoint_interval=1, tensorboard=False)
+                         checkpoint_interval=1, tensorboard=False, critic_process=False)
     train(config, params, progress=False)
     modes = {name: (tmp_path / name).stat().st_mode & 0o777 for name in ("checkpoint.pt", "final.pt", "best.pt",
                                                                          "progress.csv")}
     assert len(set(modes.values())) == 1, modes
 
 
-@pytest.mark.slow
 def test_learning_rates_anneal_linearly_over_the_run(tmp_path):
     params = PlantParameters(episode_steps=100)
     config = TrainConfig(algorithm="ppo", steps=512, out=str(tmp_path), horizon=128, n_envs=4, epochs=1,
-                         minibatch_size=64, checkpoint_interval=10, tensorboard=False, validation=False)
+                         minibatch_size=64, checkpoint_interval=10, tensorboard=False, validation=False,
+                         critic_process=False)
     trainer = train(config, params, progress=False)
     # the 4th and last update ran after 384 of 512 steps: lr = (1 - 384/512) x the configured rate
     assert trainer.algorithm.learning_rate("actor") == pytest.approx(0.25 * config.actor_lr)
@@ -95,7 +101,7 @@ def test_greedy_probability_decays_to_zero_over_its_fraction_of_the_run(tmp_path
     params = PlantParameters(episode_steps=100)
     config = TrainConfig(algorithm="hjbppo", steps=1024, out=str(tmp_path), horizon=256, n_envs=4, epochs=1,
                          minibatch_size=64, checkpoint_interval=10, greedy_decay_fraction=0.5, tensorboard=False,
-                         validation=False)
+                         validation=False, critic_process=False)
     assert [config.greedy_probability_at(p) for p in (0.0, 0.25, 0.5, 0.9)] == pytest.approx([0.5, 0.25, 0.0, 0.0])
     assert TrainConfig().greedy_probability_at(0.9) == 0.5           # the paper's fixed probability by default
     train(config, params, progress=False)
@@ -110,7 +116,7 @@ def test_greedy_probability_decays_to_zero_over_its_fraction_of_the_run(tmp_path
 def test_trained_checkpoints_load_as_policies(tmp_path, algorithm):
     params = PlantParameters(episode_steps=50)
     config = TrainConfig(algorithm=algorithm, steps=128, out=str(tmp_path), horizon=128, n_envs=4, epochs=1,
-                         minibatch_size=64, tensorboard=False)
+                         minibatch_size=64, tensorboard=False, critic_process=False)
     train(config, params, progress=False)
     policy = make_policy(algorithm if algorithm != "hjb-vi" else "hjb-vi", params, tmp_path / "final.pt")
     assert isinstance(policy, HJBGreedyPolicy if algorithm == "hjb-vi" else ActorPolicy)
@@ -124,7 +130,8 @@ def test_trained_checkpoints_load_as_policies(tmp_path, algorithm):
 def test_a_critic_at_learning_rate_zero_stays_as_given():
     """critic_lr 0 freezes the critic (a recipe trains an actor against a fixed HJB critic); the actor learns."""
     params = PlantParameters(episode_steps=40)
-    config = TrainConfig(algorithm="hjbppo", steps=512, horizon=256, n_envs=4, critic_lr=0.0, validation=False)
+    config = TrainConfig(algorithm="hjbppo", steps=512, horizon=256, n_envs=4, critic_lr=0.0, validation=False,
+                         critic_process=False)     # with the critic process: tests/test_critic_worker.py
     trainer = Trainer(config, params)
     critic, actor = trainer.algorithm.critic_net.flat.clone(), trainer.algorithm.actor_net.flat.clone()
     weights = {key: value.clone() for key, value in trainer.algorithm.critic.state_dict().items()}
@@ -135,8 +142,7 @@ def test_a_critic_at_learning_rate_zero_stays_as_given():
     assert all(torch.equal(value, weights[key]) for key, value in trainer.algorithm.critic.state_dict().items())
 
 
-@pytest.mark.slow
-def test_ctrl_c_ends_training_with_one_line_and_no_process_left(tmp_path):
+def test_ctrl_c_ends_training_with_one_line_and_no_process_left(tmp_path, capsys):
     """SIGINT to the training CLI's process group (a terminal's Ctrl-C): one line, exit 130, the critic process
     gone, and --resume continues from the last checkpoint."""
     import os
@@ -145,24 +151,47 @@ def test_ctrl_c_ends_training_with_one_line_and_no_process_left(tmp_path):
     import sys
     import time
 
-    command = [sys.executable, "-m", "packcool_trainer.train", "--algorithm", "hjbppo", "--steps", "400000",
-               "--horizon", "256", "--n-envs", "4", "--checkpoint-interval", "2", "--no-validation",
-               "--no-tensorboard", "--no-progress", "--out", str(tmp_path)]
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, process_group=0)
+    from packcool_controller.checkpoint import load_checkpoint
+    from packcool_trainer.train import main
+
+    arguments = ["--algorithm", "hjbppo", "--steps", "400000", "--horizon", "256", "--n-envs", "4",
+                 "--checkpoint-interval", "1", "--no-validation", "--no-tensorboard", "--no-progress",
+                 "--out", str(tmp_path)]
+    # SIGINT as a terminal's foreground job has it: a process started while this one ignores SIGINT (pytest run in
+    # the background by a non-interactive shell) would inherit the SIG_IGN; a handled one is SIG_DFL after exec
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        process = subprocess.Popen([sys.executable, "-m", "packcool_trainer.train", *arguments], stdout=subprocess.PIPE,
+                                   stderr=subprocess.PIPE, text=True, process_group=0)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     deadline = time.monotonic() + 120
     while not (tmp_path / "checkpoint.pt").exists() and time.monotonic() < deadline and process.poll() is None:
-        time.sleep(0.2)
+        time.sleep(0.05)
     workers = [int(pid) for pid in os.listdir("/proc") if pid.isdigit() and _parent(int(pid)) == process.pid]
     assert workers, "no critic process started"
     os.killpg(process.pid, signal.SIGINT)
-    _, stderr = process.communicate(timeout=60)
+    try:
+        _, stderr = process.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        os.killpg(process.pid, signal.SIGKILL)          # leave no training process behind a failed test
+        process.communicate()
+        raise
     assert process.returncode == 130 and "Traceback" not in stderr, stderr
     assert stderr.strip().splitlines()[-1].startswith("interrupted:")
-    time.sleep(1.0)
+    deadline = time.monotonic() + 1.0               # the trainer has exited: its critic process must be gone too
+    while [pid for pid in workers if _parent(pid) is not None] and time.monotonic() < deadline:
+        time.sleep(0.02)
     assert not [pid for pid in workers if _parent(pid) is not None], "the critic process outlived the trainer"
-    resumed = subprocess.run(command[:command.index("400000")] + ["2048"] + command[command.index("400000") + 1:]
-                             + ["--resume"], capture_output=True, text=True, timeout=120)
-    assert resumed.returncode == 0 and "resuming" in resumed.stderr, resumed.stderr
+    # the resume, of the checkpoint the interrupted process left: one more update, in this process and with the
+    # critic in it (a restore into the critic process is test_resume_is_bit_identical's)
+    steps = load_checkpoint(tmp_path / "checkpoint.pt").steps + 256
+    capsys.readouterr()
+    code = main([*arguments[:arguments.index("400000")], str(steps), *arguments[arguments.index("400000") + 1:],
+                 "--resume", "--no-critic-process"])
+    stderr = capsys.readouterr().err
+    assert code == 0 and "resuming" in stderr, stderr
+    assert load_checkpoint(tmp_path / "final.pt").steps == steps
 
 
 def _parent(pid: int) -> int | None:
