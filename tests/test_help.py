@@ -12,7 +12,8 @@ REPO = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
 NODE_COMMANDS = ["packcool-sim", "packcool-controller", "packcool-trainer", "packcool-recorder", "packcool-live"]
 CLIS = [[sys.executable, "-m", "packcool_trainer.train"], [sys.executable, "-m", "packcool_controller.evaluate"],
-        [sys.executable, "-m", "packcool_trainer.greedy_dagger"], [sys.executable, str(REPO / "run_system.py")],
+        [sys.executable, "-m", "packcool_trainer.greedy_dagger"], [sys.executable, "-m", "packcool_trainer.distill"],
+        [sys.executable, str(REPO / "run_system.py")],
         [sys.executable, str(REPO / "scripts" / "robustness.py")], [sys.executable, str(REPO / "scripts" / "reproduce.py")],
         *([str(BIN / "packcool-bag"), command] for command in ("info", "summary", "plot", "export", "compare", "play",
                                                                  "recover"))]

@@ -135,16 +135,15 @@ def test_a_plant_aware_greedy_law_decides_by_the_plants_parameters(tmp_path):
     assert sorted(decisions) == [0.0, 1.0]
 
 
-@pytest.mark.slow
-def test_the_plant_aware_dagger_trains_over_plants_and_refuses_to_resume_as_one_plant(tmp_path):
+def test_the_plant_aware_dagger_trains_over_plants_and_refuses_to_resume_as_one_plant(tmp_path, capsys):
     """One tiny round over two family plants: the data hold both, best.pt is plant-aware and runs on a
     family plant; resuming the folder as a one-plant run is refused in one line."""
-    import subprocess
+    from packcool_trainer.greedy_dagger import main
 
-    command = [sys.executable, "-m", "packcool_trainer.greedy_dagger", "--out", str(tmp_path), "--rounds", "1",
-               "--plants", "2", "--episodes", "1", "--search-episodes", "1", "--fit-steps", "3", "--value-steps", "5",
-               "--hidden", "8", "8", "--validation-plants", "2", "--validation-ics", "1"]
-    subprocess.run(command, capture_output=True, text=True, check=True)
+    argv = ["--out", str(tmp_path), "--rounds", "1", "--plants", "2", "--episodes", "1", "--search-episodes", "1",
+            "--fit-steps", "3", "--value-steps", "5", "--hidden", "8", "8", "--validation-plants", "2",
+            "--validation-ics", "1"]
+    assert main(argv) == 0
     with np.load(tmp_path / "data" / "round-00.npz") as data:
         assert set(np.unique(data["plant"]).tolist()) == {0, 1}
         assert data["observation"].shape[1] == 2 * DEFAULT.nx + len(PLANT_INPUTS)
@@ -154,11 +153,12 @@ def test_the_plant_aware_dagger_trains_over_plants_and_refuses_to_resume_as_one_
     plant = family_member(np.random.default_rng(11))
     u, w = initial_state(np.ones((2, 10)), plant)
     assert make_policy("hjb-greedy", plant, checkpoint, grid=plant.x)(u, w).shape == (2,)
-    again = command[:command.index("--plants")] + command[command.index("--plants") + 2:]
+    again = argv[:argv.index("--plants")] + argv[argv.index("--plants") + 2:]
     again[again.index("--rounds") + 1] = "2"
-    refused = subprocess.run(again, capture_output=True, text=True)
-    assert refused.returncode == 2 and refused.stderr.strip().splitlines()[-1].startswith("error:")
-    assert "plants 2" in refused.stderr
+    capsys.readouterr()
+    assert main(again) == 2
+    error = capsys.readouterr().err.strip().splitlines()
+    assert error[-1].startswith("error:") and "plants 2" in error[-1]
 
 
 def test_the_controller_node_feeds_a_plant_aware_policy_what_the_plant_reports(ros_node, processes, tmp_path):

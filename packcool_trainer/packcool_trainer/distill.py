@@ -42,7 +42,6 @@ from packcool_sim.plant import PlantParameters, Stepper, initial_state, sample_c
 from packcool_trainer.config import option
 from packcool_trainer.greedy_dagger import CriticInputs, Validation, in_steps_of, label, round_plants, write_round
 
-
 TEACHERS = ("greedy", "search")
 
 
