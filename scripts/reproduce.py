@@ -83,8 +83,7 @@ FAMILY: dict[str, tuple[str, list[str]]] = {
                                                       "--search-episodes", "2", "--hidden", "128", "128",
                                                       "--fit-steps", "2000", "--batch-size", "256"]),
     "hjbppo": ("packcool_trainer.distill", ["--rounds", "8", "--plants", "12", "--episodes", "4", "--stride", "4",
-                                            "--teacher", "search", "--hidden", "128", "128", "--fit-steps", "2000",
-                                            "--batch-size", "256"]),
+                                            "--teacher", "search", "--fit-steps", "2000", "--batch-size", "256"]),
 }
 
 

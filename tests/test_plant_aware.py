@@ -3,6 +3,7 @@ the greedy law and the controller node feeding them what the plant reports."""
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from pathlib import Path
@@ -229,3 +230,30 @@ def test_family_members_cost_pi_the_same_order_as_the_default_plant():
         member = family_member(rng).replace(nx=41, dt=0.015, episode_steps=667)     # coarse: the test's cost
         cost = evaluate_policy(PIPolicy(member.dt), coefficients, member).mean * member.dt / DEFAULT.dt
         assert cost / default < 8.0, member
+
+
+def test_distill_teaches_a_plant_aware_actor_and_resumes(tmp_path):
+    """A tiny plant-aware critic, then two distillation rounds with the search as teacher and a third resumed:
+    the hjbppo checkpoint carries the critic's plant inputs and shape and runs on a family plant."""
+    from packcool_trainer import distill, greedy_dagger
+
+    critic_dir, actor_dir = tmp_path / "critic", tmp_path / "actor"
+    assert greedy_dagger.main(["--out", str(critic_dir), "--rounds", "1", "--plants", "1", "--episodes", "1",
+                               "--search-episodes", "0", "--fit-steps", "2", "--value-steps", "5", "--hidden", "8",
+                               "8", "--validation-plants", "1", "--validation-ics", "1"]) == 0
+    argv = ["--critic", str(critic_dir / "best.pt"), "--out", str(actor_dir), "--plants", "2", "--episodes", "1",
+            "--stride", "50", "--fit-steps", "2", "--validation-plants", "1", "--validation-ics", "1",
+            "--teacher", "search"]
+    assert distill.main(argv + ["--rounds", "2"]) == 0
+    assert distill.main(argv + ["--rounds", "3"]) == 0
+    report = json.loads((actor_dir / "report.json").read_text())
+    assert [entry["round"] for entry in report["rounds"]] == [0, 1, 2]
+    with np.load(actor_dir / "data" / "round-00.npz") as data:
+        assert set(np.unique(data["label"]).tolist()) <= {0.0, 1.0}
+        assert data["observation"].shape[1] == 2 * DEFAULT.nx + len(PLANT_INPUTS)
+    checkpoint = load_for_policy(actor_dir / "best.pt", "hjbppo")
+    assert checkpoint.plant_inputs == PLANT_INPUTS and checkpoint.hidden == [8, 8] and checkpoint.actor is not None
+    plant = family_member(np.random.default_rng(4))
+    u, w = initial_state(np.ones((3, 10)), plant)
+    assert make_policy("hjbppo", plant, checkpoint, grid=plant.x)(u, w).shape == (3,)
+    assert distill.main(["--critic", str(load_for_policy(None, "hjb-greedy").path), "--out", str(tmp_path / "x")]) == 2

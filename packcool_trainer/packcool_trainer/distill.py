@@ -14,7 +14,8 @@ greedy_dagger's model search on the plant itself (the first action of the best o
 schedules; the behaviour of round 0 is then PI), (3) fits the actor's mean to 2 sigma - 1
 on all rounds' states (mean squared error, Adam), (4) scores the actor on the validation plants (reward
 relative to PI's, as greedy_dagger) and keeps the best. The checkpoint is algorithm hjbppo with the
-critic it was taught by and the plant inputs of both networks. Rounds are cached under --out: a run
+critic it was taught by and the plant inputs of both networks; the actor has the critic's hidden widths
+(a checkpoint describes one shape for both). Rounds are cached under --out: a run
 resumes where it stopped.
 """
 
@@ -40,7 +41,16 @@ from packcool_controller.networks import Actor, default_normalisation
 from packcool_controller.policies import ActorPolicy
 from packcool_sim.plant import PlantParameters, Stepper, initial_state, sample_coefficients
 from packcool_trainer.config import option
-from packcool_trainer.greedy_dagger import CriticInputs, Validation, in_steps_of, label, round_plants, write_round
+from packcool_trainer.greedy_dagger import (
+    CriticInputs,
+    Validation,
+    in_steps_of,
+    label,
+    load_report,
+    round_plants,
+    run_rounds,
+    write_round,
+)
 
 TEACHERS = ("greedy", "search")
 
@@ -57,7 +67,6 @@ class Options:
     fit_steps: int = option(3000, "Adam steps per round (warm-started from the previous round's actor)")
     batch_size: int = option(512, "states per Adam step")
     lr: float = option(1e-3, "Adam learning rate (cosine-annealed over each round)")
-    hidden: tuple[int, ...] = option((128, 128), "the actor's hidden layer widths")
     validation_plants: int = option(8, "validation plants (the --config plant and family members)")
     validation_ics: int = option(5, "validation ICs per validation plant")
     seed: int = option(0, "seed of the plants, the ICs, the exploration and the fit")
@@ -74,8 +83,6 @@ class Options:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not (math.isfinite(self.lr) and self.lr > 0.0 and 0.0 <= self.flip_probability <= 1.0):
             raise ValueError(f"lr must be > 0 and flip_probability in [0, 1], got {self.lr}, {self.flip_probability}")
-        if not self.hidden or min(self.hidden) < 1:
-            raise ValueError(f"hidden must be one or more widths >= 1, got {self.hidden}")
         if self.teacher not in TEACHERS:
             raise ValueError(f"teacher must be one of {TEACHERS}, got {self.teacher!r}")
         self.search_options().validate()
@@ -196,41 +203,29 @@ def policy_of(actor: Actor, teacher: Checkpoint) -> Callable[[PlantParameters], 
 
 def train(out: Path, teacher: Checkpoint, options: Options) -> dict:
     """All rounds; returns the report (also out/report.json). Resumes from out/round-NN.pt."""
-    from tqdm import tqdm
-
     torch.set_num_threads(1)
     torch.manual_seed(options.seed)
     out.mkdir(parents=True, exist_ok=True)
     params = teacher.plant
-    report_path = out / "report.json"
-    report = json.loads(report_path.read_text()) if report_path.is_file() else {"rounds": [], "seconds": 0.0}
+    report = load_report(out)
     (out / "options.json").write_text(json.dumps(asdict(options)))
     validation = Validation(params, greedy_options(options))
     centre, scale = default_normalisation(params, teacher.plant_inputs)
-    actor = Actor(2 * params.nx + len(teacher.plant_inputs), list(options.hidden), centre, scale)
-    done = len(report["rounds"])
-    if done:
-        actor = load_checkpoint(out / f"round-{done - 1:02d}.pt").actor
+    actor = Actor(2 * params.nx + len(teacher.plant_inputs), list(teacher.hidden), centre, scale)
+    if report["rounds"]:
+        actor = load_checkpoint(out / f"round-{len(report['rounds']) - 1:02d}.pt").actor
     generator = torch.Generator().manual_seed(options.seed)
-    best = max((entry["validation"] for entry in report["rounds"]), default=-np.inf)
-    for index in tqdm(range(done, options.rounds), desc="distill", unit="round", file=sys.stderr, initial=done,
-                      total=options.rounds):
+
+    def one_round(index: int) -> dict:
         start = time.time()
         run_round(index, actor, teacher, params, options, out)
         data_seconds = time.time() - start
         fitted = fit(actor, load_rounds(out, index + 1), options, generator)
-        mean = validation.score(policy_of(actor, teacher))
-        entry = {"round": index, "validation": mean, **fitted, "data_seconds": data_seconds,
-                 "seconds": time.time() - start}
-        report["rounds"].append(entry)
-        report["seconds"] += entry["seconds"]
-        save(out / f"round-{index:02d}.pt", actor, teacher, options, entry)
-        if mean > best:
-            best = mean
-            save(out / "best.pt", actor, teacher, options, entry | {"training_seconds": report["seconds"]})
-        report_path.write_text(json.dumps(report, indent=1))
-        print(json.dumps(entry), file=sys.stderr, flush=True)
-    return report
+        return {"validation": validation.score(policy_of(actor, teacher)), **fitted, "data_seconds": data_seconds,
+                "seconds": time.time() - start}
+
+    return run_rounds(out, report, options.rounds, "distill", one_round,
+                      lambda path, entry: save(path, actor, teacher, options, entry))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -242,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="output folder: data/round-NN.npz, round-NN.pt, best.pt, report.json (resumable)")
     for entry in fields(Options):
         flag, text = f"--{entry.name.replace('_', '-')}", entry.metadata["help"]
-        if entry.name in ("hidden", "search_switches"):
+        if entry.name == "search_switches":
             parser.add_argument(flag, type=int, nargs="+", default=list(entry.default), help=text)
         elif entry.name == "teacher":
             parser.add_argument(flag, choices=TEACHERS, default=entry.default, help=text)
@@ -250,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.add_argument(flag, type=type(entry.default), default=entry.default, help=text)
     args = parser.parse_args(argv)
     values = {entry.name: getattr(args, entry.name) for entry in fields(Options)}
-    values["hidden"], values["search_switches"] = tuple(values["hidden"]), tuple(values["search_switches"])
+    values["search_switches"] = tuple(values["search_switches"])
     options = Options(**values)
     try:
         options.validate()

@@ -481,47 +481,63 @@ def note_changed_options(path: Path, options: Options, rounds_done: int) -> None
     path.write_text(json.dumps({**current, "earlier": earlier} if earlier else current))
 
 
-def train(out: Path, params: PlantParameters, options: Options, public: np.ndarray | None) -> dict:
-    """All rounds; returns the report (also written to out/report.json). Resumes from out/round-NN.pt."""
+def load_report(out: Path) -> dict:
+    """out/report.json of a run (its rounds so far), or an empty one."""
+    path = out / "report.json"
+    return json.loads(path.read_text()) if path.is_file() else {"rounds": [], "seconds": 0.0}
+
+
+def run_rounds(out: Path, report: dict, rounds: int, desc: str, one_round: Callable[[int], dict],
+               save_as: Callable[[Path, dict], None]) -> dict:
+    """The DAgger loop of this module and of distill: ``one_round(index)`` collects, fits and scores (its entry
+    holds "validation" and "seconds"); each round's network is saved as round-NN.pt and the best by validation
+    as best.pt (``save_as(path, entry)``); report.json is written after every round, so a run resumes there."""
     from tqdm import tqdm
 
+    done = len(report["rounds"])
+    best = max((entry["validation"] for entry in report["rounds"]), default=-np.inf)
+    for index in tqdm(range(done, rounds), desc=desc, unit="round", file=sys.stderr, initial=done, total=rounds):
+        entry = {"round": index, **one_round(index)}
+        report["rounds"].append(entry)
+        report["seconds"] += entry["seconds"]
+        save_as(out / f"round-{index:02d}.pt", entry)
+        if entry["validation"] > best:
+            best = entry["validation"]
+            save_as(out / "best.pt", entry | {"training_seconds": report["seconds"]})
+        (out / "report.json").write_text(json.dumps(report, indent=1))
+        print(json.dumps(entry), file=sys.stderr, flush=True)
+    return report
+
+
+def train(out: Path, params: PlantParameters, options: Options, public: np.ndarray | None) -> dict:
+    """All rounds; returns the report (also written to out/report.json). Resumes from out/round-NN.pt."""
     torch.set_num_threads(1)        # small batches: threads only contend
     torch.manual_seed(options.seed)
     out.mkdir(parents=True, exist_ok=True)
-    report_path = out / "report.json"
-    report = json.loads(report_path.read_text()) if report_path.is_file() else {"rounds": [], "seconds": 0.0}
+    report = load_report(out)
     note_changed_options(out / "options.json", options, len(report["rounds"]))
     plant_inputs = PLANT_INPUTS if options.plants else ()
     validation = Validation(params, options)
     centre, scale = default_normalisation(params, plant_inputs)
     critic = Critic(2 * params.nx + len(plant_inputs), list(options.hidden), centre, scale)
-    done = len(report["rounds"])
-    if done:
-        critic = load_checkpoint(out / f"round-{done - 1:02d}.pt").critic
+    if report["rounds"]:
+        critic = load_checkpoint(out / f"round-{len(report['rounds']) - 1:02d}.pt").critic
     generator = torch.Generator().manual_seed(options.seed)
-    best = max((entry["validation"] for entry in report["rounds"]), default=-np.inf)
-    for index in tqdm(range(done, options.rounds), desc="greedy-dagger", unit="round", file=sys.stderr,
-                      initial=done, total=options.rounds):
+
+    def one_round(index: int) -> dict:
         start = time.time()
         run_round(index, critic if index > 0 else None, params, options, out, plant_inputs)
         data_seconds = time.time() - start
         fitted = fit(critic, load_rounds(out, index + 1, params), params, options, generator)
-        mean = validation(critic, plant_inputs)
-        entry = {"round": index, "validation": mean, **fitted, "data_seconds": data_seconds,
+        entry = {"validation": validation(critic, plant_inputs), **fitted, "data_seconds": data_seconds,
                  "seconds": time.time() - start}
         if public is not None:
             entry["public"], sigma = score(critic, params, public, plant_inputs=plant_inputs)
             entry["public_hot_ic_sigma_first_100"] = float(sigma[1, :100].mean()) if len(public) > 1 else None
-        report["rounds"].append(entry)
-        report["seconds"] += entry["seconds"]
-        save(out / f"round-{index:02d}.pt", critic, params, options, entry, plant_inputs)
-        if mean > best:
-            best = mean
-            save(out / "best.pt", critic, params, options, entry | {"training_seconds": report["seconds"]},
-                 plant_inputs)
-        report_path.write_text(json.dumps(report, indent=1))
-        print(json.dumps(entry), file=sys.stderr, flush=True)
-    return report
+        return entry
+
+    return run_rounds(out, report, options.rounds, "greedy-dagger", one_round,
+                      lambda path, entry: save(path, critic, params, options, entry, plant_inputs))
 
 
 def main(argv: list[str] | None = None) -> int:
