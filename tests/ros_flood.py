@@ -19,8 +19,9 @@ import time
 import rclpy
 from packcool_msgs.msg import CoolingCommand
 from rclpy.duration import Duration
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from packcool_ros.ros_common import COMMAND_SUBSCRIPTION_QOS, NODE_OPTIONS
+from packcool_ros.ros_common import NODE_OPTIONS
 
 SIGMAS = (1.0, float("nan"), 1.0, 7.0, 1.0, -1.0)
 
@@ -30,7 +31,8 @@ def main(namespace: str, rate: float, seconds: float, matches: int) -> None:
     node = rclpy.create_node("flooder", **NODE_OPTIONS)
     print("READY", flush=True)
     sys.stdin.readline()
-    publisher = node.create_publisher(CoolingCommand, f"{namespace}/cooling_command", COMMAND_SUBSCRIPTION_QOS)
+    keep_all = QoSProfile(history=HistoryPolicy.KEEP_ALL, depth=1, reliability=ReliabilityPolicy.RELIABLE)
+    publisher = node.create_publisher(CoolingCommand, f"{namespace}/cooling_command", keep_all)
     while publisher.get_subscription_count() < matches:
         rclpy.spin_once(node, timeout_sec=0.05)
     messages = [CoolingCommand(episode=0, step=0, sigma=sigma, policy="flood", controller_id="flooder")

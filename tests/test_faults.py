@@ -34,6 +34,7 @@ from packcool_sim.plant import PlantParameters, sample_coefficients
 FLOOD_RATE = 6000.0      # commands per second asked of the flooding process
 MIN_FLOOD_RATE = 5000.0  # what it must reach for the test to count
 EPISODES = 5             # of the flooded lockstep run: long enough to outlast the flood
+MALFORMED_COMMAND = b"\x00\x01\x00\x00" + b"\xff" * 20   # CDR header, then a frame_id longer than the message
 
 
 def one_error_line(result: subprocess.CompletedProcess) -> str:
@@ -246,7 +247,8 @@ def test_a_controller_restarted_mid_run_leaves_no_gap_in_the_bag(ros_node, proce
 
 # ---------------------------------------------------------------------------------------------- point 2
 def test_realtime_applies_only_commands_for_the_current_state_from_its_controller(ros_node, processes):
-    """Wrong episode, future, old and second-sender commands in realtime: none changes a step."""
+    """Wrong episode, future, old and second-sender commands, and bytes that are no command, in realtime:
+    none changes a step, each is counted as rejected."""
     namespace = "/rtcheck"
     intruder = ros_node.create_publisher(CoolingCommand, f"{namespace}/cooling_command", COMMAND_SUBSCRIPTION_QOS)
     sent = [0]
@@ -264,6 +266,8 @@ def test_realtime_applies_only_commands_for_the_current_state_from_its_controlle
             intruder.publish(CoolingCommand(episode=episode, step=step, sigma=1.0, policy="x",
                                             controller_id=controller_id))
             sent[0] += 1
+        intruder.publish(MALFORMED_COMMAND)      # raw bytes typed CoolingCommand that are not one
+        sent[0] += 1
 
     def on_diagnostics(message: DiagnosticArray) -> None:
         diagnostics.extend({kv.key: kv.value for kv in s.values}

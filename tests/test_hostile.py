@@ -27,7 +27,7 @@ COMMAND_RATE = 6000.0
 MIN_TOTAL_RATE = 10000.0       # what the intruders together must reach for the test to count
 STATE_RATE = 500.0             # forged states per second and intruder
 SIGINT_ATTEMPTS = 5           # SIGINTs to a flooded realtime sim
-RUN_TOPIC_RATE = 2000.0        # commands/s of an intruder on the run's own command topic (its limit: docs/system.md)
+RUN_TOPIC_RATE = 10000.0       # commands/s of an intruder on the run's own command topic (limits: docs/system.md)
 
 
 def one_error_line(stderr: str) -> str:

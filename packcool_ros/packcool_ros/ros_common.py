@@ -48,11 +48,14 @@ def _reliable(depth: int | None, latched: bool = False) -> QoSProfile:
 STATE_QOS = _reliable(2000)
 # cooling_command, as its senders offer it: reliable for the same reasons as the state.
 COMMAND_QOS = _reliable(2000)
-# cooling_command, as the sim subscribes to it: keep all, so that a flood from another publisher is
-# throttled by reliable flow control instead of pushing the controller's commands out of a bounded
-# history. With it and drain() below, a 20k/s flood changed nothing (docs/system.md); without
-# drain(), a 6k/s flood delayed the controller's commands past the watchdog.
-COMMAND_SUBSCRIPTION_QOS = _reliable(None)
+# cooling_command, as the sim subscribes to it: 2000 messages, a bounded history. Under a flood from
+# another process on the run's own command topic, keep all let the reader's history fill: FastDDS
+# then refuses new samples, and the controller's command waited for a reliable repair (a run with
+# two intruders at 6k/s each took 0.5 s a step, 9-84 fail-safe steps). Bounded, a sample is never
+# refused; with drain() and the raw, cheap refusal of packcool_ros.wire the sim keeps the backlog far
+# below the bound (a flood drops its own oldest commands first), and the plant's state re-send
+# (retransmit_interval) covers a command pushed out. Measured limits: docs/system.md, Security.
+COMMAND_SUBSCRIPTION_QOS = _reliable(2000)
 # episode: summaries are rare and matter to late joiners (the recorder, the launcher, a CLI).
 EPISODE_QOS = _reliable(100, latched=True)
 # checkpoint: a controller started after the trainer's latest announcement still hot-loads it.

@@ -43,6 +43,7 @@ from packcool_ros.ros_common import (
     float_array,
     run_node,
 )
+from packcool_ros.wire import Command, WireError, decode_command
 from packcool_sim.authenticity import RunKey, command_topic
 from packcool_sim.lumped import LumpedPack, LumpedParameters
 from packcool_sim.plant import Plant, Stepper, sample_coefficients
@@ -54,6 +55,7 @@ MODES = ("lockstep", "realtime")
 PLANT_MODELS = ("pde", "lumped")
 MAX_CATCH_UP = 10       # realtime: most steps one timer tick may do to catch up with wall time
 LATENCY_WINDOW = 5000   # commands kept for the latency percentiles in /diagnostics
+MALFORMED = Command(0, 0, math.nan, "", "", "")   # what a refusal names for bytes that are not a CoolingCommand
 
 
 class SimNode(Node):
@@ -107,7 +109,7 @@ class SimNode(Node):
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
         self.command_subscription = self.create_subscription(CoolingCommand, command_topic(self.run_key),
                                                              self.on_commands,
-                                                             COMMAND_SUBSCRIPTION_QOS)
+                                                             COMMAND_SUBSCRIPTION_QOS, raw=True)
         self.create_service(ResetEpisode, "reset", self.on_reset)
         self.episode = -1
         self.total_steps = 0
@@ -255,7 +257,7 @@ class SimNode(Node):
                                f"cumulative reward {self.cumulative_reward:.3f}")
 
     # ------------------------------------------------------------------ commands
-    def reject(self, reason: str, message: CoolingCommand) -> None:
+    def reject(self, reason: str, message: Command) -> None:
         """Count a refused command; log at most once a second (a flood must stay cheap to refuse)."""
         self.rejected_total += 1
         self.rejected_episode += 1
@@ -266,13 +268,20 @@ class SimNode(Node):
                                    f"{message.episode}, step {message.step}, sigma {message.sigma!r}): {reason}; "
                                    f"{self.rejected_total} rejected so far")
 
-    def on_commands(self, message: CoolingCommand) -> None:
+    def on_commands(self, data: bytes) -> None:
         """This command and every one queued behind it (a flood must not delay the controller's)."""
-        self.on_command(message)
+        self.on_command(data)
         drain(self.command_subscription, self.on_command)
 
-    def on_command(self, message: CoolingCommand) -> None:
-        """Apply a valid command for the current state; refuse (and count) anything else."""
+    def on_command(self, data: bytes) -> None:
+        """Apply a valid command for the current state; refuse (and count) anything else.
+
+        The subscription is raw: the checks read the fields from the bytes (packcool_ros.wire), so
+        refusing a flood costs a few microseconds a message, not a rosidl message's construction."""
+        try:
+            message = decode_command(data)
+        except WireError as error:
+            return self.reject(f"malformed message ({error})", MALFORMED)
         sigma = message.sigma
         if (message.episode, message.step, message.controller_id, sigma) == self.applied:
             self.duplicate_commands += 1    # the state was re-sent while its answer was on the way: not an error
