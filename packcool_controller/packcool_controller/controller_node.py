@@ -25,6 +25,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from packcool_msgs.msg import CheckpointAnnouncement, CoolingCommand, PackState
 from rclpy.node import Node
+from rclpy.subscription import Subscription
 
 from packcool_controller.checkpoint import POLICY_ALGORITHMS, CheckpointError, load_for_policy
 from packcool_controller.classical import Policy
@@ -43,6 +44,7 @@ from packcool_ros.ros_common import (
     NodeConfigError,
     declare,
     diagnostic_array,
+    drain,
     run_node,
 )
 from packcool_sim.authenticity import RunKey, command_topic
@@ -92,7 +94,7 @@ class ControllerNode(Node):
             self.listen_timer = self.create_timer(0.02, self._listen_when_heard)
             state_topic = f"{self.get_namespace().rstrip('/')}/state (once its commands are heard)"
         else:
-            state_topic = self.create_subscription(PackState, "state", self.on_state, STATE_QOS).topic_name
+            state_topic = self._subscribe_states().topic_name
         self.create_subscription(CheckpointAnnouncement, "checkpoint", self.on_checkpoint, CHECKPOINT_QOS)
         self.latencies: deque[float] = deque(maxlen=2000)
         self.answered = 0
@@ -123,7 +125,18 @@ class ControllerNode(Node):
         if now - self.matched_since >= MATCH_SETTLE_SECONDS:
             self.destroy_timer(self.listen_timer)
             self.listen_timer = None
-            self.create_subscription(PackState, "state", self.on_state, STATE_QOS)
+            self._subscribe_states()
+
+    def _subscribe_states(self) -> Subscription:
+        self.state_subscription = self.create_subscription(PackState, "state", self.on_states, STATE_QOS)
+        return self.state_subscription
+
+    def on_states(self, message: PackState) -> None:
+        """This state and every one queued behind it: forged states from another process (500/s each from
+        two intruders on a machine under load) cost an executor wait each otherwise, and the plant's
+        states queued behind them until the answers came steps late (issue 26)."""
+        self.on_state(message)
+        drain(self.state_subscription, self.on_state)
 
     def _build(self, plant: PlantParameters, grid: np.ndarray | None) -> Policy:
         return make_policy(self.policy_name, plant, self.loaded, grid=grid, options=self.options)
