@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import time
 from pathlib import Path
+
+import yaml
 
 from packcool_ros.processes import NodeProcesses
 from packcool_ros.processes import node_command as shared_node_command
@@ -40,3 +43,22 @@ def spin_until(node, condition, timeout: float, step: float = 0.05) -> bool:
             return True
         rclpy.spin_once(node, timeout_sec=step)
     return condition()
+
+
+def load_per_core() -> float:
+    """Runnable processes per usable core over the last minute (the 1-minute load average)."""
+    return os.getloadavg()[0] / len(os.sched_getaffinity(0))
+
+
+def config_with_scaled_watchdog(folder: Path) -> tuple[Path, float]:
+    """A copy of config/ whose sim watchdog (``command_timeout``) grows with the machine's load: twice the
+    load per core times the default, never below the default. A lockstep run's 0 fail-safe steps need the
+    controller's answer within the watchdog, which is CPU time; on an idle machine the default holds."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for source in CONFIG.glob("*.yaml"):
+        (folder / source.name).write_text(source.read_text())
+    sim = yaml.safe_load((CONFIG / "sim.yaml").read_text())
+    parameters = sim["/**"]["ros__parameters"]
+    parameters["command_timeout"] = round(parameters["command_timeout"] * max(1.0, 2.0 * load_per_core()), 3)
+    (folder / "sim.yaml").write_text(yaml.safe_dump(sim))
+    return folder, parameters["command_timeout"]

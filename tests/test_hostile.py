@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from ros_util import REPO
+from ros_util import REPO, config_with_scaled_watchdog
 
 from packcool_bag.cli import main as bag_main
 from packcool_bag.recover import recover
@@ -70,11 +70,13 @@ def test_intruders_change_no_episode_and_cannot_falsify_the_record(tmp_path):
     steps are those of a clean run (no flood command reaches the sim: the run's commands have a topic of
     their own), summary.json holds only the sim's episodes, and every bag command reads the bag."""
     namespace = "/hostile"
+    config, watchdog = config_with_scaled_watchdog(tmp_path / "config")
+    print(f"sim watchdog {watchdog} s")
     processes = intruders(namespace, INTRUDERS, COMMAND_RATE, STATE_RATE, "plain")
     try:
         result = subprocess.run([sys.executable, "run_system.py", "--policy", "pi", "--episodes", "2", "--seed", "0",
-                                 "--namespace", namespace, "--out", str(tmp_path), "--timeout", "400"], cwd=REPO,
-                                capture_output=True, text=True, timeout=460)
+                                 "--namespace", namespace, "--out", str(tmp_path / "runs"), "--timeout", "400",
+                                 "--config", str(config)], cwd=REPO, capture_output=True, text=True, timeout=460)
     finally:
         reports = [stop(intruder) for intruder in processes]
     assert result.returncode == 0, result.stdout + result.stderr
@@ -85,7 +87,7 @@ def test_intruders_change_no_episode_and_cannot_falsify_the_record(tmp_path):
     print(f"intruders: {rate:.0f} commands/s together, {sum(s['states'] for s in sent)} states, "
           f"{sum(s['summaries'] for s in sent)} summaries")
     assert rate >= MIN_TOTAL_RATE
-    (run_dir,) = tmp_path.iterdir()
+    (run_dir,) = (tmp_path / "runs").iterdir()
     summary = json.loads((run_dir / "summary.json").read_text())
     episodes = summary["episodes"]
     assert [e["episode"] for e in episodes] == [0, 1]
@@ -118,17 +120,20 @@ def test_an_intruder_on_the_run_command_topic_commands_nothing(tmp_path):
     """An intruder that finds the run's own command topic in the graph and floods it (the controller's id
     copied): every command refused (not signed with the run's key), the rewards those of a clean run."""
     namespace = "/hostile_topic"
+    config, watchdog = config_with_scaled_watchdog(tmp_path / "config")
+    print(f"sim watchdog {watchdog} s")
     processes = intruders(namespace, 1, RUN_TOPIC_RATE, 0.0, "run")
     try:
         result = subprocess.run([sys.executable, "run_system.py", "--policy", "pi", "--episodes", "2", "--seed", "0",
-                                 "--namespace", namespace, "--out", str(tmp_path), "--timeout", "400",
-                                 "--figures", "0"], cwd=REPO, capture_output=True, text=True, timeout=460)
+                                 "--namespace", namespace, "--out", str(tmp_path / "runs"), "--timeout", "400",
+                                 "--figures", "0", "--config", str(config)], cwd=REPO, capture_output=True, text=True,
+                                timeout=460)
     finally:
         (report,) = [stop(intruder) for intruder in processes]
     assert result.returncode == 0 and "Traceback" not in result.stderr, result.stdout + result.stderr
     sent = json.loads(report.strip().splitlines()[-1])
     print(f"intruder on the run's topic: {sent['commands'] / sent['seconds']:.0f} commands/s")
-    (run_dir,) = tmp_path.iterdir()
+    (run_dir,) = (tmp_path / "runs").iterdir()
     episodes = json.loads((run_dir / "summary.json").read_text())["episodes"]
     assert [e["cumulative_reward"] for e in episodes] == pytest.approx(clean_rewards([0, 1]), rel=1e-9)
     assert all(e["fail_safe_steps"] == 0 and e["rejected_commands"] > 0 for e in episodes)
