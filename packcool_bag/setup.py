@@ -18,5 +18,6 @@ setup(
     license="Apache-2.0",
     entry_points={"console_scripts": ["packcool-bag = packcool_bag.cli:main",
                                       "packcool-recorder = packcool_bag.recorder_node:main",
-                                      "packcool-live = packcool_bag.live_node:main"]},
+                                      "packcool-live = packcool_bag.live_node:main",
+                                      "packcool-identify = packcool_bag.identify:main"]},
 )

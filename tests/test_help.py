@@ -13,7 +13,7 @@ BIN = Path(sys.executable).parent
 NODE_COMMANDS = ["packcool-sim", "packcool-controller", "packcool-trainer", "packcool-recorder", "packcool-live"]
 CLIS = [[sys.executable, "-m", "packcool_trainer.train"], [sys.executable, "-m", "packcool_controller.evaluate"],
         [sys.executable, "-m", "packcool_trainer.greedy_dagger"], [sys.executable, "-m", "packcool_trainer.distill"],
-        [sys.executable, str(REPO / "run_system.py")],
+        [sys.executable, str(REPO / "run_system.py")], [str(BIN / "packcool-identify")],
         [sys.executable, str(REPO / "scripts" / "robustness.py")], [sys.executable, str(REPO / "scripts" / "reproduce.py")],
         *([str(BIN / "packcool-bag"), command] for command in ("info", "summary", "plot", "export", "compare", "play",
                                                                  "recover"))]

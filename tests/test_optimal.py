@@ -146,7 +146,7 @@ def test_costate_path_is_the_gradient_of_the_cost_to_go(public_ics):
     np.testing.assert_allclose(whole.costate, rollout(u0, w0, sigma, params, discount).costate, rtol=1e-12)
 
 
-@pytest.mark.parametrize("heat,inlet", [("exp", "exact"), ("linear", "reference")])
+@pytest.mark.parametrize("heat,inlet", [("exp", "exact"), ("linear", "reference"), ("exp", "upwind")])
 def test_adjoint_gradient_matches_finite_differences_for_a_family_member(public_ics, heat, inlet):
     """Every physical parameter away from its default: a parameter forgotten in the adjoint fails here."""
     from test_plant import FAMILY_MEMBER

@@ -241,6 +241,30 @@ def test_dynamics_is_the_stepper_limit_for_a_family_member(heat):
     assert not np.allclose(dynamics(u, w, 0.7, PlantParameters(nx=41))[0], u_dot, atol=1e-2)
 
 
+def test_upwind_inlet_is_the_dynamics_limit_at_every_node_and_a_substepped_plant_is_stepped():
+    """inlet upwind: node 0 a cell fed with U (not pinned), so (z' - z)/dt -> f at node 0 as well; a plant beyond
+    v dt / dx <= 1 is refused by a plain Stepper and advanced in sub-steps by Stepper(substep=True)."""
+    params = PlantParameters(**(FAMILY_MEMBER | {"dt": 1e-6}), inlet="upwind")
+    u, w = initial_state(np.array([0.5, 1.0, -0.5]), params)
+    w = w + 2.0 * params.x
+    u_next, w_next, _ = Stepper(params).step(u, w, 0.7)
+    u_dot, w_dot = dynamics(u, w, 0.7, params)
+    assert np.allclose((w_next - w) / params.dt, w_dot, rtol=1e-3, atol=1e-3)
+    assert np.allclose((u_next - u) / params.dt, u_dot, rtol=1e-3, atol=1e-3)
+    assert w_next[0] != params.inlet_temperature
+    fast = PlantParameters.from_dict(PlantParameters().to_dict() | {"dt": 0.025}, stepper_limit=False)
+    assert fast.substeps == 3
+    with pytest.raises(PlantConfigError, match="characteristic foot"):
+        Stepper(fast)
+    u, w = initial_state(np.array([0.5, 1.0, -0.5]), fast)
+    stepped = Stepper(fast, substep=True).advance(u, w, 0.6)
+    third = Stepper(fast.replace(dt=fast.dt / 3))
+    expected_u, expected_w = u[None], w[None]
+    for _ in range(3):
+        expected_u, expected_w, _ = third.step(expected_u, expected_w, np.array([0.6]))
+    assert np.array_equal(stepped.u, expected_u) and np.array_equal(stepped.w, expected_w)
+
+
 def test_lumped_plant_and_the_pde_share_the_family_record():
     from packcool_sim.lumped import LumpedPack, LumpedParameters
 

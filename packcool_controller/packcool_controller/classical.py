@@ -1,4 +1,4 @@
-"""The classical controllers (constant, bang-bang, PI) and the closed loop of any controller on a model.
+"""The classical controllers (constant, bang-bang, PI, the PI probe) and the closed loop of any controller on a model.
 
 No torch import: the optimiser, MPC and the launcher use these without the learned policies.
 """
@@ -81,6 +81,42 @@ class PIPolicy:
         saturated = ((raw > 1.0) & (m > 0.0)) | ((raw < 0.0) & (m < 0.0))
         self.integral = np.where(saturated, self.integral, tentative)
         return np.clip(0.5 + self.kp * m + self.ki * self.integral, 0.0, 1.0)
+
+
+class ProbePolicy:
+    """PI plus a pseudo-random binary excitation, for identification (packcool-identify): sigma =
+    clip(PI, A, 1 - A) + A s with s = +-1 drawn anew every ``hold`` seconds (kept or flipped with equal odds,
+    so holds of 1, 2, 3, ... ticks: a broad band of frequencies); the clip keeps the full +-A when PI
+    saturates. While |mean u| > ``limit`` the excitation pauses and PI alone acts, which keeps the pack's
+    temperature bounded."""
+
+    name = "probe"
+
+    def __init__(self, dt: float, amplitude: float = DEFAULT_OPTIONS.probe_amplitude,
+                 hold: float = DEFAULT_OPTIONS.probe_hold, limit: float = DEFAULT_OPTIONS.probe_limit,
+                 seed: int = DEFAULT_OPTIONS.probe_seed, kp: float = DEFAULT_OPTIONS.kp,
+                 ki: float = DEFAULT_OPTIONS.ki) -> None:
+        self.pi = PIPolicy(dt, kp=kp, ki=ki)
+        self.amplitude, self.limit = float(amplitude), float(limit)
+        self.tick_steps = max(1, int(round(hold / dt)))
+        self.rng = np.random.default_rng(seed)
+        self.sign, self.steps = np.ones(1), 0
+        self.adaptation = f"PI with the plant's dt = {dt:g} s, a PRBS clock of {self.tick_steps} steps"
+
+    def reset(self, batch_size: int) -> None:
+        self.pi.reset(batch_size)
+        self.sign, self.steps = self.rng.choice([-1.0, 1.0], size=batch_size), 0
+
+    def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+        if self.sign.shape != (np.shape(u)[0],):
+            self.reset(np.shape(u)[0])
+        if self.steps and self.steps % self.tick_steps == 0:
+            self.sign = np.where(self.rng.random(self.sign.shape) < 0.5, -self.sign, self.sign)
+        self.steps += 1
+        feedback = self.pi(u, w)
+        centre = np.clip(feedback, self.amplitude, 1.0 - self.amplitude) if self.amplitude <= 0.5 else 0.5
+        excited = np.clip(centre + self.amplitude * self.sign, 0.0, 1.0)
+        return np.where(np.abs(np.mean(u, axis=-1)) <= self.limit, excited, feedback)
 
 
 def closed_loop(policy: Callable[[np.ndarray, np.ndarray], np.ndarray], plant: Plant, u: np.ndarray, w: np.ndarray,

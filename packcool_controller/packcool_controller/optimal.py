@@ -29,7 +29,7 @@ from scipy.optimize import minimize
 
 from packcool_controller.classical import PIPolicy, closed_loop
 from packcool_controller.options import DEFAULT_OPTIONS
-from packcool_sim.plant import PlantParameters, Stepper, initial_state, rollout
+from packcool_sim.plant import INLET_KINDS, PlantParameters, Stepper, initial_state, rollout
 
 CACHE_VERSION = 1
 DEFAULT_CACHE_DIR = Path(__file__).resolve().parents[2] / "runs" / "cache" / "optimal"   # the checkout's runs/
@@ -217,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m packcool_controller.optimal", description=__doc__.splitlines()[0])
     parser.add_argument("--ics", required=True, help=".npz with key C of shape (N, modes)")
     parser.add_argument("--config", help="plant file or config folder (default config/plant.yaml)")
-    parser.add_argument("--inlet", choices=("exact", "reference"), help="inlet row (default: the plant file's)")
+    parser.add_argument("--inlet", choices=INLET_KINDS, help="inlet row (default: the plant file's)")
     parser.add_argument("--segment-steps", type=int, default=OptimalOptions.segment_steps)
     parser.add_argument("--max-iterations", type=int, default=OptimalOptions.max_iterations)
     parser.add_argument("--no-polish", action="store_true", help="skip the per-step refinement")

@@ -31,6 +31,12 @@ class ControllerOptions:
                                       aliases=("--replan-interval",))
     mpc_iterations: int = option(30, "mpc: L-BFGS-B iterations per re-plan", (1, 100000))
     mpc_segment_steps: int = option(10, "mpc: steps sigma is held constant within a plan", (1, 100000))
+    probe_amplitude: float = option(0.3, "probe: the PRBS excitation added to PI's sigma", (0.0, 1.0))
+    probe_hold: float = option(0.5, "probe: PRBS clock [s]; at each tick the sign flips with probability 1/2",
+                               (1e-6, 1e6))
+    probe_limit: float = option(1.5, "probe: no excitation while |mean pack temperature| exceeds this (PI alone "
+                                "brings it back)", (0.0, 1e6))
+    probe_seed: int = option(0, "probe: seed of the PRBS", (0, 2**31 - 1))
 
     def __post_init__(self) -> None:
         for item in dataclasses.fields(self):

@@ -22,7 +22,7 @@ from packcool_controller.checkpoint import (
     check_algorithm,
     load_for_policy,
 )
-from packcool_controller.classical import BangBangPolicy, ConstantPolicy, PIPolicy, Policy
+from packcool_controller.classical import BangBangPolicy, ConstantPolicy, PIPolicy, Policy, ProbePolicy
 from packcool_controller.greedy import greedy_sigma
 from packcool_controller.mlp_math import FlatMLP
 from packcool_controller.names import POLICY_NAMES
@@ -146,6 +146,9 @@ def make_policy(name: str, plant: PlantParameters, checkpoint: str | Path | Chec
         return PIPolicy(plant.dt, kp=options.kp, ki=options.ki)
     if name == "bang-bang":
         return BangBangPolicy()
+    if name == "probe":
+        return ProbePolicy(plant.dt, amplitude=options.probe_amplitude, hold=options.probe_hold,
+                           limit=options.probe_limit, seed=options.probe_seed, kp=options.kp, ki=options.ki)
     if name == "mpc":
         from packcool_controller.mpc import MPCPolicy  # the optimiser's compiled kernels load only when needed
 

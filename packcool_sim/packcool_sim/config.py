@@ -55,15 +55,17 @@ def flatten(parameters: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return flat
 
 
-def plant_from_mapping(values: dict[str, Any], source: str = "plant") -> PlantParameters:
-    """Validated PlantParameters from a plain mapping; errors name the source."""
+def plant_from_mapping(values: dict[str, Any], source: str = "plant", stepper_limit: bool = True) -> PlantParameters:
+    """Validated PlantParameters from a plain mapping; errors name the source. ``stepper_limit=False``: a plant
+    description beyond the stepper's v dt / dx <= 1 (an identified plant; models of it sub-step)."""
     try:
-        return PlantParameters.from_dict(values)
+        return PlantParameters.from_dict(values, stepper_limit=stepper_limit)
     except (PlantConfigError, TypeError) as error:
         raise ConfigError(f"{source}: {error}") from None
 
 
-def load_plant(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> PlantParameters:
+def load_plant(path: str | Path | None = None, overrides: dict[str, Any] | None = None,
+               stepper_limit: bool = True) -> PlantParameters:
     """PlantParameters from a plant file (default config/plant.yaml), with optional overrides."""
     path = Path(path) if path is not None else CONFIG_DIR / "plant.yaml"
     if path.is_dir():
@@ -73,4 +75,4 @@ def load_plant(path: str | Path | None = None, overrides: dict[str, Any] | None 
         raise ConfigError(f"{path}: expected a 'plant' mapping under ros__parameters")
     values = dict(values)
     values.update(overrides or {})
-    return plant_from_mapping(values, str(path))
+    return plant_from_mapping(values, str(path), stepper_limit)

@@ -16,9 +16,11 @@ Newton-Raphson. The w rows are diagonal in w', so w' is eliminated and each Newt
 single tridiagonal (Thomas) solve in u': O(nx) per step instead of a dense (2 nx)^2 solve. The
 adjoint of that step (``rollout``: exact cost gradients for the optimiser and MPC) sits beside it.
 
-Inlet: ``inlet="exact"`` (default) imposes w(0,t) = U whenever sigma > 0. ``inlet="reference"``
-reproduces the authors' inlet row (sign +l U/(2R) in the coupling term and no Dirichlet value),
-which matches their published trajectories to round-off.
+Inlet: ``inlet="exact"`` (default) imposes w(0,t) = U whenever sigma > 0. ``inlet="upwind"`` makes
+node 0 a cell the coolant enters: w_0 follows its characteristic from the inlet value U upstream
+and is not pinned (what a plant of lumped cells does; ``dynamics`` is its limit at every node).
+``inlet="reference"`` reproduces the authors' inlet row (sign +l U/(2R) in the coupling term and no
+Dirichlet value), which matches their published trajectories to round-off.
 
 Adding a plant parameter: a field of PlantParameters (with its metadata), its slot in
 KERNEL_FIELDS, and its terms in ``dynamics``, ``_step_one`` and ``_adjoint_step`` (the tests
@@ -39,7 +41,7 @@ import numba
 import numpy as np
 
 HEAT_GENERATION_KINDS = ("exp", "linear")
-INLET_KINDS = ("exact", "reference")
+INLET_KINDS = ("exact", "reference", "upwind")
 
 
 class PlantConfigError(ValueError):
@@ -77,8 +79,8 @@ class PlantParameters:
     episode_steps: int = parameter(1000, "steps per episode (t in [0, 10])", (1, 10**9))
     fourier_modes: int = parameter(10, "cosine modes C_0..C_{N-1} of the initial condition", (1, 100001))
     ic_amplitude: float = parameter(2.0, "C_n ~ U(-a, a) in the initial condition", (0.0, 1e6))
-    inlet: str = parameter("exact", "exact (w(0) = U) or reference (the authors' inlet row)", reported=True,
-                           choices=INLET_KINDS)
+    inlet: str = parameter("exact", "exact (w(0) = U), reference (the authors' inlet row) or upwind (node 0 a cell "
+                           "fed with U)", reported=True, choices=INLET_KINDS)
     newton_tolerance: float = parameter(1e-12, "Newton: stop when max |update| <= tol (1 + max |u|)", (1e-16, 1.0))
     newton_max_iterations: int = parameter(25, "Newton iteration cap", (1, 1000))
     blowup_limit: float = parameter(1.0e3, "|u| above this ends the episode as terminated", (1e-6, 1e12))
@@ -142,7 +144,8 @@ class PlantParameters:
     def kernel(self) -> np.ndarray:
         """The record the compiled step and adjoint kernels take: shape (1,), dtype KERNEL_DTYPE."""
         record = np.zeros(1, dtype=KERNEL_DTYPE)
-        values = {"linear": self.heat_generation == "linear", "dx": self.dx, "exact_inlet": self.inlet == "exact"}
+        values = {"linear": self.heat_generation == "linear", "dx": self.dx,
+                  "exact_inlet": self.inlet != "reference", "pinned_inlet": self.inlet == "exact"}
         for name, _ in KERNEL_FIELDS:
             record[name] = values[name] if name in values else getattr(self, name)
         return record
@@ -228,8 +231,8 @@ def decode_parameter(name: str, value: float) -> Any:
 KERNEL_FIELDS = (("diffusion", np.float64), ("resistance", np.float64), ("inlet_temperature", np.float64),
                  ("heat_rate", np.float64), ("heat_offset", np.float64), ("heat_capacity", np.float64),
                  ("coolant_speed", np.float64), ("linear", np.bool_), ("dt", np.float64), ("dx", np.float64),
-                 ("exact_inlet", np.bool_), ("newton_tolerance", np.float64), ("newton_max_iterations", np.int64),
-                 ("blowup_limit", np.float64))
+                 ("exact_inlet", np.bool_), ("pinned_inlet", np.bool_), ("newton_tolerance", np.float64),
+                 ("newton_max_iterations", np.int64), ("blowup_limit", np.float64))
 KERNEL_DTYPE = np.dtype(list(KERNEL_FIELDS))
 
 
@@ -352,7 +355,7 @@ def _step_one(u, w, sigma, u_out, w_out, p):
     capacity_dt = p.heat_capacity * inv_dt
     half_r = 1.0 / (2.0 * p.resistance)
     a = 1.0 / (inv_dt + half_r)             # w' = a (rw + u'/(2R)) from the w rows
-    dirichlet = p.exact_inlet and l > 0.0
+    dirichlet = p.pinned_inlet and l > 0.0
     work = np.empty((5, n))
     b, rw, diag, g, jd = work[0], work[1], work[2], work[3], work[4]
     # ---- right-hand sides: A z + h(z)/2 ----
@@ -495,7 +498,7 @@ def _adjoint_step(u, w, z, sigma, gu_next, gw_next, gu, gw, p):
     capacity_dt = p.heat_capacity * inv_dt
     half_r = 1.0 / (2.0 * p.resistance)
     a = 1.0 / (inv_dt + half_r)
-    dirichlet = p.exact_inlet and l > 0.0
+    dirichlet = p.pinned_inlet and l > 0.0
     work = np.empty((4, n))
     gz, grw, pivot, mu = work[0], work[1], work[2], work[3]
     for i in range(n):
@@ -670,10 +673,15 @@ class Stepper:
     the Newton iterations used per plant (negative: not converged within newton_max_iterations).
     """
 
-    def __init__(self, params: PlantParameters) -> None:
-        params.check_stepper_limit()
+    def __init__(self, params: PlantParameters, substep: bool = False) -> None:
+        """``substep``: a plant beyond the scheme's limit v dt / dx <= 1 (an identified one, say) is advanced in
+        ``params.substeps`` steps of dt / n with sigma held, instead of being refused."""
+        if not substep:
+            params.check_stepper_limit()
         self.params = params
-        self.kernel = params.kernel
+        self.substeps = params.substeps if substep else 1
+        inner = params.replace(dt=params.dt / self.substeps) if self.substeps > 1 else params
+        self.kernel = inner.kernel
 
     @property
     def x(self) -> np.ndarray:
@@ -711,6 +719,11 @@ class Stepper:
         terminated = np.empty(batch, dtype=np.bool_)
         kernel = _step_batch_parallel if batch >= PARALLEL_BATCH_THRESHOLD else _step_batch_serial
         kernel(u, w, sigma, u_out, w_out, iterations, rewards, terminated, self.kernel)
+        for _ in range(self.substeps - 1):
+            failed = terminated | (iterations < 0)
+            kernel(u_out.copy(), w_out.copy(), sigma, u_out, w_out, iterations, rewards, terminated, self.kernel)
+            terminated |= failed
+            iterations = np.where(failed, -np.abs(iterations) - 1, iterations)
         return Transition(u_out, w_out, rewards, terminated, iterations)
 
 

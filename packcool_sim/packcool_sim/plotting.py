@@ -132,3 +132,28 @@ def overlay_figure(series: Sequence[tuple[str, np.ndarray, np.ndarray, np.ndarra
     if title:
         figure.suptitle(title)
     return figure
+
+
+def identification_figure(series: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+                          title: str = "") -> Figure:
+    """Measured against predicted temperatures of recorded runs: mean and max of u over t (measured solid,
+    model dashed) above the recorded sigma; series: (t (T+1,), measured u, predicted u (T+1, nx), sigma (T,))."""
+    figure = Figure(figsize=(9, 2.6 * len(series) + 0.6), layout="constrained")
+    FigureCanvasAgg(figure)
+    axes = figure.subplots(len(series), 2, squeeze=False)
+    for row, (t, measured, predicted, sigma) in enumerate(series):
+        left, right = axes[row]
+        for statistic, label, color in ((np.mean, "mean u", "tab:blue"), (np.max, "max u", "tab:red")):
+            left.plot(t, statistic(measured, axis=1), color=color, lw=1.2, label=f"{label} recorded")
+            left.plot(t, statistic(predicted, axis=1), color=color, lw=1.2, ls="--", label=f"{label} model")
+        left.set_ylabel(f"run {row}: u")
+        right.step(t[: len(sigma)], sigma, where="post", color="tab:gray", lw=0.8)
+        right.set_ylim(-0.05, 1.05)
+        right.set_ylabel(r"$\sigma$ (recorded)")
+        if row == 0:
+            left.legend(fontsize=7, ncol=2)
+    axes[-1, 0].set_xlabel("t [s]")
+    axes[-1, 1].set_xlabel("t [s]")
+    if title:
+        figure.suptitle(title)
+    return figure
