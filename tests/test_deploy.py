@@ -58,6 +58,12 @@ class UpwindPlant:
     heat_rate: float = 0.12
     heat_source: float = 1.25
     steps: int = 400
+    name: str = "upwind-fd"
+    x0: float = 0.0
+
+    def reported(self) -> list[float]:
+        """What this plant reports of itself: the older positional form [D, R, U, k]."""
+        return [self.diffusion, self.resistance, self.inlet, self.heat_rate]
 
     @property
     def dx(self) -> float:
@@ -123,7 +129,7 @@ class PlantNode(Node):
     """
 
     def __init__(self, namespace: str, plant: UpwindPlant) -> None:
-        super().__init__("upwind_plant", namespace=namespace)
+        super().__init__(plant.name.replace("-", "_") + "_plant", namespace=namespace)
         self.plant = plant
         self.state_publisher = self.create_publisher(PackState, "state", STATE_QOS)
         self.command_subscription = self.create_subscription(CoolingCommand, "cooling_command", self.on_command,
@@ -154,12 +160,11 @@ class PlantNode(Node):
     def publish(self) -> None:
         truncated = self.step == self.plant.steps
         message = PackState(episode=self.episode_number, step=self.step, t=self.step * self.plant.dt,
-                            dt=self.plant.dt, x0=0.0, dx=self.plant.dx, u=self.u.tolist(), w=self.w.tolist(),
-                            sigma=self.sigma, reward=self.plant.reward(self.u) if self.step else 0.0,
-                            truncated=truncated, fail_safe=self.fail_safe, plant="upwind-fd",
-                            plant_parameters=[self.plant.diffusion, self.plant.resistance, self.plant.inlet,
-                                              self.plant.heat_rate])
-        message.header.frame_id = "upwind-fd"
+                            dt=self.plant.dt, x0=self.plant.x0, dx=self.plant.dx, u=self.u.tolist(),
+                            w=self.w.tolist(), sigma=self.sigma, reward=self.plant.reward(self.u) if self.step else 0.0,
+                            truncated=truncated, fail_safe=self.fail_safe, plant=self.plant.name,
+                            plant_parameters=self.plant.reported())
+        message.header.frame_id = self.plant.name
         self.state_publisher.publish(message)
         self.sent_wall = time.monotonic()
         if truncated:

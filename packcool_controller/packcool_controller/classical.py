@@ -43,16 +43,31 @@ class ConstantPolicy:
 
 
 class BangBangPolicy:
-    """sigma = 1 when the mean pack temperature is above zero, else 0."""
+    """A thermostat on the mean pack temperature m: sigma = 1 above set_point + band, 0 below set_point - band,
+    the previous sigma in between (band 0, the default: 1 when m > set_point, else 0)."""
 
     name = "bang-bang"
     adaptation = "needs nothing of the plant"
 
+    def __init__(self, set_point: float = DEFAULT_OPTIONS.bang_bang_set_point,
+                 band: float = DEFAULT_OPTIONS.bang_bang_band) -> None:
+        if not band >= 0.0:
+            raise ValueError(f"bang-bang band must be >= 0, got {band}")
+        self.set_point, self.band = float(set_point), float(band)
+        self.cooling = np.zeros(1, dtype=bool)
+
     def reset(self, batch_size: int) -> None:
-        pass
+        self.cooling = np.zeros(batch_size, dtype=bool)
 
     def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
-        return (np.mean(u, axis=-1) > 0.0).astype(np.float64)
+        m = np.mean(u, axis=-1)
+        if self.cooling.shape != m.shape:
+            self.reset(m.shape[0])
+        self.cooling = np.where(m > self.set_point + self.band, True,
+                                np.where(m < self.set_point - self.band, False, self.cooling))
+        if self.band == 0.0:
+            self.cooling = m > self.set_point
+        return self.cooling.astype(np.float64)
 
 
 class PIPolicy:

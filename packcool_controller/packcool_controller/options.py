@@ -24,6 +24,9 @@ class ControllerOptions:
 
     constant_sigma: float = option(0.18, "constant: the coolant speed (0.18 is the best constant on the default "
                                    "plant)", (0.0, 1.0), aliases=("--sigma",))
+    bang_bang_set_point: float = option(0.0, "bang-bang: mean pack temperature it holds", (-1e6, 1e6))
+    bang_bang_band: float = option(0.0, "bang-bang: hysteresis half-width (full cooling above set point + band, "
+                                   "none below set point - band, held in between)", (0.0, 1e6))
     kp: float = option(1.0, "pi: proportional gain on the mean pack temperature", (-1e6, 1e6))
     ki: float = option(10.0, "pi: integral gain (conditional integration against wind-up)", (-1e6, 1e6))
     mpc_horizon: int = option(200, "mpc: steps planned ahead (2 s at dt 0.01)", (1, 100000), aliases=("--horizon",))

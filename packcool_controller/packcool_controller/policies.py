@@ -145,7 +145,7 @@ def make_policy(name: str, plant: PlantParameters, checkpoint: str | Path | Chec
     if name == "pi":
         return PIPolicy(plant.dt, kp=options.kp, ki=options.ki)
     if name == "bang-bang":
-        return BangBangPolicy()
+        return BangBangPolicy(options.bang_bang_set_point, options.bang_bang_band)
     if name == "probe":
         return ProbePolicy(plant.dt, amplitude=options.probe_amplitude, hold=options.probe_hold,
                            limit=options.probe_limit, seed=options.probe_seed, kp=options.kp, ki=options.ki)
