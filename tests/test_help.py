@@ -14,6 +14,7 @@ NODE_COMMANDS = ["packcool-sim", "packcool-controller", "packcool-trainer", "pac
 CLIS = [[sys.executable, "-m", "packcool_trainer.train"], [sys.executable, "-m", "packcool_controller.evaluate"],
         [sys.executable, "-m", "packcool_trainer.greedy_dagger"], [sys.executable, "-m", "packcool_trainer.distill"],
         [sys.executable, str(REPO / "run_system.py")], [str(BIN / "packcool-identify")],
+        [str(BIN / "packcool-design")],
         [sys.executable, str(REPO / "scripts" / "robustness.py")], [sys.executable, str(REPO / "scripts" / "reproduce.py")],
         *([str(BIN / "packcool-bag"), command] for command in ("info", "summary", "plot", "export", "compare", "play",
                                                                  "recover"))]

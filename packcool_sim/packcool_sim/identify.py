@@ -140,11 +140,12 @@ def equation_error_start(recording: Recording, kind: str, base: PlantParameters)
         design = np.stack(columns + [-um.ravel()], axis=1)
         (capacity, diffusion, offset, rate), *_ = np.linalg.lstsq(design, exchange, rcond=None)
     else:
+        design = np.stack(columns, axis=1)
         best = None
         for rate in EXP_RATES:
             target = exchange + np.exp(rate * um.ravel())
-            solution, residual, *_ = np.linalg.lstsq(np.stack(columns, axis=1), target, rcond=None)
-            error = float(np.sum(np.square(np.stack(columns, axis=1) @ solution - target)))
+            solution = np.linalg.lstsq(design, target, rcond=None)[0]
+            error = float(np.sum(np.square(design @ solution - target)))
             if best is None or error < best[0]:
                 best = (error, rate, solution)
         _, rate, (capacity, diffusion, offset) = best
