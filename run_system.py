@@ -304,6 +304,8 @@ class SystemLauncher:
         self.nodes.start("sim", self.node_command("packcool_sim.sim_node", "sim.yaml", sim))
         # waits for the recorder and the sim: the parameters that restart a hand-started controller without a gap
         controller = {"policy": args.policy, "wait_for_command_subscribers": 1 if args.no_record else 2}
+        if args.policy == "mpc":     # realtime: re-plans in the background, each state answered from the plan
+            controller["mpc_asynchronous"] = args.mode == "realtime"
         controller.update(given_controller_options(args))
         if args.checkpoint:
             controller["checkpoint"] = str(Path(args.checkpoint).resolve())

@@ -3,8 +3,11 @@
 # passed too, only supplies what states do not carry and is checked against the states (a warning
 # names what differs). See docs/deploy.md.
 # The classical and MPC options (constant_sigma, kp, ki, mpc_horizon, mpc_replan_interval,
-# mpc_iterations, mpc_segment_steps) have their defaults in packcool_controller.options.ControllerOptions;
+# mpc_iterations, mpc_segment; MPC's durations in seconds of plant time) have their defaults in
+# packcool_controller.options.ControllerOptions;
 # `packcool-controller --help` lists them with their ranges. Set any of them here to override.
+# mpc_asynchronous (false): mpc re-plans in a background thread, for a realtime plant (run_system.py
+# sets it from --mode).
 /**:
   ros__parameters:
     policy: hjbppo             # hjbppo, hjb-greedy, ppo, hjb-vi, constant, pi, bang-bang, mpc

@@ -275,8 +275,14 @@ def one_line_count(log: str, fragment: str) -> int:
 def test_policy_on_a_foreign_plant_in_lockstep_and_realtime(policy, plant_node, processes):
     node, executor = plant_node
     plant = node.plant
-    # mpc re-plans within this plant's 0.5 s watchdog and 50 Hz realtime budget on a loaded 2-core machine
-    light = ["mpc_horizon:=50", "mpc_iterations:=10"] if policy == "mpc" else []
+    # mpc re-plans in the background (mpc_asynchronous; a synchronous re-plan outlasted the plant's 1 s watchdog
+    # in lockstep at load 4 per core): a 1 s horizon, re-plans and segments of 0.2 s (50, 10, 10 steps of dt 0.02)
+    light = ["mpc_asynchronous:=true", "mpc_horizon:=1.0", "mpc_replan_interval:=0.2", "mpc_segment:=0.2",
+             "mpc_iterations:=10"] if policy == "mpc" else []
+    counts: list[dict[str, str]] = []      # the controller's /diagnostics values, newest last
+    node.create_subscription(DiagnosticArray, "/diagnostics", lambda message: counts.extend(
+        {kv.key: kv.value for kv in status.values} for status in message.status
+        if status.name == f"{node.get_namespace()}/controller"), DIAGNOSTICS_QOS)
     processes.start("controller", controller_command(node.get_namespace(), f"policy:={policy}", *light))
     assert run_until(executor, node.listened, 90), processes.log("controller")
     episodes, tick = {}, None
@@ -290,14 +296,24 @@ def test_policy_on_a_foreign_plant_in_lockstep_and_realtime(policy, plant_node, 
             # a lockstep step took (mpc: a re-plan on a loaded 2-core machine can outlast 50 fast ticks, and
             # it then scored exactly sigma = 0's reward in a CI run at load 10-15)
             tick = max(plant.dt / REALTIME_SPEEDUP, 2.0 * (time.monotonic() - started) / plant.steps)
-        run_until(executor, lambda: len(episode.answered) == plant.steps, 5)
         episodes[mode] = episode
+    # every state decided: answered (the last answers may still be on their way), or (realtime) superseded by a
+    # newer one queued behind it, by the controller's own count
+    def decided() -> int:
+        return sum(len(episode.answered) for episode in episodes.values())
+
+    assert run_until(executor, lambda: bool(counts) and int(counts[-1]["answered"]) == decided(), 10), \
+        (decided(), counts[-1:])
+    superseded = int(counts[-1]["superseded_states"])
     log = processes.log("controller")
     for mode, seed in (("lockstep", LOCKSTEP_SEED), ("realtime", REALTIME_SEED)):
         episode = episodes[mode]
         off, full = plant.constant_score(seed, 0.0), plant.constant_score(seed, 1.0)
-        print(f"{policy:10s} {mode:8s} {episode.reward:9.1f}   sigma=0 {off:9.1f}   sigma=1 {full:9.1f}")
-        assert episode.steps == plant.steps and episode.answered == set(range(plant.steps)), mode
+        print(f"{policy:10s} {mode:8s} {episode.reward:9.1f}   sigma=0 {off:9.1f}   sigma=1 {full:9.1f}"
+              + (f"   superseded {superseded}" if mode == "realtime" else ""))
+        skipped = superseded if mode == "realtime" else 0
+        assert episode.steps == plant.steps and episode.answered <= set(range(plant.steps)), mode
+        assert len(episode.answered) + skipped == plant.steps and plant.steps - 1 in episode.answered, mode
         assert episode.fail_safe_steps == [] and episode.rejected == 0, (mode, episode.fail_safe_steps)
         assert episode.max_abs_u < BOUND, mode
         if policy in NO_BETTER_THAN_OFF:
@@ -339,9 +355,10 @@ def test_a_lost_answer_is_sent_again_on_the_plants_retransmit(plant_node, proces
 
 
 def test_controller_answers_each_step_once_and_warns_while_rejecting(ros_node, processes):
-    """A repeated state gets the same command again (no new decision), a backward step none; bad plant
-    descriptions are rejected with diagnostics at WARN; plant.yaml with sigma dt / dx = 2 (nx 101,
-    dt 0.02) is no reason to refuse to start; a hot reload takes the policy's algorithm only."""
+    """A repeated state gets the same command again (no new decision), a backward step none, states queued
+    together one decision for the newest; bad plant descriptions are rejected with diagnostics at WARN;
+    plant.yaml with sigma dt / dx = 2 (nx 101, dt 0.02) is no reason to refuse to start; a hot reload takes
+    the policy's algorithm only."""
     namespace = "/deploy_edges"
     commands: list[CoolingCommand] = []
     diagnostics: list = []
@@ -373,9 +390,12 @@ def test_controller_answers_each_step_once_and_warns_while_rejecting(ros_node, p
         publisher.publish(state(0, 0, dt=0.0))
         spin_until(ros_node, lambda: rejected() > 0, 0.5)
     assert rejected() > 0, processes.log("controller")
-    for message in (state(0, 0), state(0, 1), state(0, 1), state(0, 0), state(0, 2), state(1, 0)):
+    # one at a time, each after the answers before it: states that queue up get one decision, for the newest
+    # (the burst below); the step that went back is ignored however it arrives
+    for message, answers in ((state(0, 0), 1), (state(0, 1), 2), (state(0, 1), 3), (state(0, 0), 3), (state(0, 2), 4),
+                             (state(1, 0), 5)):
         publisher.publish(message)
-    assert spin_until(ros_node, lambda: len(commands) >= 5, 30)
+        assert spin_until(ros_node, lambda: len(commands) >= answers, 30), processes.log("controller")
     spin_until(ros_node, lambda: False, 0.3)
     assert [(c.episode, c.step) for c in commands] == [(0, 0), (0, 1), (0, 1), (0, 2), (1, 0)]
     assert commands[2].sigma == commands[1].sigma
@@ -396,6 +416,17 @@ def test_controller_answers_each_step_once_and_warns_while_rejecting(ros_node, p
     publisher.publish(state(1, 5))
     assert spin_until(ros_node, lambda: len(commands) == 6 and commands[-1].step == 5, 10)
     assert spin_until(ros_node, lambda: diagnostics and diagnostics[-1].level == b"\x00", 5)
+    for step in range(6, 10):      # a burst: the newest is answered, each older one answered or superseded
+        publisher.publish(state(1, step))
+    assert spin_until(ros_node, lambda: commands[-1].step == 9, 10)
+    burst = [c.step for c in commands[6:]]
+
+    def counted() -> dict[str, str]:
+        return {kv.key: kv.value for kv in diagnostics[-1].values}
+
+    assert spin_until(ros_node, lambda: int(counted()["answered"]) + int(counted()["resent_commands"]) == len(commands),
+                      5)
+    assert burst == sorted(set(burst)) and len(burst) + int(counted()["superseded_states"]) == 4, (burst, counted())
     assert one_line_count(processes.log("controller"), "differs from") == 1
     for algorithm in ("hjbppo", "hjb-vi"):       # hot reload: another algorithm's checkpoint is ignored
         announcements.publish(CheckpointAnnouncement(path=str(PRETRAINED_DIR / f"{algorithm}.pt"), algorithm=algorithm))

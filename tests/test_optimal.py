@@ -74,14 +74,14 @@ def test_optimum_beats_pi_and_is_cached(public_ics, tmp_path):
 def test_mpc_beats_pi_on_three_initial_conditions(public_ics):
     params = PlantParameters(episode_steps=300)
     pi = evaluate_policy(PIPolicy(params.dt), public_ics[:3], params)
-    mpc = evaluate_policy(MPCPolicy(params, horizon=100, replan_interval=10, iterations=10), public_ics[:3], params)
+    mpc = evaluate_policy(MPCPolicy(params, horizon=1.0, replan_interval=0.1, iterations=10), public_ics[:3], params)
     assert mpc.mean > pi.mean
     assert np.all(mpc.per_ic >= pi.per_ic - 1e-6 * np.abs(pi.per_ic))
 
 
 def test_mpc_rejects_bad_options():
     params = PlantParameters()
-    for options, fragment in [({"horizon": 0}, "horizon"), ({"replan_interval": 300}, "must not exceed"),
+    for options, fragment in [({"horizon": 0}, "mpc_horizon"), ({"replan_interval": 300}, "must not exceed"),
                               ({"iterations": 2.5}, "iterations"), ({"initial_sigma": 2.0}, "initial_sigma")]:
         with pytest.raises(ValueError, match=fragment):
             MPCPolicy(params, **options)

@@ -44,14 +44,16 @@ def test_given_options_reach_the_policies():
     parser = argparse.ArgumentParser()
     ControllerOptions.add_arguments(parser)
     options = ControllerOptions.from_arguments(parser.parse_args(["--kp", "2.5", "--sigma", "0.3",
-                                                                  "--mpc-horizon", "40", "--mpc-replan-interval", "5"]))
-    assert (options.kp, options.constant_sigma, options.mpc_horizon) == (2.5, 0.3, 40)
+                                                                  "--mpc-horizon", "0.4", "--mpc-replan-interval", "0.05"]))
+    assert (options.kp, options.constant_sigma, options.mpc_horizon) == (2.5, 0.3, 0.4)
+    aliases = ControllerOptions.from_arguments(parser.parse_args(["--horizon", "0.4", "--replan-interval", "0.05"]))
+    assert (aliases.mpc_horizon, aliases.mpc_replan_interval) == (0.4, 0.05)
     plant = PlantParameters()
     pi = make_policy("pi", plant, options=options)
     assert isinstance(pi, PIPolicy) and (pi.kp, pi.ki) == (2.5, DEFAULT_OPTIONS.ki)
     assert make_policy("constant", plant, options=options).sigma == 0.3
     mpc = make_policy("mpc", plant, options=options)
-    assert isinstance(mpc, MPCPolicy) and mpc.horizon == 40 and mpc.replan_interval == 5 and mpc.feedback.kp == 2.5
+    assert isinstance(mpc, MPCPolicy) and (mpc.horizon_steps, mpc.replan_steps) == (40, 5) and mpc.feedback.kp == 2.5
     unset = argparse.ArgumentParser()
     ControllerOptions.add_arguments(unset, defaults=False)
     assert ControllerOptions.from_arguments(unset.parse_args([])) == DEFAULT_OPTIONS

@@ -9,7 +9,11 @@ a reported parameter this controller does not know is ignored with one warning. 
 states (wrong size, NaN, no dt) are rejected with a diagnostic and no command. Each state gets one
 decision: a retransmit of the state just answered gets the same command again (the plant re-sends
 because it did not hear it: at start-up, discovery matches the two directions at different times),
-and a step counter that went back within its episode is not answered.
+and a step counter that went back within its episode is not answered. States that queued up
+(a realtime plant steps on its own clock) get one decision, for the newest: an older state that
+a newer one of the run is queued behind is not answered (``superseded_states``), so the policy
+always decides from the latest state. ``mpc_asynchronous`` (set by run_system.py --mode realtime)
+makes mpc re-plan in a background thread and answer every state at once from its current plan.
 
     python -m packcool_controller.controller_node --ros-args -r __ns:=/pack -p policy:=hjbppo
 """
@@ -63,6 +67,10 @@ class ControllerNode(Node):
         self.policy_name = declare(self, "policy", "hjbppo", f"one of {', '.join(POLICY_NAMES)}")
         self.checkpoint_path = declare(self, "checkpoint", "", "checkpoint file; empty = the shipped one")
         self.options = declare_controller_options(self)
+        self.mpc_asynchronous = declare(
+            self, "mpc_asynchronous", False, "mpc: re-plan in a background thread and answer each state at once "
+            "from the current plan (a realtime plant; run_system.py --mode realtime sets it); false: re-plan before "
+            "answering, exactly as evaluate does (lockstep)")
         if self.policy_name not in POLICY_NAMES:
             raise NodeConfigError(f"parameter policy must be one of {POLICY_NAMES}, got {self.policy_name!r}")
         self.loaded = None
@@ -102,6 +110,7 @@ class ControllerNode(Node):
         self.rejected_reported = 0
         self.ignored = 0
         self.resent = 0
+        self.superseded = 0
         self.reloads = 0
         self.reject_reason = ""       # the latest rejected state's reason
         self.order_problem = ""       # a step counter that went back, in this diagnostic period
@@ -134,12 +143,35 @@ class ControllerNode(Node):
     def on_states(self, message: PackState) -> None:
         """This state and every one queued behind it: forged states from another process (500/s each from
         two intruders on a machine under load) cost an executor wait each otherwise, and the plant's
-        states queued behind them until the answers came steps late (issue 26)."""
-        self.on_state(message)
-        drain(self.state_subscription, self.on_state)
+        states queued behind them until the answers came steps late (issue 26). Of the run's states taken
+        together, only the newest gets a new decision (``superseded``): a realtime plant has moved on from
+        the older ones, and answering each in turn (a re-plan each, for mpc) answered states of finished
+        episodes while the current ones went unanswered."""
+        batch = [message]
+        drain(self.state_subscription, batch.append)
+        live = [self._is_live(state) for state in batch]
+        flags = superseded([(state.episode, state.step) if ok else None for state, ok in zip(batch, live)])
+        for state, ok, is_superseded in zip(batch, live, flags):
+            if ok:
+                self.on_state(state, is_superseded)
+
+    def _is_live(self, message: PackState) -> bool:
+        """A state of a running episode from the run's own plant (the others get no answer)."""
+        if message.terminated or message.truncated:
+            return False  # the episode is over: nothing to answer
+        if self.run_key is not None and not self.run_key.state_is_authentic(message):
+            self.unauthenticated += 1   # another publisher on the domain: no answer, no log line per message
+            return False
+        return True
 
     def _build(self, plant: PlantParameters, grid: np.ndarray | None) -> Policy:
-        return make_policy(self.policy_name, plant, self.loaded, grid=grid, options=self.options)
+        """A new policy for ``plant``, replacing the current one, whose background planner (mpc) stops first: two
+        planners must not run numba's parallel kernels at once."""
+        previous = getattr(self, "policy", None)
+        if previous is not None and hasattr(previous, "close"):
+            previous.close()
+        return make_policy(self.policy_name, plant, self.loaded, grid=grid, options=self.options,
+                           asynchronous=self.mpc_asynchronous)
 
     def _take(self, plant: ReportedPlant, new_episode: bool) -> str | None:
         """A plant description that differs from the one the policy was built for: adopted now at the start of
@@ -186,13 +218,10 @@ class ControllerNode(Node):
         self.reject_reason = reason
         self.get_logger().warn(f"rejected state: {reason}", throttle_duration_sec=1.0)
 
-    def on_state(self, message: PackState) -> None:
+    def on_state(self, message: PackState, is_superseded: bool = False) -> None:
+        """Answer one live state; ``is_superseded``: a newer state of the run is queued behind it, so it gets no new
+        decision (a re-send of the state just answered still gets its command, a bad state its rejection)."""
         start = time.perf_counter()
-        if message.terminated or message.truncated:
-            return  # the episode is over: nothing to answer
-        if self.run_key is not None and not self.run_key.state_is_authentic(message):
-            self.unauthenticated += 1   # another publisher on the domain: no answer, no log line per message
-            return
         episode, step = self.last_answered
         if message.episode == episode and message.step == step:
             self.resent += 1        # the plant did not hear the answer: the same command again, no new decision
@@ -212,13 +241,19 @@ class ControllerNode(Node):
                               parameter_names=tuple(message.parameter_names),
                               parameter_values=tuple(message.parameter_values),
                               positional=tuple(message.plant_parameters))
-        if plant != self.plant:
-            problem = plant.problem() or self._take(plant, message.episode != episode)
-            if problem is not None:
-                return self._reject(problem)
+        if plant != self.plant and (problem := plant.problem()) is not None:
+            return self._reject(problem)
+        if is_superseded:
+            self.superseded += 1
+            return
+        if plant != self.plant and (problem := self._take(plant, message.episode != episode)) is not None:
+            return self._reject(problem)
         if message.episode != episode:
             self.policy.reset(1)
-        sigma = float(np.asarray(self.policy(u[None], w[None])).reshape(-1)[0])
+        if getattr(self.policy, "takes_step", False):     # mpc indexes its plan by the state's step
+            sigma = float(np.asarray(self.policy(u[None], w[None], step=message.step)).reshape(-1)[0])
+        else:
+            sigma = float(np.asarray(self.policy(u[None], w[None])).reshape(-1)[0])
         if not np.isfinite(sigma):
             return self._reject("policy produced a non-finite sigma")
         command = self.command
@@ -264,14 +299,45 @@ class ControllerNode(Node):
         problem = "; ".join(text for text in (self.reload_problem, rejected, self.order_problem) if text)
         level = DIAGNOSTIC_ERROR if self.reload_problem else DIAGNOSTIC_WARN if problem else DIAGNOSTIC_OK
         values = {"policy": self.policy_name, "answered": self.answered, "rejected_states": self.rejected,
-                  "ignored_states": self.ignored,
+                  "ignored_states": self.ignored, "superseded_states": self.superseded,
                   "unauthenticated_states": self.unauthenticated, "resent_commands": self.resent, "reloads": self.reloads,
                   "plant": self.plant_note,
                   "latency_p50_ms": f"{np.percentile(latencies, 50):.3f}" if latencies.size else "nan",
-                  "latency_p99_ms": f"{np.percentile(latencies, 99):.3f}" if latencies.size else "nan"}
+                  "latency_p99_ms": f"{np.percentile(latencies, 99):.3f}" if latencies.size else "nan",
+                  "latency_max_ms": f"{latencies.max():.3f}" if latencies.size else "nan"}
+        statistics = getattr(self.policy, "statistics", None)
+        if statistics is not None:
+            values |= {f"{self.policy_name}_{key}": value for key, value in statistics().items()}
         self.diagnostics_publisher.publish(diagnostic_array(self, self.get_fully_qualified_name(), level,
                                                             problem or "ok", values))
         self.order_problem = self.reload_problem = ""
+
+    def close(self) -> None:
+        """At shutdown (run_node, before the node is destroyed): stop the policy's background planner (mpc), waiting
+        for a re-plan in flight (the thread never touches rclpy, whose context may be gone already), and print its
+        re-plan statistics."""
+        close = getattr(self.policy, "close", None)
+        if close is None:
+            return
+        close()
+        statistics = getattr(self.policy, "statistics", None)
+        if statistics is not None:
+            summary = ", ".join(f"{key} {value}" for key, value in statistics().items())
+            # print, as the recorder does at shutdown: the logger's /rosout publisher is gone with the context
+            print(f"controller: {self.policy_name} planner stopped: {summary}", file=sys.stderr, flush=True)
+
+
+def superseded(keys: list[tuple[int, int] | None]) -> list[bool]:
+    """For states taken together, in arrival order, each (episode, step) or None (not the run's): whether a later
+    one of the run is newer, so that this one needs no decision of its own."""
+    flags, newest = [False] * len(keys), None
+    for index in range(len(keys) - 1, -1, -1):
+        key = keys[index]
+        if key is None:
+            continue
+        flags[index] = newest is not None and newest > key
+        newest = key if newest is None else max(newest, key)
+    return flags
 
 
 def main(args: list[str] | None = None) -> None:

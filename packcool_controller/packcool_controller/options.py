@@ -26,11 +26,12 @@ class ControllerOptions:
                                    "plant)", (0.0, 1.0), aliases=("--sigma",))
     kp: float = option(1.0, "pi: proportional gain on the mean pack temperature", (-1e6, 1e6))
     ki: float = option(10.0, "pi: integral gain (conditional integration against wind-up)", (-1e6, 1e6))
-    mpc_horizon: int = option(200, "mpc: steps planned ahead (2 s at dt 0.01)", (1, 100000), aliases=("--horizon",))
-    mpc_replan_interval: int = option(10, "mpc: steps between re-plans", (1, 100000),
-                                      aliases=("--replan-interval",))
+    mpc_horizon: float = option(2.0, "mpc: time planned ahead [s of plant time; horizon / dt steps]",
+                                (1e-6, 1e3), aliases=("--horizon",))
+    mpc_replan_interval: float = option(0.1, "mpc: time between re-plans [s of plant time]", (1e-6, 1e3),
+                                        aliases=("--replan-interval",))
     mpc_iterations: int = option(30, "mpc: L-BFGS-B iterations per re-plan", (1, 100000))
-    mpc_segment_steps: int = option(10, "mpc: steps sigma is held constant within a plan", (1, 100000))
+    mpc_segment: float = option(0.1, "mpc: time sigma is held constant within a plan [s of plant time]", (1e-6, 1e3))
     probe_amplitude: float = option(0.3, "probe: the PRBS excitation added to PI's sigma", (0.0, 1.0))
     probe_hold: float = option(0.5, "probe: PRBS clock [s]; at each tick the sign flips with probability 1/2",
                                (1e-6, 1e6))
@@ -47,8 +48,8 @@ class ControllerOptions:
                 raise ValueError(f"controller option {item.name} must be {kind} in [{low:g}, {high:g}], "
                                  f"got {value!r}")
         if self.mpc_replan_interval > self.mpc_horizon:
-            raise ValueError(f"MPC replan_interval ({self.mpc_replan_interval}) must not exceed the horizon "
-                             f"({self.mpc_horizon})")
+            raise ValueError(f"controller option mpc_replan_interval ({self.mpc_replan_interval:g} s) must not exceed "
+                             f"mpc_horizon ({self.mpc_horizon:g} s)")
 
     @classmethod
     def fields(cls) -> tuple[dataclasses.Field, ...]:

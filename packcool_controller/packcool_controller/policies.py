@@ -128,14 +128,16 @@ class HJBGreedyPolicy:
 
 
 def make_policy(name: str, plant: PlantParameters, checkpoint: str | Path | Checkpoint | None = None, *,
-                grid: np.ndarray | None = None, options: ControllerOptions = DEFAULT_OPTIONS) -> Policy:
+                grid: np.ndarray | None = None, options: ControllerOptions = DEFAULT_OPTIONS,
+                asynchronous: bool = False) -> Policy:
     """Build the controller ``name`` for the plant it controls.
 
     ``plant``: the controlled plant (its nx, dt and physical parameters); ``grid``: its states' node
     positions (default plant.x). Learned policies take ``checkpoint`` (a path, a loaded Checkpoint, or
     None for the shipped one), refused when of another algorithm (checkpoint.POLICY_ALGORITHMS), and
     map the plant's states onto the checkpoint's grid themselves; constant, pi and mpc take their
-    options from ``options``; mpc models ``plant``.
+    options from ``options``; mpc models ``plant`` and, ``asynchronous``, re-plans in a background
+    thread (for a realtime plant: see mpc.py; the other policies ignore it).
     """
     if checkpoint is not None and name not in POLICY_ALGORITHMS:
         raise ValueError(f"policy {name} takes no checkpoint (the learned policies do: "
@@ -153,8 +155,9 @@ def make_policy(name: str, plant: PlantParameters, checkpoint: str | Path | Chec
         from packcool_controller.mpc import MPCPolicy  # the optimiser's compiled kernels load only when needed
 
         return MPCPolicy(plant, horizon=options.mpc_horizon, replan_interval=options.mpc_replan_interval,
-                         segment_steps=options.mpc_segment_steps, iterations=options.mpc_iterations,
-                         initial_sigma=options.constant_sigma, kp=options.kp, ki=options.ki)
+                         segment=options.mpc_segment, iterations=options.mpc_iterations,
+                         initial_sigma=options.constant_sigma, kp=options.kp, ki=options.ki,
+                         asynchronous=asynchronous)
     if name in POLICY_ALGORITHMS:
         if isinstance(checkpoint, Checkpoint):
             loaded = check_algorithm(checkpoint, name)

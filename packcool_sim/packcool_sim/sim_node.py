@@ -98,6 +98,9 @@ class SimNode(Node):
         else:
             self.plant = Stepper(self.params)
             x0, dx = 0.0, self.params.dx
+        # one throwaway step: loading the stepper's compiled kernel took 0.9 s at the first step, which a realtime
+        # run then caught up on in a burst of 10 states whose answers came too late (rejected commands)
+        self.plant.advance(*self.plant.initial_state(np.zeros(1)), np.zeros(1))
         parameter_names, parameter_values = self.params.report()
         self.signed_plant = (self.plant_name, parameter_names, parameter_values, ())   # what the state tag covers
         self.state_message = PackState(dt=self.params.dt, x0=x0, dx=dx, plant=self.plant_name,
