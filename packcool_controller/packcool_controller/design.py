@@ -120,12 +120,12 @@ def design(params: PlantParameters, ics: int = 8, mpc_horizon_seconds: float = 2
 
     if "thermostat" in controllers:
         add("thermostat (tuned)", "bang-bang", thermostat, tuned_thermostat)
-    horizon = max(1, int(round(mpc_horizon_seconds / params.dt)))
-    replan = max(1, min(horizon, int(round(0.1 / params.dt))))
-    mpc_options = {"mpc_horizon": horizon, "mpc_replan_interval": replan, "mpc_segment_steps": replan}
+    replan = max(DEFAULT_OPTIONS.mpc_replan_interval, params.dt)        # seconds of plant time, >= one step
+    horizon = max(mpc_horizon_seconds, replan)
+    mpc_options = {"mpc_horizon": horizon, "mpc_replan_interval": replan, "mpc_segment": replan}
     if "mpc" in controllers:
         add(f"mpc ({mpc_horizon_seconds:g} s horizon)", "mpc", mpc_options,
-            lambda: MPCPolicy(params, horizon=horizon, replan_interval=replan, segment_steps=replan))
+            lambda: MPCPolicy(params, horizon=horizon, replan_interval=replan, segment=replan))
     for name in ("hjb-greedy", "hjbppo"):
         if name in controllers:
             add(f"{name} (shipped)", name, {}, lambda name=name: make_policy(name, params))
