@@ -53,7 +53,7 @@ def test_design_tunes_scores_on_held_out_ics_and_writes_a_file_the_controller_re
 
 
 def test_design_refuses_bad_input_with_one_error_line(tmp_path, capsys):
-    assert main(["--plant", str(tmp_path / "missing.yaml"), "--out", str(tmp_path / "out")]) == 2
+    assert main(["--plant", str(tmp_path / "missing.yaml"), "--out", str(tmp_path / "out")]) == 1
     assert capsys.readouterr().err.startswith("error:")
     with pytest.raises(SystemExit) as exit_info:
         main(["--plant", str(plant_file(tmp_path, SMALL)), "--out", str(tmp_path / "out"), "--ics", "0"])

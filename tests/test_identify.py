@@ -188,3 +188,25 @@ def test_probe_run_over_ros_then_packcool_identify_recovers_the_plant(tmp_path):
                                 ([str(bag), "--base", str(tmp_path / "missing.yaml")], "not found")):
         refused = subprocess.run([str(script), *arguments], capture_output=True, text=True, timeout=60)
         assert refused.returncode == 1 and fragment in refused.stderr and "Traceback" not in refused.stderr
+
+
+def test_a_bag_with_gaps_and_two_grids_keeps_its_episode_length_and_says_what_it_left_out(capsys):
+    from packcool_bag.identify import main, recording_from_episodes
+    from packcool_bag.reader import Episode
+
+    params = PlantParameters(nx=21, dt=0.02)
+    record = probe_record(Stepper(params), episodes=1, steps=200)
+    kept = np.flatnonzero(np.arange(201) % 10 != 5)             # every step 5, 15, ... lost
+    gapped = Episode(topic="/pack/state", episode=0, step=kept, t=kept * params.dt, x=params.x, u=record.u[0][kept],
+                     w=record.w[0][kept], sigma=record.sigma[0][kept[1:] - 1], reward=np.zeros(len(kept) - 1),
+                     fail_safe=np.zeros(len(kept) - 1, dtype=bool), terminated=False, truncated=True)
+    other = Episode(topic="/pack/state", episode=1, step=np.arange(3), t=np.arange(3) * params.dt,
+                    x=np.linspace(0, 1, 31), u=np.zeros((3, 31)), w=np.zeros((3, 31)), sigma=np.zeros(2),
+                    reward=np.zeros(2), fail_safe=np.zeros(2, dtype=bool), terminated=False, truncated=False)
+    recording = recording_from_episodes([gapped, other])
+    assert recording.episode_steps == 200 and recording.nx == 21 and len(recording.u) == 21
+    assert all(np.all(np.diff(run, axis=0) != 0) for run in recording.u)
+    assert "1 episode(s) on another grid" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as refused:
+        main(["no_bag", "--figure", "figure.txt"])
+    assert refused.value.code == 2 and "--figure must name a .png or .pdf file" in capsys.readouterr().err

@@ -25,13 +25,20 @@ from packcool_sim.plant import PlantParameters
 from packcool_sim.plotting import identification_figure, save_figure
 
 MIN_RUN = 2     # a run of consecutive recorded steps needs at least two states
+FIGURE_SUFFIXES = (".png", ".pdf")
 
 
 def recording_from_episodes(episodes: list[Episode]) -> Recording:
-    """The runs of consecutive steps of the bag's episodes (a gap splits one) on the grid most of them use."""
+    """The runs of consecutive steps of the bag's episodes (a gap splits one) on the grid most of them use (ties:
+    the one with more states); the episodes on other grids are named in a note. The episode length is the longest
+    recorded episode's last step."""
     if not episodes:
         raise IdentificationError("the bag holds no episode")
-    nodes = max({len(e.x) for e in episodes}, key=lambda n: sum(len(e.x) == n for e in episodes))
+    nodes = max({len(e.x) for e in episodes}, key=lambda n: (sum(len(e.x) == n for e in episodes),
+                                                             sum(len(e.step) for e in episodes if len(e.x) == n)))
+    if others := [e.episode for e in episodes if len(e.x) != nodes]:
+        print(f"note: {len(others)} episode(s) on another grid than the {nodes} nodes of the others left out: "
+              f"{', '.join(map(str, others[:10]))}{' ...' if len(others) > 10 else ''}", file=sys.stderr)
     us, ws, sigmas, steps = [], [], [], []
     for episode in episodes:
         if len(episode.x) != nodes or len(episode.step) < MIN_RUN:
@@ -47,7 +54,8 @@ def recording_from_episodes(episodes: list[Episode]) -> Recording:
         raise IdentificationError("no episode holds two consecutive states")
     reported = [float(e.messages[0].dt) for e in episodes if e.messages and float(e.messages[0].dt) > 0]
     dt = float(np.median(reported)) if reported else float(np.median(np.concatenate(steps)))
-    return Recording(us, ws, sigmas, dt)
+    length = max(int(e.step[-1]) for e in episodes if len(e.x) == nodes)
+    return Recording(us, ws, sigmas, dt, episode_steps=length)
 
 
 def plant_file(plant: PlantParameters, result: Identification, source: Path) -> str:
@@ -77,19 +85,29 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--topic", help="the PackState topic (default: every one in the bag)")
     parser.add_argument("--base", type=Path, help="plant file for the fields not fitted (default config/plant.yaml)")
     args = parser.parse_args(argv)
+    figure_path = args.figure or ((args.out.parent if args.out else args.bag.parent) / "identify.png")
+    if figure_path.suffix.lower() not in FIGURE_SUFFIXES or figure_path.is_dir():
+        parser.error(f"--figure must name a .png or .pdf file, got {figure_path}")
     try:
+        for flag, path in [("--figure", figure_path)] + ([("--out", args.out)] if args.out else []):
+            if path.is_dir():
+                raise OSError(f"{flag} {path} is a folder; name a file")
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)      # an unwritable place fails here, before the fit
+            except OSError as error:
+                raise OSError(f"{flag} {path}: cannot create its folder ({error.strerror})") from None
         base = load_plant(args.base, stepper_limit=False)
         episodes = list(read_episodes(args.bag, args.topic))
         recording = recording_from_episodes(episodes)
-        print(f"{args.bag}: {recording.transitions} steps in {len(recording.u)} runs, {recording.nx} nodes, "
-              f"dt {recording.dt:g} s", flush=True)
+        runs = f"{len(recording.u)} run{'s' if len(recording.u) > 1 else ''} of consecutive steps"
+        print(f"{args.bag}: {recording.transitions} steps in {runs}, {recording.nx} nodes, dt {recording.dt:g} s, "
+              f"episodes of {recording.episode_steps} steps", flush=True)
         result = identify(recording, base)
         for line in result.lines():
             print(line)
         if result.plant.substeps > 1:
             print(f"note: v dt / dx = {result.plant.courant_number:.3g} > 1: packcool's models of this plant take "
                   f"{result.plant.substeps} sub-steps per step")
-        figure_path = args.figure or ((args.out.parent if args.out else args.bag.parent) / "identify.png")
         print(f"figure: {draw_identification(result, recording, figure_path)}")
         if args.out is not None:
             args.out.parent.mkdir(parents=True, exist_ok=True)

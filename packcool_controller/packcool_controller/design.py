@@ -1,5 +1,4 @@
-"""packcool-design: controllers for one plant (an identified one, or any plant file), designed and scored on
-its model, and a parameter file that runs the best one.
+"""packcool-design: controllers for one plant file, designed and scored on its model; a parameter file for the best.
 
     packcool-design --plant plant.yaml --out DIR [--ics N] [--optimum-ics K] [--mpc-horizon-seconds S]
                     [--controllers pi-tuned thermostat mpc hjb-greedy hjbppo]
@@ -182,8 +181,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--controllers", nargs="+", choices=CONTROLLERS, default=list(CONTROLLERS),
                         help="the candidates (default: all; pi as shipped is always scored, the bar)")
     args = parser.parse_args(argv)
-    if args.ics < 1 or not 0 <= args.optimum_ics <= args.ics or not args.mpc_horizon_seconds > 0:
-        parser.error("need --ics >= 1, 0 <= --optimum-ics <= --ics and --mpc-horizon-seconds > 0")
+    if args.ics < 1:
+        parser.error(f"--ics must be >= 1, got {args.ics}")
+    if not 0 <= args.optimum_ics <= args.ics:
+        parser.error(f"--optimum-ics must lie in [0, --ics = {args.ics}], got {args.optimum_ics}")
+    if not (np.isfinite(args.mpc_horizon_seconds) and args.mpc_horizon_seconds > 0):
+        parser.error(f"--mpc-horizon-seconds must be a positive number, got {args.mpc_horizon_seconds}")
     try:
         params = load_plant(args.plant, stepper_limit=False)
         args.out.mkdir(parents=True, exist_ok=True)
@@ -192,6 +195,9 @@ def main(argv: list[str] | None = None) -> int:
         candidates = design(params, args.ics, args.mpc_horizon_seconds, tuple(args.controllers),
                             progress=lambda line: print(line, flush=True))
         optimal = optimum(params, args.ics, args.optimum_ics)
+        if optimal is None and args.optimum_ics:
+            print(f"note: no optimum: v dt / dx = {params.courant_number:.3g} > 1 needs sub-steps, which the "
+                  f"optimiser does not take", file=sys.stderr)
         rows = report(candidates, optimal)
         print(f"\n{'controller':26s} {'mean reward':>12s} {'vs PI':>8s} {'gap to optimum':>15s}")
         for row in rows:
@@ -203,11 +209,12 @@ def main(argv: list[str] | None = None) -> int:
                                                           "optimum": None if optimal is None else optimal.tolist()},
                                                          indent=1))
         (args.out / "controller.yaml").write_text(controller_file(candidates[0], params))
-        print(f"\nbest on the model: {candidates[0].label}\nparameter file: {args.out / 'controller.yaml'}\n"
-              f"run it: packcool-controller --ros-args --params-file {args.out / 'controller.yaml'}")
+        print(f"\nbest on the model: {candidates[0].label} (vs PI: + is better)\nparameter file: "
+              f"{args.out / 'controller.yaml'}\nrun it: packcool-controller --ros-args -r __ns:=/your_plant "
+              f"--params-file {args.out / 'controller.yaml'}")
     except (ConfigError, ValueError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
-        return 2
+        return 1
     return 0
 
 

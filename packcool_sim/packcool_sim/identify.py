@@ -50,6 +50,7 @@ class Recording:
     w: list[np.ndarray]
     sigma: list[np.ndarray]
     dt: float
+    episode_steps: int | None = None     # the plant's episode length, where known (default: the longest run)
 
     def __post_init__(self) -> None:
         if not self.u:
@@ -192,7 +193,7 @@ def identify(recording: Recording, base: PlantParameters | None = None,
     recording's."""
     base = base or PlantParameters()
     base = described(base, nx=recording.nx, dt=recording.dt, fourier_modes=min(base.fourier_modes, recording.nx),
-                     episode_steps=max(len(sigma) for sigma in recording.sigma))
+                     episode_steps=recording.episode_steps or max(len(sigma) for sigma in recording.sigma))
     data = recording.pairs()
     count = len(data[2])
     if count > MAX_FIT_TRANSITIONS:

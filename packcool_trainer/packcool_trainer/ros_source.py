@@ -31,8 +31,11 @@ class RolloutError(RuntimeError):
 
 class RosRolloutSource:
     def __init__(self, node: Node, namespaces: list[str], params: PlantParameters, timeout: float = 10.0,
-                 policy_name: str = "trainer") -> None:
+                 policy_name: str = "trainer", startup_timeout: float = 120.0) -> None:
         self.node, self.namespaces, self.params, self.timeout = node, namespaces, params, timeout
+        # the first reset waits for the simulators to start (a process loading its compiled kernels on a loaded
+        # machine took more than 10 s to offer its reset service); every later wait is ``timeout``
+        self.startup_timeout, self.started = max(startup_timeout, timeout), False
         self.num_envs = len(namespaces)
         self.policy_name = policy_name
         self.controller_id = f"{node.get_fully_qualified_name()} pid {os.getpid()}"   # who commands, in summaries
@@ -60,11 +63,17 @@ class RosRolloutSource:
             self.inbox[index][(message.episode, message.step)] = message
         return receive
 
+    @property
+    def wait_limit(self) -> float:
+        """How long a wait for the simulators may last now: the start-up timeout until the first episode began."""
+        return self.timeout if self.started else self.startup_timeout
+
     def _spin_until(self, condition, what: str) -> None:
-        deadline = time.monotonic() + self.timeout
+        limit = self.wait_limit
+        deadline = time.monotonic() + limit
         while not condition():
             if time.monotonic() > deadline:
-                raise RolloutError(f"no answer from the simulator(s) within {self.timeout} s while waiting for {what}")
+                raise RolloutError(f"no answer from the simulator(s) within {limit:g} s while waiting for {what}")
             rclpy.spin_once(self.node, timeout_sec=0.01)
 
     def _take(self, index: int, episode: int, step: int) -> PackState:
@@ -93,8 +102,9 @@ class RosRolloutSource:
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         for index, client in enumerate(self.clients):
-            if not client.wait_for_service(timeout_sec=self.timeout):
-                raise RolloutError(f"reset service {self.namespaces[index]}/reset not available")
+            if not client.wait_for_service(timeout_sec=self.wait_limit):
+                raise RolloutError(f"reset service {self.namespaces[index]}/reset not available within "
+                                   f"{self.wait_limit:g} s")
         futures = []
         for index, client in enumerate(self.clients):
             request = ResetEpisode.Request()
@@ -107,6 +117,7 @@ class RosRolloutSource:
                 raise RolloutError(f"{self.namespaces[index]} refused the reset: {response.message}")
             self.inbox[index].clear()
             self.current[index] = self._take(index, response.state.episode, 0)
+        self.started = True
         return np.stack([self._observation(m) for m in self.current]), {}
 
     def step_sigma(self, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:

@@ -56,6 +56,8 @@ class TrainerNode(Node):
         self.sims = [self.resolve_topic_name(s) if s else self.get_namespace() for s in sims]
         self.sims = [s.rstrip("/") if s != "/" else "" for s in self.sims]
         self.timeout = declare(self, "timeout", 10.0, "seconds to wait for a simulator", (0.1, 3600.0))
+        self.startup_timeout = declare(self, "startup_timeout", 120.0, "seconds to wait for the simulators to start "
+                                       "(their reset service and first state), before the first episode", (0.1, 3600.0))
         self.resume = declare(self, "resume", False, "continue from OUT/checkpoint.pt if present")
         try:
             self.config = TrainConfig(**values, n_envs=len(self.sims))
@@ -65,7 +67,7 @@ class TrainerNode(Node):
         self.stats_publisher = self.create_publisher(TrainingStats, "training_stats", TRAINING_STATS_QOS)
         self.checkpoint_publisher = self.create_publisher(CheckpointAnnouncement, "checkpoint", CHECKPOINT_QOS)
         self.source = RosRolloutSource(self, self.sims, self.params, timeout=self.timeout,
-                                       policy_name=self.config.algorithm)
+                                       policy_name=self.config.algorithm, startup_timeout=self.startup_timeout)
 
     def publish_stats(self, stats: dict[str, float]) -> None:
         message = TrainingStats()
