@@ -180,9 +180,13 @@ def test_controller_rejects_malformed_states(ros_node, processes):
     nan = PackState(episode=0, step=3, dx=0.01, dt=0.01, u=[float("nan")] * 101, w=[-5.0] * 101)
     # another grid (51 nodes, dx = 0.02) is resampled, not rejected: same answer as on 101 nodes
     coarse = PackState(episode=0, step=4, dx=0.02, dt=0.01, u=[0.1] * 51, w=[-5.0] * 51)
-    for message in (short, nan, good, coarse):
+    # the bad ones and the good one, then (once that is answered) the coarse one: states taken together get one
+    # decision, for the newest (the controller's superseding rule), so the coarse state waits for the answer
+    for message in (short, nan, good):
         publisher.publish(message)
-    assert spin_until(ros_node, lambda: len(commands) >= 2, 20)
+    assert spin_until(ros_node, lambda: len(commands) >= 1, 20), processes.log("controller")
+    publisher.publish(coarse)
+    assert spin_until(ros_node, lambda: len(commands) >= 2, 20), processes.log("controller")
     assert [c.step for c in commands] == [1, 4] and 0.0 <= commands[0].sigma <= 1.0
     def rejected() -> bool:
         values = [{kv.key: kv.value for kv in s.values} for s in diagnostics if "controller" in s.name]
