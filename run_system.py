@@ -262,6 +262,13 @@ class SystemLauncher:
 
         return node_command(module, self.args.namespace, self.run_dir / "config", node_file, overrides)
 
+    def subscribed(self, node, topic: str, names: list[str]) -> bool:
+        """Whether each of the run's nodes ``names`` subscribes to ``topic`` (by name: another process's
+        subscription on the same topic does not count)."""
+        present = {info.node_name for info in node.get_subscriptions_info_by_topic(topic)
+                   if info.node_namespace.rstrip("/") == self.args.namespace.rstrip("/")}
+        return set(names) <= present
+
     def launch(self, node, rclpy) -> None:
         """Start the nodes so that the bag misses nothing: recorder, then the sim (which publishes its first
         state only once every state listener is matched), then the controller, which listens for states
@@ -269,9 +276,10 @@ class SystemLauncher:
         the sim (it resets the episodes itself)."""
         args = self.args
         # the controller/trainer, the recorder, the live view
-        listeners = 1 + (0 if args.no_record else 1) + (0 if args.live is None else 1)
+        listeners = ["trainer" if args.train else "controller"] + ([] if args.no_record else ["recorder"]) + (
+            [] if args.live is None else ["live"])
         sim = {"episodes": 0 if args.train else args.episodes, "seed": args.seed, "mode": args.mode,
-               "plant_model": args.plant, "run_id": self.run_id, "wait_for_subscribers": listeners,
+               "plant_model": args.plant, "run_id": self.run_id, "wait_for_nodes": ",".join(listeners),
                "real_time_factor": float(args.real_time_factor)}
         if args.rate is not None:
             sim["rate"] = float(args.rate)
@@ -294,7 +302,7 @@ class SystemLauncher:
                 "algorithm": args.train, "steps": args.train_steps, "out": str(self.training_dir.resolve()),
                 "resume": bool(args.resume)}))
             deadline = time.monotonic() + STARTUP_SECONDS
-            while node.count_subscribers(f"{args.namespace}/state") < listeners and time.monotonic() < deadline:
+            while not self.subscribed(node, f"{args.namespace}/state", listeners) and time.monotonic() < deadline:
                 rclpy.spin_once(node, timeout_sec=0.05)       # so that the bag holds the very first state
                 if self.nodes.failed() is not None or self.stop_signal is not None:
                     return
@@ -303,7 +311,7 @@ class SystemLauncher:
             return
         self.nodes.start("sim", self.node_command("packcool_sim.sim_node", "sim.yaml", sim))
         # waits for the recorder and the sim: the parameters that restart a hand-started controller without a gap
-        controller = {"policy": args.policy, "wait_for_command_subscribers": 1 if args.no_record else 2}
+        controller = {"policy": args.policy, "wait_for_command_nodes": "sim" if args.no_record else "recorder,sim"}
         if args.policy == "mpc":     # realtime: re-plans in the background, each state answered from the plan
             controller["mpc_asynchronous"] = args.mode == "realtime"
         controller.update(given_controller_options(args))

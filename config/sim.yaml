@@ -13,6 +13,7 @@
     startup_grace: 30.0        # [wall s] the watchdog waits this long for the very first command
     max_command_lag: 5         # realtime: a command may answer a state at most this many steps old
     wait_for_subscribers: 0    # publish step 0 once this many state subscribers + a command publisher match
+    wait_for_nodes: ""         # ...and once these nodes (e.g. recorder,controller) subscribe, all subscriptions matched
     plant_model: pde           # pde (the PDE stepper) or lumped (N cells in a coolant loop, scipy ODEs)
     cells: 8                   # lumped: number of cells
     conductance: 0.5           # lumped: cell-to-cell conductance [1/s]

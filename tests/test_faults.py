@@ -203,12 +203,13 @@ def test_a_flood_changes_nothing_and_is_counted_exactly(ros_node, processes, tmp
 
 def test_a_controller_restarted_mid_run_leaves_no_gap_in_the_bag(ros_node, processes, tmp_path):
     """kill -9 of the controller in a lockstep run, then a new one with run_system's parameters
-    (wait_for_command_subscribers:=2: the recorder and the sim): every step it commanded is in the bag."""
+    (wait_for_command_nodes:=recorder,sim): every step it commanded is in the bag."""
     namespace = "/restart"
     states: list[PackState] = []
     subscription = ros_node.create_subscription(PackState, f"{namespace}/state", states.append, STATE_QOS)
     bag = tmp_path / "bag"
-    controller = ("packcool_controller.controller_node", namespace, "policy:=pi", "wait_for_command_subscribers:=2")
+    controller = ("packcool_controller.controller_node", namespace, "policy:=pi",
+                  "wait_for_command_nodes:=recorder,sim")
     processes.start("recorder", node_command("packcool_bag.recorder_node", namespace, f"bag_path:={bag}"))
     processes.start("sim", node_command("packcool_sim.sim_node", namespace, "episodes:=20", "seed:=5",
                                         "wait_for_subscribers:=3", node_file="sim.yaml"))
@@ -243,6 +244,34 @@ def test_a_controller_restarted_mid_run_leaves_no_gap_in_the_bag(ros_node, proce
     assert len(applied) >= 400
     missing = [key for key in applied if key not in commanded]
     assert not missing, f"{len(missing)} commands of the restarted controller are not in the bag, first {missing[:3]}"
+
+
+def test_the_sim_waits_for_its_named_listeners_not_for_a_count(ros_node, processes, tmp_path):
+    """Two subscriptions of another process on the state topic and a command publisher do not start a sim
+    told to wait for the recorder by name (a count of 2 would have): its first state comes once the recorder
+    listens, and the bag holds the episode from step 0."""
+    namespace = "/named"
+    states: list[PackState] = []
+    for _ in range(2):
+        ros_node.create_subscription(PackState, f"{namespace}/state", states.append, STATE_QOS)
+    ros_node.create_publisher(CoolingCommand, f"{namespace}/cooling_command", COMMAND_SUBSCRIPTION_QOS)
+    processes.start("sim", node_command("packcool_sim.sim_node", namespace, "episodes:=1", "wait_for_nodes:=recorder",
+                                        "startup_grace:=300.0", node_file="sim.yaml"))
+    assert not spin_until(ros_node, lambda: states, 8.0), "the sim started before the recorder listened"
+    bag = tmp_path / "bag"
+    processes.start("recorder", node_command("packcool_bag.recorder_node", namespace, f"bag_path:={bag}"))
+    assert spin_until(ros_node, lambda: states, 120)
+    assert (states[0].episode, states[0].step) == (0, 0)
+    processes.stop("sim")
+    processes.stop("recorder")
+    from rosbags.highlevel import AnyReader
+
+    from packcool_bag.typestore import packcool_typestore
+
+    with AnyReader([bag], default_typestore=packcool_typestore()) as reader:
+        recorded = [reader.deserialize(raw, connection.msgtype) for connection, _, raw in reader.messages()
+                    if connection.topic == f"{namespace}/state"]
+    assert recorded and (recorded[0].episode, recorded[0].step) == (0, 0)
 
 
 # ---------------------------------------------------------------------------------------------- point 2

@@ -49,6 +49,8 @@ from packcool_ros.ros_common import (
     declare,
     diagnostic_array,
     drain,
+    heard_by,
+    node_names,
     run_node,
 )
 from packcool_sim.authenticity import RunKey, command_topic
@@ -97,8 +99,12 @@ class ControllerNode(Node):
             self, "wait_for_command_subscribers", 0, "listen for states only once this many subscribers (the "
             "recorder and the sim: 2) are matched to the commands, so that none misses the first ones, also "
             "when this controller joins a running system", (0, 1000))
+        self.wait_for_command_nodes = node_names(declare(
+            self, "wait_for_command_nodes", "", "listen for states only once these nodes (comma-separated names, "
+            "e.g. recorder,sim) subscribe to the commands and every command subscription is matched; unlike a "
+            "count, another process's subscriptions do not satisfy it"), self.get_namespace())
         self.listen_timer, self.matched_since = None, None
-        if self.wait_for_command_subscribers:
+        if self.wait_for_command_subscribers or self.wait_for_command_nodes:
             self.listen_timer = self.create_timer(0.02, self._listen_when_heard)
             state_topic = f"{self.get_namespace().rstrip('/')}/state (once its commands are heard)"
         else:
@@ -126,7 +132,8 @@ class ControllerNode(Node):
         MATCH_SETTLE_SECONDS more: our writer counting a subscriber does not mean that subscriber's reader
         has matched our writer (discovery matches the two ends apart), and a volatile reader drops what
         comes first (a restarted controller's first command was once missing from the bag under load)."""
-        if self.command_publisher.get_subscription_count() < self.wait_for_command_subscribers:
+        if (self.command_publisher.get_subscription_count() < self.wait_for_command_subscribers
+                or not heard_by(self, self.command_publisher, self.wait_for_command_nodes)):
             self.matched_since = None
             return
         now = time.monotonic()

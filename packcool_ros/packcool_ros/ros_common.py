@@ -16,7 +16,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 import rclpy
@@ -26,6 +26,7 @@ from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.subscription import Subscription
 
@@ -188,6 +189,28 @@ def drain(subscription: Subscription, handle: Callable[[object], None], limit: i
         if taken is None:
             return
         handle(taken[0])
+
+
+def node_names(text: str, namespace: str) -> list[str]:
+    """Comma-separated node names, each made fully qualified in ``namespace`` (``recorder`` -> ``/pack/recorder``)."""
+    prefix = namespace.rstrip("/")
+    return [name if name.startswith("/") else f"{prefix}/{name}" for name in (n.strip() for n in text.split(",")) if name]
+
+
+def heard_by(node: Node, publisher: Publisher, nodes: Sequence[str]) -> bool:
+    """Whether each of ``nodes`` (fully qualified names) subscribes to ``publisher``'s topic and our writer has
+    matched every compatible subscription the graph shows there. A matched count alone is fooled by another
+    process's readers: two intruders subscribed to the state topic once let the sim start before the
+    recorder's reader had matched, and the bag missed an episode's first 116 states."""
+    infos = node.get_subscriptions_info_by_topic(publisher.topic_name)
+    present = {f"{info.node_namespace.rstrip('/')}/{info.node_name}" for info in infos}
+    offered = publisher.qos_profile
+    compatible = [info for info in infos
+                  if not (info.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                          and offered.durability == DurabilityPolicy.VOLATILE)
+                  and not (info.qos_profile.reliability == ReliabilityPolicy.RELIABLE
+                           and offered.reliability == ReliabilityPolicy.BEST_EFFORT)]
+    return set(nodes) <= present and publisher.get_subscription_count() >= max(len(nodes), len(compatible))
 
 
 def float_array(values: np.ndarray) -> array.array:

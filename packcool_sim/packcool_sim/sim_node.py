@@ -41,6 +41,8 @@ from packcool_ros.ros_common import (
     diagnostic_array,
     drain,
     float_array,
+    heard_by,
+    node_names,
     run_node,
 )
 from packcool_ros.wire import Command, WireError, decode_command
@@ -138,9 +140,13 @@ class SimNode(Node):
         self.wait_for_subscribers = declare(self, "wait_for_subscribers", 0,
                                             "publish the first state once this many state subscribers and a "
                                             "command publisher are matched (or after startup_grace)", (0, 1000))
+        self.wait_for_nodes = node_names(declare(
+            self, "wait_for_nodes", "", "publish the first state once these nodes (comma-separated names, e.g. "
+            "recorder,controller) subscribe to it and every state subscription is matched (or after startup_grace); "
+            "unlike a count, another process's subscriptions do not satisfy it"), self.get_namespace())
         self.step = 0
         self.start_timer = None
-        if self.wait_for_subscribers:
+        if self.wait_for_subscribers or self.wait_for_nodes:
             self.finished = True                       # nothing steps before the first episode
             self.start_timer = self.create_timer(0.02, self._start_when_listened)
         else:
@@ -159,6 +165,7 @@ class SimNode(Node):
     # ------------------------------------------------------------------ episodes
     def _start_when_listened(self) -> None:
         listening = (self.state_publisher.get_subscription_count() >= self.wait_for_subscribers
+                     and heard_by(self, self.state_publisher, self.wait_for_nodes)
                      and self.command_subscription.get_publisher_count() >= 1)
         if listening or time.monotonic() - self.started_wall > self.startup_grace:
             self.destroy_timer(self.start_timer)
