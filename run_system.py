@@ -284,7 +284,7 @@ class SystemLauncher:
         if args.rate is not None:
             sim["rate"] = float(args.rate)
         if args.train:
-            sim["command_timeout"] = 300.0   # the trainer pauses to update; its lockstep is the safety here
+            sim["start_next_episode"] = False   # the trainer resets every episode (asking for its command timeout)
         else:
             sim["startup_grace"] = STARTUP_SECONDS   # the controller starts after the sim (loading, compiling)
             if args.policy == "mpc" and args.mode == "lockstep":

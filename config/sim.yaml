@@ -8,6 +8,7 @@
     fail_safe_sigma: 1.0       # full cooling is the safe side for a battery
     seed: 0                    # episode k starts from the initial condition drawn with seed + k
     episodes: 0                # stop after this many episodes (0 = run until shut down)
+    start_next_episode: true   # false: after an episode, wait for a reset (run_system.py sets it for training)
     plant_name: pde
     retransmit_interval: 0.1   # [wall s] lockstep: republish an unanswered state (late joiners)
     startup_grace: 30.0        # [wall s] the watchdog waits this long for the very first command

@@ -10,3 +10,4 @@
     sims: [""]                 # simulator namespaces; "" = the trainer's own namespace; n_envs = their number
     horizon: 1024              # transitions per update, over all simulators
     timeout: 10.0              # seconds to wait for a simulator's next state
+    command_timeout: 300.0     # [wall s] the watchdog each reset asks of a plant (the trainer pauses to update)

@@ -21,6 +21,7 @@ import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from packcool_msgs.msg import CheckpointAnnouncement, CoolingCommand, PackState
+from packcool_msgs.srv import ResetEpisode
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from ros_util import REPO, spin_until
@@ -140,6 +141,25 @@ class PlantNode(Node):
         self.episode = Episode(done=True)
         self.realtime, self.realtime_timer = False, None
         self.lose_commands = 0            # drop this many commands, as if they had been published before matching
+        self.watchdog = WATCHDOG          # this episode's (a reset may ask for another)
+        self.reset_requests: list[tuple[int, float]] = []    # (seed, command_timeout) of each reset served
+        self.finished_episodes: list[Episode] = []
+        self.shell_at_reset: dict[int, object] = {}          # reset number -> the plant shell from then on
+
+    def serve_reset(self) -> None:
+        """Offer the contract's reset service (what a trainer needs): its own initial condition from the seed,
+        the watchdog the request asks for."""
+        self.create_service(ResetEpisode, "reset", self.on_reset)
+
+    def on_reset(self, request: ResetEpisode.Request, response: ResetEpisode.Response) -> ResetEpisode.Response:
+        self.plant = self.shell_at_reset.get(len(self.reset_requests), self.plant)
+        self.reset_requests.append((int(request.seed), float(request.command_timeout)))
+        if self.episode.steps:
+            self.finished_episodes.append(self.episode)
+        self.start(int(request.seed) if request.seed >= 0 else len(self.reset_requests), realtime=False)
+        self.watchdog = request.command_timeout or WATCHDOG
+        response.success, response.state = True, self.message()
+        return response
 
     def listened(self) -> bool:
         """Matched both ways: nothing published before this is lost (the contract's start-up rule)."""
@@ -152,19 +172,25 @@ class PlantNode(Node):
         self.tick_period = tick or self.plant.dt / REALTIME_SPEEDUP
         self.u, self.w = self.plant.initial(seed)
         self.step, self.sigma, self.fail_safe = 0, 0.0, False
+        self.watchdog = WATCHDOG
         self.latest: tuple[int, float] | None = None          # realtime: (step, sigma) of the newest command
         self.waited, self.checked_wall = 0.0, time.monotonic()
         self.publish()
         return self.episode
 
-    def publish(self) -> None:
-        truncated = self.step == self.plant.steps
+    def message(self) -> PackState:
+        """The current state as the contract describes it."""
         message = PackState(episode=self.episode_number, step=self.step, t=self.step * self.plant.dt,
                             dt=self.plant.dt, x0=self.plant.x0, dx=self.plant.dx, u=self.u.tolist(),
                             w=self.w.tolist(), sigma=self.sigma, reward=self.plant.reward(self.u) if self.step else 0.0,
-                            truncated=truncated, fail_safe=self.fail_safe, plant=self.plant.name,
+                            truncated=self.step == self.plant.steps, fail_safe=self.fail_safe, plant=self.plant.name,
                             plant_parameters=self.plant.reported())
         message.header.frame_id = self.plant.name
+        return message
+
+    def publish(self) -> None:
+        message = self.message()
+        truncated = message.truncated
         self.state_publisher.publish(message)
         self.sent_wall = time.monotonic()
         if truncated:
@@ -216,7 +242,7 @@ class PlantNode(Node):
 
     def tick(self) -> None:
         self.count_wait()
-        if self.waited > WATCHDOG:
+        if self.waited > self.watchdog:
             return self.advance(1.0, True)
         self.advance(self.latest[1], False)
 
@@ -225,7 +251,7 @@ class PlantNode(Node):
         if self.episode.done or self.realtime:
             return
         self.count_wait()
-        if self.commanded and self.waited > WATCHDOG:
+        if self.commanded and self.waited > self.watchdog:
             self.advance(1.0, True)
         elif time.monotonic() - self.sent_wall > 0.1:
             self.publish()

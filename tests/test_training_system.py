@@ -12,6 +12,9 @@ import pytest
 from ros_util import REPO
 
 from packcool_controller.checkpoint import load_checkpoint
+from packcool_sim.plant import PlantParameters
+from packcool_trainer.config import TrainConfig
+from packcool_trainer.train import train
 
 pytestmark = pytest.mark.ros
 
@@ -31,6 +34,17 @@ def test_run_system_trains_resumes_and_its_checkpoint_runs(tmp_path):
         assert (training / name).exists(), name
     validation = list(csv.DictReader((training / "validation.csv").open()))
     assert [int(row["timesteps"]) for row in validation] == [2048]
+    assert validation[0]["scored_on"] == "model of plant 'pde' (packcool's PDE with the parameters it reports)"
+
+    # the same seed and options on the local batched env: the same episodes (the trainer resets each one with
+    # the initial condition the local env draws), the same updates
+    config = json.loads((training / "config.json").read_text())["train"]
+    train(TrainConfig(**config | {"out": str(tmp_path / "local"), "tensorboard": False}), PlantParameters(),
+          progress=False)
+    over_ros, local = (list(csv.DictReader((folder / "progress.csv").open())) for folder in (training, tmp_path / "local"))
+    compared = ("timesteps", "episodes", "mean_episode_reward", "policy_loss", "value_loss", "entropy")
+    assert len(over_ros) == len(local) == 2
+    assert [[row[key] for key in compared] for row in over_ros] == [[row[key] for key in compared] for row in local]
 
     resumed = run_system("--train", "ppo", "--train-steps", "3072", "--resume", "--no-record",
                          "--out", str(tmp_path / "runs"), "--train-out", str(training))

@@ -6,6 +6,7 @@ model, and the designed one deployed in lockstep against packcool's PI and a the
 
 from __future__ import annotations
 
+import csv
 import subprocess
 import sys
 from pathlib import Path
@@ -18,6 +19,8 @@ from rclpy.executors import SingleThreadedExecutor
 from ros_util import Processes, node_command
 from test_deploy import PlantNode, controller_command, run_until
 from test_identify import CellPlant
+
+from packcool_controller.checkpoint import load_checkpoint
 
 pytestmark = pytest.mark.ros
 
@@ -123,3 +126,62 @@ def test_probe_identify_design_deploy_beats_pi_and_a_thermostat(cell_node, proce
     print(f"on the cell plant, mean reward over seeds {DEPLOY_SEEDS}: " +
           ", ".join(f"{label} {value:.2f}" for label, value in scores.items()) + f" ({parameters['policy']})")
     assert scores["designed"] > scores["pi"] and scores["designed"] > scores["thermostat"]
+
+
+class SmallerShell(CellShell):
+    """The cell plant with 8 cells: a grid that changes in the middle of a training run."""
+
+    nx = 8
+    dx = 1.0 / 8
+    x0 = dx / 2.0
+
+    def initial(self, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        return np.zeros(self.nx), np.full(self.nx, -1.0)
+
+
+def trainer_command(out: Path, *parameters: str) -> list[str]:
+    """The trainer node on the cell plant's namespace: PPO, 2 updates of 256 steps, a checkpoint after each."""
+    return node_command("packcool_trainer.trainer_node", "/your_plant", "algorithm:=ppo", "steps:=512",
+                        "horizon:=256", "checkpoint_interval:=1", "tensorboard:=false", "seed:=3", f"out:={out}",
+                        *parameters, node_file="trainer.yaml")
+
+
+def test_the_trainer_trains_on_a_foreign_plant_from_its_states(cell_node, processes, tmp_path):
+    """Training over ROS on the cell plant (12 cells centred at (i + 1/2) / 12, dt 0.05, no parameters
+    reported; the trainer is configured with the default 101-node plant): the grid and dt come from the
+    states, the states are resampled as the controller resamples them, every episode starts with a reset that
+    asks for the trainer's command timeout, and validation is labelled as scored on a model of the plant."""
+    node, executor = cell_node
+    node.serve_reset()
+    out = tmp_path / "training"
+    trainer = processes.start("trainer", trainer_command(out))
+    assert run_until(executor, lambda: trainer.poll() is not None, 600), processes.log("trainer")
+    log = processes.log("trainer")
+    assert trainer.returncode == 0 and "Traceback" not in log, log
+    assert ("training on plant 'cells-rk4' (its 12 nodes on [0.0416667, 0.958333] resampled onto 101 on [0, 1], "
+            "dt 0.05); the plant reports no parameters") in log, log
+    label = "model of plant 'cells-rk4' (packcool's PDE with the plant.* parameters: it reports none)"
+    assert f"validation scores on the {label}, not on the plant itself" in log
+    rows = list(csv.DictReader((out / "validation.csv").open()))
+    assert len(rows) == 2 and all(row["scored_on"] == label for row in rows)
+    trained = load_checkpoint(out / "final.pt")
+    assert trained.plant.nx == 101 and trained.plant.dt == pytest.approx(0.05)
+    assert trained.steps == 512
+    # 512 steps of 200-step episodes: the first reset (seed 3) and one after each of the 2 episodes that ended
+    assert [seed for seed, _ in node.reset_requests] == [3, -1, -1]
+    assert all(timeout == 300.0 for _, timeout in node.reset_requests)
+    assert all(e.fail_safe_steps == [] and e.steps == CellShell.steps for e in node.finished_episodes)
+
+
+def test_a_plant_whose_grid_changes_stops_the_trainer_with_one_line(cell_node, processes, tmp_path):
+    """The plant's second episode has 8 cells, not 12: one `error: trainer:` line naming both, exit 1."""
+    node, executor = cell_node
+    node.serve_reset()
+    node.shell_at_reset[1] = SmallerShell()
+    trainer = processes.start("trainer", trainer_command(tmp_path / "training"))
+    assert run_until(executor, lambda: trainer.poll() is not None, 600), processes.log("trainer")
+    log = processes.log("trainer")
+    assert trainer.returncode == 1 and "Traceback" not in log, log
+    (line,) = [line for line in log.splitlines() if line.startswith("error:")]
+    assert line.startswith("error: trainer: /your_plant episode 1 step 0: u 8 and w 8 nodes") and \
+        "its first state had 12 nodes" in line, line

@@ -131,7 +131,7 @@ def load_checkpoint(path: str | Path, expect_algorithm: str | tuple[str, ...] | 
         expected = (expect_algorithm,) if isinstance(expect_algorithm, str) else tuple(expect_algorithm)
         _require(algorithm in expected, path, f"is a {algorithm} checkpoint, expected {' or '.join(expected)}")
     try:
-        plant = PlantParameters.from_dict(payload["plant"])
+        plant = PlantParameters.from_dict(payload["plant"], stepper_limit=False)   # a description: nothing steps it
         network = payload["network"]
         obs_dim, hidden = int(network["obs_dim"]), [int(h) for h in network["hidden"]]
         plant_inputs = tuple(payload.get("plant_inputs") or ())

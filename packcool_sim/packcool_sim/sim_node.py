@@ -72,8 +72,12 @@ class SimNode(Node):
         self.rate = declare(self, "rate", 1.0 / self.params.dt, "realtime: steps per second at real_time_factor 1",
                             (1e-3, 1e6))
         self.real_time_factor = declare(self, "real_time_factor", 1.0, "realtime: speed-up over wall time", (1e-3, 1e4))
-        self.command_timeout = declare(self, "command_timeout", 0.5, "watchdog: wall seconds without a valid command",
-                                       (1e-3, 3600.0))
+        self.configured_command_timeout = declare(self, "command_timeout", 0.5, "watchdog: wall seconds without a "
+                                                  "valid command (a reset may ask for another, for its episode)",
+                                                  (1e-3, 3600.0))
+        self.command_timeout = self.configured_command_timeout     # this episode's
+        self.start_next_episode = declare(self, "start_next_episode", True, "after an episode ends, start the next; "
+                                          "false: wait for a reset (a trainer that resets every episode)")
         self.fail_safe_sigma = declare(self, "fail_safe_sigma", 1.0, "sigma applied when the watchdog trips", (0.0, 1.0))
         self.base_seed = declare(self, "seed", 0, "episode k draws its initial condition with seed + k", (0, 2**31 - 1))
         self.max_episodes = declare(self, "episodes", 0, "stop stepping after this many episodes (0 = never)", (0, 10**9))
@@ -153,7 +157,8 @@ class SimNode(Node):
             self._start_episode(self.base_seed, None)
         self.create_timer(1.0, self.publish_diagnostics)
         if self.mode == "lockstep":
-            self.create_timer(min(self.command_timeout / 4.0, self.retransmit_interval / 2.0, 0.05), self.lockstep_watchdog)
+            period = min(self.configured_command_timeout / 4.0, self.retransmit_interval / 2.0, 0.05)
+            self.create_timer(period, self.lockstep_watchdog)
         else:
             self.tick_period = 1.0 / (self.rate * self.real_time_factor)
             self.realtime_origin, self.realtime_steps = time.monotonic(), 0
@@ -173,8 +178,10 @@ class SimNode(Node):
             self.finished = False
             self._start_episode(self.base_seed, None)
 
-    def _start_episode(self, seed: int, coefficients: np.ndarray | None) -> None:
+    def _start_episode(self, seed: int, coefficients: np.ndarray | None, command_timeout: float = 0.0) -> None:
+        """Episode + 1 from ``seed`` or explicit ``coefficients``; its watchdog ``command_timeout`` (0: configured)."""
         self.episode += 1
+        self.command_timeout = command_timeout or self.configured_command_timeout
         if coefficients is None:
             coefficients = sample_coefficients(np.random.default_rng(seed), self.params)
             self.seed = seed
@@ -246,6 +253,8 @@ class SimNode(Node):
             if self.max_episodes and self.episode + 1 >= self.max_episodes:
                 self.finished = True
                 self.get_logger().info(f"finished {self.max_episodes} episode(s)")
+            elif not self.start_next_episode:
+                self.finished = True          # until a reset starts the next
             else:
                 self._start_episode(self.base_seed + self.episode + 1, None)
 
@@ -389,6 +398,11 @@ class SimNode(Node):
             self.destroy_timer(self.start_timer)   # which would otherwise start later, mid-way through this one
             self.start_timer = None
         coefficients = np.asarray(request.coefficients, dtype=np.float64)
+        timeout = float(request.command_timeout)
+        if not (math.isfinite(timeout) and 0.0 <= timeout <= 3600.0):
+            response.success = False
+            response.message = f"command_timeout must lie in [0, 3600] s (0: the plant's own), got {timeout}"
+            return response
         if coefficients.size:
             if coefficients.size > self.params.fourier_modes or not np.all(np.isfinite(coefficients)):
                 response.success = False
@@ -396,11 +410,11 @@ class SimNode(Node):
                                     f"got {coefficients.size}")
                 return response
             self.finished = False
-            self._start_episode(-1, coefficients)
+            self._start_episode(-1, coefficients, timeout)
         else:
             seed = request.seed if request.seed >= 0 else self.base_seed + self.episode + 1
             self.finished = False
-            self._start_episode(int(seed), None)
+            self._start_episode(int(seed), None, timeout)
         response.success, response.message = True, ""
         response.state = self._state_message()
         return response
@@ -410,7 +424,7 @@ class SimNode(Node):
         level = DIAGNOSTIC_WARN if self.fail_safe_active else DIAGNOSTIC_OK
         text = f"fail-safe sigma {self.fail_safe_sigma} applied: no valid command" if self.fail_safe_active else "running"
         if self.finished:
-            text = "finished"
+            text = "finished" if self.max_episodes and self.episode + 1 >= self.max_episodes else "waiting for a reset"
         values = {"mode": self.mode, "episode": self.episode, "step": self.step, "total_steps": self.total_steps,
                   "commanded_by": self.owner if self.owner is not None else "-",
                   "rejected_commands": self.rejected_total, "duplicate_commands": self.duplicate_commands,

@@ -1,10 +1,15 @@
-"""Rollout source over ROS: one or more simulator nodes in lockstep behind the vector-env interface.
+"""Rollout source over ROS: one or more plant nodes in lockstep behind the vector-env interface.
 
-``reset(seed)`` calls each sim's reset service; ``step_sigma(sigma)`` sends one CoolingCommand
-per sim for its current step and spins until every sim has published its next state. Same-step
-autoreset as PackCoolingVectorEnv: a terminal state goes to ``info["final_obs"]`` and the sim's
-next episode's first state is returned. Every state taken is logged as (sim, episode, step) so
-that tests can prove nothing was duplicated or skipped.
+``discover(seed)`` resets each plant and learns from its first state what is trained on: the grid,
+dt and the parameters it reports (the rest from ``plant.*``, e.g. an identified plant file).
+``reset(seed)`` and every episode end call each plant's reset service, the latter with initial
+conditions drawn as PackCoolingVectorEnv draws them (plant i seeded with seed + i), so that one seed
+gives the same episodes over ROS as locally; each reset asks for the watchdog ``command_timeout``
+that the trainer's pauses need. ``step_sigma(sigma)`` sends one CoolingCommand per plant for its
+current step and spins until every plant has published its next state. Same-step autoreset as
+PackCoolingVectorEnv: a terminal state goes to ``info["final_obs"]``, the new episode's first state is
+returned. Every state taken is logged as (sim, episode, step), so that tests can prove nothing was
+duplicated or skipped.
 """
 
 from __future__ import annotations
@@ -16,23 +21,39 @@ from typing import Any
 
 import numpy as np
 import rclpy
+from gymnasium.utils import seeding
 from packcool_msgs.msg import CoolingCommand, PackState
 from packcool_msgs.srv import ResetEpisode
 from rclpy.node import Node
 
+from packcool_controller.policies import ReportedPlant, resampling_matrix
 from packcool_ros.ros_common import COMMAND_QOS, STATE_QOS
 from packcool_sim.authenticity import RunKey, command_topic
-from packcool_sim.plant import PlantParameters
+from packcool_sim.plant import PlantConfigError, PlantParameters, sample_coefficients
 
 
 class RolloutError(RuntimeError):
     """A simulator did not answer in time, or did not apply the commanded sigma."""
 
 
+def reported_plant(message: PackState) -> ReportedPlant:
+    """What a state says of its plant (grid, dt, name, parameters)."""
+    return ReportedPlant(nx=len(message.u), x0=message.x0, dx=message.dx, dt=message.dt, name=message.plant,
+                         parameter_names=tuple(message.parameter_names),
+                         parameter_values=tuple(message.parameter_values), positional=tuple(message.plant_parameters))
+
+
 class RosRolloutSource:
     def __init__(self, node: Node, namespaces: list[str], params: PlantParameters, timeout: float = 10.0,
-                 policy_name: str = "trainer", startup_timeout: float = 120.0) -> None:
-        self.node, self.namespaces, self.params, self.timeout = node, namespaces, params, timeout
+                 policy_name: str = "trainer", startup_timeout: float = 120.0, command_timeout: float = 300.0) -> None:
+        """``params``: the configured plant (``plant.*``), for what the plants' states do not say."""
+        self.node, self.namespaces, self.configured, self.timeout = node, namespaces, params, timeout
+        self.command_timeout = command_timeout       # the watchdog each reset asks of a plant
+        self.params: PlantParameters | None = None    # the plant trained on, set by discover()
+        self.plant: ReportedPlant | None = None       # as its first state described it
+        self.resample: np.ndarray | None = None       # plant nodes -> the training grid, where they differ
+        self.rngs: list[np.random.Generator] = []     # initial conditions of the following episodes, per plant
+        self.discovered: tuple[int, np.ndarray] | None = None   # (seed, observations) of discover()'s reset
         # the first reset waits for the simulators to start (a process loading its compiled kernels on a loaded
         # machine took more than 10 s to offer its reset service); every later wait is ``timeout``
         self.startup_timeout, self.started = max(startup_timeout, timeout), False
@@ -96,29 +117,100 @@ class RosRolloutSource:
         """The (sim, episode, step) of every state taken, for tests that check nothing was lost."""
         np.save(path, np.asarray(self.log, dtype=np.int64).reshape(-1, 3))
 
-    @staticmethod
-    def _observation(message: PackState) -> np.ndarray:
-        return np.concatenate([np.frombuffer(message.u, dtype=np.float64), np.frombuffer(message.w, dtype=np.float64)])
+    def _observation(self, index: int, message: PackState) -> np.ndarray:
+        """u and w on the training grid; a state whose grid or dt differs from the first one's is refused."""
+        u, w = np.frombuffer(message.u, dtype=np.float64), np.frombuffer(message.w, dtype=np.float64)
+        plant = self.plant
+        if plant is not None and (u.size != plant.nx or w.size != plant.nx or message.dt != plant.dt
+                                  or message.x0 != plant.x0 or message.dx != plant.dx):
+            raise RolloutError(f"{self.namespaces[index]} episode {message.episode} step {message.step}: u {u.size} "
+                               f"and w {w.size} nodes, x0 {message.x0:g}, dx {message.dx:g}, dt {message.dt:g}; its "
+                               f"first state had {plant.nx} nodes, x0 {plant.x0:g}, dx {plant.dx:g}, dt "
+                               f"{plant.dt:g}: a plant's grid and dt must not change during training")
+        if self.resample is not None:
+            u, w = self.resample @ u, self.resample @ w
+        return np.concatenate([u, w])
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+    def discover(self, seed: int) -> tuple[PlantParameters, str]:
+        """Reset every plant (seed + i) and take the plant trained on from the first states: their grid (the
+        plant's nodes where they span [0, 1], else ``plant.nx`` nodes the states are resampled onto), their dt
+        and the parameters they report, the rest as configured. Returns it and one line on where it comes from."""
+        messages = self._reset_all(seed)
+        plants = [reported_plant(message) for message in messages]
+        for namespace, plant in zip(self.namespaces, plants):
+            if (problem := plant.problem()) is not None:
+                raise RolloutError(f"{namespace}: its first state cannot be trained on: {problem}")
+        if any(plant != plants[0] for plant in plants):
+            raise RolloutError("the simulators report different plants (grid, dt or parameters): "
+                               + "; ".join(f"{ns} {p.nx} nodes dt {p.dt:g}" for ns, p in zip(self.namespaces, plants)))
+        plant = self.plant = plants[0]
+        try:
+            params = plant.parameters_for(self.configured)
+        except PlantConfigError as error:
+            raise RolloutError(f"{self.namespaces[0]}: its reported parameters: {error}") from None
+        grid = f"its {plant.nx} nodes"
+        if abs(plant.x0) > 1e-9 or abs(plant.x0 + (plant.nx - 1) * plant.dx - 1.0) > 1e-9:
+            params = params.from_dict(params.to_dict() | {"nx": self.configured.nx,
+                                                          "fourier_modes": self.configured.fourier_modes},
+                                      stepper_limit=False)
+            self.resample = resampling_matrix(plant.grid, params.x)
+            grid = f"its {plant.nx} nodes on [{plant.x0:g}, {plant.grid[-1]:g}] resampled onto {params.nx} on [0, 1]"
+        self.params = params
+        for rng in self.rngs:            # the draw the plant made from seed + i (PackCoolingVectorEnv's first)
+            sample_coefficients(rng, params)
+        self.current = messages
+        self.discovered = (seed, np.stack([self._observation(i, m) for i, m in enumerate(messages)]))
+        note = (f"training on plant '{plant.name}' ({grid}, dt {plant.dt:g}); {plant.source_note()}")
+        return params, note
+
+    def validation_label(self) -> str:
+        """What validation scores on over ROS: packcool's model of the plant, not the plant itself."""
+        plant = self.plant
+        reports = plant is not None and any(name not in plant.unknown_parameters for name in plant.named[0])
+        return (f"model of plant '{plant.name if plant else '?'}' (packcool's PDE with "
+                + ("the parameters it reports)" if reports else "the plant.* parameters: it reports none)"))
+
+    def _reset_all(self, seed: int | None) -> list[PackState]:
+        """Reset every plant with seed + i (None: each plant's own next seed); their first states."""
         for index, client in enumerate(self.clients):
             if not client.wait_for_service(timeout_sec=self.wait_limit):
                 raise RolloutError(f"reset service {self.namespaces[index]}/reset not available within "
-                                   f"{self.wait_limit:g} s")
+                                   f"{self.wait_limit:g} s (the trainer resets every episode: docs/plant-interface.md)")
+        self.rngs = [seeding.np_random(None if seed is None else int(seed) + i)[0] for i in range(self.num_envs)]
+        messages = self._reset(list(range(self.num_envs)), [ResetEpisode.Request(
+            seed=-1 if seed is None else int(seed) + index) for index in range(self.num_envs)])
+        self.started = True
+        return messages
+
+    def _reset(self, indices: list[int], requests: list[ResetEpisode.Request]) -> list[PackState]:
+        """Send the reset requests (with this trainer's command timeout) and take each new episode's first state."""
         futures = []
-        for index, client in enumerate(self.clients):
-            request = ResetEpisode.Request()
-            request.seed = -1 if seed is None else int(seed) + index
-            futures.append(client.call_async(request))
+        for index, request in zip(indices, requests):
+            request.command_timeout = float(self.command_timeout)
+            futures.append(self.clients[index].call_async(request))
         self._spin_until(lambda: all(f.done() for f in futures), "reset responses")
-        for index, future in enumerate(futures):
+        states = []
+        for index, future in zip(indices, futures):
             response = future.result()
             if not response.success:
                 raise RolloutError(f"{self.namespaces[index]} refused the reset: {response.message}")
-            self.inbox[index].clear()
-            self.current[index] = self._take(index, response.state.episode, 0)
-        self.started = True
-        return np.stack([self._observation(m) for m in self.current]), {}
+            self.inbox[index] = {key: m for key, m in self.inbox[index].items() if key[0] > response.state.episode
+                                 or key == (response.state.episode, 0)}
+            states.append(self._take(index, response.state.episode, 0))
+        return states
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        if self.params is None:
+            raise RolloutError("discover() the plant before resetting")
+        if self.discovered is not None and self.discovered[0] == seed:     # discover() just did this reset
+            observations, self.discovered = self.discovered[1], None
+            return observations, {}
+        self.discovered = None
+        messages = self._reset_all(seed)
+        for rng in self.rngs:
+            sample_coefficients(rng, self.params)
+        self.current = messages
+        return np.stack([self._observation(i, m) for i, m in enumerate(messages)]), {}
 
     def step_sigma(self, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         for index, publisher in enumerate(self.publishers):
@@ -140,14 +232,18 @@ class RosRolloutSource:
         rewards = np.array([m.reward for m in results])
         terminated = np.array([m.terminated for m in results])
         truncated = np.array([m.truncated for m in results])
-        observations = np.stack([self._observation(m) for m in results])
+        observations = np.stack([self._observation(i, m) for i, m in enumerate(results)])
         info: dict[str, Any] = {"sigma": np.asarray(sigma)}
         done = terminated | truncated
         if np.any(done):
             info["final_obs"] = observations.copy()
             info["_final_obs"] = done.copy()
-            for index in np.flatnonzero(done):
-                results[index] = self._take(index, results[index].episode + 1, 0)
-                observations[index] = self._observation(results[index])
+            ended = [int(index) for index in np.flatnonzero(done)]
+            requests = [ResetEpisode.Request(seed=-1, coefficients=sample_coefficients(self.rngs[index],
+                                                                                     self.params).tolist())
+                        for index in ended]
+            for index, message in zip(ended, self._reset(ended, requests)):
+                results[index] = message
+                observations[index] = self._observation(index, message)
         self.current = results
         return observations, rewards, terminated, truncated, info

@@ -35,7 +35,7 @@ from packcool_controller.networks import Actor, Critic, default_normalisation
 from packcool_controller.policies import make_policy
 from packcool_sim.config import ConfigError, load_plant
 from packcool_sim.env import action_to_sigma
-from packcool_sim.plant import PlantParameters
+from packcool_sim.plant import PlantParameters, Stepper
 from packcool_sim.vector_env import PackCoolingVectorEnv
 from packcool_trainer.algorithm import Algorithm
 from packcool_trainer.config import TrainConfig, add_config_arguments, changed_options, config_from_arguments, describe_changes
@@ -50,14 +50,17 @@ PROGRESS_FIELDS = ["update", "timesteps", "episodes", "mean_episode_reward", "ac
                    "value_loss", "mse_f", "mse_u", "mse_n", "hjb_residual_mean_abs", "entropy", "clip_fraction",
                    "greedy_fraction", "learning_rate_fraction", "steps_per_second", "wall_seconds"]
 EPISODE_FIELDS = ["episode", "timesteps", "env", "reward"]
-VALIDATION_FIELDS = ["update", "timesteps", "validation_reward"]
+VALIDATION_FIELDS = ["update", "timesteps", "validation_reward", "scored_on"]
+TRAINING_PLANT = "the training plant"     # what validation scores on locally (over ROS: a model of the plant)
 
 
 class Validator:
     """Scores checkpoints on the held-out validation ICs and keeps the best one as best.pt."""
 
-    def __init__(self, algorithm: str, params: PlantParameters, out_dir: Path, resume_update: int | None) -> None:
-        self.algorithm, self.params, self.out_dir = algorithm, params, out_dir
+    def __init__(self, algorithm: str, params: PlantParameters, out_dir: Path, resume_update: int | None,
+                 scored_on: str = TRAINING_PLANT) -> None:
+        self.algorithm, self.params, self.out_dir, self.scored_on = algorithm, params, out_dir, scored_on
+        self.plant = Stepper(params, substep=True)     # a plant reported or identified beyond the scheme's limit
         self.coefficients = validation_coefficients(params)
         self.csv_path, self.best_path = out_dir / "validation.csv", out_dir / "best.pt"
         self.best = -float("inf")
@@ -72,13 +75,15 @@ class Validator:
                                     default=-float("inf"))
 
     def __call__(self, checkpoint: Path, update: int, timesteps: int) -> float:
-        score = evaluate_policy(make_policy(self.algorithm, self.params, checkpoint), self.coefficients, self.params).mean
+        score = evaluate_policy(make_policy(self.algorithm, self.params, checkpoint), self.coefficients, self.params,
+                                plant=self.plant).mean
         new = not self.csv_path.exists()
         with self.csv_path.open("a", newline="") as handle:
             writer = csv.DictWriter(handle, fieldnames=VALIDATION_FIELDS)
             if new:
                 writer.writeheader()
-            writer.writerow({"update": update, "timesteps": timesteps, "validation_reward": f"{score:.6f}"})
+            writer.writerow({"update": update, "timesteps": timesteps, "validation_reward": f"{score:.6f}",
+                             "scored_on": self.scored_on})
         if score > self.best:
             self.best = score
             temporary = self.best_path.with_suffix(".pt.tmp")
@@ -327,10 +332,12 @@ class RunLogs:
 OPERATIONAL_OPTIONS = ("steps", "out", "checkpoint_interval", "validation", "tensorboard", "threads", "critic_process")
 
 
-def write_run_config(path: Path, config: TrainConfig, params: PlantParameters, resumed_update: int | None) -> None:
-    """OUT/config.json: the run's options and plant. A resume that changes a learning option says which on
-    stderr, and the file keeps the earlier options in its "earlier" list with the update they applied up to."""
-    current = {"train": config.to_dict(), "plant": params.to_dict()}
+def write_run_config(path: Path, config: TrainConfig, params: PlantParameters, resumed_update: int | None,
+                     scored_on: str = TRAINING_PLANT) -> None:
+    """OUT/config.json: the run's options, plant and what validation scores on. A resume that changes a learning
+    option says which on stderr, and the file keeps the earlier options in its "earlier" list with the update
+    they applied up to."""
+    current = {"train": config.to_dict(), "plant": params.to_dict(), "validation_scored_on": scored_on}
     earlier: list[dict] = []
     if resumed_update is not None and path.is_file():
         try:
@@ -350,11 +357,12 @@ def write_run_config(path: Path, config: TrainConfig, params: PlantParameters, r
 
 def train(config: TrainConfig, params: PlantParameters, source: Any | None = None, resume: bool = False,
           progress: bool = True, on_update: Callable[[dict[str, float]], None] | None = None,
-          on_checkpoint: Callable[[Path, int], None] | None = None) -> Trainer:
+          on_checkpoint: Callable[[Path, int], None] | None = None, scored_on: str = TRAINING_PLANT) -> Trainer:
     """Train to ``config.steps`` timesteps with logs and checkpoints in ``config.out``.
 
     The one training loop: the CLI calls it with the local batched env, the trainer node with its
-    ROS rollout source and callbacks that publish statistics and announce checkpoints.
+    ROS rollout source and callbacks that publish statistics and announce checkpoints. ``scored_on`` names
+    what validation scores on (validation.csv, config.json): over ROS, packcool's model of the plant.
     """
     config.validate()
     out_dir = Path(config.out)
@@ -366,9 +374,9 @@ def train(config: TrainConfig, params: PlantParameters, source: Any | None = Non
         trainer.restore(checkpoint_path)
         print(f"resuming {checkpoint_path} at update {trainer.update_index} ({trainer.timesteps} of {config.steps} steps)",
               file=sys.stderr)
-    validator = Validator(config.algorithm, params, out_dir, trainer.update_index if resumed else None) \
+    validator = Validator(config.algorithm, params, out_dir, trainer.update_index if resumed else None, scored_on) \
         if config.validation else None
-    write_run_config(out_dir / "config.json", config, params, trainer.update_index if resumed else None)
+    write_run_config(out_dir / "config.json", config, params, trainer.update_index if resumed else None, scored_on)
     logs = RunLogs(out_dir, trainer, resumed, config.tensorboard)
     bar = tqdm(total=config.steps, initial=min(trainer.timesteps, config.steps), unit="step", disable=not progress,
                desc=f"{config.algorithm} seed {config.seed}", dynamic_ncols=True)

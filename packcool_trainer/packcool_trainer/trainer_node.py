@@ -3,7 +3,9 @@
 The same ``train()`` loop as ``python -m packcool_trainer.train`` (validation, best.pt, CSV and
 TensorBoard logs, ``resume``); only the rollout source differs (RosRolloutSource, lockstep). Every
 TrainConfig field is a ROS parameter of the same name (``config/trainer.yaml``); ``n_envs`` is the
-number of simulators. Publishes ``training_stats`` (TrainingStats) after every update and
+number of simulators. The plant trained on is what the first states say (grid, dt, reported parameters;
+``plant.*`` for the rest), and every episode starts with a reset that asks for ``command_timeout``
+(docs/plant-interface.md, "Reset, and what the trainer needs of a plant"). Publishes ``training_stats`` (TrainingStats) after every update and
 ``checkpoint`` (CheckpointAnnouncement) after every checkpoint, so running controllers can
 hot-reload. Exits 0 when ``steps`` are done.
 
@@ -58,6 +60,9 @@ class TrainerNode(Node):
         self.timeout = declare(self, "timeout", 10.0, "seconds to wait for a simulator", (0.1, 3600.0))
         self.startup_timeout = declare(self, "startup_timeout", 120.0, "seconds to wait for the simulators to start "
                                        "(their reset service and first state), before the first episode", (0.1, 3600.0))
+        self.command_timeout = declare(self, "command_timeout", 300.0, "the lockstep watchdog each reset asks of a "
+                                       "plant: longer than an update, during which the trainer sends nothing",
+                                       (0.001, 3600.0))
         self.resume = declare(self, "resume", False, "continue from OUT/checkpoint.pt if present")
         try:
             self.config = TrainConfig(**values, n_envs=len(self.sims))
@@ -67,7 +72,8 @@ class TrainerNode(Node):
         self.stats_publisher = self.create_publisher(TrainingStats, "training_stats", TRAINING_STATS_QOS)
         self.checkpoint_publisher = self.create_publisher(CheckpointAnnouncement, "checkpoint", CHECKPOINT_QOS)
         self.source = RosRolloutSource(self, self.sims, self.params, timeout=self.timeout,
-                                       policy_name=self.config.algorithm, startup_timeout=self.startup_timeout)
+                                       policy_name=self.config.algorithm, startup_timeout=self.startup_timeout,
+                                       command_timeout=self.command_timeout)
 
     def publish_stats(self, stats: dict[str, float]) -> None:
         message = TrainingStats()
@@ -95,8 +101,13 @@ class TrainerNode(Node):
     def train(self) -> None:
         self.get_logger().info(f"training {self.config.algorithm} on {len(self.sims)} simulator(s) {self.sims} "
                                f"for {self.config.steps} steps into {self.config.out}")
-        trainer = train(self.config, self.params, source=self.source, resume=self.resume, progress=False,
-                        on_update=self.publish_stats, on_checkpoint=self.announce)
+        params, note = self.source.discover(self.config.seed)
+        self.get_logger().info(note)
+        scored_on = self.source.validation_label()
+        if self.config.validation:
+            self.get_logger().info(f"validation scores on the {scored_on}, not on the plant itself")
+        trainer = train(self.config, params, source=self.source, resume=self.resume, progress=False,
+                        on_update=self.publish_stats, on_checkpoint=self.announce, scored_on=scored_on)
         self.source.save_log(Path(self.config.out) / "transitions.npy")
         self.get_logger().info(f"done: {Path(self.config.out) / 'final.pt'} after {trainer.timesteps} steps")
 
