@@ -5,9 +5,9 @@ TensorBoard logs, ``resume``); only the rollout source differs (RosRolloutSource
 TrainConfig field is a ROS parameter of the same name (``config/trainer.yaml``); ``n_envs`` is the
 number of simulators. The plant trained on is what the first states say (grid, dt, reported parameters;
 ``plant.*`` for the rest), and every episode starts with a reset that asks for ``command_timeout``
-(docs/plant-interface.md, "Reset, and what the trainer needs of a plant"). Publishes ``training_stats`` (TrainingStats) after every update and
-``checkpoint`` (CheckpointAnnouncement) after every checkpoint, so running controllers can
-hot-reload. Exits 0 when ``steps`` are done.
+(docs/plant-interface.md, "Reset, and what the trainer needs of a plant"). Publishes ``training_stats``
+(TrainingStats) after every update and ``checkpoint`` (CheckpointAnnouncement) after every checkpoint,
+so running controllers can hot-reload. Exits 0 when ``steps`` are done.
 
     python -m packcool_trainer.trainer_node --ros-args -p algorithm:=hjbppo -p sims:="['/pack']"
 """
