@@ -16,6 +16,5 @@ setup(
     maintainer_email="dev@packcool.org",
     description="Pack-cooling policies, evaluation and the controller node.",
     license="Apache-2.0",
-    entry_points={"console_scripts": ["packcool-controller = packcool_controller.controller_node:main",
-                                      "packcool-design = packcool_controller.design:main"]},
+    entry_points={"console_scripts": ["packcool-controller = packcool_controller.controller_node:main"]},
 )

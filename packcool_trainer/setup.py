@@ -16,5 +16,6 @@ setup(
     maintainer_email="dev@packcool.org",
     description="PPO, HJB value iteration and HJBPPO training and the trainer node.",
     license="Apache-2.0",
-    entry_points={"console_scripts": ["packcool-trainer = packcool_trainer.trainer_node:main"]},
+    entry_points={"console_scripts": ["packcool-trainer = packcool_trainer.trainer_node:main",
+                                      "packcool-design = packcool_trainer.design:main"]},
 )

@@ -1,5 +1,6 @@
-"""packcool-design (issue 25 point 3): candidates tuned on one IC set and scored on another, the table, and a
-controller parameter file that packcool-controller's options and plant loader accept."""
+"""packcool-design (issue 25 point 3): candidates tuned on one IC set and scored on another, the learned ones
+fine-tuned on the model within --minutes, the table, and a controller parameter file that packcool-controller's
+options, plant loader and checkpoint loader accept."""
 
 from __future__ import annotations
 
@@ -9,11 +10,13 @@ import numpy as np
 import pytest
 import yaml
 
+from packcool_controller.checkpoint import load_checkpoint
 from packcool_controller.classical import PIPolicy
-from packcool_controller.design import TUNING_SEED, main, score
 from packcool_controller.options import ControllerOptions
+from packcool_controller.policies import make_policy
 from packcool_sim.config import plant_from_mapping
 from packcool_sim.plant import PlantParameters, sample_coefficients
+from packcool_trainer.design import TUNING_SEED, Candidate, controller_file, main, score
 
 SMALL = PlantParameters(nx=15, dt=0.05, episode_steps=60, resistance=2.6, heat_offset=0.3, heat_capacity=1.3,
                         coolant_speed=0.8)
@@ -47,7 +50,7 @@ def test_design_tunes_scores_on_held_out_ics_and_writes_a_file_the_controller_re
     parameters = yaml.safe_load((tmp_path / "out" / "controller.yaml").read_text())["/**"]["ros__parameters"]
     best = rows[0]
     assert parameters["policy"] == best["policy"]
-    options = ControllerOptions(**{k: v for k, v in parameters.items() if k not in ("policy", "plant")})
+    options = ControllerOptions(**{k: v for k, v in parameters.items() if k not in ("policy", "plant", "checkpoint")})
     assert all(getattr(options, name) == pytest.approx(value) for name, value in best["options"].items())
     assert plant_from_mapping(parameters["plant"], stepper_limit=False) == SMALL
 
@@ -58,3 +61,43 @@ def test_design_refuses_bad_input_with_one_error_line(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(["--plant", str(plant_file(tmp_path, SMALL)), "--out", str(tmp_path / "out"), "--ics", "0"])
     assert exit_info.value.code == 2
+
+
+def test_design_fine_tunes_the_learned_controllers_and_never_keeps_a_worse_one(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["--plant", str(plant_file(tmp_path, SMALL)), "--out", str(out), "--ics", "3", "--optimum-ics", "0",
+                 "--minutes", "0.1", "--controllers", "hjb-greedy", "hjbppo"]) == 0
+    printed = capsys.readouterr().out
+    rows = {row["controller"]: row for row in json.loads((out / "design.json").read_text())["rows"]}
+    tuning = sample_coefficients(np.random.default_rng(TUNING_SEED), SMALL, 3)
+    for name in ("hjb-greedy", "hjbppo"):
+        checkpoint = load_checkpoint(out / f"{name}.pt")
+        assert checkpoint.algorithm == name and checkpoint.extra["fine_tuned_on"] == SMALL.to_dict()
+        improved = checkpoint.extra["tuning_reward"] > checkpoint.extra["shipped_tuning_reward"]
+        # a row of its own only where it differs from the shipped network
+        assert (f"{name} (fine-tuned)" in rows) == improved and f"{name} (shipped)" in rows
+        if improved:
+            assert rows[f"{name} (fine-tuned)"]["checkpoint"] == str(out / f"{name}.pt")
+        assert checkpoint.extra["rounds"] >= 1 and f"{name}: {checkpoint.extra['rounds']} rounds" in printed
+        # the kept network is the best of the shipped and the tuned ones on the tuning ICs: never worse there
+        tuned = np.mean(score(make_policy(name, SMALL, checkpoint), SMALL, tuning))
+        shipped = np.mean(score(make_policy(name, SMALL), SMALL, tuning))
+        assert tuned == pytest.approx(checkpoint.extra["tuning_reward"]) and tuned >= shipped - 1e-9
+    assert not (out / "fine-tune").exists()         # the round data describe this plant only: removed
+    best = max(rows.values(), key=lambda row: row["mean_reward"])
+    parameters = yaml.safe_load((out / "controller.yaml").read_text())["/**"]["ros__parameters"]
+    assert parameters["policy"] == best["policy"] and parameters.get("checkpoint") == best.get("checkpoint")
+
+
+def test_the_controller_file_of_a_fine_tuned_candidate_names_its_checkpoint(tmp_path):
+    path = tmp_path / "hjbppo.pt"
+    candidate = Candidate("hjbppo (fine-tuned)", "hjbppo", {}, np.array([-1.0]), 0.0, path)
+    parameters = yaml.safe_load(controller_file(candidate, SMALL))["/**"]["ros__parameters"]
+    assert parameters["policy"] == "hjbppo" and parameters["checkpoint"] == str(path.resolve())
+
+
+def test_design_refuses_a_bad_budget(tmp_path):
+    for minutes in ("-1", "nan", "1e9"):
+        with pytest.raises(SystemExit) as exit_info:
+            main(["--plant", str(plant_file(tmp_path, SMALL)), "--out", str(tmp_path / "out"), "--minutes", minutes])
+        assert exit_info.value.code == 2

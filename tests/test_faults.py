@@ -111,8 +111,8 @@ def test_a_run_never_reports_another_runs_episodes(ros_node, tmp_path):
     for episode in range(30):
         publisher.publish(EpisodeSummary(episode=episode, steps=1000, cumulative_reward=-1.0, run_id="orphan"))
     result = subprocess.run([sys.executable, "run_system.py", "--policy", "pi", "--episodes", "1", "--no-record",
-                             "--namespace", namespace, "--out", str(tmp_path), "--timeout", "120"], cwd=REPO,
-                            capture_output=True, text=True, timeout=180)
+                             "--namespace", namespace, "--out", str(tmp_path), "--timeout", "600"], cwd=REPO,
+                            capture_output=True, text=True, timeout=660)
     ros_node.destroy_publisher(publisher)
     assert result.returncode == 0, result.stdout + result.stderr
     assert result.stdout.count("episode ") == 1

@@ -41,6 +41,24 @@ def test_dagger_labeller_prefers_cooling_a_hot_pack():
     assert decision.tolist() == [1.0, 0.0] and gap[0] > 0.0 > gap[1]
 
 
+def test_dagger_keeps_no_state_past_a_blow_up_and_labels_none_whose_search_blows_up():
+    """On a plant that runs away without cooling (an identified one may), collection stops keeping an episode's
+    states at its blow-up and gives it no value target; the labeller leaves a state unlabelled (NaN gap) when a
+    branch blows up, with the PI tail too, instead of raising on PI's NaN."""
+    from packcool_trainer.greedy_dagger import Options, collect, label
+
+    params = PlantParameters(nx=12, dt=0.05, episode_steps=100, heat_rate=0.3, heat_offset=0.5, blowup_limit=50.0)
+    options = Options(episodes=8, search_episodes=0, value_steps=200)
+    visited = collect(None, params, options, np.random.default_rng(1))
+    assert np.abs(visited["u"]).max() <= params.blowup_limit and np.isfinite(visited["u"]).all()
+    assert len(visited["u"]) < 8 * params.episode_steps // options.stride      # an episode blew up: cut there
+    assert np.isfinite(visited["value"]).any() and np.all(np.isfinite(visited["value"]) | np.isnan(visited["value"]))
+    runaway, cold = np.full((1, params.nx), 45.0), np.full((1, params.nx), -1.0)
+    decision, gap = label(np.concatenate([runaway, cold]), np.concatenate([runaway, cold]), params,
+                          Options(tail=20, tail_policy="pi"))
+    assert np.isnan(gap[0]) and np.isfinite(gap[1]) and decision[1] == 0.0
+
+
 def test_dagger_cli_writes_a_greedy_checkpoint_and_resumes(tmp_path, capsys):
     """One tiny round end to end: data cached per round, the critic in the one checkpoint format
     (hjb-vi, no actor) that --policy hjb-greedy runs; a second call finds the round done. The CLI runs

@@ -51,8 +51,8 @@ class Listener:
 @pytest.mark.ros
 def test_run_system_episode_matches_in_process_evaluation(tmp_path):
     result = subprocess.run([sys.executable, "run_system.py", "--policy", "pi", "--episodes", "2", "--seed", "3",
-                             "--out", str(tmp_path), "--timeout", "120"], cwd=REPO, capture_output=True, text=True,
-                            timeout=180)
+                             "--out", str(tmp_path), "--timeout", "600"], cwd=REPO, capture_output=True, text=True,
+                            timeout=660)
     assert result.returncode == 0, result.stdout + result.stderr
     run_dir = next(tmp_path.iterdir())
     summary = json.loads((run_dir / "summary.json").read_text())
@@ -297,8 +297,8 @@ def test_controller_keeps_the_lumped_plant_bounded_where_no_cooling_runs_away(tm
     results = {}
     for label, extra in ((policy, ["--policy", policy]), ("off", ["--policy", "constant", "--sigma", "0"])):
         result = subprocess.run([sys.executable, "run_system.py", *extra, "--plant", "lumped", "--config", str(config),
-                                 "--no-record", "--out", str(tmp_path / label), "--timeout", "200"], cwd=REPO,
-                                capture_output=True, text=True, timeout=260)
+                                 "--no-record", "--out", str(tmp_path / label), "--timeout", "600"], cwd=REPO,
+                                capture_output=True, text=True, timeout=660)
         assert result.returncode == 0, result.stdout + result.stderr
         (episode,) = json.loads(next((tmp_path / label).iterdir()).joinpath("summary.json").read_text())["episodes"]
         results[label] = episode

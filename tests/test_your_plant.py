@@ -107,8 +107,8 @@ def test_probe_identify_design_deploy_beats_pi_and_a_thermostat(cell_node, proce
     assert "inlet                    upwind" in identified.stdout, identified.stdout
     design_dir = tmp_path / "design"
     designed = subprocess.run([str(BIN / "packcool-design"), "--plant", str(tmp_path / "plant.yaml"), "--out",
-                               str(design_dir), "--ics", "6", "--optimum-ics", "0", "--controllers", "pi-tuned",
-                               "thermostat", "hjb-greedy"], capture_output=True, text=True, timeout=600)
+                               str(design_dir), "--ics", "6", "--optimum-ics", "0", "--minutes", "0", "--controllers",
+                               "pi-tuned", "thermostat", "hjb-greedy"], capture_output=True, text=True, timeout=600)
     assert designed.returncode == 0, designed.stdout + designed.stderr
     parameters = yaml.safe_load((design_dir / "controller.yaml").read_text())["/**"]["ros__parameters"]
     assert parameters["plant"]["nx"] == 12 and parameters["plant"]["dt"] == pytest.approx(0.05)

@@ -74,6 +74,8 @@ class Options:
                                     "model search on the plant itself (search)")
     search_horizon: int = option(60, "teacher search: horizon in steps of the critic plant's dt")
     search_switches: tuple[int, ...] = option((1, 3, 10, 30, 60), "teacher search: steps the first action is held")
+    search_tail: int = option(0, "teacher search: steps of PI run after each candidate schedule (its long-term "
+                                 "cost), in steps of the critic plant's dt; 0: none")
 
     def validate(self) -> None:
         """A ValueError naming the first option no run can use."""
@@ -91,7 +93,8 @@ class Options:
         """The labeller of greedy_dagger that teacher 'search' runs."""
         from packcool_trainer.greedy_dagger import Options as DaggerOptions
 
-        return DaggerOptions(horizon=self.search_horizon, switches=self.search_switches)
+        return DaggerOptions(horizon=self.search_horizon, switches=self.search_switches, tail=self.search_tail,
+                             tail_policy="pi" if self.search_tail else "zero")
 
 
 def greedy_options(options: Options):
@@ -140,14 +143,14 @@ def collect(actor: Actor | None, critic: FlatMLP, teacher: Checkpoint, plant: Pl
 
 
 def run_round(index: int, actor: Actor | None, teacher: Checkpoint, params: PlantParameters, options: Options,
-              out: Path) -> Path:
-    """Collect and label one round's states (cached)."""
+              out: Path, plants: list[PlantParameters] | None = None) -> Path:
+    """Collect and label one round's states (cached); ``plants``: instead of round_plants' (fine_tune: one)."""
     path = out / "data" / f"round-{index:02d}.npz"
     if path.is_file():
         return path
     critic = FlatMLP(teacher.critic)
     parts: dict[str, list[np.ndarray]] = {}
-    for number, plant in enumerate(round_plants(index, params, greedy_options(options))):
+    for number, plant in enumerate(round_plants(index, params, greedy_options(options)) if plants is None else plants):
         rng = np.random.default_rng([options.seed, index, 3, number])
         for key, value in collect(actor if index > 0 else None, critic, teacher, plant, options, rng).items():
             parts.setdefault(key, []).append(value)

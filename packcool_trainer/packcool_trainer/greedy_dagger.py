@@ -189,15 +189,22 @@ def schedules(options: Options) -> tuple[np.ndarray, int]:
 
 
 def pi_tail_cost(u: np.ndarray, w: np.ndarray, params: PlantParameters, options: Options) -> np.ndarray:
-    """Discounted cost (label_gamma, counted from the tail's start) of PI run for ``tail`` steps from (u, w)."""
-    controller = PIPolicy(params.dt)
-    controller.reset(len(u))
-    return closed_loop(controller, Stepper(params), u, w, options.tail, options.label_gamma)[3]
+    """Discounted cost (label_gamma, counted from the tail's start) of PI run for ``tail`` steps from (u, w);
+    inf from a state that is not finite (a branch that blew up)."""
+    cost = np.full(len(u), np.inf)
+    finite = np.isfinite(u).all(axis=1) & np.isfinite(w).all(axis=1)
+    if finite.any():
+        controller = PIPolicy(params.dt)
+        controller.reset(int(finite.sum()))
+        cost[finite] = closed_loop(controller, Stepper(params), u[finite], w[finite], options.tail,
+                                   options.label_gamma)[3]
+    return cost
 
 
 def label(u: np.ndarray, w: np.ndarray, params: PlantParameters, options: Options,
           chunk: int = 512) -> tuple[np.ndarray, np.ndarray]:
-    """(decision in {0, 1}, cost of the best 0-branch minus the best 1-branch) of the search per state."""
+    """(decision in {0, 1}, cost of the best 0-branch minus the best 1-branch) of the search per state; the gap
+    is NaN where a candidate's cost is not finite (the plant blew up in it: no label there)."""
     candidates, half = schedules(options)
     count = len(candidates)
     decisions, gaps = np.empty(len(u)), np.empty(len(u))
@@ -212,7 +219,8 @@ def label(u: np.ndarray, w: np.ndarray, params: PlantParameters, options: Option
             cost = cost + options.label_gamma ** sigma.shape[1] * pi_tail_cost(branch.u[:, -1], branch.w[:, -1],
                                                                                  params, options)
         cost = cost.reshape(batch, count)
-        gaps[rows] = cost[:, :half].min(axis=1) - cost[:, half:].min(axis=1)
+        gaps[rows] = np.where(np.isfinite(cost).all(axis=1), cost[:, :half].min(axis=1) - cost[:, half:].min(axis=1),
+                              np.nan)
         decisions[rows] = (gaps[rows] > 0.0).astype(np.float64)
     return decisions, gaps
 
@@ -236,8 +244,9 @@ def collect(critic: Critic | None, params: PlantParameters, options: Options, rn
             inputs: CriticInputs = CriticInputs(None, None), cost_weight: float = 1.0) -> dict[str, np.ndarray]:
     """Episodes of the behaviour mix from random ICs: every stride-th state of the first episode_steps, its
     behaviour index and, where the behaviour is the greedy law (PI before there is one) or the labeller, its
-    discounted cost to go in critic units (NaN elsewhere). Episodes run value_steps past the end so that every
-    kept state's cost to go is complete to gamma^value_steps. ``cost_weight``: each step's cost in units of
+    discounted cost to go in critic units (NaN elsewhere, and in an episode that blew up: its states are kept up
+    to the blow-up). Episodes run value_steps past the end so that every kept state's cost to go is complete to
+    gamma^value_steps. ``cost_weight``: each step's cost in units of
     the critic's step (its dt / the critic plant's dt); the discount per step is gamma^cost_weight."""
     steps = params.episode_steps
     law = FlatMLP(critic) if critic is not None else None    # the behaviour critic's passes, built once
@@ -252,12 +261,14 @@ def collect(critic: Critic | None, params: PlantParameters, options: Options, rn
     zero_until = rng.integers(0, steps + 1, episodes)
     pulse = np.zeros(episodes)
     pulse_left = np.zeros(episodes, dtype=int)
-    kept_u, kept_w = [], []
+    kept_u, kept_w, kept_alive = [], [], []
+    alive = np.ones(episodes, dtype=bool)
     costs = np.zeros((episodes, steps + options.value_steps))
     for step in range(steps + options.value_steps):
         if step < steps and step % options.stride == 0:
             kept_u.append(u.copy())
             kept_w.append(w.copy())
+            kept_alive.append(alive.copy())
         pi_sigma = pi(u, w)
         if critic is not None:
             observation = torch.from_numpy(np.concatenate([u, w], axis=1))
@@ -273,16 +284,19 @@ def collect(critic: Critic | None, params: PlantParameters, options: Options, rn
             search[searching] = label(u[searching], w[searching], params, options)[0]
         sigma = np.select([kinds == 0, kinds == 1, kinds == 2, kinds == 3, kinds == 5],
                           [greedy, flipped, pi_sigma, np.where(step < zero_until, 0.0, greedy), search], pulse)
-        u, w, _ = stepper.step(u, w, sigma)
+        transition = stepper.advance(u, w, sigma)
+        u, w = transition.u, transition.w
+        alive &= ~transition.terminated
         costs[:, step] = cost_weight * params.dx * np.sum(u ** 2, axis=1)
     to_go = np.zeros((episodes, costs.shape[1] + 1))
     discount = GAMMA ** cost_weight
     for step in range(costs.shape[1] - 1, -1, -1):
         to_go[:, step] = costs[:, step] + discount * to_go[:, step + 1]
-    on_policy = (kinds == (0 if critic is not None else 2)) | searching
+    on_policy = ((kinds == (0 if critic is not None else 2)) | searching) & alive
     value = np.where(on_policy[None], -REWARD_SCALE * to_go[:, :steps:options.stride].T, np.nan)
-    return {"u": np.concatenate(kept_u), "w": np.concatenate(kept_w), "kind": np.tile(kinds, len(kept_u)),
-            "value": value.reshape(-1)}
+    kept = np.concatenate(kept_alive)
+    return {"u": np.concatenate(kept_u)[kept], "w": np.concatenate(kept_w)[kept],
+            "kind": np.tile(kinds, len(kept_u))[kept], "value": value.reshape(-1)[kept]}
 
 
 def labeller_key(options: Options) -> str:
@@ -317,9 +331,10 @@ def validation_plants(params: PlantParameters, options: Options) -> list[PlantPa
 
 
 def run_round(index: int, critic: Critic | None, params: PlantParameters, options: Options, out: Path,
-              plant_inputs: tuple[str, ...] = ()) -> Path:
+              plant_inputs: tuple[str, ...] = (), plants: list[PlantParameters] | None = None) -> Path:
     """Collect and label one round's data (cached: an existing file is reused, relabelled if the labeller
-    changed; a plant-aware round, whose states are kept on the critic's grid only, is collected again)."""
+    changed; a plant-aware round, whose states are kept on the critic's grid only, is collected again).
+    ``plants``: the plants to run on instead of round_plants' (fine_tune: one plant, not the critic's)."""
     path = out / "data" / f"round-{index:02d}.npz"
     if path.is_file():
         with np.load(path) as sample:
@@ -335,12 +350,15 @@ def run_round(index: int, critic: Critic | None, params: PlantParameters, option
             return path
         print(f"note: {path} was labelled with other labeller options: collecting the round again", file=sys.stderr)
     parts: dict[str, list[np.ndarray]] = {}
-    for number, plant in enumerate(round_plants(index, params, options)):
+    for number, plant in enumerate(round_plants(index, params, options) if plants is None else plants):
         rng = np.random.default_rng([options.seed, index] if options.plants == 0 else [options.seed, index, 2, number])
         inputs = CriticInputs.of(plant, params, plant_inputs)
         plant_options = in_steps_of(options, plant, params)
         visited = collect(critic, plant, options, rng, inputs, cost_weight=plant.dt / params.dt)
         decision, gap = label(visited["u"], visited["w"], plant, plant_options)
+        labelled = np.isfinite(gap)                        # a state from which the plant blows up has no label
+        visited = {key: value[labelled] for key, value in visited.items()}
+        decision, gap = decision[labelled], gap[labelled]
         for key, value in (("observation", inputs.observation(visited["u"], visited["w"])),
                            ("direction", inputs.direction(visited["w"], plant)), ("decision", decision),
                            ("gap", gap), ("value", visited["value"]), ("kind", visited["kind"]),

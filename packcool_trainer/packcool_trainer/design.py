@@ -1,16 +1,17 @@
 """packcool-design: controllers for one plant file, designed and scored on its model; a parameter file for the best.
 
-    packcool-design --plant plant.yaml --out DIR [--ics N] [--optimum-ics K] [--mpc-horizon-seconds S]
-                    [--controllers pi-tuned thermostat mpc hjb-greedy hjbppo]
+    packcool-design --plant plant.yaml --out DIR [--minutes M] [--ics N] [--optimum-ics K]
+                    [--mpc-horizon-seconds S] [--controllers pi-tuned thermostat mpc hjb-greedy hjbppo]
 
-Candidates: packcool's PI as shipped (the bar), PI with gains tuned on the model, a thermostat (bang-bang
-with a set point and a hysteresis band tuned on the model), MPC on the model with a horizon in seconds,
-and the shipped HJB-greedy and HJBPPO controllers with the plant's parameters. Tuning uses one set of
-initial conditions, scoring another (held out). Each is scored on the model against PI and against the
-model's open-loop optimum; the table goes to stdout and DIR/design.json, and DIR/controller.yaml is a
-parameter file for ``packcool-controller --ros-args --params-file DIR/controller.yaml`` that runs the
-best candidate on the model, with the plant's parameters as ``plant.*`` (what a plant that reports
-nothing needs).
+Candidates: packcool's PI as shipped (the bar), PI with gains tuned on the model, a thermostat (bang-bang with
+a set point and a hysteresis band tuned on the model), MPC on the model with a horizon in seconds, the shipped
+HJB-greedy and HJBPPO controllers with the plant's parameters, and those two fine-tuned on the model for M
+minutes of wall time (packcool_trainer.fine_tune; checkpoints DIR/hjb-greedy.pt and DIR/hjbppo.pt). Tuning and
+fine-tuning use one set of initial conditions, scoring another (held out). Each is scored on the model against
+PI and against the model's open-loop optimum; the table goes to stdout and DIR/design.json, and
+DIR/controller.yaml is a parameter file for ``packcool-controller --ros-args --params-file
+DIR/controller.yaml`` that runs the best candidate on the model, with the plant's parameters as ``plant.*``
+(what a plant that reports nothing needs).
 """
 
 from __future__ import annotations
@@ -29,12 +30,14 @@ import numpy as np
 import yaml
 from scipy.optimize import minimize
 
+from packcool_controller.checkpoint import CheckpointError, load_checkpoint
 from packcool_controller.classical import BangBangPolicy, PIPolicy, Policy
 from packcool_controller.options import DEFAULT_OPTIONS, ControllerOptions
 from packcool_sim.plant import PlantParameters, Stepper, sample_coefficients
 
 TUNING_SEED, SCORING_SEED = 1000, 2000     # the two IC sets: never the same ICs for tuning and scoring
 PI_GRID = (np.geomspace(0.25, 64.0, 9), np.geomspace(0.5, 128.0, 9))      # kp, ki before Nelder-Mead
+DEFAULT_MINUTES = 5.0      # fine-tuning: the whole design then fits in 15 min on a 2-core machine
 THERMOSTAT_GRID = (np.linspace(-1.0, 1.0, 9), np.array([0.0, 0.1, 0.25, 0.5, 0.75]))   # set point, band
 
 
@@ -47,6 +50,7 @@ class Candidate:
     options: dict[str, float]
     rewards: np.ndarray                  # per scoring IC, on the model
     seconds: float                       # design + scoring time
+    checkpoint: Path | None = None       # a learned controller's own checkpoint (None: the shipped one)
 
     @property
     def mean(self) -> float:
@@ -81,9 +85,10 @@ CONTROLLERS = ("pi", "pi-tuned", "thermostat", "mpc", "hjb-greedy", "hjbppo")
 
 
 def design(params: PlantParameters, ics: int = 8, mpc_horizon_seconds: float = 2.0,
-           controllers: tuple[str, ...] = CONTROLLERS, progress: Callable[[str], None] = print) -> list[Candidate]:
+           controllers: tuple[str, ...] = CONTROLLERS, progress: Callable[[str], None] = print,
+           minutes: float = 0.0, out: Path | None = None) -> list[Candidate]:
     """The candidates named in ``controllers`` (PI as shipped always: the bar), tuned on ``ics`` tuning ICs and
-    scored on ``ics`` others, best first."""
+    scored on ``ics`` others, best first; the learned ones also fine-tuned for ``minutes`` (checkpoints in ``out``)."""
     from packcool_controller.mpc import MPCPolicy
     from packcool_controller.policies import make_policy
 
@@ -91,11 +96,12 @@ def design(params: PlantParameters, ics: int = 8, mpc_horizon_seconds: float = 2
     scoring = sample_coefficients(np.random.default_rng(SCORING_SEED), params, ics)
     candidates = []
 
-    def add(label: str, policy_name: str, options: dict[str, float], build: Callable[[], Policy]) -> None:
+    def add(label: str, policy_name: str, options: dict[str, float], build: Callable[[], Policy],
+            checkpoint: Path | None = None) -> None:
         started = time.monotonic()
         policy = build()
         rewards = score(policy, params, scoring)
-        candidates.append(Candidate(label, policy_name, options, rewards, time.monotonic() - started))
+        candidates.append(Candidate(label, policy_name, options, rewards, time.monotonic() - started, checkpoint))
         progress(f"  {label:22s} {np.mean(rewards):12.2f}  ({time.monotonic() - started:.1f} s)")
 
     add("pi (packcool's gains)", "pi", {"kp": DEFAULT_OPTIONS.kp, "ki": DEFAULT_OPTIONS.ki}, lambda: PIPolicy(params.dt))
@@ -128,7 +134,33 @@ def design(params: PlantParameters, ics: int = 8, mpc_horizon_seconds: float = 2
     for name in ("hjb-greedy", "hjbppo"):
         if name in controllers:
             add(f"{name} (shipped)", name, {}, lambda name=name: make_policy(name, params))
+    if minutes > 0 and {"hjb-greedy", "hjbppo"} & set(controllers):
+        for stage in fine_tuned(params, tuning, minutes, out, progress):
+            if stage.name in controllers and stage.improved:       # else the same network as the shipped row
+                add(f"{stage.name} (fine-tuned)", stage.name, {},
+                    lambda stage=stage: make_policy(stage.name, params, load_checkpoint(stage.path)), stage.path)
     return sorted(candidates, key=lambda candidate: -candidate.mean)
+
+
+def fine_tuned(params: PlantParameters, tuning: np.ndarray, minutes: float, out: Path | None,
+               progress: Callable[[str], None]) -> list:
+    """The shipped learned controllers fine-tuned on the model for ``minutes`` (fine_tune's stages; none, with a
+    note, for a plant whose model needs sub-steps)."""
+    from packcool_trainer.fine_tune import fine_tune
+
+    if out is None:
+        raise ValueError("fine-tuning needs a folder for its checkpoints")
+    if params.substeps > 1:
+        progress(f"  note: no fine-tuning: v dt / dx = {params.courant_number:.3g} > 1 needs sub-steps, which "
+                 f"the training rollouts do not take")
+        return []
+    progress(f"  fine-tuning hjb-greedy, then hjbppo, on the model for {minutes:g} min (tuning ICs):")
+    stages = fine_tune(params, lambda policy: float(np.mean(score(policy, params, tuning))), 60.0 * minutes, out,
+                       progress)
+    for stage in stages:
+        progress(f"  {stage.name}: {stage.rounds} rounds in {stage.seconds:.0f} s, tuning ICs {stage.shipped:.2f} "
+                 f"shipped -> {stage.tuned:.2f}" + ("" if stage.improved else " (the shipped one kept)"))
+    return stages
 
 
 def optimum(params: PlantParameters, ics: int, count: int) -> np.ndarray | None:
@@ -146,6 +178,8 @@ def controller_file(best: Candidate, params: PlantParameters) -> str:
     """A packcool-controller parameter file that runs ``best`` with the plant's parameters as plant.*."""
     options = ControllerOptions(**{name: value for name, value in best.options.items()})
     given = {name: value for name, value in dataclasses.asdict(options).items() if name in best.options}
+    if best.checkpoint is not None:
+        given["checkpoint"] = str(best.checkpoint.resolve())
     document = {"/**": {"ros__parameters": {"policy": best.policy, **given, "plant": params.to_dict()}}}
     return (f"# Written by packcool-design: {best.label}, mean reward {best.mean:.2f} on the model.\n"
             + yaml.safe_dump(document, sort_keys=False))
@@ -159,6 +193,8 @@ def report(candidates: list[Candidate], optimal: np.ndarray | None) -> list[dict
         row = {"controller": candidate.label, "policy": candidate.policy, "options": candidate.options,
                "mean_reward": candidate.mean, "vs_pi_percent": 100.0 * (candidate.mean - pi.mean) / abs(pi.mean),
                "seconds": candidate.seconds}
+        if candidate.checkpoint is not None:
+            row["checkpoint"] = str(candidate.checkpoint)
         if optimal is not None:
             own = candidate.rewards[: len(optimal)]
             row["gap_to_optimum_percent"] = float(100.0 * np.mean((optimal - own) / np.abs(optimal)))
@@ -172,6 +208,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="packcool-design", description=__doc__.splitlines()[0])
     parser.add_argument("--plant", type=Path, required=True, help="the plant file (packcool-identify's --out)")
     parser.add_argument("--out", type=Path, required=True, help="folder for controller.yaml and design.json")
+    parser.add_argument("--minutes", type=float, default=DEFAULT_MINUTES,
+                        help=f"wall time for fine-tuning hjb-greedy and hjbppo on the model (0: none; default "
+                             f"{DEFAULT_MINUTES:g})")
     parser.add_argument("--ics", type=int, default=8, help="initial conditions for tuning, and as many others for "
                                                           "scoring (default 8)")
     parser.add_argument("--optimum-ics", type=int, default=3,
@@ -185,6 +224,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--ics must be >= 1, got {args.ics}")
     if not 0 <= args.optimum_ics <= args.ics:
         parser.error(f"--optimum-ics must lie in [0, --ics = {args.ics}], got {args.optimum_ics}")
+    if not (np.isfinite(args.minutes) and 0 <= args.minutes <= 24 * 60):
+        parser.error(f"--minutes must be a number of minutes in [0, 1440], got {args.minutes}")
     if not (np.isfinite(args.mpc_horizon_seconds) and args.mpc_horizon_seconds > 0):
         parser.error(f"--mpc-horizon-seconds must be a positive number, got {args.mpc_horizon_seconds}")
     try:
@@ -193,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"designing for {args.plant}: {params.nx} nodes, dt {params.dt:g} s, {params.episode_steps} steps; "
               f"tuning on {args.ics} ICs, scoring on {args.ics} others (mean reward on the model)", flush=True)
         candidates = design(params, args.ics, args.mpc_horizon_seconds, tuple(args.controllers),
-                            progress=lambda line: print(line, flush=True))
+                            progress=lambda line: print(line, flush=True), minutes=args.minutes, out=args.out)
         optimal = optimum(params, args.ics, args.optimum_ics)
         if optimal is None and args.optimum_ics:
             print(f"note: no optimum: v dt / dx = {params.courant_number:.3g} > 1 needs sub-steps, which the "
@@ -212,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nbest on the model: {candidates[0].label} (vs PI: + is better)\nparameter file: "
               f"{args.out / 'controller.yaml'}\nrun it: packcool-controller --ros-args -r __ns:=/your_plant "
               f"--params-file {args.out / 'controller.yaml'}")
-    except (ConfigError, ValueError, OSError) as error:
+    except (ConfigError, CheckpointError, ValueError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
     return 0
