@@ -256,6 +256,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, CheckpointError, ValueError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print("interrupted: nothing written for the candidates not yet scored", file=sys.stderr)
+        return 130
     return 0
 
 

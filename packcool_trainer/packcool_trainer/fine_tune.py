@@ -51,10 +51,13 @@ ACTOR_OPTIONS = distill.Options(episodes=8, stride=4, fit_steps=1500, teacher="s
 STEPS_PER_ROUND = 8000   # plant steps of behaviour episodes per round: a plant with short episodes runs more of them
 
 
-def round_options(plant: PlantParameters) -> tuple[greedy_dagger.Options, distill.Options]:
-    """The stages' options for ``plant``: as many episodes as make STEPS_PER_ROUND steps (at least the defaults)."""
+def round_options(plant: PlantParameters, base: PlantParameters) -> tuple[greedy_dagger.Options, distill.Options]:
+    """The stages' options for ``plant`` under a critic of ``base``: as many episodes as make STEPS_PER_ROUND
+    steps (at least the defaults), one episode of the search's own path, and the steps run past an episode for
+    its costs to go counted in base's steps (gamma^400 per base.dt: 4 s at dt 0.01 on every plant)."""
     episodes = max(CRITIC_OPTIONS.episodes, round(STEPS_PER_ROUND / plant.episode_steps))
-    return (dataclasses.replace(CRITIC_OPTIONS, episodes=episodes, search_episodes=max(1, episodes // 8)),
+    value_steps = max(1, round(CRITIC_OPTIONS.value_steps * base.dt / plant.dt))
+    return (dataclasses.replace(CRITIC_OPTIONS, episodes=episodes, value_steps=value_steps),
             dataclasses.replace(ACTOR_OPTIONS, episodes=max(ACTOR_OPTIONS.episodes, episodes)))
 
 
@@ -74,17 +77,19 @@ class Stage:
         return self.tuned > self.shipped
 
 
-def _rounds(deadline: float, one_round: Callable[[int], float], keep: Callable[[], None], best: float) -> tuple[int, float]:
-    """Rounds of ``one_round(index) -> score`` while the time to ``deadline`` holds the last round's duration;
-    ``keep()`` after every round that beats ``best``. Returns (rounds run, best score)."""
+def _rounds(deadline: float, one_round: Callable[[int], float], network: torch.nn.Module, best: float) -> tuple[int, float]:
+    """Rounds of ``one_round(index) -> score`` (which trains ``network``) while the time to ``deadline`` holds the
+    last round's duration; ``network`` ends with the weights of the best score, ``best`` (its own) included.
+    Returns (rounds run, best score)."""
+    best_state = copy.deepcopy(network.state_dict())
     index, last = 0, 0.0
     while index == 0 or time.monotonic() + last <= deadline:
         started = time.monotonic()
         score = one_round(index)
         if score > best:
-            best = score
-            keep()
+            best, best_state = score, copy.deepcopy(network.state_dict())
         last, index = time.monotonic() - started, index + 1
+    network.load_state_dict(best_state)
     return index, best
 
 
@@ -92,16 +97,15 @@ def tune_critic(plant: PlantParameters, score: Callable[[Policy], float], second
                 progress: Callable[[str], None]) -> tuple[Checkpoint, Stage]:
     """Stage 1: the shipped critic, fine-tuned on ``plant`` for about ``seconds``; the best of it and the shipped."""
     started = time.monotonic()
-    options = round_options(plant)[0]
     shipped = load_for_policy(None, "hjb-greedy")
     base, inputs = shipped.plant, shipped.plant_inputs
+    options = round_options(plant, base)[0]
     critic = copy.deepcopy(shipped.critic)
     checkpoint = greedy_dagger.as_checkpoint(critic, base, inputs)
 
     def greedy_score() -> float:
         return score(HJBGreedyPolicy(checkpoint, plant=plant))
 
-    best_state = copy.deepcopy(critic.state_dict())
     shipped_score = greedy_score()
     generator = torch.Generator().manual_seed(options.seed)
 
@@ -114,18 +118,17 @@ def tune_critic(plant: PlantParameters, score: Callable[[Policy], float], second
                  f"sign agreement {fitted['weighted_sign_agreement']:.3f})")
         return result
 
-    rounds, best = _rounds(started + seconds, one_round,
-                           lambda: best_state.update(copy.deepcopy(critic.state_dict())), shipped_score)
-    critic.load_state_dict(best_state)
+    rounds, best = _rounds(started + seconds, one_round, critic, shipped_score)
     return checkpoint, Stage("hjb-greedy", work / "hjb-greedy.pt", rounds, shipped_score, best,
                              time.monotonic() - started)
 
 
 def tune_actor(plant: PlantParameters, teacher: Checkpoint, score: Callable[[Policy], float], seconds: float,
                work: Path, progress: Callable[[str], None]) -> tuple[Checkpoint, Stage]:
-    """Stage 2: the shipped actor taught ``teacher``'s greedy law on ``plant``; the best of it and the shipped."""
+    """Stage 2: the shipped actor taught the model search on ``plant``, in one checkpoint with ``teacher`` (the
+    critic of stage 1); the best of it and the shipped actor."""
     started = time.monotonic()
-    options = round_options(plant)[1]
+    options = round_options(plant, teacher.plant)[1]
     shipped = load_for_policy(None, "hjbppo")
     expected = 2 * teacher.plant.nx + len(teacher.plant_inputs)
     if shipped.actor.obs_dim != expected:
@@ -137,7 +140,6 @@ def tune_actor(plant: PlantParameters, teacher: Checkpoint, score: Callable[[Pol
     def actor_score() -> float:
         return score(ActorPolicy(checkpoint, "hjbppo", plant.x, plant))
 
-    best_state = copy.deepcopy(actor.state_dict())
     shipped_score = score(ActorPolicy(shipped, "hjbppo", plant.x, plant))
     generator = torch.Generator().manual_seed(options.seed)
 
@@ -149,9 +151,7 @@ def tune_actor(plant: PlantParameters, teacher: Checkpoint, score: Callable[[Pol
                  f"agreement with the search {fitted['agreement']:.3f})")
         return result
 
-    rounds, best = _rounds(started + seconds, one_round,
-                           lambda: best_state.update(copy.deepcopy(actor.state_dict())), shipped_score)
-    actor.load_state_dict(best_state)
+    rounds, best = _rounds(started + seconds, one_round, actor, shipped_score)
     return checkpoint, Stage("hjbppo", work / "hjbppo.pt", rounds, shipped_score, best, time.monotonic() - started)
 
 
