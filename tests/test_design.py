@@ -78,7 +78,9 @@ def test_design_fine_tunes_the_learned_controllers_and_never_keeps_a_worse_one(t
         assert (f"{name} (fine-tuned)" in rows) == improved and f"{name} (shipped)" in rows
         if improved:
             assert rows[f"{name} (fine-tuned)"]["checkpoint"] == str(out / f"{name}.pt")
-        assert checkpoint.extra["rounds"] >= 1 and f"{name}: {checkpoint.extra['rounds']} rounds" in printed
+        assert checkpoint.extra["rounds"] >= 1 and f"{name}: {checkpoint.extra['rounds']} round" in printed
+        # it describes the plant it was tuned on, on the networks' grid (a controller there warns of the grid only)
+        assert checkpoint.plant.to_dict() == {**SMALL.to_dict(), "nx": 101}
         # the kept network is the best of the shipped and the tuned ones on the tuning ICs: never worse there
         tuned = np.mean(score(make_policy(name, SMALL, checkpoint), SMALL, tuning))
         shipped = np.mean(score(make_policy(name, SMALL), SMALL, tuning))

@@ -102,7 +102,7 @@ def design(params: PlantParameters, ics: int = 8, mpc_horizon_seconds: float = 2
         policy = build()
         rewards = score(policy, params, scoring)
         candidates.append(Candidate(label, policy_name, options, rewards, time.monotonic() - started, checkpoint))
-        progress(f"  {label:22s} {np.mean(rewards):12.2f}  ({time.monotonic() - started:.1f} s)")
+        progress(f"  {label:26s} {np.mean(rewards):12.2f}  ({time.monotonic() - started:.1f} s)")
 
     add("pi (packcool's gains)", "pi", {"kp": DEFAULT_OPTIONS.kp, "ki": DEFAULT_OPTIONS.ki}, lambda: PIPolicy(params.dt))
     gains: dict[str, float] = {}
@@ -158,8 +158,9 @@ def fine_tuned(params: PlantParameters, tuning: np.ndarray, minutes: float, out:
     stages = fine_tune(params, lambda policy: float(np.mean(score(policy, params, tuning))), 60.0 * minutes, out,
                        progress)
     for stage in stages:
-        progress(f"  {stage.name}: {stage.rounds} rounds in {stage.seconds:.0f} s, tuning ICs {stage.shipped:.2f} "
-                 f"shipped -> {stage.tuned:.2f}" + ("" if stage.improved else " (the shipped one kept)"))
+        rounds = f"{stage.rounds} round" + ("s" if stage.rounds != 1 else "")
+        progress(f"  {stage.name}: {rounds} in {stage.seconds:.0f} s, tuning ICs {stage.shipped:.2f} shipped -> "
+                 f"{stage.tuned:.2f}" + ("" if stage.improved else " (the shipped one kept)"))
     return stages
 
 
@@ -230,7 +231,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--mpc-horizon-seconds must be a positive number, got {args.mpc_horizon_seconds}")
     try:
         params = load_plant(args.plant, stepper_limit=False)
-        args.out.mkdir(parents=True, exist_ok=True)
+        try:
+            args.out.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise ValueError(f"cannot create the output folder {args.out}: {error.strerror or error}") from None
         print(f"designing for {args.plant}: {params.nx} nodes, dt {params.dt:g} s, {params.episode_steps} steps; "
               f"tuning on {args.ics} ICs, scoring on {args.ics} others (mean reward on the model)", flush=True)
         candidates = design(params, args.ics, args.mpc_horizon_seconds, tuple(args.controllers),
@@ -240,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"note: no optimum: v dt / dx = {params.courant_number:.3g} > 1 needs sub-steps, which the "
                   f"optimiser does not take", file=sys.stderr)
         rows = report(candidates, optimal)
-        print(f"\n{'controller':26s} {'mean reward':>12s} {'vs PI':>8s} {'gap to optimum':>15s}")
+        print(f"\n{'controller':26s} {'mean reward':>12s} {'vs PI':>8s} {'gap to optimum':>15s}   (+ vs PI: better)")
         for row in rows:
             gap = f"{row['gap_to_optimum_percent']:14.1f}%" if "gap_to_optimum_percent" in row else f"{'-':>15s}"
             print(f"{row['controller']:26s} {row['mean_reward']:12.2f} {row['vs_pi_percent']:+7.1f}% {gap}")
@@ -250,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
                                                           "optimum": None if optimal is None else optimal.tolist()},
                                                          indent=1))
         (args.out / "controller.yaml").write_text(controller_file(candidates[0], params))
-        print(f"\nbest on the model: {candidates[0].label} (vs PI: + is better)\nparameter file: "
+        print(f"\nbest on the model: {candidates[0].label}\nparameter file: "
               f"{args.out / 'controller.yaml'}\nrun it: packcool-controller --ros-args -r __ns:=/your_plant "
               f"--params-file {args.out / 'controller.yaml'}")
     except (ConfigError, CheckpointError, ValueError, OSError) as error:

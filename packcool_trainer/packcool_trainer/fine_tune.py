@@ -175,9 +175,12 @@ def fine_tune(plant: PlantParameters, score: Callable[[Policy], float], seconds:
     finally:
         shutil.rmtree(work, ignore_errors=True)
     stages = []
+    # the plant trained on, on the networks' grid (the plant's states are resampled onto it): a controller on
+    # this plant then warns of the grid only, not of parameters the networks were fine-tuned for
+    trained_on = plant.replace(nx=teacher.plant.nx, stepper_limit=False)
     for stage, checkpoint in ((critic_stage, teacher), (actor_stage, hjbppo)):
         stage.path = out / f"{stage.name}.pt"
-        save_checkpoint(stage.path, algorithm=checkpoint.algorithm, plant=checkpoint.plant, critic=checkpoint.critic,
+        save_checkpoint(stage.path, algorithm=checkpoint.algorithm, plant=trained_on, critic=checkpoint.critic,
                         actor=checkpoint.actor, steps=0, seed=0, action_std=0.0,
                         reward_scale=checkpoint.reward_scale, plant_inputs=checkpoint.plant_inputs,
                         extra={"fine_tuned_on": plant.to_dict(), "rounds": stage.rounds,
