@@ -103,3 +103,17 @@ def test_design_refuses_a_bad_budget(tmp_path):
         with pytest.raises(SystemExit) as exit_info:
             main(["--plant", str(plant_file(tmp_path, SMALL)), "--out", str(tmp_path / "out"), "--minutes", minutes])
         assert exit_info.value.code == 2
+
+
+def test_design_names_the_physics_a_plant_file_leaves_to_the_defaults(tmp_path, capsys):
+    given = {"nx": SMALL.nx, "dt": SMALL.dt, "episode_steps": SMALL.episode_steps, "resistance": 2.6}
+    path = tmp_path / "partial.yaml"
+    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": {"plant": given}}}))
+    assert main(["--plant", str(path), "--out", str(tmp_path / "out"), "--ics", "1", "--optimum-ics", "0",
+                 "--controllers", "thermostat"]) == 0
+    note = [line for line in capsys.readouterr().err.splitlines() if line.startswith("note:")]
+    assert len(note) == 1 and "heat_capacity 1.0" in note[0] and "coolant_speed 1.0" in note[0]
+    assert "resistance" not in note[0] and " dt " not in note[0]
+    assert main(["--plant", str(plant_file(tmp_path, SMALL)), "--out", str(tmp_path / "out"), "--ics", "1",
+                 "--optimum-ics", "0", "--controllers", "thermostat"]) == 0
+    assert "note:" not in capsys.readouterr().err

@@ -124,8 +124,9 @@ class ControllerNode(Node):
         self.plant_note = "no state yet"
         self.last_answered: tuple[int, int] = (-1, -1)
         self.create_timer(1.0, self.publish_diagnostics)
-        self.get_logger().info(f"controller ready: policy {self.policy_name}, answering the states on {state_topic} "
-                               f"with commands on {self.command_publisher.topic_name}")
+        source = f" (checkpoint {self.loaded.path})" if self.loaded is not None and self.loaded.path else ""
+        self.get_logger().info(f"controller ready: policy {self.policy_name}{source}, answering the states on "
+                               f"{state_topic} with commands on {self.command_publisher.topic_name}")
 
     def _listen_when_heard(self) -> None:
         """Subscribe to states once the command subscribers are matched (the contract's start-up rule), and

@@ -76,3 +76,11 @@ def load_plant(path: str | Path | None = None, overrides: dict[str, Any] | None 
     values = dict(values)
     values.update(overrides or {})
     return plant_from_mapping(values, str(path), stepper_limit)
+
+
+def defaulted_physics(path: str | Path) -> tuple[str, ...]:
+    """The grid, the step and the physical parameters (those a plant reports) that a plant file leaves to packcool's
+    defaults: a hand-written file that omits one describes the paper's plant there, which a designer should hear of."""
+    path = Path(path)
+    values = read_parameters(path / "plant.yaml" if path.is_dir() else path).get("plant") or {}
+    return tuple(name for name in ("nx", "dt", *PlantParameters.reported_names()) if name not in values)

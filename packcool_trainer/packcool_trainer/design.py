@@ -204,7 +204,7 @@ def report(candidates: list[Candidate], optimal: np.ndarray | None) -> list[dict
 
 
 def main(argv: list[str] | None = None) -> int:
-    from packcool_sim.config import ConfigError, load_plant
+    from packcool_sim.config import ConfigError, defaulted_physics, load_plant
 
     parser = argparse.ArgumentParser(prog="packcool-design", description=__doc__.splitlines()[0])
     parser.add_argument("--plant", type=Path, required=True, help="the plant file (packcool-identify's --out)")
@@ -235,6 +235,9 @@ def main(argv: list[str] | None = None) -> int:
             args.out.mkdir(parents=True, exist_ok=True)
         except OSError as error:
             raise ValueError(f"cannot create the output folder {args.out}: {error.strerror or error}") from None
+        if defaulted := defaulted_physics(args.plant):
+            print(f"note: {args.plant} does not give {', '.join(defaulted)}; packcool's defaults are used: "
+                  + ", ".join(f"{name} {getattr(params, name)}" for name in defaulted), file=sys.stderr)
         print(f"designing for {args.plant}: {params.nx} nodes, dt {params.dt:g} s, {params.episode_steps} steps; "
               f"tuning on {args.ics} ICs, scoring on {args.ics} others (mean reward on the model)", flush=True)
         candidates = design(params, args.ics, args.mpc_horizon_seconds, tuple(args.controllers),
