@@ -76,14 +76,15 @@ SHIPPED: dict[str, tuple[tuple[int, ...], int, list[str]]] = {
 
 
 # The plant-aware controllers: run folder under OUT -> the module and its flags. The critic (greedy_dagger over
-# 12 plants a round); the actor taught by the model search on each plant (distill --teacher search), which
-# scored better than the critic's greedy law in the first runs (docs/findings.md).
+# 12 plants a round, labels from a search with a 1 s PI tail); the actor taught by that search on each plant
+# (distill --teacher search) with the gap-weighted logistic loss, which scored better than the critic's greedy
+# law and than a regression on the search's actions (docs/findings.md).
 FAMILY: dict[str, tuple[str, list[str]]] = {
     "hjb-greedy": ("packcool_trainer.greedy_dagger", ["--rounds", "10", "--plants", "12", "--episodes", "4",
-                                                      "--search-episodes", "2", "--hidden", "128", "128",
-                                                      "--fit-steps", "2000", "--batch-size", "256"]),
-    "hjbppo": ("packcool_trainer.distill", ["--rounds", "8", "--plants", "12", "--episodes", "4", "--stride", "4",
-                                            "--teacher", "search", "--fit-steps", "2000", "--batch-size", "256"]),
+                                                      "--search-episodes", "1", "--tail", "100", "--tail-policy",
+                                                      "pi", "--hidden", "128", "128"]),
+    "hjbppo": ("packcool_trainer.distill", ["--rounds", "12", "--plants", "12", "--episodes", "4", "--stride", "4",
+                                            "--teacher", "search", "--search-tail", "100", "--loss", "gap-logistic"]),
 }
 
 

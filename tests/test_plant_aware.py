@@ -257,3 +257,32 @@ def test_distill_teaches_a_plant_aware_actor_and_resumes(tmp_path):
     u, w = initial_state(np.ones((3, 10)), plant)
     assert make_policy("hjbppo", plant, checkpoint, grid=plant.x)(u, w).shape == (3,)
     assert distill.main(["--critic", str(load_for_policy(None, "hjb-greedy").path), "--out", str(tmp_path / "x")]) == 2
+
+
+def test_gap_logistic_imitation_follows_the_costlier_decision_and_saturates():
+    """Two teachers disagree on the same states: the one whose decisions cost more (the larger gap) wins under
+    gap-logistic, whereas mse splits the difference (sigma near 1/2); taught one teacher, gap-logistic's mean
+    passes +-1, so the clipped sigma is bang-bang where the teacher is sure."""
+    from packcool_controller.networks import Actor
+    from packcool_trainer import distill
+
+    rng = np.random.default_rng(0)
+    observation = torch.from_numpy(rng.normal(size=(200, 4)))
+    conflicting = {"observation": torch.cat([observation, observation]),
+                   "label": torch.cat([torch.ones(200), torch.zeros(200)]).double(),
+                   "gap": torch.cat([torch.full((200,), -3.0), torch.full((200,), 0.1)]).double()}  # cooling matters
+    agreeing = {key: value[:200] for key, value in conflicting.items()}
+
+    def fitted(loss: str, data: dict[str, torch.Tensor]) -> np.ndarray:
+        torch.manual_seed(0)
+        actor = Actor(4, [16], torch.zeros(4, dtype=torch.float64), torch.ones(4, dtype=torch.float64))
+        options = distill.Options(teacher="search", loss=loss, fit_steps=300, batch_size=128, lr=1e-2)
+        distill.fit(actor, data, options, torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            return np.clip((actor(observation).squeeze(-1).numpy() + 1.0) / 2.0, 0.0, 1.0)
+
+    assert np.all(fitted("gap-logistic", conflicting) > 0.8)
+    assert np.all(np.abs(fitted("mse", conflicting) - 0.5) < 0.2)
+    assert np.all(fitted("gap-logistic", agreeing) == 1.0)
+    with pytest.raises(ValueError, match="gap-logistic"):
+        distill.Options(teacher="greedy", loss="gap-logistic").validate()

@@ -53,6 +53,8 @@ from packcool_trainer.greedy_dagger import (
 )
 
 TEACHERS = ("greedy", "search")
+LOSSES = ("mse", "gap-logistic")
+LOGISTIC_SHARPNESS = 4.0   # gap-logistic: softplus(-4 y mu): a label met with |mu| >= 1 costs <= 0.02
 
 
 @dataclass
@@ -76,6 +78,10 @@ class Options:
     search_switches: tuple[int, ...] = option((1, 3, 10, 30, 60), "teacher search: steps the first action is held")
     search_tail: int = option(0, "teacher search: steps of PI run after each candidate schedule (its long-term "
                                  "cost), in steps of the critic plant's dt; 0: none")
+    loss: str = option("mse", "fit: mean squared error on every label alike (mse), or a logistic loss on the sign of "
+                              "the actor's mean weighted by the search's gap between its best cool and no-cool "
+                              "branches (gap-logistic: bang-bang actions, a state where the decision costs more "
+                              "counts more; teacher search only)")
 
     def validate(self) -> None:
         """A ValueError naming the first option no run can use."""
@@ -87,6 +93,8 @@ class Options:
             raise ValueError(f"lr must be > 0 and flip_probability in [0, 1], got {self.lr}, {self.flip_probability}")
         if self.teacher not in TEACHERS:
             raise ValueError(f"teacher must be one of {TEACHERS}, got {self.teacher!r}")
+        if self.loss not in LOSSES or (self.loss == "gap-logistic" and self.teacher != "search"):
+            raise ValueError(f"loss must be one of {LOSSES} (gap-logistic with teacher search), got {self.loss!r}")
         self.search_options().validate()
 
     def search_options(self):
@@ -138,8 +146,11 @@ def collect(actor: Actor | None, critic: FlatMLP, teacher: Checkpoint, plant: Pl
         u, w, _ = stepper.step(u, w, sigma)
     if options.teacher == "search":              # one batched search over every kept state
         search = in_steps_of(options.search_options(), plant, teacher.plant)
-        labels = [label(np.concatenate(kept_u), np.concatenate(kept_w), plant, search)[0]]
-    return {"observation": np.concatenate(kept), "label": np.concatenate(labels)}
+        decision, gap = label(np.concatenate(kept_u), np.concatenate(kept_w), plant, search)
+        labels, gaps = [decision], gap * plant.dt / teacher.plant.dt     # a cost per step of dt: per base step
+    else:
+        gaps = np.full(sum(len(part) for part in kept), np.nan)
+    return {"observation": np.concatenate(kept), "label": np.concatenate(labels), "gap": gaps}
 
 
 def run_round(index: int, actor: Actor | None, teacher: Checkpoint, params: PlantParameters, options: Options,
@@ -159,25 +170,43 @@ def run_round(index: int, actor: Actor | None, teacher: Checkpoint, params: Plan
 
 
 def load_rounds(out: Path, count: int) -> dict[str, torch.Tensor]:
-    """The first ``count`` rounds' states and labels, stacked (DAgger aggregates)."""
+    """The first ``count`` rounds' states, labels and the search's gaps (NaN where none), stacked (DAgger
+    aggregates)."""
     parts: dict[str, list[np.ndarray]] = {}
     for index in range(count):
         with np.load(out / "data" / f"round-{index:02d}.npz") as sample:
             for key in ("observation", "label"):
                 parts.setdefault(key, []).append(sample[key])
+            parts.setdefault("gap", []).append(sample["gap"] if "gap" in sample else np.full(len(sample["label"]),
+                                                                                              np.nan))
     return {key: torch.from_numpy(np.concatenate(value)) for key, value in parts.items()}
 
 
 def fit(actor: Actor, data: dict[str, torch.Tensor], options: Options, generator: torch.Generator) -> dict[str, float]:
-    """The actor's mean regressed on 2 sigma_greedy - 1 (the greedy actions in the actor's units)."""
+    """mse: the actor's mean regressed on y = 2 sigma_teacher - 1 (the teacher's actions in the actor's units).
+    gap-logistic: softplus(-LOGISTIC_SHARPNESS y mu) weighted by |gap| / mean |gap| (at most 10, as greedy_dagger's
+    sign loss; 1 where no gap), a cost-sensitive imitation in the manner of AggreVaTe: the search's decisions are
+    bang-bang and an error costs what the gap between its branches says. Regressed on +-1, the mean sits between
+    them near every switch and the clipped sigma (mu + 1) / 2 cools by halves: 4 default-plant ICs, that actor
+    0.4% worse than PI, its sign 6.6% better; here |mu| grows past 1 wherever the teacher is sure."""
     target = 2.0 * data["label"] - 1.0
+    weight = torch.ones_like(target)
+    if options.loss == "gap-logistic":
+        gap = data["gap"].abs()
+        known = torch.isfinite(gap)
+        if known.any():
+            weight = torch.where(known, gap / gap[known].mean(), 1.0).clamp(max=10.0)
     optimizer = torch.optim.Adam(actor.parameters(), lr=options.lr)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, options.fit_steps)
     count = len(target)
     actor.train()
     for _ in range(options.fit_steps):
         batch = torch.randint(count, (options.batch_size,), generator=generator)
-        loss = (actor(data["observation"][batch]).squeeze(-1) - target[batch]).square().mean()
+        mean = actor(data["observation"][batch]).squeeze(-1)
+        if options.loss == "gap-logistic":
+            loss = (weight[batch] * torch.nn.functional.softplus(-LOGISTIC_SHARPNESS * target[batch] * mean)).mean()
+        else:
+            loss = (mean - target[batch]).square().mean()
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
@@ -242,8 +271,9 @@ def main(argv: list[str] | None = None) -> int:
         flag, text = f"--{entry.name.replace('_', '-')}", entry.metadata["help"]
         if entry.name == "search_switches":
             parser.add_argument(flag, type=int, nargs="+", default=list(entry.default), help=text)
-        elif entry.name == "teacher":
-            parser.add_argument(flag, choices=TEACHERS, default=entry.default, help=text)
+        elif entry.name in ("teacher", "loss"):
+            parser.add_argument(flag, choices=TEACHERS if entry.name == "teacher" else LOSSES, default=entry.default,
+                                help=text)
         else:
             parser.add_argument(flag, type=type(entry.default), default=entry.default, help=text)
     args = parser.parse_args(argv)
