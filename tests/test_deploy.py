@@ -41,6 +41,11 @@ STALL = 0.1                  # [wall s] a longer gap between the plant's own tim
 # beat sigma = 0 on any plant, so it is held to "never worse than sigma = 0, better than sigma = 1".
 NO_BETTER_THAN_OFF = {"hjb-vi"}
 BOUND = 10.0
+# Failure bounds, not waits (a passing test returns as soon as the condition holds): generous for work whose
+# wall time grows with the machine's load. hjb-vi's lockstep episode took 53 s at load 6 (4 ms a step in the
+# policy alone), and a loaded clean-clone run timed it out at the former 60 s.
+STARTUP_DEADLINE = 300.0     # [wall s] the controller process imports torch, loads its checkpoint, matches
+LOCKSTEP_DEADLINE = 600.0    # [wall s] one 400-step lockstep episode
 
 
 # ------------------------------------------------------------------------------------------------
@@ -315,12 +320,13 @@ def test_policy_on_a_foreign_plant_in_lockstep_and_realtime(policy, plant_node, 
         {kv.key: kv.value for kv in status.values} for status in message.status
         if status.name == f"{node.get_namespace()}/controller"), DIAGNOSTICS_QOS)
     processes.start("controller", controller_command(node.get_namespace(), f"policy:={policy}", *light))
-    assert run_until(executor, node.listened, 90), processes.log("controller")
+    assert run_until(executor, node.listened, STARTUP_DEADLINE), processes.log("controller")
     episodes, tick = {}, None
     for mode, seed in (("lockstep", LOCKSTEP_SEED), ("realtime", REALTIME_SEED)):
         started = time.monotonic()
         episode = node.start(seed, realtime=mode == "realtime", tick=tick)
-        assert run_until(executor, lambda: episode.done, 60 if tick is None else 60 + 2 * tick * plant.steps), \
+        assert run_until(executor, lambda: episode.done,
+                         LOCKSTEP_DEADLINE if tick is None else 60 + 2 * tick * plant.steps), \
             (mode, episode.steps)
         if mode == "lockstep":
             # realtime's deadline scales with this machine's speed now: a step period of at least twice what
@@ -333,7 +339,7 @@ def test_policy_on_a_foreign_plant_in_lockstep_and_realtime(policy, plant_node, 
     def decided() -> int:
         return sum(len(episode.answered) for episode in episodes.values())
 
-    assert run_until(executor, lambda: bool(counts) and int(counts[-1]["answered"]) == decided(), 10), \
+    assert run_until(executor, lambda: bool(counts) and int(counts[-1]["answered"]) == decided(), 30), \
         (decided(), counts[-1:])
     superseded = int(counts[-1]["superseded_states"])
     log = processes.log("controller")
@@ -359,9 +365,9 @@ def test_lockstep_run_equals_the_policy_in_process(plant_node, processes):
     node, executor = plant_node
     plant = node.plant
     processes.start("controller", controller_command(node.get_namespace(), "policy:=pi"))
-    assert run_until(executor, node.listened, 90), processes.log("controller")
+    assert run_until(executor, node.listened, STARTUP_DEADLINE), processes.log("controller")
     episode = node.start(LOCKSTEP_SEED, realtime=False)
-    assert run_until(executor, lambda: episode.done, 60)
+    assert run_until(executor, lambda: episode.done, LOCKSTEP_DEADLINE)
     policy = make_policy("pi", plant.described())
     u, w = plant.initial(LOCKSTEP_SEED)
     policy.reset(1)
@@ -378,10 +384,10 @@ def test_a_lost_answer_is_sent_again_on_the_plants_retransmit(plant_node, proces
     subscription after the first state): the plant's re-sends get them, with no fail-safe step."""
     node, executor = plant_node
     processes.start("controller", controller_command(node.get_namespace(), "policy:=pi"))
-    assert run_until(executor, node.listened, 90), processes.log("controller")
+    assert run_until(executor, node.listened, STARTUP_DEADLINE), processes.log("controller")
     node.lose_commands = 3
     episode = node.start(LOCKSTEP_SEED, realtime=False)
-    assert run_until(executor, lambda: episode.done, 60), episode.steps
+    assert run_until(executor, lambda: episode.done, LOCKSTEP_DEADLINE), episode.steps
     assert node.lose_commands == 0 and episode.fail_safe_steps == [] and episode.rejected == 0
 
 
