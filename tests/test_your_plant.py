@@ -17,7 +17,7 @@ import rclpy
 import yaml
 from rclpy.executors import SingleThreadedExecutor
 from ros_util import Processes, node_command
-from test_deploy import PlantNode, controller_command, run_until
+from test_deploy import LOCKSTEP_DEADLINE, STARTUP_DEADLINE, PlantNode, controller_command, run_until
 from test_identify import CellPlant
 
 from packcool_controller.checkpoint import load_checkpoint
@@ -71,7 +71,7 @@ def episodes(node: PlantNode, executor: SingleThreadedExecutor, seeds: tuple[int
     done = []
     for seed in seeds:
         episode = node.start(seed, realtime=False)
-        assert run_until(executor, lambda: episode.done, 120), (seed, episode.steps)
+        assert run_until(executor, lambda: episode.done, LOCKSTEP_DEADLINE), (seed, episode.steps)
         done.append(episode)
     return done
 
@@ -80,7 +80,7 @@ def controlled_by(processes: Processes, node: PlantNode, executor: SingleThreade
                   command: list[str], seeds: tuple[int, ...]) -> list:
     """Start a controller, run the episodes, stop it and wait until its publisher is gone."""
     processes.start(name, command)
-    assert run_until(executor, node.listened, 90), processes.log(name)
+    assert run_until(executor, node.listened, STARTUP_DEADLINE), processes.log(name)
     result = episodes(node, executor, seeds)
     assert processes.stop(name) == 0, processes.log(name)
     assert run_until(executor, lambda: node.command_subscription.get_publisher_count() == 0, 30)
@@ -139,6 +139,15 @@ class SmallerShell(CellShell):
         return np.zeros(self.nx), np.full(self.nx, -1.0)
 
 
+class DivergingShell(CellShell):
+    """The cell plant whose temperatures turn to NaN after 50 steps: a plant whose own numerics blew up."""
+
+    def step(self, u: np.ndarray, w: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+        u, w = super().step(u, w, sigma)
+        self.steps_taken = getattr(self, "steps_taken", 0) + 1
+        return (np.full_like(u, np.nan) if self.steps_taken > 50 else u), w
+
+
 def trainer_command(out: Path, *parameters: str) -> list[str]:
     """The trainer node on the cell plant's namespace: PPO, 2 updates of 256 steps, a checkpoint after each."""
     return node_command("packcool_trainer.trainer_node", "/your_plant", "algorithm:=ppo", "steps:=512",
@@ -185,3 +194,31 @@ def test_a_plant_whose_grid_changes_stops_the_trainer_with_one_line(cell_node, p
     (line,) = [line for line in log.splitlines() if line.startswith("error:")]
     assert line.startswith("error: trainer: /your_plant episode 1 step 0: u 8 and w 8 nodes") and \
         "its first state had 12 nodes" in line, line
+
+
+def test_a_plant_that_publishes_nan_stops_the_trainer_with_one_line(cell_node, processes, tmp_path):
+    """From step 51 of its first episode the plant's u is NaN: one `error: trainer:` line naming the state, exit 1
+    (was a traceback from the env's finite-action check)."""
+    node, executor = cell_node
+    node.serve_reset()
+    node.shell_at_reset[0] = DivergingShell()
+    trainer = processes.start("trainer", trainer_command(tmp_path / "training"))
+    assert run_until(executor, lambda: trainer.poll() is not None, 600), processes.log("trainer")
+    log = processes.log("trainer")
+    assert trainer.returncode == 1 and "Traceback" not in log, log
+    (line,) = [line for line in log.splitlines() if line.startswith("error:")]
+    assert line.startswith("error: trainer: /your_plant episode 0 step 51: the state holds NaN or inf"), line
+
+
+def test_an_unwritable_out_is_refused_before_the_trainer_touches_the_plant(cell_node, processes, tmp_path):
+    """out under a regular file: one `error:` line, exit 2, and no reset was asked of the plant."""
+    node, executor = cell_node
+    node.serve_reset()
+    (tmp_path / "afile").write_text("not a folder")
+    trainer = processes.start("trainer", trainer_command(tmp_path / "afile" / "training"))
+    assert run_until(executor, lambda: trainer.poll() is not None, 300), processes.log("trainer")
+    log = processes.log("trainer")
+    assert trainer.returncode == 2 and "Traceback" not in log, log
+    (line,) = [line for line in log.splitlines() if line.startswith("error:")]
+    assert "cannot write the run folder there: Not a directory" in line, line
+    assert node.reset_requests == []

@@ -127,6 +127,9 @@ class RosRolloutSource:
                                f"and w {w.size} nodes, x0 {message.x0:g}, dx {message.dx:g}, dt {message.dt:g}; its "
                                f"first state had {plant.nx} nodes, x0 {plant.x0:g}, dx {plant.dx:g}, dt "
                                f"{plant.dt:g}: a plant's grid and dt must not change during training")
+        if not (np.all(np.isfinite(u)) and np.all(np.isfinite(w)) and np.isfinite(message.reward)):
+            raise RolloutError(f"{self.namespaces[index]} episode {message.episode} step {message.step}: the state "
+                               f"holds NaN or inf (u, w or reward); training needs a plant that stays finite")
         if self.resample is not None:
             u, w = self.resample @ u, self.resample @ w
         return np.concatenate([u, w])

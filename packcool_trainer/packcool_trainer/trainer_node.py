@@ -69,6 +69,11 @@ class TrainerNode(Node):
             self.config.validate()
         except (TypeError, ValueError) as error:
             raise NodeConfigError(str(error)) from None
+        try:       # before any plant is touched: an out that cannot be written is refused here
+            Path(self.config.out).mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise NodeConfigError(f"out {self.config.out}: cannot write the run folder there: "
+                                  f"{error.strerror or error}") from None
         self.stats_publisher = self.create_publisher(TrainingStats, "training_stats", TRAINING_STATS_QOS)
         self.checkpoint_publisher = self.create_publisher(CheckpointAnnouncement, "checkpoint", CHECKPOINT_QOS)
         self.source = RosRolloutSource(self, self.sims, self.params, timeout=self.timeout,
@@ -105,7 +110,8 @@ class TrainerNode(Node):
         self.get_logger().info(note)
         scored_on = self.source.validation_label()
         if self.config.validation:
-            self.get_logger().info(f"validation scores on the {scored_on}, not on the plant itself")
+            self.get_logger().info(f"validation scores on the {scored_on}, not on the plant itself, over "
+                                   f"episodes of {params.episode_steps} steps (plant.episode_steps)")
         trainer = train(self.config, params, source=self.source, resume=self.resume, progress=False,
                         on_update=self.publish_stats, on_checkpoint=self.announce, scored_on=scored_on)
         self.source.save_log(Path(self.config.out) / "transitions.npy")
