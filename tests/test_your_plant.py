@@ -182,16 +182,23 @@ def test_the_trainer_trains_on_a_foreign_plant_from_its_states(cell_node, proces
     assert all(e.fail_safe_steps == [] and e.steps == CellShell.steps for e in node.finished_episodes)
 
 
-def test_a_plant_whose_grid_changes_stops_the_trainer_with_one_line(cell_node, processes, tmp_path):
-    """The plant's second episode has 8 cells, not 12: one `error: trainer:` line naming both, exit 1."""
+def trainer_error(cell_node, processes: Processes, out: Path, returncode: int, shells: dict | None = None) -> str:
+    """Run the trainer on the cell plant (``shells``: reset number -> plant shell from then on) until it exits
+    with ``returncode``, without a traceback; its one `error:` line."""
     node, executor = cell_node
     node.serve_reset()
-    node.shell_at_reset[1] = SmallerShell()
-    trainer = processes.start("trainer", trainer_command(tmp_path / "training"))
+    node.shell_at_reset.update(shells or {})
+    trainer = processes.start("trainer", trainer_command(out))
     assert run_until(executor, lambda: trainer.poll() is not None, 600), processes.log("trainer")
     log = processes.log("trainer")
-    assert trainer.returncode == 1 and "Traceback" not in log, log
+    assert trainer.returncode == returncode and "Traceback" not in log, log
     (line,) = [line for line in log.splitlines() if line.startswith("error:")]
+    return line
+
+
+def test_a_plant_whose_grid_changes_stops_the_trainer_with_one_line(cell_node, processes, tmp_path):
+    """The plant's second episode has 8 cells, not 12: one `error: trainer:` line naming both, exit 1."""
+    line = trainer_error(cell_node, processes, tmp_path / "training", 1, {1: SmallerShell()})
     assert line.startswith("error: trainer: /your_plant episode 1 step 0: u 8 and w 8 nodes") and \
         "its first state had 12 nodes" in line, line
 
@@ -199,26 +206,13 @@ def test_a_plant_whose_grid_changes_stops_the_trainer_with_one_line(cell_node, p
 def test_a_plant_that_publishes_nan_stops_the_trainer_with_one_line(cell_node, processes, tmp_path):
     """From step 51 of its first episode the plant's u is NaN: one `error: trainer:` line naming the state, exit 1
     (was a traceback from the env's finite-action check)."""
-    node, executor = cell_node
-    node.serve_reset()
-    node.shell_at_reset[0] = DivergingShell()
-    trainer = processes.start("trainer", trainer_command(tmp_path / "training"))
-    assert run_until(executor, lambda: trainer.poll() is not None, 600), processes.log("trainer")
-    log = processes.log("trainer")
-    assert trainer.returncode == 1 and "Traceback" not in log, log
-    (line,) = [line for line in log.splitlines() if line.startswith("error:")]
+    line = trainer_error(cell_node, processes, tmp_path / "training", 1, {0: DivergingShell()})
     assert line.startswith("error: trainer: /your_plant episode 0 step 51: the state holds NaN or inf"), line
 
 
 def test_an_unwritable_out_is_refused_before_the_trainer_touches_the_plant(cell_node, processes, tmp_path):
     """out under a regular file: one `error:` line, exit 2, and no reset was asked of the plant."""
-    node, executor = cell_node
-    node.serve_reset()
     (tmp_path / "afile").write_text("not a folder")
-    trainer = processes.start("trainer", trainer_command(tmp_path / "afile" / "training"))
-    assert run_until(executor, lambda: trainer.poll() is not None, 300), processes.log("trainer")
-    log = processes.log("trainer")
-    assert trainer.returncode == 2 and "Traceback" not in log, log
-    (line,) = [line for line in log.splitlines() if line.startswith("error:")]
+    line = trainer_error(cell_node, processes, tmp_path / "afile" / "training", 2)
     assert "cannot write the run folder there: Not a directory" in line, line
-    assert node.reset_requests == []
+    assert cell_node[0].reset_requests == []
