@@ -142,9 +142,13 @@ class SmallerShell(CellShell):
 class DivergingShell(CellShell):
     """The cell plant whose temperatures turn to NaN after 50 steps: a plant whose own numerics blew up."""
 
+    def __init__(self) -> None:
+        super().__init__()
+        self.steps_taken = 0
+
     def step(self, u: np.ndarray, w: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
         u, w = super().step(u, w, sigma)
-        self.steps_taken = getattr(self, "steps_taken", 0) + 1
+        self.steps_taken += 1
         return (np.full_like(u, np.nan) if self.steps_taken > 50 else u), w
 
 

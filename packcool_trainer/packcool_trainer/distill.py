@@ -54,6 +54,7 @@ from packcool_trainer.greedy_dagger import (
 
 TEACHERS = ("greedy", "search")
 LOSSES = ("mse", "gap-logistic")
+CHOICES = {"teacher": TEACHERS, "loss": LOSSES}     # the options whose flag takes one of a few names
 LOGISTIC_SHARPNESS = 4.0   # gap-logistic: softplus(-4 y mu): a label met with |mu| >= 1 costs <= 0.02
 
 
@@ -271,9 +272,8 @@ def main(argv: list[str] | None = None) -> int:
         flag, text = f"--{entry.name.replace('_', '-')}", entry.metadata["help"]
         if entry.name == "search_switches":
             parser.add_argument(flag, type=int, nargs="+", default=list(entry.default), help=text)
-        elif entry.name in ("teacher", "loss"):
-            parser.add_argument(flag, choices=TEACHERS if entry.name == "teacher" else LOSSES, default=entry.default,
-                                help=text)
+        elif entry.name in CHOICES:
+            parser.add_argument(flag, choices=CHOICES[entry.name], default=entry.default, help=text)
         else:
             parser.add_argument(flag, type=type(entry.default), default=entry.default, help=text)
     args = parser.parse_args(argv)
