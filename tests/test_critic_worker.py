@@ -26,12 +26,19 @@ class Run(NamedTuple):
 
 
 def run(config: TrainConfig, iterations: int) -> Run:
+    """``iterations`` iterations; with a critic process, the first before it is up (its critic steps in this
+    process), the rest after it said it is ready (in the worker)."""
     trainer = Trainer(config, PlantParameters(episode_steps=40))
     process, alive = None, False
     try:
-        stats = [trainer.iterate()[0] for _ in range(iterations)]
-        if trainer.algorithm._worker is not None:
-            process = trainer.algorithm._worker._process
+        stats = [trainer.iterate()[0]]
+        worker = trainer.algorithm._worker
+        if worker is not None:
+            assert worker.ready(timeout=120.0)
+        stats += [trainer.iterate()[0] for _ in range(iterations - 1)]
+        if worker is not None:
+            assert worker.updates == iterations - 1 or worker.updates == iterations   # (up already at the first)
+            process = worker._process
             alive = process.is_alive()
     finally:
         trainer.close()

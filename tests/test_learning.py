@@ -15,9 +15,9 @@ from packcool_controller.networks import Actor, Critic
 from packcool_controller.policies import ActorPolicy
 from packcool_sim.plant import PlantParameters
 from packcool_trainer.config import TrainConfig
-from packcool_trainer.hjb import HJBLoss, greedy_actions, physics_terms
+from packcool_trainer.hjb import HJBLoss, physics_terms
 from packcool_trainer.ppo import actor_loss_and_mean_gradient, gaussian_log_prob
-from packcool_trainer.rollout import RolloutBuffer, RolloutSamples, generalized_advantage_estimate, minibatches
+from packcool_trainer.rollout import RolloutBuffer, RolloutSamples, generalized_advantage_estimate
 from packcool_trainer.train import Trainer, train
 
 
@@ -34,42 +34,32 @@ def test_gae_hand_computed():
     assert advantages[:, 0] == pytest.approx([2.012, 1.6, 2.88], abs=1e-12)
 
 
-def test_rollout_buffer_minibatches_cover_the_horizon_once():
+def test_rollout_samples_flatten_the_horizon_once():
     buffer = RolloutBuffer(4, 2, 6)
     for t in range(4):
         buffer.add(np.full((2, 6), t), np.array([t, -t]), np.zeros(2), np.ones(2), np.zeros(2), np.zeros(2, bool))
     assert buffer.full
-    seen = torch.cat([batch.actions for batch in minibatches(buffer.samples(), 3, torch.randperm(8))])
-    assert sorted(seen.tolist()) == sorted([0, 0, 1, -1, 2, -2, 3, -3])
+    samples = buffer.samples()
+    assert sorted(samples.actions.tolist()) == sorted([0, 0, 1, -1, 2, -2, 3, -3])
+    assert torch.equal(samples.observations[:, 0], torch.tensor([0.0, 0.0, 1.0, 1.0, 2.0, 2.0, 3.0, 3.0]))
 
 
-def test_minibatches_normalise_advantages_per_minibatch_and_carry_the_horizons_critic_inputs():
-    """The epoch-at-once normalisation equals normalising each minibatch alone (a short last one too);
-    HJB minibatches carry the horizon's stacked observations, drift and (0, B W) with the anchor
-    observation in the last column, and their own rows as ``indices`` (the other fields' rows)."""
+def test_hjb_samples_stack_the_horizons_critic_inputs_with_the_anchor_last():
+    """HJB samples carry the horizon's stacked observations, drift and (0, B W) with the anchor observation in the
+    last column (zero tangents); the observations are row 0 of that block (one copy)."""
     buffer = RolloutBuffer(5, 2, 6)
     generator = np.random.default_rng(0)
     for t in range(5):
         buffer.add(generator.normal(size=(2, 6)), generator.normal(size=2), np.zeros(2), np.ones(2),
                    np.zeros(2), np.zeros(2, bool))
-    buffer.advantages = generator.normal(size=(5, 2)) * 3.0 + 1.0
     buffer.tangents = generator.normal(size=(2, 5, 2, 6))
     anchor = torch.arange(6, dtype=torch.float64)
     samples = buffer.samples(anchor=anchor)
     inputs = samples.critic_inputs
     assert inputs.shape == (3, 11, 6) and torch.equal(inputs[0, -1], anchor) and not inputs[1:, -1].any()
     torch.testing.assert_close(inputs[1:, :-1], torch.from_numpy(buffer.tangents.reshape(2, 10, 6)), rtol=0, atol=0)
-    order = torch.randperm(10, generator=torch.Generator().manual_seed(3))
-    plain = list(minibatches(samples, 4, order))
-    batches = list(minibatches(samples, 4, order, normalise_advantages=True))
-    assert [len(batch.actions) for batch in batches] == [4, 4, 2]
-    assert torch.equal(torch.cat([batch.indices for batch in batches]), order)
-    for raw, batch in zip(plain, batches):
-        expected = (raw.advantages - raw.advantages.mean()) / (raw.advantages.std() + 1e-8)
-        torch.testing.assert_close(batch.advantages, expected, rtol=0, atol=1e-12)
-        assert batch.critic_inputs is inputs
-        assert torch.equal(inputs[0, batch.indices], batch.observations)
-        assert torch.equal(samples.actions[batch.indices], batch.actions)
+    assert torch.equal(inputs[0, :-1], samples.observations)
+    assert torch.equal(samples.observations, torch.from_numpy(buffer.observations.reshape(10, 6)))
 
 
 def test_greedy_imitation_adds_the_regression_on_greedy_actions_and_its_gradient():
@@ -194,13 +184,18 @@ def test_greedy_controller_sign_on_constructed_case():
     assert float(greedy_sigma(prefers_warm, observation, params)) == 0.0
     faster = params.replace(coolant_speed=0.5)                              # B W scales with the coolant speed
     assert float(switching_function(prefers_cold, observation, faster)[1]) == pytest.approx(0.5 * float(switch))
+    from packcool_trainer.train import build_algorithm
+
+    learner = build_algorithm(TrainConfig(algorithm="hjb-vi", dtype="float64"), params)
     for weights, action in ((-1.0, 1.0), (1.0, -1.0)):      # the trainer's greedy actions are the same law
-        critic = linear_critic(torch.cat([torch.zeros(nx), torch.full((nx,), weights)]).double())
-        assert float(greedy_actions(FlatMLP(critic), observation, params)[1]) == action
+        learner.critic_net = FlatMLP(linear_critic(torch.cat([torch.zeros(nx), torch.full((nx,), weights)]).double()))
+        assert float(learner.act(observation.numpy(), 1.0).actions[0]) == action
 
 
 def test_short_ppo_training_improves_on_its_initial_policy(tmp_path, data_dir):
-    """40k PPO steps on random ICs beat the untrained actor (sigma ~ 0.5) on 6 fixed scoring ICs.
+    """40k PPO steps on random ICs beat the untrained actor (sigma ~ 0.5) on 6 fixed scoring ICs, in the median of
+    3 seeds: one short run's score spreads widely with the seed (seeds 0-2: -2859, -2226, -4718 against an untrained
+    -3898), so one seed's pass would pin an arithmetic path, not the machinery.
 
     With the paper's lambda = 0.95, whose short-horizon advantages improve fastest at first (our
     default lambda = 1 dips before it climbs, around 100k steps): this checks the update machinery. The critic
@@ -208,11 +203,15 @@ def test_short_ppo_training_improves_on_its_initial_policy(tmp_path, data_dir):
     2-CPU machine it doubled this test's time)."""
     params = PlantParameters()
     ics = load_initial_conditions(data_dir / "ics_public.npz")[:6]
-    config = TrainConfig(algorithm="ppo", seed=0, steps=40_960, out=str(tmp_path / "trained"), checkpoint_interval=1,
-                         gae_lambda=0.95, tensorboard=False, validation=False, critic_process=False)
-    Trainer(config, params).save(tmp_path / "start.pt")                       # the untrained networks
-    initial = evaluate_policy(ActorPolicy(load_checkpoint(tmp_path / "start.pt"), "ppo"), ics, params).mean
-    trained_run = train(config, params, progress=False)
-    trained = evaluate_policy(ActorPolicy(load_checkpoint(tmp_path / "trained" / "final.pt"), "ppo"), ics, params).mean
-    assert trained_run.timesteps == 40_960
-    assert trained > initial + 300.0, (initial, trained)
+    gains = []
+    for seed in range(3):
+        out = tmp_path / f"seed-{seed}"
+        config = TrainConfig(algorithm="ppo", seed=seed, steps=40_960, out=str(out), checkpoint_interval=1,
+                             gae_lambda=0.95, tensorboard=False, validation=False, critic_process=False)
+        Trainer(config, params).save(tmp_path / "start.pt")                       # the untrained networks
+        initial = evaluate_policy(ActorPolicy(load_checkpoint(tmp_path / "start.pt"), "ppo"), ics, params).mean
+        trained_run = train(config, params, progress=False)
+        trained = evaluate_policy(ActorPolicy(load_checkpoint(out / "final.pt"), "ppo"), ics, params).mean
+        assert trained_run.timesteps == 40_960
+        gains.append(trained - initial)
+    assert np.median(gains) > 300.0, gains

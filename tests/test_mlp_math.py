@@ -220,3 +220,106 @@ def test_config_rejects_options_no_run_can_use():
                 {"hidden": []}, {"greedy_decay_fraction": 1.5}, {"algorithm": "sac"}):
         with pytest.raises(ValueError):
             TrainConfig(**bad).validate()
+
+
+@pytest.mark.parametrize("algorithm", ["ppo", "hjbppo", "hjb-vi"])
+def test_compiled_collection_step_matches_the_torch_passes(algorithm):
+    """The trainer's one-call ``act`` (algorithm.act_kernel) against the torch passes it replaced, in float64: the
+    actor's mean plus the generator's noise, the critic's value, the greedy law's action from its switching
+    function (greedy.switching_function) where the generator's uniform draw says greedy, the Gaussian log-probability."""
+    from packcool_controller.greedy import switching_function
+    from packcool_trainer.train import build_algorithm
+
+    config = TrainConfig(algorithm=algorithm, dtype="float64", hidden=(16, 16), greedy_probability=0.5)
+    learner = build_algorithm(config, PARAMS)
+    with torch.no_grad():                       # non-trivial weights: the greedy law then both cools and waits
+        for net in learner.networks():
+            net.flat.copy_(torch.randn(net.flat.shape, generator=torch.Generator().manual_seed(1), dtype=torch.float64))
+    rng = np.random.default_rng(3)
+    observation = np.concatenate([rng.normal(0.0, 1.0, (64, PARAMS.nx)), rng.normal(-4.0, 1.0, (64, PARAMS.nx))], axis=1)
+    std = 0.4
+    state = learner.generator.get_state()
+    chosen = learner.act(observation, std)
+    learner.generator.set_state(state)
+    tensor = torch.from_numpy(observation)
+    inputs = learner.critic_net.normalise(tensor)[0]
+    value, switch = switching_function(learner.critic_net, tensor, PARAMS, inputs=inputs)
+    greedy_action = torch.where(switch < 0.0, 1.0, -1.0).double()
+    torch.testing.assert_close(torch.from_numpy(chosen.values), value, rtol=0, atol=1e-12)
+    if algorithm == "hjb-vi":
+        assert chosen.greedy.all() and np.array_equal(chosen.actions, greedy_action.numpy())
+        assert not chosen.log_probs.any()
+        return
+    mean = learner.actor_net.forward(inputs, normalised=True)[0]
+    sample = mean + std * torch.randn(64, generator=learner.generator, dtype=torch.float64)
+    use_greedy = (torch.rand(64, generator=learner.generator, dtype=torch.float64) < 0.5 if algorithm == "hjbppo"
+                  else torch.zeros(64, dtype=torch.bool))
+    action = torch.where(use_greedy, greedy_action, sample)
+    assert np.array_equal(chosen.greedy, use_greedy.numpy())
+    if algorithm == "hjbppo":
+        assert 0 < use_greedy.sum() < 64 and 0 < (greedy_action > 0).sum() < 64
+    torch.testing.assert_close(torch.from_numpy(chosen.actions), action, rtol=0, atol=1e-12)
+    torch.testing.assert_close(torch.from_numpy(chosen.log_probs), gaussian_log_prob(action, mean, std), rtol=0,
+                               atol=1e-12)
+
+
+@pytest.mark.parametrize("imitation", [0.0, 2.0])
+def test_compiled_epochs_match_a_minibatch_loop_of_the_torch_passes(imitation):
+    """ppo.actor_epochs and ppo.value_epochs (an update's minibatch steps in one compiled call each) against the
+    loop they replaced, in float64: per minibatch of each epoch's order (a short last one too) the advantages
+    normalised over that minibatch (torch.std_mean), the surrogate's d/dmu (actor_loss_and_mean_gradient), the
+    gradient by FlatMLP.backward and the clipped Adam step (FlatAdam); networks, moments and diagnostics agree."""
+    from packcool_trainer.algorithm import FlatAdam
+    from packcool_trainer.ppo import actor_epochs, value_epochs
+
+    generator = torch.Generator().manual_seed(5)
+    fast_actor, _ = networks(Actor, seed=2)
+    reference_actor, _ = networks(Actor, seed=2)
+    fast_critic, _ = networks(Critic, seed=3)
+    reference_critic, _ = networks(Critic, seed=3)
+    count, batch_size, std, lr, max_norm = 70, 16, 0.4, 3e-3, 0.5
+    observations = torch.randn(count, 2 * PARAMS.nx, generator=generator, dtype=torch.float64)
+    greedy = (torch.rand(count, generator=generator) < 0.4).double()
+    actions = torch.where(greedy > 0, torch.sign(torch.randn(count, generator=generator, dtype=torch.float64)),
+                          torch.randn(count, generator=generator, dtype=torch.float64))
+    log_probs = torch.randn(count, generator=generator, dtype=torch.float64) - 1.0
+    advantages = 3.0 * torch.randn(count, generator=generator, dtype=torch.float64) + 1.0
+    returns = torch.randn(count, generator=generator, dtype=torch.float64)
+    orders = torch.stack([torch.randperm(count, generator=generator) for _ in range(3)])
+
+    optimisers = {"actor": FlatAdam(reference_actor.flat, lr), "critic": FlatAdam(reference_critic.flat, lr)}
+    actor_losses, clip_fractions, value_losses = [], [], []
+    for order in orders:
+        for start in range(0, count, batch_size):
+            rows = order[start:start + batch_size]
+            std_rows, mean_rows = torch.std_mean(advantages[rows])
+            batch = RolloutSamples(observations[rows], actions[rows], log_probs[rows], torch.zeros(len(rows)),
+                                   (advantages[rows] - mean_rows) / (std_rows + 1e-8), returns[rows], greedy[rows])
+            mean, _, cache = reference_actor.forward(batch.observations, normalised=True)
+            loss, d_mean, clip_fraction = actor_loss_and_mean_gradient(mean, batch, std, 0.2, 0.1, imitation)
+            optimisers["actor"].step(reference_actor.backward(cache, d_mean), max_norm)
+            actor_losses.append(loss)
+            clip_fractions.append(clip_fraction)
+            value, _, cache = reference_critic.forward(batch.observations, normalised=True)
+            error = value - batch.returns
+            optimisers["critic"].step(reference_critic.backward(cache, error / len(rows)), max_norm)
+            value_losses.append(float(0.5 * error.square().mean()))
+
+    compiled = {"actor": FlatAdam(fast_actor.flat, lr), "critic": FlatAdam(fast_critic.flat, lr)}
+    loss, clip_fraction = actor_epochs(*compiled["actor"].arrays[:1], fast_actor.grad.numpy(),
+                                       *compiled["actor"].arrays[1:], fast_actor.layer_sizes, observations.numpy(),
+                                       actions.numpy(), log_probs.numpy(), advantages.numpy(), greedy.numpy(),
+                                       orders.numpy(), batch_size, std, 0.2, 0.1, imitation, lr, 0.9, 0.999, 1e-8,
+                                       max_norm, True)
+    value_loss = value_epochs(*compiled["critic"].arrays[:1], fast_critic.grad.numpy(), *compiled["critic"].arrays[1:],
+                              fast_critic.layer_sizes, observations.numpy(), returns.numpy(), orders.numpy(),
+                              batch_size, lr, 0.9, 0.999, 1e-8, max_norm, True)
+    assert loss == pytest.approx(np.mean(actor_losses), rel=1e-10)
+    assert clip_fraction == pytest.approx(np.mean(clip_fractions), rel=1e-12) and 0.0 < clip_fraction < 1.0
+    assert value_loss == pytest.approx(np.mean(value_losses), rel=1e-10)
+    for name, fast, reference in (("actor", fast_actor, reference_actor), ("critic", fast_critic, reference_critic)):
+        assert not torch.equal(fast.flat, networks(Actor if name == "actor" else Critic, seed=2 if name == "actor"
+                                                   else 3)[0].flat)           # the steps moved the parameters
+        torch.testing.assert_close(fast.flat, reference.flat, rtol=0, atol=1e-10)
+        torch.testing.assert_close(compiled[name].exp_avg_sq, optimisers[name].exp_avg_sq, rtol=1e-9, atol=1e-16)
+        assert compiled[name].steps == optimisers[name].steps == 3 * 5

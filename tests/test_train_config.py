@@ -14,7 +14,6 @@ from ros_util import REPO
 
 from packcool_sim.plant import PlantParameters
 from packcool_trainer.config import TrainConfig, add_config_arguments, config_fields, config_from_arguments, flag
-from packcool_trainer.rollout import minibatches
 from packcool_trainer.train import Trainer, main
 
 
@@ -105,11 +104,11 @@ def test_ppo_ratio_is_one_at_the_old_parameters_on_the_first_minibatch():
     trainer.buffer.compute_advantages(config.gamma, config.gae_lambda)
     algorithm = trainer.algorithm
     samples = trainer.buffer.samples(algorithm.dtype, normalise=algorithm.critic_net.normalise)
-    batch = next(minibatches(samples, 64, torch.randperm(256)))
+    rows = torch.randperm(256)[:64]                   # the first minibatch of an epoch
     from packcool_trainer.ppo import gaussian_log_prob
 
-    mean, _, _ = algorithm.actor_net.forward(batch.observations, normalised=True)
-    ratio = torch.exp(gaussian_log_prob(batch.actions, mean, std) - batch.log_probs)
+    mean, _, _ = algorithm.actor_net.forward(samples.observations[rows], normalised=True)
+    ratio = torch.exp(gaussian_log_prob(samples.actions[rows], mean, std) - samples.log_probs[rows])
     torch.testing.assert_close(ratio, torch.ones_like(ratio), rtol=0, atol=1e-5)
 
 

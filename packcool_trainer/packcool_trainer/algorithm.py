@@ -1,17 +1,17 @@
 """What PPO, HJB value iteration and HJBPPO share: networks on flat parameters, Adam, the
 learning-rate schedule, optimiser state, and the epoch / minibatch loop (as SB3's base classes).
 
-An algorithm writes ``act`` (collection), ``critic_step`` and ``actor_step`` (one minibatch each; the HJB
-critic instead runs its whole ``critic_epochs`` in one compiled kernel, packcool_trainer.hjb); the
-loop, the optimisers and their checkpointed state live here once. Gradients come from the closed-form passes
-of ``packcool_controller.mlp_math``; Adam and gradient clipping act on one flat tensor per network
-(``adam_step``: the arithmetic of torch.optim.Adam and nn.utils.clip_grad_norm_ in one compiled loop).
+An algorithm writes ``act`` (collection: one compiled call per step, ``act_kernel``), ``critic_epochs`` and
+``actor_epochs`` (all of an update's minibatch steps of one network in one compiled call: packcool_trainer.ppo,
+packcool_trainer.hjb); the epoch orders, the optimisers and their checkpointed state live here once.
+Gradients come from the closed-form passes of ``packcool_trainer.mlp_kernels``; Adam and gradient clipping act
+on one flat tensor per network (``adam_step``: the arithmetic of torch.optim.Adam and nn.utils.clip_grad_norm_
+in one compiled loop).
 """
 
 from __future__ import annotations
 
-from statistics import fmean
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -22,7 +22,8 @@ from packcool_controller.networks import Actor, Critic
 from packcool_sim.plant import PlantParameters
 from packcool_trainer.config import TrainConfig
 from packcool_trainer.critic_worker import CriticWorker, usable_cpus
-from packcool_trainer.rollout import RolloutBuffer, RolloutSamples, minibatches
+from packcool_trainer.mlp_kernels import forward, layer_views
+from packcool_trainer.rollout import RolloutBuffer, RolloutSamples
 
 
 class Actions(NamedTuple):
@@ -64,6 +65,56 @@ def adam_step(parameters: np.ndarray, grad: np.ndarray, exp_avg: np.ndarray, exp
         parameters[i] -= step_size * exp_avg[i] / (np.sqrt(exp_avg_sq[i]) * correction2 + eps)
 
 
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def act_kernel(actor_flat: np.ndarray, actor_sizes: np.ndarray, critic_flat: np.ndarray, critic_sizes: np.ndarray,
+               centre: np.ndarray, scale: np.ndarray, observation: np.ndarray, noise: np.ndarray, uniform: np.ndarray,
+               std: float, greedy_probability: float, coolant_speed: float, inlet_temperature: float, dx: float,
+               actions: np.ndarray, log_probs: np.ndarray, greedy: np.ndarray, values: np.ndarray) -> None:
+    """One collection step for a batch of observations (B, 2 nx), in one compiled call: the actor's mean mu, the
+    critic's value V and, where a greedy action can be taken, its switching function grad_W V . B W (the critic's
+    derivative along (0, B W), B W the upwind v w_x with the inlet U, as packcool_controller.greedy), then Algorithm
+    3's choice a = -sign(grad_W V . B W) where uniform < greedy_probability, else a = mu + std noise, and
+    log N(a; mu, std). No actor (``actor_flat`` empty): every action greedy, log-probability 0. The arithmetic is
+    that of the torch passes (mlp_math, greedy.switching_function, ppo.gaussian_log_prob) in the arrays' dtype."""
+    rows, nx = observation.shape[0], observation.shape[1] // 2
+    inputs = np.empty((2 * rows, observation.shape[1]), centre.dtype)
+    for c in range(rows):
+        for j in range(observation.shape[1]):
+            inputs[c, j] = (observation[c, j] - centre[j]) / scale[j]
+    wants_switch = greedy_probability > 0.0
+    # the constants in the networks' dtype (read back from an array of it), as the torch passes' arithmetic
+    constants = np.array((coolant_speed, inlet_temperature, dx, std, -np.log(std) - 0.5 * np.log(2.0 * np.pi)
+                          )).astype(centre.dtype)
+    speed, inlet, step, spread, log_normaliser = constants
+    if wants_switch:
+        for c in range(rows):
+            upstream = inlet
+            for j in range(nx):
+                inputs[rows + c, j] = 0.0
+                slope = speed * (observation[c, nx + j] - upstream) / step
+                inputs[rows + c, nx + j] = slope / scale[nx + j]
+                upstream = observation[c, nx + j]
+    weights, biases = layer_views(critic_flat, critic_sizes)
+    critic_out = forward(weights, biases, inputs if wants_switch else inputs[:rows], 2 if wants_switch else 1)[0]
+    values[:] = critic_out[:rows]
+    if actor_flat.shape[0] == 0:
+        for c in range(rows):
+            greedy[c] = True
+            actions[c] = 1.0 if critic_out[rows + c] < 0.0 else -1.0
+            log_probs[c] = 0.0
+        return
+    weights, biases = layer_views(actor_flat, actor_sizes)
+    mean = forward(weights, biases, inputs[:rows], 1)[0]
+    for c in range(rows):
+        greedy[c] = wants_switch and uniform[c] < greedy_probability    # (no uniform draws without greedy actions)
+        if greedy[c]:
+            actions[c] = 1.0 if critic_out[rows + c] < 0.0 else -1.0
+        else:
+            actions[c] = mean[c] + spread * noise[c]
+        z = (actions[c] - mean[c]) / spread
+        log_probs[c] = -0.5 * z * z + log_normaliser
+
+
 class FlatAdam:
     """Adam (no weight decay, no amsgrad) with gradient clipping on one flat parameter tensor, in place
     (``adam_step``); the HJB critic's compiled epochs call the same kernel on the same state."""
@@ -86,8 +137,11 @@ class FlatAdam:
 
     def shared_state(self) -> tuple[torch.Tensor, ...]:
         """(parameters, first and second moments, step count), moved to shared memory in place, for ``attach``
-        in the critic process; the parameters' views (the network's layers) stay valid."""
-        return tuple(tensor.share_memory_() for tensor in (self.parameters, self.exp_avg, self.exp_avg_sq, self._step))
+        in the critic process; the parameters' torch views (the network's layers) stay valid, the numpy views of
+        ``arrays`` are made anew (they pointed at the old memory, freed by the move)."""
+        shared = tuple(tensor.share_memory_() for tensor in (self.parameters, self.exp_avg, self.exp_avg_sq, self._step))
+        self.attach(*shared)
+        return shared
 
     def attach(self, parameters: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: torch.Tensor,
                step: torch.Tensor) -> None:
@@ -129,15 +183,39 @@ class Algorithm:
         self.base_rates = {"critic": config.critic_lr, "actor": config.actor_lr}
         self._worker: CriticWorker | None = None
 
-    def act(self, observation: torch.Tensor, std: float) -> Actions:
+    def act(self, observation: np.ndarray, std: float) -> Actions:
+        """The actions for a batch of observations (B, 2 nx) at exploration std ``std`` (one ``act_kernel`` call)."""
         raise NotImplementedError
 
-    def critic_step(self, batch: RolloutSamples) -> dict[str, torch.Tensor | float]:
-        """One gradient step on the critic for one minibatch; returns scalar diagnostics."""
+    def compiled_act(self, observation: np.ndarray, std: float, greedy_probability: float) -> Actions:
+        """``act_kernel`` on the training networks, in the training dtype; the noise comes from the algorithm's
+        generator as in the torch passes it replaced (N(0, 1) per plant for an actor, then U(0, 1) where a greedy
+        action can be taken, one draw per plant and step), so a seed gives the same run."""
+        dtype, rows = self.dtype, observation.shape[0]
+        noise = uniform = torch.empty(0, dtype=dtype)
+        if self.actor_net is not None:
+            noise = torch.randn(rows, generator=self.generator, dtype=dtype)
+            if self.needs_physics:
+                uniform = torch.rand(rows, generator=self.generator, dtype=dtype)
+        critic, actor = self.critic_net, self.actor_net
+        numpy_dtype = critic.flat.numpy().dtype
+        actions, log_probs, values = (np.empty(rows, numpy_dtype) for _ in range(3))
+        greedy = np.empty(rows, dtype=np.bool_)
+        act_kernel(actor.flat.numpy() if actor is not None else np.empty(0, numpy_dtype),
+                   actor.layer_sizes if actor is not None else critic.layer_sizes, critic.flat.numpy(),
+                   critic.layer_sizes, critic.centre.numpy(), critic.scale.numpy(),
+                   np.ascontiguousarray(observation, dtype=numpy_dtype), noise.numpy(), uniform.numpy(), std,
+                   greedy_probability if actor is not None else 1.0, self.params.coolant_speed,
+                   self.params.inlet_temperature, self.params.dx, actions, log_probs, greedy, values)
+        return Actions(actions, log_probs, greedy, values)
+
+    def critic_epochs(self, samples: RolloutSamples, orders: torch.Tensor) -> dict[str, float]:
+        """The critic's steps over the minibatches of every epoch's order (one compiled call); mean diagnostics."""
         raise NotImplementedError
 
-    def actor_step(self, batch: RolloutSamples, std: float) -> dict[str, torch.Tensor]:
-        """One gradient step on the actor for one minibatch (algorithms with an actor)."""
+    def actor_epochs(self, samples: RolloutSamples, orders: torch.Tensor, std: float) -> dict[str, float]:
+        """The actor's steps over the minibatches of every epoch's order (algorithms with an actor; one compiled
+        call); mean diagnostics."""
         raise NotImplementedError
 
     def update(self, buffer: RolloutBuffer, std: float) -> dict[str, float]:
@@ -158,30 +236,19 @@ class Algorithm:
         if self.actor_net is None:
             return self.critic_epochs(critic_samples, orders)
         worker = self.critic_worker()
+        if worker is not None and not worker.ready():     # until it is up, the critic steps here
+            worker = None
         if worker is not None:
             worker.start(critic_samples, orders, self.optimizers["critic"].lr)
         else:
             critic_stats = self.critic_epochs(critic_samples, orders)
         actor_samples = samples._replace(rewards=None, returns=None, critic_inputs=None)
-        actor_stats = self._epochs(lambda batch: self.actor_step(batch, std), actor_samples, orders,
-                                   normalise_advantages=True)
+        actor_stats = self.actor_epochs(actor_samples, orders, std)
         return {**actor_stats, **(worker.result() if worker is not None else critic_stats)}
 
-    def critic_epochs(self, samples: RolloutSamples, orders: torch.Tensor) -> dict[str, float]:
-        """The critic's steps over the minibatches of every epoch's order; mean diagnostics."""
-        return self._epochs(self.critic_step, samples, orders, normalise_advantages=False)
-
-    def _epochs(self, step: Callable[[RolloutSamples], dict[str, torch.Tensor | float]], samples: RolloutSamples,
-                orders: torch.Tensor, normalise_advantages: bool) -> dict[str, float]:
-        stats: dict[str, list[torch.Tensor | float]] = {}
-        for order in orders:
-            for batch in minibatches(samples, self.config.minibatch_size, order, normalise_advantages):
-                for key, value in step(batch).items():
-                    stats.setdefault(key, []).append(value)
-        return {key: fmean(float(value) for value in values) for key, values in stats.items()}
-
     def critic_worker(self) -> CriticWorker | None:
-        """The critic process (started at the first update), or None: no actor, ``critic_process`` off, or one CPU."""
+        """The critic process (started by the trainer's first iteration), or None: no actor, ``critic_process`` off,
+        or one CPU."""
         if self._worker is None and self.actor_net is not None and self.config.critic_process and usable_cpus() > 1:
             self._worker = CriticWorker(type(self), self.params, self.config, self.actor, self.critic,
                                         self.optimizers["critic"].shared_state())
@@ -212,11 +279,6 @@ class Algorithm:
         """The training parameters <- the modules (after a checkpoint was loaded into them)."""
         for net in self.networks():
             net.read_from_module()
-
-    def optimise(self, network: str, grad: torch.Tensor) -> None:
-        """Clip the gradient and take one Adam step on ``network`` ("actor" or "critic"); none at lr 0 (frozen)."""
-        if self.base_rates[network] > 0.0:
-            self.optimizers[network].step(grad, self.config.max_grad_norm)
 
     def set_progress(self, progress: float) -> None:
         """Schedules after ``progress`` (0..1) of the run: lr = (1 - progress) x the configured rate if annealed."""

@@ -9,13 +9,17 @@ this (the GIL: an HJBPPO iteration took 400 ms with a thread against 270 ms with
 process: the critic's flat parameters and Adam state live in shared memory, stepped in place by the
 worker and read by the collecting process between updates; the horizon's critic samples are copied
 into shared tensors once per update; one message per update carries the learning rate (the epochs'
-minibatch orders travel with the samples), one message back the critic's mean losses.
+minibatch orders travel with the samples), one message back the critic's mean losses. The worker takes
+1-3 s to import torch and packcool; until it says it is ready the collecting process steps the critic
+itself (the same shared tensors, the same sums), so start-up costs no wait and a run does not depend on
+when the worker came up.
 """
 
 from __future__ import annotations
 
 import os
 import signal
+import threading
 import time
 import traceback
 import weakref
@@ -28,7 +32,6 @@ from packcool_sim.plant import PlantParameters
 from packcool_trainer.config import TrainConfig
 from packcool_trainer.rollout import RolloutSamples
 
-STARTUP_SECONDS = 120.0     # the worker imports torch and packcool before it answers its first update
 SPIN_SECONDS = 0.25         # how long a wait for the other process polls before it blocks (see receive)
 
 
@@ -51,13 +54,34 @@ class CriticWorker:
         self._process = context.Process(
             target=_serve, name="packcool-critic", daemon=True,
             args=(child, algorithm_class, params, config, actor, critic, shared_state))
-        self._process.start()
+        # SIGINT (a terminal's Ctrl-C reaches the whole process group) is the parent's to handle: ignored while the
+        # child is spawned, so that it starts with SIGINT ignored (an ignored signal survives exec, and Python keeps
+        # it so) and one during its imports of 1-3 s is no traceback (signal.signal needs the main thread)
+        main_thread = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main_thread else None
+        try:
+            self._process.start()
+        finally:
+            if main_thread:
+                signal.signal(signal.SIGINT, previous)
         child.close()
         self._shared: RolloutSamples | None = None
         self._orders: torch.Tensor | None = None
         self._waiting = False
-        self._started = False
+        self._ready = False
+        self.updates = 0            # critic updates the worker ran
         self._finalizer = weakref.finalize(self, _stop, self._connection, self._process)
+
+    def ready(self, timeout: float = 0.0) -> bool:
+        """Whether the worker has started and waits for work (waiting up to ``timeout`` s for it to say so); a
+        RuntimeError if it ended."""
+        if not self._ready:
+            try:
+                if self._connection.poll(timeout):
+                    self._ready = self._connection.recv() == ("ready", None)
+            except (EOFError, OSError):
+                raise self._ended() from None
+        return self._ready
 
     def start(self, samples: RolloutSamples, orders: torch.Tensor, learning_rate: float) -> None:
         """Begin the critic's epochs over ``samples`` (fields the critic does not use set to None) in ``orders``."""
@@ -84,14 +108,12 @@ class CriticWorker:
         if not self._waiting:
             raise RuntimeError("no critic update in progress")
         try:
-            if not self._started and not self._connection.poll(STARTUP_SECONDS):
-                raise RuntimeError(f"the critic process did not answer within {STARTUP_SECONDS:.0f} s")
             status, payload = receive(self._connection)
         except (EOFError, OSError):
             raise self._ended() from None
         finally:
             self._waiting = False
-        self._started = True
+        self.updates += 1
         if status != "ok":
             raise RuntimeError(f"the critic process failed: {payload.strip().splitlines()[-1]}\n{payload}")
         return payload
@@ -120,12 +142,13 @@ def receive(connection, spin_seconds: float = SPIN_SECONDS):
 
 
 def _stop(connection, process) -> None:
-    """End the worker: a None message, then terminate if it does not exit within a few seconds."""
+    """End the worker: a None message, then terminate if it has not exited within 0.1 s (its own interpreter
+    shutdown took 0.6 s, a fixed cost at the end of every run; it has nothing left to write)."""
     try:
         connection.send(None)
     except (OSError, ValueError):
         pass
-    process.join(5.0)
+    process.join(0.1)
     if process.is_alive():
         process.terminate()
         process.join(5.0)
@@ -140,6 +163,7 @@ def _serve(connection, algorithm_class: type, params: PlantParameters, config: T
     algorithm = algorithm_class(params, config, actor, critic, torch.Generator())
     algorithm.critic_net.attach(shared_state[0])
     algorithm.optimizers["critic"].attach(*shared_state)
+    connection.send(("ready", None))
     samples = orders = None
     while True:
         try:

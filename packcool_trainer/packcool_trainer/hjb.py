@@ -35,7 +35,6 @@ import numba
 import numpy as np
 import torch
 
-from packcool_controller.greedy import switching_function
 from packcool_controller.mlp_math import FlatMLP
 from packcool_sim.plant import PlantParameters, coolant_direction, dynamics
 from packcool_trainer.algorithm import Algorithm, adam_step
@@ -60,16 +59,6 @@ def anchor_state(params: PlantParameters, dtype: torch.dtype = torch.float64) ->
     """The paper's anchor state u = 0, w = -R as one observation row."""
     return torch.cat([torch.zeros(params.nx, dtype=dtype),
                       torch.full((params.nx,), params.equilibrium_coolant_temperature, dtype=dtype)])[None]
-
-
-def greedy_actions(critic: FlatMLP, observation: torch.Tensor, params: PlantParameters,
-                   inputs: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """(V, a) with the greedy action a = +1 where the greedy law cools (packcool_controller.greedy), else -1.
-
-    ``inputs``: the observations already in the critic's input units (collection shares them with the actor).
-    """
-    value, switch = switching_function(critic, observation, params, inputs=inputs)
-    return value, torch.where(switch < 0.0, 1.0, -1.0).to(observation.dtype)
 
 
 class HJBLoss:

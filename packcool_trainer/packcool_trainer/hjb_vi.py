@@ -8,10 +8,9 @@ J = MSE_f + MSE_u + MSE_n (eqs. HJBLoss2, HJBInitLoss, HJBNeumannLoss; packcool_
 from __future__ import annotations
 
 import numpy as np
-import torch
 
 from packcool_trainer.algorithm import Actions, Algorithm
-from packcool_trainer.hjb import HJBCriticMixin, HJBLoss, greedy_actions
+from packcool_trainer.hjb import HJBCriticMixin, HJBLoss
 
 
 class HJBValueIteration(HJBCriticMixin, Algorithm):
@@ -25,6 +24,6 @@ class HJBValueIteration(HJBCriticMixin, Algorithm):
         self.hjb_loss = HJBLoss(self.params, self.config.gamma, self.config.residual_scale,
                                 self.config.critic_return_weight, self.dtype)
 
-    def act(self, observation: torch.Tensor, std: float) -> Actions:
-        value, action = greedy_actions(self.critic_net, observation, self.params)
-        return Actions(action.numpy(), np.zeros(action.shape), np.ones(action.shape, dtype=bool), value.numpy())
+    def act(self, observation: np.ndarray, std: float) -> Actions:
+        """The greedy action at every plant (one compiled call)."""
+        return self.compiled_act(observation, std, greedy_probability=1.0)

@@ -20,11 +20,11 @@ J = MSE_f + MSE_u + MSE_n for the critic (steps 7-8).
 
 from __future__ import annotations
 
-import torch
+import numpy as np
 
 from packcool_trainer.algorithm import Actions
-from packcool_trainer.hjb import HJBCriticMixin, HJBLoss, greedy_actions
-from packcool_trainer.ppo import PPO, gaussian_log_prob
+from packcool_trainer.hjb import HJBCriticMixin, HJBLoss
+from packcool_trainer.ppo import PPO
 
 
 class HJBPPO(HJBCriticMixin, PPO):
@@ -44,17 +44,6 @@ class HJBPPO(HJBCriticMixin, PPO):
         super().set_progress(progress)
         self.greedy_probability = self.config.greedy_probability_at(progress)
 
-    def act(self, observation: torch.Tensor, std: float) -> Actions:
-        """Algorithm 3: i ~ {0, 1}; i = 0 -> greedy action, else a sample of the policy."""
-        inputs = self.critic_net.normalise(observation)[0]          # one normalisation for both networks
-        mean, _, _ = self.actor_net.forward(inputs, normalised=True)
-        sample = torch.add(mean, torch.randn(mean.shape, generator=self.generator, dtype=mean.dtype), alpha=std)
-        use_greedy = torch.rand(mean.shape, generator=self.generator, dtype=mean.dtype) < self.greedy_probability
-        if self.greedy_probability > 0.0:       # one critic pass gives V and the greedy action
-            value, greedy_action = greedy_actions(self.critic_net, observation, self.params, inputs)
-            action = torch.where(use_greedy, greedy_action, sample)
-        else:
-            value, _, _ = self.critic_net.forward(inputs, normalised=True)
-            action = sample
-        log_prob = gaussian_log_prob(action, mean, std)
-        return Actions(action.numpy(), log_prob.numpy(), use_greedy.numpy(), value.numpy())
+    def act(self, observation: np.ndarray, std: float) -> Actions:
+        """Algorithm 3: i ~ {0, 1}; i = 0 -> greedy action, else a sample of the policy (one compiled call)."""
+        return self.compiled_act(observation, std, self.greedy_probability)

@@ -16,7 +16,7 @@ import numba
 import numpy as np
 import torch
 
-from packcool_trainer.algorithm import Actions, Algorithm
+from packcool_trainer.algorithm import Actions, Algorithm, adam_step
 from packcool_trainer.mlp_kernels import backward, forward, layer_views
 from packcool_trainer.rollout import RolloutSamples
 
@@ -97,30 +97,88 @@ def actor_loss_and_mean_gradient(mean: torch.Tensor, batch: RolloutSamples, std:
     return loss, d_mean, clip_fraction
 
 
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def normalised_advantages(advantages: np.ndarray) -> np.ndarray:
+    """(A - mean) / (std + 1e-8) over one minibatch (std with Bessel's correction, as torch.std_mean; SB3's
+    normalize_advantage); a minibatch of one is left as it is."""
+    count = advantages.shape[0]
+    result = advantages.copy()
+    if count < 2:
+        return result
+    mean = np.mean(advantages)
+    spread = np.sqrt(np.sum((advantages - mean) ** 2) / (count - 1))
+    for c in range(count):
+        result[c] = (advantages[c] - mean) / (spread + 1e-8)
+    return result
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def actor_epochs(flat, grad, exp_avg, exp_avg_sq, step, sizes, observations, actions, log_probs, advantages, greedy,
+                 orders, batch_size, std, clip, mean_bound_penalty, imitation_weight, lr, beta1, beta2, eps,
+                 max_grad_norm, train):
+    """The actor's epochs (Algorithm 2, steps 4-6): for each order (a permutation of the horizon) its minibatches
+    of ``batch_size`` rows, each with its advantages normalised (``normalised_advantages``), one ``actor_gradient``
+    and (if ``train``) one ``adam_step``; the means of (loss, clip fraction) over the steps."""
+    loss_sum, clip_sum, steps = 0.0, 0.0, 0
+    count = orders.shape[1]
+    for epoch in range(orders.shape[0]):
+        for start in range(0, count, batch_size):
+            rows = orders[epoch, start:min(start + batch_size, count)]
+            loss, clip_fraction = actor_gradient(flat, grad, sizes, observations[rows], actions[rows], log_probs[rows],
+                                                 normalised_advantages(advantages[rows]), greedy[rows], std, clip,
+                                                 mean_bound_penalty, imitation_weight)
+            loss_sum += loss
+            clip_sum += clip_fraction
+            steps += 1
+            if train:
+                adam_step(flat, grad, exp_avg, exp_avg_sq, step, lr, beta1, beta2, eps, max_grad_norm)
+    return loss_sum / steps, clip_sum / steps
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def value_epochs(flat, grad, exp_avg, exp_avg_sq, step, sizes, observations, returns, orders, batch_size, lr, beta1,
+                 beta2, eps, max_grad_norm, train):
+    """The PPO critic's epochs: per minibatch (as ``actor_epochs``) one step on 0.5 E[(V(s) - R)^2], R the GAE
+    returns (the gradient of the forward pass by ``backward``), then ``adam_step``; the mean value loss."""
+    loss_sum, steps = 0.0, 0
+    count = orders.shape[1]
+    for epoch in range(orders.shape[0]):
+        for start in range(0, count, batch_size):
+            rows = orders[epoch, start:min(start + batch_size, count)]
+            weights, biases = layer_views(flat, sizes)
+            value, layer_inputs, pre_activations, slopes = forward(weights, biases, observations[rows], 1)
+            error = value - returns[rows]
+            loss_sum += 0.5 * np.mean(error * error)
+            steps += 1
+            grad_weights, grad_biases = layer_views(grad, sizes)
+            backward(weights, layer_inputs, pre_activations, slopes, error / error.shape[0], 1, grad_weights,
+                     grad_biases)
+            if train:
+                adam_step(flat, grad, exp_avg, exp_avg_sq, step, lr, beta1, beta2, eps, max_grad_norm)
+    return loss_sum / steps
+
+
 class PPO(Algorithm):
     """Plain PPO: Gaussian exploration, critic regressed on GAE returns."""
 
     name = "ppo"
 
-    def act(self, observation: torch.Tensor, std: float) -> Actions:
+    def act(self, observation: np.ndarray, std: float) -> Actions:
         """a ~ N(mu(s), std) per plant, its log-probability, and V(s)."""
-        inputs = self.critic_net.normalise(observation)[0]          # one normalisation for both networks
-        mean, _, _ = self.actor_net.forward(inputs, normalised=True)
-        action = torch.add(mean, torch.randn(mean.shape, generator=self.generator, dtype=mean.dtype), alpha=std)
-        value, _, _ = self.critic_net.forward(inputs, normalised=True)
-        return Actions(action.numpy(), gaussian_log_prob(action, mean, std).numpy(),
-                       torch.zeros(mean.shape, dtype=torch.bool).numpy(), value.numpy())
+        return self.compiled_act(observation, std, greedy_probability=0.0)
 
     imitation_weight = 0.0      # HJBPPO's greedy_imitation_weight; plain PPO has no greedy actions
 
-    def actor_step(self, batch: RolloutSamples, std: float) -> dict[str, float]:
-        """One clipped-surrogate gradient step on the actor (Algorithm 2, steps 4-6): ``actor_gradient``, Adam."""
-        net, config = self.actor_net, self.config
-        loss, clip_fraction = actor_gradient(
-            net.flat.numpy(), net.grad.numpy(), net.layer_sizes, batch.observations.numpy(), batch.actions.numpy(),
-            batch.log_probs.numpy(), batch.advantages.numpy(), batch.greedy.numpy(), std, config.clip,
-            config.mean_bound_penalty, self.imitation_weight)
-        self.optimise("actor", net.grad)
+    def actor_epochs(self, samples: RolloutSamples, orders: torch.Tensor, std: float) -> dict[str, float]:
+        """The clipped-surrogate steps of every epoch on the actor (Algorithm 2, steps 4-6), one compiled call."""
+        net, config, optimizer = self.actor_net, self.config, self.optimizers["actor"]
+        parameters, exp_avg, exp_avg_sq, step = optimizer.arrays
+        loss, clip_fraction = actor_epochs(
+            parameters, net.grad.numpy(), exp_avg, exp_avg_sq, step, net.layer_sizes, samples.observations.numpy(),
+            samples.actions.numpy(), samples.log_probs.numpy(), samples.advantages.numpy(), samples.greedy.numpy(),
+            orders.numpy(), config.minibatch_size, std, config.clip, config.mean_bound_penalty, self.imitation_weight,
+            optimizer.lr, optimizer.betas[0], optimizer.betas[1], optimizer.eps, config.max_grad_norm,
+            self.base_rates["actor"] > 0.0)
         return {"policy_loss": loss, "clip_fraction": clip_fraction}
 
     def actor_loss(self, mean: torch.Tensor, batch: RolloutSamples, std: float) -> tuple[float, torch.Tensor, float]:
@@ -128,12 +186,15 @@ class PPO(Algorithm):
         return actor_loss_and_mean_gradient(mean, batch, std, self.config.clip, self.config.mean_bound_penalty,
                                             self.imitation_weight)
 
-    def critic_step(self, batch: RolloutSamples) -> dict[str, torch.Tensor]:
-        """One step on 0.5 E[(V(s) - R)^2], R the GAE returns."""
-        value, _, cache = self.critic_net.forward(batch.observations, normalised=True)
-        error = value - batch.returns
-        self.optimise("critic", self.critic_net.backward(cache, error / error.numel()))
-        return {"value_loss": 0.5 * error.square().mean()}
+    def critic_epochs(self, samples: RolloutSamples, orders: torch.Tensor) -> dict[str, float]:
+        """The value-regression steps of every epoch on the critic, one compiled call (``value_epochs``)."""
+        net, config, optimizer = self.critic_net, self.config, self.optimizers["critic"]
+        parameters, exp_avg, exp_avg_sq, step = optimizer.arrays
+        loss = value_epochs(parameters, net.grad.numpy(), exp_avg, exp_avg_sq, step, net.layer_sizes,
+                            samples.observations.numpy(), samples.returns.numpy(), orders.numpy(), config.minibatch_size,
+                            optimizer.lr, optimizer.betas[0], optimizer.betas[1], optimizer.eps, config.max_grad_norm,
+                            self.base_rates["critic"] > 0.0)
+        return {"value_loss": loss}
 
     def update(self, buffer, std: float) -> dict[str, float]:
         stats = super().update(buffer, std)

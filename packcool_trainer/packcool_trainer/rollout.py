@@ -7,7 +7,7 @@ episode was truncated (time limit, bootstrapped), 0 where it terminated.
 
 from __future__ import annotations
 
-from typing import Callable, Iterator, NamedTuple
+from typing import Callable, NamedTuple
 
 import numpy as np
 import torch
@@ -29,7 +29,8 @@ def generalized_advantage_estimate(rewards: np.ndarray, values: np.ndarray, next
 
 
 class RolloutSamples(NamedTuple):
-    """One minibatch of flattened transitions (torch tensors), as SB3's RolloutBufferSamples."""
+    """A horizon of flattened transitions (torch tensors), as SB3's RolloutBufferSamples; the compiled epochs
+    (ppo.actor_epochs, ppo.value_epochs, hjb.hjb_epochs) gather each minibatch's rows from it."""
 
     observations: torch.Tensor      # (M, 2 nx)
     actions: torch.Tensor           # (M,) raw actions
@@ -39,10 +40,9 @@ class RolloutSamples(NamedTuple):
     returns: torch.Tensor           # (M,) advantages + values
     greedy: torch.Tensor | None = None   # (M,) 1.0 where the action came from the HJB-greedy law
     # HJB losses only: the horizon's (3, N + 1, 2 nx) observations, plant drift f(s, sigma = 0) and
-    # (0, B W), the anchor state in column N (its tangents set by the loss); shared by every
-    # minibatch, whose columns are ``indices`` (the HJB kernel gathers them)
+    # (0, B W), the anchor state in column N (its tangents set by the loss); the HJB kernel gathers each
+    # minibatch's columns
     critic_inputs: torch.Tensor | None = None
-    indices: torch.Tensor | None = None  # (M,) the minibatch's rows in the horizon
 
 
 class RolloutBuffer:
@@ -115,40 +115,3 @@ class RolloutBuffer:
 
     def reset(self) -> None:
         self.position = 0
-
-
-def minibatches(samples: RolloutSamples, batch_size: int, order: torch.Tensor,
-                normalise_advantages: bool = False) -> Iterator[RolloutSamples]:
-    """One epoch of minibatches in ``order`` (a permutation of the horizon): one gather per field, then
-    slices (views). Fields that are None stay None (the actor's and the critic's steps each get theirs).
-
-    ``critic_inputs`` (HJB) is not gathered: every minibatch carries the horizon's block and its
-    ``indices``, and the HJB kernel copies those columns as it goes. ``normalise_advantages``: each
-    minibatch's advantages (A - mean) / (std + 1e-8) over that minibatch (SB3's normalize_advantage;
-    not for a minibatch of one), for the whole epoch in a few operations.
-    """
-    total = order.numel()
-    fields = {name: field.index_select(0, order) for name, field in zip(RolloutSamples._fields, samples)
-              if field is not None and name not in ("critic_inputs", "indices")}
-    if normalise_advantages:
-        fields["advantages"] = _normalised_per_minibatch(fields["advantages"], batch_size)
-    for start in range(0, total, batch_size):
-        rows = slice(start, start + batch_size)
-        yield RolloutSamples(*(fields[name][rows] if name in fields else None for name in RolloutSamples._fields)
-                             )._replace(critic_inputs=samples.critic_inputs, indices=order[rows])
-
-
-def _normalised_per_minibatch(advantages: torch.Tensor, batch_size: int) -> torch.Tensor:
-    """(A - mean) / (std + 1e-8) within each consecutive run of batch_size entries (the last may be shorter)."""
-    full = advantages.shape[0] // batch_size * batch_size
-    parts = []
-    if full:
-        runs = advantages[:full].view(-1, batch_size)
-        std, mean = torch.std_mean(runs, dim=1, keepdim=True) if batch_size > 1 else (None, None)
-        parts.append(((runs - mean) / (std + 1e-8)).view(-1) if batch_size > 1 else runs.view(-1))
-    rest = advantages[full:]
-    if rest.numel() > 1:
-        std, mean = torch.std_mean(rest)
-        rest = (rest - mean) / (std + 1e-8)
-    parts.append(rest)
-    return torch.cat(parts)

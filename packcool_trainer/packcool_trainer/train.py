@@ -156,7 +156,7 @@ class Trainer:
         done_flags = np.zeros((buffer.n_steps, buffer.n_envs), dtype=bool)
         terminal_flags = np.zeros((buffer.n_steps, buffer.n_envs), dtype=bool)
         for t in range(buffer.n_steps):
-            chosen = self.algorithm.act(self._tensor(self.observation), std)
+            chosen = self.algorithm.act(self.observation, std)
             next_observation, reward, terminated, truncated, info = self.source.step_sigma(
                 action_to_sigma(chosen.actions))
             buffer.add(self.observation, chosen.actions, chosen.log_probs, reward * scale, chosen.values, chosen.greedy)
@@ -184,6 +184,7 @@ class Trainer:
     def iterate(self) -> tuple[dict[str, float], list[tuple[int, int, float]]]:
         """One PPO iteration: schedules, collection, advantages, update (one std for both)."""
         start = time.perf_counter()
+        self.algorithm.critic_worker()          # starting up beside this collection (its first updates: here)
         progress = self.progress
         self.algorithm.set_progress(progress)
         std = self.config.action_std(self.episodes)
