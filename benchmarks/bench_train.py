@@ -1,6 +1,6 @@
 """Learner throughput: packcool PPO and HJBPPO beside Stable-Baselines3 PPO, same plant and hyperparameters.
 
-    python benchmarks/bench_train.py [--steps 40960] [--json]        (make bench-train)
+    python benchmarks/bench_train.py [--steps 102400] [--json]       (make bench-train)
 
 All three train from scratch on the default plant with the paper's hyperparameters: 8 plants x
 128 steps per update, 10 epochs, minibatch 64, 2 x 64 tanh actor and critic, gamma 0.99, clip 0.2,
@@ -56,7 +56,7 @@ def time_stable_baselines3(steps: int) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=40_960, help="timesteps per trainer (a multiple of 1024)")
+    parser.add_argument("--steps", type=int, default=102_400, help="timesteps per trainer (a multiple of 1024)")
     parser.add_argument("--json", action="store_true", help="print one JSON line")
     args = parser.parse_args(argv)
     if args.steps < 1024 or args.steps % 1024:

@@ -236,7 +236,7 @@ class Algorithm:
         if self.actor_net is None:
             return self.critic_epochs(critic_samples, orders)
         worker = self.critic_worker()
-        if worker is not None and not worker.ready():     # until it is up, the critic steps here
+        if worker is not None and not worker.ready(critic_samples, orders):   # until it is up, the critic steps here
             worker = None
         if worker is not None:
             worker.start(critic_samples, orders, self.optimizers["critic"].lr)

@@ -10,9 +10,10 @@ process: the critic's flat parameters and Adam state live in shared memory, step
 worker and read by the collecting process between updates; the horizon's critic samples are copied
 into shared tensors once per update; one message per update carries the learning rate (the epochs'
 minibatch orders travel with the samples), one message back the critic's mean losses. The worker takes
-1-3 s to import torch and packcool; until it says it is ready the collecting process steps the critic
-itself (the same shared tensors, the same sums), so start-up costs no wait and a run does not depend on
-when the worker came up.
+1-3 s to import torch and packcool and load its compiled kernels (on the first update's samples, with a
+scratch critic); until it says it is ready the collecting process steps the critic itself (the same
+shared tensors, the same sums), so start-up costs no wait and a run does not depend on when the worker
+came up.
 """
 
 from __future__ import annotations
@@ -68,17 +69,26 @@ class CriticWorker:
         self._shared: RolloutSamples | None = None
         self._orders: torch.Tensor | None = None
         self._waiting = False
-        self._ready = False
+        self._ready = self._warming = False
         self.updates = 0            # critic updates the worker ran
         self._finalizer = weakref.finalize(self, _stop, self._connection, self._process)
 
-    def ready(self, timeout: float = 0.0) -> bool:
-        """Whether the worker has started and waits for work (waiting up to ``timeout`` s for it to say so); a
-        RuntimeError if it ended."""
+    def ready(self, samples: RolloutSamples | None = None, orders: torch.Tensor | None = None,
+              timeout: float = 0.0) -> bool:
+        """Whether the worker is up and has run one update on a scratch critic (its compiled kernels loaded); the
+        first call with ``samples`` and ``orders`` sends them for that. Until then the caller steps the critic
+        itself. Waits up to ``timeout`` s for the answer; a RuntimeError if the worker ended or failed."""
         if not self._ready:
             try:
-                if self._connection.poll(timeout):
-                    self._ready = self._connection.recv() == ("ready", None)
+                if not self._warming and samples is not None:
+                    copies = RolloutSamples(*(field.clone() if field is not None else None for field in samples))
+                    self._connection.send(("warm", (copies, orders.clone())))
+                    self._warming = True
+                if self._warming and self._connection.poll(timeout):
+                    status, payload = self._connection.recv()
+                    if status != "ready":
+                        raise RuntimeError(f"the critic process failed: {payload.strip().splitlines()[-1]}\n{payload}")
+                    self._ready = True
             except (EOFError, OSError):
                 raise self._ended() from None
         return self._ready
@@ -163,7 +173,6 @@ def _serve(connection, algorithm_class: type, params: PlantParameters, config: T
     algorithm = algorithm_class(params, config, actor, critic, torch.Generator())
     algorithm.critic_net.attach(shared_state[0])
     algorithm.optimizers["critic"].attach(*shared_state)
-    connection.send(("ready", None))
     samples = orders = None
     while True:
         try:
@@ -172,6 +181,13 @@ def _serve(connection, algorithm_class: type, params: PlantParameters, config: T
             return
         if message is None:
             return
+        if message[0] == "warm":              # one update on a scratch critic: the kernels load, nothing shared moves
+            try:
+                algorithm_class(params, config, actor, critic, torch.Generator()).critic_epochs(*message[1])
+                connection.send(("ready", None))
+            except Exception:
+                connection.send(("error", traceback.format_exc()))
+            continue
         shared, learning_rate = message
         if shared is not None:
             samples, orders = shared
