@@ -119,8 +119,8 @@ class FlatMLP:
         """(outputs (K + 1, B), cache) for stacked inputs (K + 1, B, D) in input units (see ``stack``).
 
         Values and tangents go through each layer in one matrix product: row 0 gets the bias and the
-        tanh, rows 1..K the tanh's slope (the chain rule of a JVP). Training calls this directly on
-        minibatches stacked once per epoch, which saves the per-minibatch concatenation.
+        tanh, rows 1..K the tanh's slope (the chain rule of a JVP). Training's compiled passes
+        (packcool_trainer.mlp_kernels) are this arithmetic in numba.
         """
         if stacked.shape[0] == 1:
             value, cache = self._values(stacked[0])

@@ -1,11 +1,11 @@
 """PPO (Schulman et al. 2017) with a Gaussian actor of scheduled std, as in the authors' PPO.
 
-The update, top to bottom (``Algorithm.update`` loops over epochs and shuffled minibatches): on
-each minibatch, (1) the clipped surrogate step on the actor (paper Algorithm 2, steps 4-6),
-(2) the value-regression step on the critic. Gradients are written out in closed form (the chain
-rule through the loss here, through the network in ``mlp_math``; the actor's step is one compiled
-call of ``actor_gradient`` on the passes of ``mlp_kernels``); ``tests/test_mlp_math.py`` checks
-them against autograd.
+The update, top to bottom (``Algorithm.update`` draws one shuffled order per epoch): on each
+minibatch, (1) the clipped surrogate step on the actor (paper Algorithm 2, steps 4-6: ``actor_epochs``),
+(2) the value-regression step on the critic (``value_epochs``), each network's steps of a whole update
+in one compiled call. Gradients are written out in closed form (the chain rule through the loss here,
+through the network in ``mlp_kernels``); ``tests/test_mlp_math.py`` checks them against autograd and
+the compiled epochs against a minibatch loop of the torch passes.
 """
 
 from __future__ import annotations
