@@ -83,7 +83,7 @@ FAMILY: dict[str, tuple[str, list[str]]] = {
     "hjb-greedy": ("packcool_trainer.greedy_dagger", ["--rounds", "10", "--plants", "12", "--episodes", "4",
                                                       "--search-episodes", "1", "--tail", "100", "--tail-policy",
                                                       "pi", "--hidden", "128", "128"]),
-    "hjbppo": ("packcool_trainer.distill", ["--rounds", "12", "--plants", "12", "--episodes", "4", "--stride", "4",
+    "hjbppo": ("packcool_trainer.distill", ["--rounds", "12", "--plants", "12", "--episodes", "16", "--stride", "16",
                                             "--teacher", "search", "--search-tail", "100", "--loss", "gap-logistic"]),
 }
 
