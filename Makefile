@@ -32,13 +32,15 @@ $(VENV)/.packages-stamp: $(VENV)/.deps-stamp $(SETUP_FILES)
 	touch $@
 
 # The compiled (numba) training kernels and plant stepper, compiled once here into numba's cache
-# (about 30 s) by one short training update, instead of in a user's first run.
+# (about 30 s) by one short HJBPPO and one short PPO training update, instead of in a user's first run.
 KERNEL_FILES := $(wildcard packcool_trainer/packcool_trainer/*.py) packcool_sim/packcool_sim/plant.py
 $(VENV)/.kernels-stamp: $(VENV)/.packages-stamp $(KERNEL_FILES)
 	rm -rf build/kernel-warm-up
-	$(VPY) -m packcool_trainer.train --algorithm hjbppo --steps 1024 --no-validation --no-tensorboard \
-		--no-critic-process --no-progress --out build/kernel-warm-up > build/kernel-warm-up.log 2>&1 \
-		|| (tail -n 20 build/kernel-warm-up.log; exit 1)
+	for algorithm in hjbppo ppo; do \
+		$(VPY) -m packcool_trainer.train --algorithm $$algorithm --steps 1024 --no-validation --no-tensorboard \
+			--no-critic-process --no-progress --out build/kernel-warm-up/$$algorithm > build/kernel-warm-up.log 2>&1 \
+			|| { tail -n 20 build/kernel-warm-up.log; exit 1; }; \
+	done
 	rm -rf build/kernel-warm-up
 	touch $@
 
