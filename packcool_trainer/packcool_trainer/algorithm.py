@@ -81,7 +81,7 @@ def act_kernel(actor_flat: np.ndarray, actor_sizes: np.ndarray, critic_flat: np.
     for c in range(rows):
         for j in range(observation.shape[1]):
             inputs[c, j] = (observation[c, j] - centre[j]) / scale[j]
-    wants_switch = greedy_probability > 0.0
+    wants_switch = greedy_probability > 0.0 or actor_flat.shape[0] == 0     # (no actor: every action greedy)
     # the constants in the networks' dtype (read back from an array of it), as the torch passes' arithmetic
     constants = np.array((coolant_speed, inlet_temperature, dx, std, -np.log(std) - 0.5 * np.log(2.0 * np.pi)
                           )).astype(centre.dtype)
@@ -106,7 +106,7 @@ def act_kernel(actor_flat: np.ndarray, actor_sizes: np.ndarray, critic_flat: np.
     weights, biases = layer_views(actor_flat, actor_sizes)
     mean = forward(weights, biases, inputs[:rows], 1)[0]
     for c in range(rows):
-        greedy[c] = wants_switch and uniform[c] < greedy_probability    # (no uniform draws without greedy actions)
+        greedy[c] = wants_switch and c < uniform.shape[0] and uniform[c] < greedy_probability   # (none drawn: none)
         if greedy[c]:
             actions[c] = 1.0 if critic_out[rows + c] < 0.0 else -1.0
         else:

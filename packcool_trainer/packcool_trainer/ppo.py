@@ -39,7 +39,7 @@ def surrogate_loss(mean, actions, log_probs, advantages, greedy, std, clip, mean
     r = N(a; mu, s) / exp(log_prob_old): the gradient flows through the unclipped term where it is
     the smaller one (or both are equal, inside the clip range), and is zero where the clipped term
     is selected; d r / d mu = r (a - mu) / s^2. ``advantages`` arrive normalised per minibatch
-    (``rollout.minibatches``, as SB3's normalize_advantage). Options, 0 for off:
+    (``normalised_advantages``, as SB3's normalize_advantage). Options, 0 for off:
     mean_bound_penalty x mean(relu(|mu| - 1 - s)^2) pulls back a mean past which every sample of
     N(mu, s) clips to the same sigma; imitation_weight x mean(greedy (mu - a)^2) regresses the mean
     on the HJB-greedy actions taken (HJBPPO's greedy_imitation_weight).

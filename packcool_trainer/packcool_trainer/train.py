@@ -432,8 +432,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {str(error).splitlines()[0]}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print(f"interrupted: {Path(args.out) / 'checkpoint.pt'} holds the last checkpoint (--resume continues "
-              f"from it)", file=sys.stderr)
+        checkpoint = Path(args.out) / "checkpoint.pt"
+        print(f"interrupted: {checkpoint} holds the last checkpoint (--resume continues from it)" if checkpoint.is_file()
+              else "interrupted before the first checkpoint: nothing to resume", file=sys.stderr)
         return 130
     recent = np.mean(trainer.recent_rewards) if trainer.recent_rewards else float("nan")
     best = trainer.best_validation
