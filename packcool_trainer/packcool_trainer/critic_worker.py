@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import os
 import signal
+import sys
 import threading
 import time
 import traceback
@@ -57,13 +58,15 @@ class CriticWorker:
             args=(child, algorithm_class, params, config, actor, critic, shared_state))
         # SIGINT (a terminal's Ctrl-C reaches the whole process group) is the parent's to handle: ignored while the
         # child is spawned, so that it starts with SIGINT ignored (an ignored signal survives exec, and Python keeps
-        # it so) and one during its imports of 1-3 s is no traceback (signal.signal needs the main thread)
-        main_thread = threading.current_thread() is threading.main_thread()
-        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main_thread else None
+        # it so) and one during its imports of 1-3 s is no traceback. Not in a ROS node: rclpy's own SIGINT handler
+        # is not Python's and could not be put back (nor from another thread: signal.signal needs the main one).
+        ros = sys.modules.get("rclpy")
+        shield = threading.current_thread() is threading.main_thread() and not (ros is not None and ros.ok())
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if shield else None
         try:
             self._process.start()
         finally:
-            if main_thread:
+            if shield:
                 signal.signal(signal.SIGINT, previous)
         child.close()
         self._shared: RolloutSamples | None = None
