@@ -468,3 +468,30 @@ def test_every_node_command_prints_help_and_starts_nothing(node_help, command, p
         assert "Parameters" in result.stdout and f"  {parameter} = " in result.stdout
         assert ("plant.nx = 101" in result.stdout) == (command != "packcool-recorder")
         assert list(folder.iterdir()) == []                  # no bag, no runs folder, nothing written
+
+
+@pytest.mark.ros
+def test_a_node_drops_errors_of_rclpy_finalisers_after_a_stop_signal_only(monkeypatch, capsys):
+    """A stop signal's KeyboardInterrupt can land inside rclpy's construction of an object (an executor Task left
+    without ``_exception``: its ``__del__`` then fails, "Exception ignored in ... Traceback" in a controller's log on
+    a clean stop). The nodes' unraisable hook drops an rclpy finaliser's error after a stop signal; before one,
+    and for anything not rclpy's, Python's own hook reports it."""
+    from packcool_ros import ros_common
+
+    class HalfBuilt:                     # stands for rclpy.task.Task
+        def __del__(self):
+            raise AttributeError("'Task' object has no attribute '_exception'")
+
+    class Foreign:
+        def __del__(self):
+            raise AttributeError("not rclpy's")
+
+    HalfBuilt.__del__.__module__ = "rclpy.task"
+    monkeypatch.setattr(sys, "unraisablehook", ros_common.quiet_stop_unraisable)
+    for stopped in (False, True):
+        monkeypatch.setattr(ros_common, "stopped_by_signal", lambda: stopped)
+        HalfBuilt()
+        rclpy_error = capsys.readouterr().err
+        Foreign()
+        foreign_error = capsys.readouterr().err
+        assert ("_exception" in rclpy_error) is not stopped and "Traceback" in foreign_error

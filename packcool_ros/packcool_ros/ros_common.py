@@ -309,6 +309,7 @@ def prepare_node(module: ModuleType, argv: list[str]) -> int | None:
         return 2
     for signum in (signal.SIGINT, signal.SIGTERM):   # before rclpy.init: rclpy's handlers chain to these
         signal.signal(signum, _stop_requested)
+    sys.unraisablehook = quiet_stop_unraisable
     try:
         rclpy.init(args=argv)
     except Exception as error:       # RCLError: a malformed --params-file or remapping
@@ -333,6 +334,17 @@ def _stop_requested(signum: int, _frame) -> None:
     _STOP_SIGNALS.append(signum)
     if signum == signal.SIGINT and not _CLOSING:
         raise KeyboardInterrupt
+
+
+def quiet_stop_unraisable(unraisable) -> None:
+    """sys.unraisablehook of a node: after a stop signal, an error in an rclpy object's finaliser is the stop's (the
+    interrupt landed inside rclpy's construction of the object, e.g. an executor Task without its ``_exception``,
+    whose ``__del__`` then fails: seen once in a test's controller log, exit 0); it is dropped. Anything else, or
+    before a stop, goes to Python's own hook."""
+    owner = getattr(unraisable.object, "__module__", "") or ""
+    if stopped_by_signal() and owner.split(".")[0] == "rclpy":
+        return
+    sys.__unraisablehook__(unraisable)
 
 
 def begin_closing() -> None:
