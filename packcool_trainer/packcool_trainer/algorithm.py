@@ -1,5 +1,6 @@
 """What PPO, HJB value iteration and HJBPPO share: networks on flat parameters, Adam, the
-learning-rate schedule, optimiser state, and the epoch / minibatch loop (as SB3's base classes).
+learning-rate schedule, optimiser state, the compiled collection step and the update's epoch orders (as
+SB3's base classes).
 
 An algorithm writes ``act`` (collection: one compiled call per step, ``act_kernel``), ``critic_epochs`` and
 ``actor_epochs`` (all of an update's minibatch steps of one network in one compiled call: packcool_trainer.ppo,

@@ -142,15 +142,15 @@ def value_epochs(flat, grad, exp_avg, exp_avg_sq, step, sizes, observations, ret
     returns (the gradient of the forward pass by ``backward``), then ``adam_step``; the mean value loss."""
     loss_sum, steps = 0.0, 0
     count = orders.shape[1]
+    weights, biases = layer_views(flat, sizes)             # views: Adam steps ``flat`` in place under them
+    grad_weights, grad_biases = layer_views(grad, sizes)
     for epoch in range(orders.shape[0]):
         for start in range(0, count, batch_size):
             rows = orders[epoch, start:min(start + batch_size, count)]
-            weights, biases = layer_views(flat, sizes)
             value, layer_inputs, pre_activations, slopes = forward(weights, biases, observations[rows], 1)
             error = value - returns[rows]
             loss_sum += 0.5 * np.mean(error * error)
             steps += 1
-            grad_weights, grad_biases = layer_views(grad, sizes)
             backward(weights, layer_inputs, pre_activations, slopes, error / error.shape[0], 1, grad_weights,
                      grad_biases)
             if train:
