@@ -5,7 +5,10 @@
 1. lockstep: sim + PI controller + recorder as separate processes; steps/s over the run (from
    the episode summaries) and the state-to-command latency the sim measures (state published ->
    its command received), p50 / p99 from the sim's /diagnostics.
-2. realtime at 100 Hz and 1 kHz (rate x real-time factor): steps done against steps expected over
+2. training over ROS: the trainer node (PPO, lockstep, resets every episode) with 1 and with 4 sims,
+   each sim with its recorder, as run_system.py --train runs it; steps/s of each update after the
+   first (progress.csv: collection and update together), median.
+3. realtime at 100 Hz and 1 kHz (rate x real-time factor): steps done against steps expected over
    the interval between two diagnostics messages; how many steps the sim did late (a late timer
    tick catches up) and dropped (more than 10 steps behind).
 This process listens only to low-rate topics, so it adds no load at the step rate.
@@ -27,8 +30,14 @@ REPO = Path(__file__).resolve().parent.parent
 CONFIG = REPO / "config"
 
 
+PROFILE: list[Path] = []     # --profile DIR: each node runs under cProfile, its statistics in DIR/<module>.prof
+
+
 def node(module: str, namespace: str, node_file: str | None, **parameters: object) -> list[str]:
-    return node_command(module, namespace, CONFIG, node_file, parameters)
+    command = node_command(module, namespace, CONFIG, node_file, parameters)
+    if PROFILE:
+        command[1:1] = ["-m", "cProfile", "-o", str(PROFILE[0] / f"{namespace.strip('/')}-{module}.prof")]
+    return command
 
 
 def spin_for(executor, seconds: float, until=lambda: False) -> None:
@@ -89,6 +98,35 @@ def lockstep(executor, ros_node, logs: Path, steps: int) -> dict[str, float]:
             "latency_p99_ms": float(values["command_latency_p99_ms"])}
 
 
+def training(logs: Path, sims: int, steps: int) -> dict[str, float]:
+    import csv
+
+    base = f"/bench_train{sims}"
+    namespaces = [f"{base}/sim{index}" for index in range(sims)]
+    out = logs / f"training{sims}"
+    group = NodeProcesses(logs, cwd=REPO)
+    for index, namespace in enumerate(namespaces):
+        group.start(f"recorder_train{sims}_{index}", node("packcool_bag.recorder_node", namespace, None,
+                                                          bag_path=str(logs / f"bag_train{sims}_{index}")))
+    group.start(f"trainer{sims}", node("packcool_trainer.trainer_node", base, "trainer.yaml", algorithm="ppo",
+                                       steps=steps, out=str(out), sims=namespaces, validation=False,
+                                       tensorboard=False))
+    for index, namespace in enumerate(namespaces):
+        group.start(f"sim_train{sims}_{index}", node("packcool_sim.sim_node", namespace, "sim.yaml", episodes=0,
+                                                     start_next_episode=False, wait_for_nodes="recorder"))
+    trainer = group.running[f"trainer{sims}"]
+    try:
+        trainer.wait(timeout=900)
+    finally:
+        group.stop_all()
+    if trainer.returncode != 0:
+        raise SystemExit(f"trainer with {sims} sim(s) failed: {group.log(f'trainer{sims}')[-2000:]}")
+    with (out / "progress.csv").open() as file:
+        rates = [float(row["steps_per_second"]) for row in csv.DictReader(file)][1:]
+    return {"sims": sims, "updates": len(rates), "steps_per_s": float(np.median(rates)),
+            "min": min(rates), "max": max(rates)}
+
+
 def realtime(executor, ros_node, logs: Path, rate: float, seconds: float) -> dict[str, float]:
     namespace = f"/bench_rt{int(rate)}"
     watcher = SimWatcher(ros_node, namespace)
@@ -114,8 +152,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--lockstep-steps", type=int, default=5000)
     parser.add_argument("--realtime-seconds", type=float, default=10.0)
+    parser.add_argument("--training-steps", type=int, default=20480, help="per trainer run; 0: no training runs")
     parser.add_argument("--logs", type=Path, help="keep the node logs and the bag in this folder")
+    parser.add_argument("--profile", type=Path, help="run each node under cProfile; its statistics go to this folder "
+                        "(read them with python -m pstats)")
     args = parser.parse_args()
+    if args.profile:
+        args.profile.mkdir(parents=True, exist_ok=True)
+        PROFILE.append(args.profile.resolve())
     os.environ.setdefault("ROS_DOMAIN_ID", "43")
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     import rclpy
@@ -134,6 +178,11 @@ def main() -> None:
         print(f"lockstep, sim + PI controller + recorder: {result['steps']} steps in {result['seconds']:.2f} s = "
               f"{result['steps_per_s']:.0f} steps/s; state-to-command latency p50 {result['latency_p50_ms']:.2f} ms, "
               f"p99 {result['latency_p99_ms']:.2f} ms", flush=True)
+        for sims in (1, 4) if args.training_steps else ():
+            result = training(logs, sims, args.training_steps)
+            print(f"training over ROS (PPO), {sims} sim(s) + recorder(s): {result['steps_per_s']:.0f} steps/s median "
+                  f"over {result['updates']} updates after the first ({result['min']:.0f}-{result['max']:.0f})",
+                  flush=True)
         for rate in (100.0, 1000.0):
             result = realtime(executor, ros_node, logs, rate, args.realtime_seconds)
             print(f"realtime {rate:.0f} Hz: {result['done']} of {result['expected']:.0f} expected steps in "

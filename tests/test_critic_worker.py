@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import os
 import signal
+import time
 from typing import Any, NamedTuple
 
 import pytest
@@ -84,5 +85,35 @@ def test_a_critic_process_that_dies_is_a_clear_error_not_a_hang():
         process.join(10.0)
         with pytest.raises(RuntimeError, match="critic process ended"):
             trainer.iterate()
+    finally:
+        trainer.close()
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process, from /proc (Linux)."""
+    fields = open(f"/proc/{pid}/stat").read().rpartition(")")[2].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/stat"), reason="reads CPU times from /proc")
+def test_the_critic_process_waits_out_a_long_collection_without_polling():
+    """Between updates the worker polls for up to SPIN_SECONDS; once a collection has outlasted that (training over
+    ROS: ~1 s) it blocks, leaving the core to the plants and the trainer."""
+    from packcool_trainer.critic_worker import SPIN_SECONDS
+
+    trainer = Trainer(TrainConfig(algorithm="ppo", horizon=256, n_envs=4), PlantParameters(episode_steps=40))
+    try:
+        trainer.iterate()
+        worker = trainer.algorithm._worker
+        assert worker.ready(timeout=120.0)
+        idle = []
+        for _ in range(3):
+            trainer.iterate()
+            before = cpu_seconds(worker._process.pid)
+            time.sleep(2 * SPIN_SECONDS + 0.2)          # a collection longer than the spin
+            idle.append(cpu_seconds(worker._process.pid) - before)
+        assert worker.updates >= 3
+        assert idle[0] > 0.2 * SPIN_SECONDS           # after a short wait (the warm-up's reply) it polls
+        assert max(idle[1:]) < 0.3 * SPIN_SECONDS      # after a long one it blocks
     finally:
         trainer.close()

@@ -145,3 +145,33 @@ def end(process: subprocess.Popen) -> None:
     except subprocess.TimeoutExpired:
         process.kill()
         process.wait()
+
+
+def test_answer_wait_takes_each_message_as_it_comes_and_gives_the_executor_its_turn(ros_node):
+    """The lockstep hot path (packcool_ros.ros_common.AnswerWait): a message already queued is taken at once, a wait
+    with nothing to take ends at its timeout, only subscriptions with a message are reported ready, and run()
+    hands over each message until its handler says stop, or after ANSWER_WAIT without one."""
+    from packcool_ros.ros_common import ANSWER_WAIT, COMMAND_QOS, AnswerWait
+
+    publishers = [ros_node.create_publisher(CoolingCommand, f"answer_wait_{i}", COMMAND_QOS) for i in range(2)]
+    subscriptions = [ros_node.create_subscription(CoolingCommand, f"answer_wait_{i}", lambda _: None, COMMAND_QOS)
+                     for i in range(2)]
+    deadline = time.monotonic() + 10.0
+    while any(p.get_subscription_count() < 1 for p in publishers) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    wait = AnswerWait(ros_node, *subscriptions)
+    start = time.monotonic()
+    assert wait.wait(0.05) == [] and 0.04 < time.monotonic() - start < 1.0
+    publishers[1].publish(CoolingCommand(step=7))
+    assert wait.wait(5.0) == [subscriptions[1]]
+    first = AnswerWait(ros_node, subscriptions[1])
+    assert first.next(5.0).step == 7 and first.next(0.01) is None
+    for step in range(5):
+        publishers[0].publish(CoolingCommand(step=step))
+    handled: list[int] = []
+    start = time.monotonic()
+    AnswerWait(ros_node, subscriptions[0]).run(lambda message: handled.append(message.step) or message.step < 2)
+    assert handled == [0, 1, 2]                        # stopped where its handler said so
+    AnswerWait(ros_node, subscriptions[0]).run(lambda message: handled.append(message.step) or True)
+    assert handled == [0, 1, 2, 3, 4]                  # the rest, then ANSWER_WAIT without a message ends it
+    assert time.monotonic() - start < 1.0 + ANSWER_WAIT

@@ -85,6 +85,17 @@ def test_run_system_episode_matches_in_process_evaluation(tmp_path):
     assert [e.cumulative_reward for e in episodes] == pytest.approx(expected.tolist(), rel=1e-9)
     for episode in episodes:      # the recorded fields reproduce the recorded rewards
         assert np.allclose(episode.recomputed_reward, episode.reward, rtol=1e-12)
+    # the recorder writes in batches, each message at the middleware's time of reception, in that order: in the
+    # file itself (not sorted by a reader) times never go back, and a state comes before its answer
+    from mcap.reader import make_reader
+    with next((run_dir / "bag").glob("*.mcap")).open("rb") as file:
+        records = [(channel.topic, message.log_time) for _, channel, message in
+                   make_reader(file).iter_messages(log_time_order=False)]
+    times = np.array([log_time for _, log_time in records])
+    assert np.all(np.diff(times) >= 0)
+    loop = [topic.startswith("/pack/cooling_command_") for topic, _ in records if topic == "/pack/state"
+            or topic.startswith("/pack/cooling_command_")]
+    assert loop[:3] == [False, True, False] and sum(loop) == len(commands)
 
 
 @pytest.mark.ros

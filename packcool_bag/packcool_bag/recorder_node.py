@@ -1,8 +1,10 @@
 """Recorder node (the packcool-recorder command): writes the packcool topics and /diagnostics of one
 namespace to a rosbag2 folder with MCAP storage.
 
-Subscriptions are raw: the CDR bytes received are written unchanged (no re-serialisation). The
-open chunk is flushed to disk every ``flush_interval`` seconds (and whenever it passes 1 MiB), so
+Subscriptions are raw: the CDR bytes received are written unchanged (no re-serialisation), in
+batches (woken by a message, it writes what is queued on every topic in the order of reception,
+each at the middleware's time of reception, then lets the next batch gather for
+``batch_interval``). The open chunk is flushed to disk every ``flush_interval`` seconds (and whenever it passes 1 MiB), so
 a SIGKILL loses at most about that much; SIGINT / SIGTERM write what had arrived but was not yet
 taken, then finalise the bag (MCAP summary and metadata.yaml with the offered QoS profiles).
 ``packcool-bag recover`` salvages a killed bag.
@@ -45,8 +47,8 @@ from packcool_ros.ros_common import (
     TRAINING_STATS_QOS,
     NodeConfigError,
     declare,
-    drain,
     run_node,
+    take,
 )
 from packcool_sim.authenticity import RunKey, command_topic
 
@@ -100,10 +102,11 @@ class RecorderNode(Node):
             self.writer.open()
         except OSError as error:
             raise NodeConfigError(f"bag_path {self.bag_path}: cannot create it: {error.strerror or error}") from None
+        self.batch_interval = declare(self, "batch_interval", 0.005, "seconds the recorder lets messages gather "
+                                      "after it woke for one, to write them together (0: wake for each)", (0.0, 1.0))
         typestore = packcool_typestore()
         self.counts: dict[str, int] = {}
-        self.drains: dict[str, object] = {}       # topic -> its subscription, whose backlog each callback writes
-        self.writers: dict[str, Callable[[bytes], None]] = {}    # topic -> what writes one of its messages
+        self.subscriptions_by_topic: dict[str, tuple[object, object]] = {}   # topic -> (subscription, connection)
         self.pending = False
         for name in names:
             message_class, type_name, qos = TOPICS[name]
@@ -114,39 +117,46 @@ class RecorderNode(Node):
             connection = self.writer.add_connection(topic, type_name, typestore=typestore,
                                                     offered_qos_profiles=[bag_qos(qos)])
             self.counts[topic] = 0
-            write = self._writer_for(connection, topic)
-            subscription = self.create_subscription(message_class, name, write, recording_qos, raw=True)
-            self.drains[topic] = subscription
+            subscription = self.create_subscription(message_class, name, self._receiver(topic), recording_qos, raw=True)
+            self.subscriptions_by_topic[topic] = (subscription, connection)
         self.create_timer(self.flush_interval, self.flush)
         self.closed = False
         self.write_failed = False
         self.get_logger().info(f"recording {len(names)} topics to {self.bag_path}")
 
-    def _writer_for(self, connection, topic: str):
-        def write_one(data: bytes) -> None:
+    def _receiver(self, topic: str) -> Callable[[bytes, dict], None]:
+        def receive(data: bytes, info: dict) -> None:
+            """One message woke the recorder: write it with everything queued on every topic, then let the next
+            batch gather for batch_interval. At the step rate (two topics, 2,000 messages/s and more) a wake-up
+            per message kept a core busy with the executor's waits, on a machine whose other core runs the loop."""
+            self.write_queued([(info, topic, data)])
+            if self.batch_interval:
+                time.sleep(self.batch_interval)
+        return receive
+
+    def write_queued(self, taken: list[tuple[dict, str, bytes]], limit: int = 1000) -> None:
+        """Write ``taken`` and what is queued on every topic (up to ``limit`` messages each) in the order they were
+        received, each at its time of reception (the middleware's, as rosbag2 logs it; now where it has none)."""
+        for topic, (subscription, _) in self.subscriptions_by_topic.items():
+            for _ in range(limit):
+                try:
+                    message = take(subscription)
+                except Exception:    # the subscription or the context is already gone (at close): nothing to take
+                    break
+                if message is None:
+                    break
+                taken.append((message[1], topic, message[0]))
+        taken.sort(key=lambda item: item[0].get("received_timestamp") or 0)
+        for info, topic, data in taken:
             if self.write_failed:
                 return
             try:
-                self.writer.write(connection, time.time_ns(), data)
+                self.writer.write(self.subscriptions_by_topic[topic][1], info.get("received_timestamp") or time.time_ns(),
+                                  data)
             except OSError as error:
                 self._write_failed(error)
             self.counts[topic] += 1
-
-        def write(data: bytes) -> None:
-            write_one(data)
-            drain(self.drains[topic], write_one)
-            self.pending = True
-        self.writers[topic] = write_one
-        return write
-
-    def drain_all(self) -> None:
-        """Write what has arrived but not been taken yet, on every topic: a stop must not lose a message
-        that reached the recorder before it (a command whose state was already written, say)."""
-        for topic, subscription in self.drains.items():
-            try:
-                drain(subscription, self.writers[topic], limit=100_000)
-            except Exception:          # the subscription or the context is already gone: nothing left to take
-                continue
+        self.pending = self.pending or bool(taken)
 
     def flush(self) -> None:
         """Close the open chunk and push it to the OS, bounding what a SIGKILL can lose."""
@@ -172,7 +182,7 @@ class RecorderNode(Node):
         """Finalise: MCAP summary, metadata.yaml. Called on SIGINT/SIGTERM by run_node."""
         if not self.closed:
             if not self.write_failed:
-                self.drain_all()
+                self.write_queued([], limit=100_000)   # what reached the recorder before the stop is not lost
             self.closed = True
             try:
                 self.writer.close()

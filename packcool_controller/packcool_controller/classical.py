@@ -88,14 +88,14 @@ class PIPolicy:
         self.integral = np.zeros(batch_size)
 
     def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
-        m = np.mean(u, axis=-1)
+        m = u.sum(axis=-1) / u.shape[-1]        # np.mean's arithmetic, without its overhead (a ROS node's B = 1)
         if self.integral.shape != m.shape:
             self.reset(m.shape[0])
         tentative = self.integral + m * self.dt
         raw = 0.5 + self.kp * m + self.ki * tentative
         saturated = ((raw > 1.0) & (m > 0.0)) | ((raw < 0.0) & (m < 0.0))
         self.integral = np.where(saturated, self.integral, tentative)
-        return np.clip(0.5 + self.kp * m + self.ki * self.integral, 0.0, 1.0)
+        return np.minimum(np.maximum(0.5 + self.kp * m + self.ki * self.integral, 0.0), 1.0)
 
 
 class ProbePolicy:

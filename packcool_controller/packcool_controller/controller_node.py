@@ -20,6 +20,7 @@ makes mpc re-plan in a background thread and answer every state at once from its
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 import time
@@ -45,6 +46,7 @@ from packcool_ros.ros_common import (
     DIAGNOSTICS_QOS,
     NODE_OPTIONS,
     STATE_QOS,
+    AnswerWait,
     NodeConfigError,
     declare,
     diagnostic_array,
@@ -146,9 +148,20 @@ class ControllerNode(Node):
 
     def _subscribe_states(self) -> Subscription:
         self.state_subscription = self.create_subscription(PackState, "state", self.on_states, STATE_QOS)
+        self.answer_wait = AnswerWait(self, self.state_subscription)
         return self.state_subscription
 
     def on_states(self, message: PackState) -> None:
+        """The states queued now (``answer_states``), then each next state as it comes for a while (the lockstep hot
+        path, AnswerWait: the plant's next state is the answer to the command just sent)."""
+        self.answer_states(message)
+        self.answer_wait.run(self._on_next_state)
+
+    def _on_next_state(self, message: PackState) -> bool:
+        self.answer_states(message)
+        return True
+
+    def answer_states(self, message: PackState) -> None:
         """This state and every one queued behind it: forged states from another process (500/s each from
         two intruders on a machine under load) cost an executor wait each otherwise, and the plant's
         states queued behind them until the answers came steps late (issue 26). Of the run's states taken
@@ -243,7 +256,8 @@ class ControllerNode(Node):
         w = np.frombuffer(message.w, dtype=np.float64) if len(message.w) else np.zeros(0)
         if w.size != u.size:
             return self._reject(f"u has {u.size} and w {w.size} nodes: need the same number")
-        if not (np.all(np.isfinite(u)) and np.all(np.isfinite(w))):
+        # a finite sum has no NaN or inf among its terms (the cheap test); an overflowing one is checked element-wise
+        if not (math.isfinite(u.sum() + w.sum()) or (np.all(np.isfinite(u)) and np.all(np.isfinite(w)))):
             return self._reject("state contains NaN or inf")
         plant = ReportedPlant(nx=u.size, x0=message.x0, dx=message.dx, dt=message.dt, name=message.plant,
                               parameter_names=tuple(message.parameter_names),

@@ -13,6 +13,8 @@ import inspect
 import os
 import signal
 import sys
+import time
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
@@ -176,6 +178,12 @@ def _same_value(value: object, given: object) -> bool:
     return value == given or isinstance(value, str)
 
 
+def take(subscription: Subscription) -> tuple[object, dict] | None:
+    """The next message queued on ``subscription`` and its info (``received_timestamp`` [ns] among it), or None."""
+    with subscription.handle:
+        return subscription.handle.take_message(subscription.msg_type, subscription.raw)
+
+
 def drain(subscription: Subscription, handle: Callable[[object], None], limit: int = 1000) -> None:
     """Handle what else is queued on ``subscription`` now, up to ``limit`` messages.
 
@@ -184,11 +192,63 @@ def drain(subscription: Subscription, handle: Callable[[object], None], limit: i
     Called from the subscription's own callback, this takes the backlog at the cost of the take.
     """
     for _ in range(limit):
-        with subscription.handle:
-            taken = subscription.handle.take_message(subscription.msg_type, subscription.raw)
+        taken = take(subscription)
         if taken is None:
             return
         handle(taken[0])
+
+
+# The lockstep hot path: how long a node waits for the answer to what it just published outside the executor
+# (AnswerWait), and how long it may stay there before the executor gets a turn (timers, services, other topics).
+ANSWER_WAIT = 0.005
+ANSWER_BUDGET = 0.02
+
+
+class AnswerWait:
+    """A wait on subscriptions outside the executor, for the lockstep hot path: a node that has just
+    published a state (or a command) waits here for its answer and handles it at once.
+
+    rclpy's executor builds a new wait set of every entity of the node (timers, services, QoS event
+    handlers) for each wait, in Python: 0.14 ms of a 0.39 ms state -> command -> state round trip
+    between two processes (4,050 round trips/s on a persistent wait set of the one subscription, 2,590
+    through the executor, this 2-core machine). This is rclpy's own ``wait_for_message`` pattern, its
+    wait set kept. ``run(handle)`` takes answers for at most ANSWER_BUDGET seconds, each within
+    ANSWER_WAIT of the last, so the executor's timers (watchdog, diagnostics) are late by at most that.
+    """
+
+    def __init__(self, node: Node, *subscriptions: Subscription) -> None:
+        from rclpy.impl.implementation_singleton import rclpy_implementation
+
+        self.subscriptions = subscriptions
+        with node.context.handle:
+            self.wait_set = rclpy_implementation.WaitSet(len(subscriptions), 0, 0, 0, 0, 0, node.context.handle)
+
+    def wait(self, timeout: float) -> list[Subscription]:
+        """Until a message is queued on one of the subscriptions (at once if one is), or ``timeout`` seconds; those
+        with a message."""
+        with ExitStack() as handles:
+            self.wait_set.clear_entities()
+            for subscription in self.subscriptions:
+                handles.enter_context(subscription.handle)
+                self.wait_set.add_subscription(subscription.handle)
+            self.wait_set.wait(int(timeout * 1e9))
+            ready = self.wait_set.get_ready_entities("subscription")
+            return [subscription for subscription in self.subscriptions if subscription.handle.pointer in ready]
+
+    def next(self, timeout: float) -> object | None:
+        """The next message of the first subscription within ``timeout`` seconds, or None."""
+        self.wait(timeout)
+        taken = take(self.subscriptions[0])
+        return None if taken is None else taken[0]
+
+    def run(self, handle: Callable[[object], bool]) -> None:
+        """Pass each message of the first subscription to ``handle`` until it returns False, none comes within
+        ANSWER_WAIT, or ANSWER_BUDGET has passed."""
+        deadline = time.monotonic() + ANSWER_BUDGET
+        while (remaining := deadline - time.monotonic()) > 0:
+            message = self.next(min(ANSWER_WAIT, remaining))
+            if message is None or not handle(message):
+                return
 
 
 def node_names(text: str, namespace: str) -> list[str]:

@@ -707,10 +707,12 @@ class Stepper:
         single = u.ndim == 1
         if single:
             u, w = u[None], w[None]
-        sigma = np.ascontiguousarray(np.broadcast_to(np.asarray(sigma, dtype=np.float64), (u.shape[0],)))
+        sigma = np.asarray(sigma, dtype=np.float64)
+        if sigma.shape != (u.shape[0],) or not sigma.flags.c_contiguous:
+            sigma = np.ascontiguousarray(np.broadcast_to(sigma, (u.shape[0],)))
         if u.shape[-1] != self.params.nx or w.shape != u.shape:
             raise ValueError(f"expected u and w of shape (B, {self.params.nx}), got {u.shape} and {w.shape}")
-        if not np.all((sigma >= 0.0) & (sigma <= 1.0)):
+        if sigma.size and not (0.0 <= sigma.min() and sigma.max() <= 1.0):     # false for NaN too
             raise ValueError(f"sigma must lie in [0, 1], got {sigma[~((sigma >= 0) & (sigma <= 1))][:4]}")
         u_out, w_out = np.empty_like(u), np.empty_like(w)
         batch = u.shape[0]

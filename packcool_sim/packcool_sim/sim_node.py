@@ -36,6 +36,7 @@ from packcool_ros.ros_common import (
     EPISODE_QOS,
     NODE_OPTIONS,
     STATE_QOS,
+    AnswerWait,
     NodeConfigError,
     declare,
     diagnostic_array,
@@ -119,6 +120,7 @@ class SimNode(Node):
         self.command_subscription = self.create_subscription(CoolingCommand, command_topic(self.run_key),
                                                              self.on_commands,
                                                              COMMAND_SUBSCRIPTION_QOS, raw=True)
+        self.answer_wait = AnswerWait(self, self.command_subscription) if self.mode == "lockstep" else None
         self.create_service(ResetEpisode, "reset", self.on_reset)
         self.episode = -1
         self.total_steps = 0
@@ -288,9 +290,16 @@ class SimNode(Node):
                                    f"{self.rejected_total} rejected so far")
 
     def on_commands(self, data: bytes) -> None:
-        """This command and every one queued behind it (a flood must not delay the controller's)."""
+        """This command and every one queued behind it (a flood must not delay the controller's); in lockstep, then
+        the answers to the states this publishes, each as it comes (the hot path, AnswerWait), for a while."""
         self.on_command(data)
         drain(self.command_subscription, self.on_command)
+        if self.answer_wait is not None:
+            self.answer_wait.run(self._on_answer)
+
+    def _on_answer(self, data: bytes) -> bool:
+        self.on_command(data)         # a flood's commands come here one by one, as drain would take them
+        return not self.finished
 
     def on_command(self, data: bytes) -> None:
         """Apply a valid command for the current state; refuse (and count) anything else.

@@ -177,11 +177,17 @@ def _serve(connection, algorithm_class: type, params: PlantParameters, config: T
     algorithm.critic_net.attach(shared_state[0])
     algorithm.optimizers["critic"].attach(*shared_state)
     samples = orders = None
+    spin_seconds = SPIN_SECONDS
     while True:
         try:
-            message = receive(connection)
+            waited = time.perf_counter()
+            message = receive(connection, spin_seconds)
+            waited = time.perf_counter() - waited
         except (EOFError, OSError):           # the parent is gone
             return
+        # a collection longer than the spin (over ROS: ~1 s) is waited out blocking: polling through it took a core
+        # from the plants and the trainer, and the halted CPU's slower start matters little against such a wait
+        spin_seconds = SPIN_SECONDS if waited < SPIN_SECONDS else 0.0
         if message is None:
             return
         if message[0] == "warm":              # one update on a scratch critic: the kernels load, nothing shared moves

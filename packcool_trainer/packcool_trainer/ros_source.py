@@ -14,6 +14,7 @@ duplicated or skipped.
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from pathlib import Path
@@ -27,7 +28,7 @@ from packcool_msgs.srv import ResetEpisode
 from rclpy.node import Node
 
 from packcool_controller.policies import ReportedPlant, resampling_matrix
-from packcool_ros.ros_common import COMMAND_QOS, STATE_QOS
+from packcool_ros.ros_common import COMMAND_QOS, STATE_QOS, AnswerWait, drain
 from packcool_sim.authenticity import RunKey, command_topic
 from packcool_sim.plant import PlantConfigError, PlantParameters, sample_coefficients
 
@@ -66,12 +67,16 @@ class RosRolloutSource:
         self.log: list[tuple[int, int, int]] = []        # (sim index, episode, step) of every state taken
         self.publishers = []
         self.sent: list[CoolingCommand | None] = [None] * len(namespaces)   # the last command to each sim
+        self.commands = [CoolingCommand(controller_id=self.controller_id, policy=policy_name) for _ in namespaces]
         self.clients = []
+        self.state_subscriptions = []
         for index, namespace in enumerate(namespaces):
-            node.create_subscription(PackState, f"{namespace}/state", self._receiver(index), STATE_QOS)
+            self.state_subscriptions.append(node.create_subscription(PackState, f"{namespace}/state",
+                                                                     self._receiver(index), STATE_QOS))
             self.publishers.append(node.create_publisher(CoolingCommand, f"{namespace}/{command_topic(self.run_key)}",
                                                          COMMAND_QOS))
             self.clients.append(node.create_client(ResetEpisode, f"{namespace}/reset"))
+        self.state_wait = AnswerWait(node, *self.state_subscriptions)
 
     def _receiver(self, index: int):
         def receive(message: PackState) -> None:
@@ -89,17 +94,24 @@ class RosRolloutSource:
         """How long a wait for the simulators may last now: the start-up timeout until the first episode began."""
         return self.timeout if self.started else self.startup_timeout
 
-    def _spin_until(self, condition, what: str) -> None:
+    def _spin_until(self, condition, what: str, states_only: bool = False) -> None:
+        """Spin until ``condition()``; ``states_only``: wait on the state subscriptions alone, outside the executor
+        (the lockstep hot path, AnswerWait: the executor's wait cost more than a plant's step)."""
         limit = self.wait_limit
         deadline = time.monotonic() + limit
         while not condition():
             if time.monotonic() > deadline:
                 raise RolloutError(f"no answer from the simulator(s) within {limit:g} s while waiting for {what}")
-            rclpy.spin_once(self.node, timeout_sec=0.01)
+            if states_only:
+                for subscription in self.state_wait.wait(0.01):
+                    drain(subscription, subscription.callback)
+            else:
+                rclpy.spin_once(self.node, timeout_sec=0.01)
 
     def _take(self, index: int, episode: int, step: int) -> PackState:
         key = (episode, step)
-        self._spin_until(lambda: key in self.inbox[index], f"{self.namespaces[index]} episode {episode} step {step}")
+        self._spin_until(lambda: key in self.inbox[index], f"{self.namespaces[index]} episode {episode} step {step}",
+                         states_only=True)
         message = self.inbox[index].pop(key)
         for stale in [k for k in self.inbox[index] if k <= key]:
             del self.inbox[index][stale]          # retransmissions of states already taken
@@ -127,7 +139,9 @@ class RosRolloutSource:
                                f"and w {w.size} nodes, x0 {message.x0:g}, dx {message.dx:g}, dt {message.dt:g}; its "
                                f"first state had {plant.nx} nodes, x0 {plant.x0:g}, dx {plant.dx:g}, dt "
                                f"{plant.dt:g}: a plant's grid and dt must not change during training")
-        if not (np.all(np.isfinite(u)) and np.all(np.isfinite(w)) and np.isfinite(message.reward)):
+        # a finite sum has no NaN or inf among its terms (the cheap test); an overflowing one is checked element-wise
+        finite = math.isfinite(u.sum() + w.sum()) or (np.all(np.isfinite(u)) and np.all(np.isfinite(w)))
+        if not (finite and math.isfinite(message.reward)):
             raise RolloutError(f"{self.namespaces[index]} episode {message.episode} step {message.step}: the state "
                                f"holds NaN or inf (u, w or reward); training needs a plant that stays finite")
         if self.resample is not None:
@@ -217,10 +231,8 @@ class RosRolloutSource:
 
     def step_sigma(self, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         for index, publisher in enumerate(self.publishers):
-            state = self.current[index]
-            command = CoolingCommand(controller_id=self.controller_id)
-            command.episode, command.step = state.episode, state.step
-            command.sigma, command.policy = float(sigma[index]), self.policy_name
+            state, command = self.current[index], self.commands[index]    # one command object per sim, reused
+            command.episode, command.step, command.sigma = state.episode, state.step, float(sigma[index])
             if self.run_key is not None:
                 command.authenticator = self.run_key.command_tag(command.episode, command.step, command.sigma,
                                                                  command.policy, command.controller_id)
