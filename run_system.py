@@ -356,7 +356,7 @@ class SystemLauncher:
             rclpy.try_shutdown()
             return 2
         code = 0
-        start = time.monotonic()
+        start, launched = time.monotonic(), time.time()
         try:
             self.launch(node, rclpy)
             wanted = self.args.episodes if not self.args.train else None
@@ -371,6 +371,13 @@ class SystemLauncher:
                 dead = self.nodes.failed()
                 if dead is not None:
                     if self.args.train and dead == "trainer" and self.nodes.running[dead].returncode == 0:
+                        if self.trained_since(launched):
+                            break
+                        # a trainer stopped by a signal also exits 0: its run is not done
+                        print(f"error: the trainer stopped before its last step (no final.pt written by this run); "
+                              f"continue it with --train {self.args.train} --resume --train-out {self.training_dir}",
+                              file=sys.stderr)
+                        code = 1
                         break
                     code = self.report_failure(dead)
                     break
@@ -383,6 +390,11 @@ class SystemLauncher:
             node.destroy_node()
             rclpy.try_shutdown()
         return code
+
+    def trained_since(self, wall_time: float) -> bool:
+        """Whether the trainer wrote its final.pt after ``wall_time`` (this run finished its training)."""
+        final = self.training_dir / "final.pt"
+        return final.exists() and final.stat().st_mtime >= wall_time - 1.0
 
     def namespace_in_use(self, node, rclpy) -> list[str]:
         """The packcool nodes of another run in this namespace, after DISCOVERY_SECONDS of listening."""

@@ -5,8 +5,11 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
 
 import pytest
 from ros_util import REPO
@@ -60,3 +63,30 @@ def test_run_system_trains_resumes_and_its_checkpoint_runs(tmp_path):
     (episode,) = json.loads((run_folder / "summary.json").read_text())["episodes"]
     assert episode["truncated"] and episode["steps"] == 1000 and episode["fail_safe_steps"] == 0
     assert episode["policy"] == "ppo"
+
+
+def test_a_trainer_stopped_by_a_signal_is_not_a_finished_run(tmp_path):
+    """A node stopped by SIGTERM exits 0, as a trainer that finished does: the launcher tells them apart by the
+    final.pt this run wrote, and says how to continue."""
+    training = tmp_path / "training"
+    launcher = subprocess.Popen([sys.executable, "run_system.py", "--train", "ppo", "--train-steps", "1000000",
+                                 "--no-record", "--out", str(tmp_path / "runs"), "--train-out", str(training),
+                                 "--timeout", "300"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while not (training / "progress.csv").exists() and time.monotonic() < deadline and launcher.poll() is None:
+            time.sleep(0.2)
+        assert (training / "progress.csv").exists(), "the trainer did not start training"
+        trainer = subprocess.run(["pgrep", "-f", f"packcool_trainer.trainer_node.*{training}"], capture_output=True,
+                                 text=True).stdout.split()
+        assert len(trainer) == 1
+        os.kill(int(trainer[0]), signal.SIGTERM)
+        stdout, stderr = launcher.communicate(timeout=120)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait()
+    assert launcher.returncode == 1, stdout + stderr
+    assert "error: the trainer stopped before its last step" in stderr and "--resume" in stderr
+    assert "trained checkpoint" not in stdout and not (training / "final.pt").exists()

@@ -2,11 +2,12 @@
 namespace to a rosbag2 folder with MCAP storage.
 
 Subscriptions are raw: the CDR bytes received are written unchanged (no re-serialisation), in
-batches (woken by a message, it writes what is queued on every topic in the order of reception,
-each at the middleware's time of reception, then lets the next batch gather for
-``batch_interval``). The open chunk is flushed to disk every ``flush_interval`` seconds (and whenever it passes 1 MiB), so
-a SIGKILL loses at most about that much; SIGINT / SIGTERM write what had arrived but was not yet
-taken, then finalise the bag (MCAP summary and metadata.yaml with the offered QoS profiles).
+batches: woken by a message, it takes what is queued on every topic and writes, in the order of
+reception and each at the middleware's time of reception, what arrived more than 50 ms ago, then
+lets the next batch gather for ``batch_interval``. The open chunk is flushed to disk every
+``flush_interval`` seconds (and whenever it passes 1 MiB), so a SIGKILL loses at most about that
+much and 50 ms; SIGINT / SIGTERM write what had arrived, then finalise the bag (MCAP summary and
+metadata.yaml with the offered QoS profiles).
 ``packcool-bag recover`` salvages a killed bag.
 A bag_path that cannot be created is refused at start (one `error:` line, exit 2); a write that
 fails later (a full disk) prints one `error:` line and ends the node with exit 1, keeping what
@@ -20,6 +21,7 @@ Start it before the plant, or give the plant a way to wait for it (docs/plant-in
 
 from __future__ import annotations
 
+import bisect
 import sys
 import time
 from datetime import datetime
@@ -67,6 +69,14 @@ TOPICS = {
 # /clock repeats the state stamps (sim time) once per step; recording it would cost the recorder a
 # third more work at the step rate for no information. Add it with -p topics:=[..., /clock].
 DEFAULT_TOPICS = [name for name in TOPICS if name != "/clock"]
+# A message received within this window before a batch is taken waits for the next batch, so that one which
+# reached its queue late (its listener thread preempted on a loaded machine) is still written in time order.
+REORDER_WINDOW_NS = 50_000_000
+
+
+def _received(info: dict) -> int:
+    """A message's time of reception [ns since the epoch]: the middleware's, else now."""
+    return info.get("received_timestamp") or time.time_ns()
 
 
 def bag_qos(profile: QoSProfile) -> Qos:
@@ -107,6 +117,7 @@ class RecorderNode(Node):
         typestore = packcool_typestore()
         self.counts: dict[str, int] = {}
         self.subscriptions_by_topic: dict[str, tuple[object, object]] = {}   # topic -> (subscription, connection)
+        self.held: list[tuple[int, str, bytes]] = []       # taken, not written yet: (received [ns], topic, data)
         self.pending = False
         for name in names:
             message_class, type_name, qos = TOPICS[name]
@@ -126,17 +137,22 @@ class RecorderNode(Node):
 
     def _receiver(self, topic: str) -> Callable[[bytes, dict], None]:
         def receive(data: bytes, info: dict) -> None:
-            """One message woke the recorder: write it with everything queued on every topic, then let the next
-            batch gather for batch_interval. At the step rate (two topics, 2,000 messages/s and more) a wake-up
-            per message kept a core busy with the executor's waits, on a machine whose other core runs the loop."""
-            self.write_queued([(info, topic, data)])
+            """One message woke the recorder: write what has arrived on every topic, then let the next batch
+            gather for batch_interval. At the step rate (two topics, 2,000 messages/s and more) a wake-up per
+            message kept a core busy with the executor's waits, on a machine whose other core runs the loop."""
+            self.held.append((_received(info), topic, data))
+            self.write_queued()
             if self.batch_interval:
                 time.sleep(self.batch_interval)
         return receive
 
-    def write_queued(self, taken: list[tuple[dict, str, bytes]], limit: int = 1000) -> None:
-        """Write ``taken`` and what is queued on every topic (up to ``limit`` messages each) in the order they were
-        received, each at its time of reception (the middleware's, as rosbag2 logs it; now where it has none)."""
+    def write_queued(self, final: bool = False, limit: int = 1000) -> None:
+        """Take what is queued on every topic (up to ``limit`` messages each) and write, in the order of reception
+        and each at its time of reception (the middleware's, as rosbag2 logs it), what arrived more than
+        REORDER_WINDOW ago; the rest waits for the next batch (``final``: everything). The topics are taken one
+        after another, so a message can reach its queue after that queue was taken while a later one on another
+        topic is taken: held back, it is still written before that one, and times in the file never go back."""
+        cutoff = time.time_ns() - REORDER_WINDOW_NS
         for topic, (subscription, _) in self.subscriptions_by_topic.items():
             for _ in range(limit):
                 try:
@@ -145,21 +161,25 @@ class RecorderNode(Node):
                     break
                 if message is None:
                     break
-                taken.append((message[1], topic, message[0]))
-        taken.sort(key=lambda item: item[0].get("received_timestamp") or 0)
-        for info, topic, data in taken:
+                self.held.append((_received(message[1]), topic, message[0]))   # kept at once: a stop loses none
+        self.held.sort(key=lambda item: item[0])
+        count = len(self.held) if final else bisect.bisect_right(self.held, cutoff, key=lambda item: item[0])
+        ready, self.held = self.held[:count], self.held[count:]
+        for received, topic, data in ready:
             if self.write_failed:
                 return
             try:
-                self.writer.write(self.subscriptions_by_topic[topic][1], info.get("received_timestamp") or time.time_ns(),
-                                  data)
+                self.writer.write(self.subscriptions_by_topic[topic][1], received, data)
             except OSError as error:
                 self._write_failed(error)
             self.counts[topic] += 1
-        self.pending = self.pending or bool(taken)
+        self.pending = self.pending or bool(ready)
 
     def flush(self) -> None:
-        """Close the open chunk and push it to the OS, bounding what a SIGKILL can lose."""
+        """Write what has waited out the reorder window, close the open chunk and push it to the OS, bounding what a
+        SIGKILL can lose."""
+        if not self.write_failed:
+            self.write_queued()
         storage = self.writer.storage
         if self.pending and storage is not None and not self.write_failed:
             try:
@@ -182,7 +202,7 @@ class RecorderNode(Node):
         """Finalise: MCAP summary, metadata.yaml. Called on SIGINT/SIGTERM by run_node."""
         if not self.closed:
             if not self.write_failed:
-                self.write_queued([], limit=100_000)   # what reached the recorder before the stop is not lost
+                self.write_queued(final=True, limit=100_000)   # what reached the recorder before the stop is not lost
             self.closed = True
             try:
                 self.writer.close()

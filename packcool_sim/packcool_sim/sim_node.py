@@ -294,7 +294,7 @@ class SimNode(Node):
         the answers to the states this publishes, each as it comes (the hot path, AnswerWait), for a while."""
         self.on_command(data)
         drain(self.command_subscription, self.on_command)
-        if self.answer_wait is not None:
+        if self.answer_wait is not None and not self.finished:
             self.answer_wait.run(self._on_answer)
 
     def _on_answer(self, data: bytes) -> bool:
