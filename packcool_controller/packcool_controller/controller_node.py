@@ -20,7 +20,6 @@ makes mpc re-plan in a background thread and answer every state at once from its
 
 from __future__ import annotations
 
-import math
 import os
 import sys
 import time
@@ -48,6 +47,7 @@ from packcool_ros.ros_common import (
     STATE_QOS,
     AnswerWait,
     NodeConfigError,
+    all_finite,
     declare,
     diagnostic_array,
     drain,
@@ -256,8 +256,7 @@ class ControllerNode(Node):
         w = np.frombuffer(message.w, dtype=np.float64) if len(message.w) else np.zeros(0)
         if w.size != u.size:
             return self._reject(f"u has {u.size} and w {w.size} nodes: need the same number")
-        # a finite sum has no NaN or inf among its terms (the cheap test); an overflowing one is checked element-wise
-        if not (math.isfinite(u.sum() + w.sum()) or (np.all(np.isfinite(u)) and np.all(np.isfinite(w)))):
+        if not all_finite(u, w):
             return self._reject("state contains NaN or inf")
         plant = ReportedPlant(nx=u.size, x0=message.x0, dx=message.dx, dt=message.dt, name=message.plant,
                               parameter_names=tuple(message.parameter_names),

@@ -10,6 +10,7 @@ import ast
 import ctypes
 import dataclasses
 import inspect
+import math
 import os
 import signal
 import sys
@@ -26,6 +27,7 @@ import yaml
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.publisher import Publisher
@@ -217,8 +219,6 @@ class AnswerWait:
     """
 
     def __init__(self, node: Node, *subscriptions: Subscription) -> None:
-        from rclpy.impl.implementation_singleton import rclpy_implementation
-
         self.subscriptions = subscriptions
         with node.context.handle:
             self.wait_set = rclpy_implementation.WaitSet(len(subscriptions), 0, 0, 0, 0, 0, node.context.handle)
@@ -278,6 +278,14 @@ def float_array(values: np.ndarray) -> array.array:
     result = array.array("d")
     result.frombytes(np.ascontiguousarray(values, dtype=np.float64).tobytes())
     return result
+
+
+def all_finite(*arrays: np.ndarray) -> bool:
+    """Whether no element of ``arrays`` is NaN or inf: a finite sum has no such term (the cheap test, a state per
+    step); a sum that overflowed from finite terms falls back to the element-wise test."""
+    with np.errstate(over="ignore", invalid="ignore"):        # inf - inf, an overflow: the answer, not a warning
+        total = sum(float(a.sum()) for a in arrays)
+    return math.isfinite(total) or all(bool(np.all(np.isfinite(a))) for a in arrays)
 
 
 def diagnostic_array(node: Node, name: str, level: int, message: str, values: dict[str, object]) -> DiagnosticArray:

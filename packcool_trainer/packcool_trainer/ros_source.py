@@ -28,7 +28,7 @@ from packcool_msgs.srv import ResetEpisode
 from rclpy.node import Node
 
 from packcool_controller.policies import ReportedPlant, resampling_matrix
-from packcool_ros.ros_common import COMMAND_QOS, STATE_QOS, AnswerWait, drain
+from packcool_ros.ros_common import COMMAND_QOS, STATE_QOS, AnswerWait, all_finite, drain
 from packcool_sim.authenticity import RunKey, command_topic
 from packcool_sim.plant import PlantConfigError, PlantParameters, sample_coefficients
 
@@ -139,9 +139,7 @@ class RosRolloutSource:
                                f"and w {w.size} nodes, x0 {message.x0:g}, dx {message.dx:g}, dt {message.dt:g}; its "
                                f"first state had {plant.nx} nodes, x0 {plant.x0:g}, dx {plant.dx:g}, dt "
                                f"{plant.dt:g}: a plant's grid and dt must not change during training")
-        # a finite sum has no NaN or inf among its terms (the cheap test); an overflowing one is checked element-wise
-        finite = math.isfinite(u.sum() + w.sum()) or (np.all(np.isfinite(u)) and np.all(np.isfinite(w)))
-        if not (finite and math.isfinite(message.reward)):
+        if not (all_finite(u, w) and math.isfinite(message.reward)):
             raise RolloutError(f"{self.namespaces[index]} episode {message.episode} step {message.step}: the state "
                                f"holds NaN or inf (u, w or reward); training needs a plant that stays finite")
         if self.resample is not None:
