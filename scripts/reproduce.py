@@ -3,14 +3,13 @@
     python scripts/reproduce.py [--steps 1000000] [--seeds 5] [--jobs 2] [--out runs/reproduce] [--figures-only]
                                 [--docs DIR]
     python scripts/reproduce.py --recipe shipped --ship      # train and ship the pretrained checkpoints
-    python scripts/reproduce.py --recipe family              # the plant-aware critic and actor (not shipped yet)
+    python scripts/reproduce.py --recipe family [--ship]     # the plant-aware hjbppo (and ships it)
 
 ``--recipe paper`` (default) is the paper's protocol with our defaults. ``--recipe shipped`` trains
 what ``packcool_controller/pretrained`` holds into runs/pretrained: PPO and HJB-VI with the trainer
-(``SHIPPED``), and draws
-the validation curves and the shipped HJBPPO's trajectory (docs/*_shipped.png). ``--recipe family``
-trains the plant-aware critic and actor (``FAMILY``; docs/findings.md has what they score so far;
-they do not ship yet).
+(``SHIPPED``), the plant-aware HJBPPO actor with packcool_trainer.distill (``FAMILY``; ``--recipe
+family`` runs that part alone, under an hour on 2 cores), and draws PPO's
+validation curves and the shipped HJBPPO's trajectory (docs/*_shipped.png).
 
 Runs are independent processes (``--jobs`` at a time, one per core), each resumable: rerunning the
 command after a kill continues every unfinished run from its last checkpoint and skips finished
@@ -60,50 +59,44 @@ def finished(path: Path, steps: int) -> bool:
         return False
 
 
-# What ships in packcool_controller/pretrained: algorithm -> (seeds, steps, extra training flags).
-# PPO trains 3M steps (seed 3: -1272 on the validation ICs at 1M, -996 at 3M). HJBPPO is the
-# "HJB-critic distillation" recipe (not the paper's algorithm as written, see the README): the critic
-# is the shipped HJB-greedy critic (greedy_dagger), held fixed; Algorithm 3's mixture of greedy and
-# Gaussian actions as in the paper (P(greedy) 0.5); the actor's loss is the clipped surrogate plus a
-# regression of its mean on the greedy actions taken. The seed that ships is chosen on the validation
-# ICs only.
+# What ships in packcool_controller/pretrained from the trainer: algorithm -> (seeds, steps, extra training
+# flags). PPO trains 3M steps (seed 3: -1272 on the validation ICs at 1M, -996 at 3M). The seed that ships is
+# chosen on the validation ICs only. hjbppo ships from FAMILY (below); the single-plant HJBPPO recipe it
+# replaced (PPO on the fixed greedy_dagger critic with a regression on its greedy actions) is in
+# docs/findings.md.
 SHIPPED: dict[str, tuple[tuple[int, ...], int, list[str]]] = {
     "ppo": ((3,), 3_000_000, []),
     "hjb-vi": ((0, 1, 2, 3, 4), 1_000_000, []),
-    "hjbppo": ((0, 1, 2, 3, 4), 1_000_000, ["--init-checkpoint", "packcool_controller/packcool_controller/pretrained/"
-                                            "hjb-greedy.pt", "--critic-lr", "0", "--greedy-imitation-weight", "10"]),
 }
 
 
-# The plant-aware controllers: run folder under OUT -> the module and its flags. The critic (greedy_dagger over
-# 12 plants a round, labels from a search with a 1 s PI tail); the actor taught by that search on each plant
-# (distill --teacher search) with the gap-weighted logistic loss, which scored better than the critic's greedy
-# law and than a regression on the search's actions (docs/findings.md).
-FAMILY: dict[str, tuple[str, list[str]]] = {
-    "hjb-greedy": ("packcool_trainer.greedy_dagger", ["--rounds", "10", "--plants", "12", "--episodes", "4",
-                                                      "--search-episodes", "1", "--tail", "100", "--tail-policy",
-                                                      "pi", "--hidden", "128", "128"]),
-    "hjbppo": ("packcool_trainer.distill", ["--rounds", "12", "--plants", "12", "--episodes", "16", "--stride", "16",
-                                            "--teacher", "search", "--search-tail", "100", "--loss", "gap-logistic"]),
-}
-
-
-def family_dir(out: Path, policy: str) -> Path:
-    return out / f"family-{policy}"
+# What ships as hjbppo: the plant-aware actor, one distill run under OUT/family. It is taught a 60-step model
+# search with a 1 s PI tail on 12 family plants a round (16 episodes under the actor and 4 under the greedy law
+# of the critic fitted beside it, per plant; gap-weighted logistic loss); the final round's actor ships, as the
+# trainer's final networks do (docs/findings.md, "Plant-aware HJBPPO ships"). The critic fitted beside it is not
+# yet a greedy law worth shipping (hjb-greedy stays the single-plant critic; ``--critic-rounds`` there).
+FAMILY = ["--rounds", "12", "--plants", "12", "--episodes", "16", "--greedy-episodes", "4", "--stride", "16",
+          "--teacher", "search", "--search-tail", "100", "--loss", "gap-logistic"]
+FAMILY_SHIPS = {"hjbppo": f"round-{int(FAMILY[FAMILY.index('--rounds') + 1]) - 1:02d}.pt"}
 
 
 def train_family(out: Path) -> None:
-    """The plant-aware critic, then the actor taught by it; each resumes where it stopped (a finished one
-    returns at once)."""
-    for policy, (module, flags) in FAMILY.items():
-        path = family_dir(out, policy)
-        extra = ["--critic", str(family_dir(out, "hjb-greedy") / "best.pt")] if policy == "hjbppo" else []
-        command = [sys.executable, "-m", module, "--out", str(path), *flags, *extra]
-        print(f"training {policy}: {' '.join(command[1:])}", flush=True)
-        start = time.time()
-        if subprocess.run(command, cwd=REPO).returncode != 0:
-            raise SystemExit(f"{policy} failed")
-        print(f"{policy} done in {time.time() - start:.0f} s", flush=True)
+    """The plant-aware actor and critic (resumes where it stopped; a finished run returns at once)."""
+    command = [sys.executable, "-m", "packcool_trainer.distill", "--out", str(out / "family"), *FAMILY]
+    print(f"training the plant-aware hjbppo: {' '.join(command[1:])}", flush=True)
+    start = time.time()
+    if subprocess.run(command, cwd=REPO).returncode != 0:
+        raise SystemExit("the plant-aware run failed")
+    print(f"done in {time.time() - start:.0f} s", flush=True)
+
+
+def ship_family(out: Path) -> None:
+    """The family run's final actor as hjbppo."""
+    from packcool_controller.checkpoint import PRETRAINED_DIR, save_for_inference
+
+    for policy, name in FAMILY_SHIPS.items():
+        destination = save_for_inference(out / "family" / name, PRETRAINED_DIR / f"{policy}.pt")
+        print(f"shipped {policy}: {out / 'family' / name} -> {destination}", flush=True)
 
 
 def paper_runs(steps: int, seeds: int) -> list[tuple[str, int, int, list[str]]]:
@@ -254,13 +247,13 @@ def trajectory_plot(algorithm: str, checkpoint: Path, label: str, path: Path) ->
 
 
 def shipped_figures(out: Path, docs: Path) -> None:
-    """Validation curves of the shipped recipe's runs (band: min-max over seeds) and the shipped
+    """Validation curves of the shipped trainer recipe's PPO runs (band: min-max over seeds) and the plant-aware
     HJBPPO's trajectory, into ``docs``."""
     from packcool_sim.config import load_plant
     from packcool_sim.plotting import save_figure, validation_curves_figure
 
     curves = {}
-    for algorithm in ("ppo", "hjbppo"):
+    for algorithm in ("ppo",):
         seeds, steps, _ = SHIPPED[algorithm]
         series = [validation_curve(run_dir(out, algorithm, s)) for s in seeds if finished(run_dir(out, algorithm, s), steps)]
         if series:
@@ -269,11 +262,9 @@ def shipped_figures(out: Path, docs: Path) -> None:
     save_figure(validation_curves_figure(curves, validation_references(load_plant()),
                                          title="Shipped recipes: deterministic policy on the 20 validation ICs"),
                 docs / "validation_curves_shipped.png")
-    chosen = select(out, SHIPPED["hjbppo"][0], "hjbppo")
-    if chosen is not None:
-        seed, checkpoint, _ = chosen
-        trajectory_plot("hjbppo", checkpoint, f"HJBPPO shipped (seed {seed}, {SHIPPED['hjbppo'][1]:,} steps)",
-                        docs / "trajectory_hjbppo_shipped.png")
+    actor = out / "family" / FAMILY_SHIPS["hjbppo"]
+    if actor.is_file():
+        trajectory_plot("hjbppo", actor, "HJBPPO shipped (plant-aware)", docs / "trajectory_hjbppo_shipped.png")
 
 
 def ship(out: Path, seeds: dict[str, range | tuple[int, ...]]) -> None:
@@ -281,7 +272,7 @@ def ship(out: Path, seeds: dict[str, range | tuple[int, ...]]) -> None:
     without its training state."""
     from packcool_controller.checkpoint import PRETRAINED_DIR, save_for_inference
 
-    for algorithm in ALGORITHMS:
+    for algorithm in seeds:
         chosen = select(out, seeds[algorithm], algorithm)
         if chosen is not None:
             seed, source, scores = chosen
@@ -314,7 +305,7 @@ def main() -> None:
     parser.add_argument("--recipe", choices=("paper", "shipped", "family"), default="paper",
                         help="paper: the paper's protocol with our defaults; shipped: the recipes of what "
                              "packcool_controller/pretrained holds (SHIPPED and FAMILY in this script); family: "
-                             "the plant-aware hjb-greedy and hjbppo alone")
+                             "the plant-aware hjbppo alone")
     parser.add_argument("--figures-only", action="store_true",
                         help="train nothing: draw the figures and scores from the finished runs in OUT")
     parser.add_argument("--docs", type=Path, help="folder for the figures and reproduction.json (see below)")
@@ -324,21 +315,25 @@ def main() -> None:
     shipped = args.recipe == "shipped"
     out = args.out or REPO / "runs" / ("pretrained" if args.recipe != "paper" else "reproduce")
     if args.recipe == "family":
-        if args.ship:
-            parser.error("--recipe family: the plant-aware controllers do not ship yet (see docs/findings.md)")
         if not args.figures_only:
             train_family(out)
+        if args.ship:
+            ship_family(out)
         return
     docs = figures_folder(args.docs, out, shipped, args.steps, args.seeds)
     if not args.figures_only:
         train_all(out, shipped_runs() if shipped else paper_runs(args.steps, args.seeds), args.jobs)
+        if shipped:
+            train_family(out)
     if shipped:
         shipped_figures(out, docs)
     else:
         figures(out, args.seeds, docs)
     print(f"figures and scores: {docs}", flush=True)
     if args.ship:
-        ship(out, {a: SHIPPED[a][0] for a in ALGORITHMS} if shipped else {a: range(args.seeds) for a in ALGORITHMS})
+        ship(out, {a: SHIPPED[a][0] for a in SHIPPED} if shipped else {a: range(args.seeds) for a in ALGORITHMS})
+        if shipped:
+            ship_family(out)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 """Every shipped policy and PI on plants other than the one they were trained on, beside each plant's optimum.
 
     python scripts/robustness.py [--ics tests/data/ics_public.npz] [--family 8] [--optimum-ics 20]
-                                 [--checkpoint hjb-greedy=runs/family-greedy/best.pt] [--json docs/robustness.json]
+                                 [--checkpoint hjb-greedy=runs/family/best-greedy.pt] [--json docs/robustness.json]
+                                 [--figure docs/robustness.png]
 
 Plants: the default; D, R, U and the heat-generation rate k at +-50%; the PDE on nx = 51 and 201
 (dt = 0.005 on 201 so that v dt / dx <= 1); the 8-cell lumped plant; and ``--family`` plants drawn
@@ -77,6 +78,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ics", type=Path, default=REPO / "tests" / "data" / "ics_public.npz")
     parser.add_argument("--json", type=Path, default=REPO / "docs" / "robustness.json")
+    parser.add_argument("--figure", type=Path, default=REPO / "docs" / "robustness.png",
+                        help="bars of each learned policy against PI per plant (drawn at the end)")
     parser.add_argument("--policies", nargs="+", choices=POLICIES, default=list(POLICIES),
                         help="score only these (default: all); a subset's table is not docs/robustness.json's")
     parser.add_argument("--family", type=int, default=8, help="plants drawn from the family (0: none)")
@@ -84,7 +87,15 @@ def main() -> None:
                         help="ICs per PDE plant whose open-loop optimum is computed (0: no optimum; minutes per IC)")
     parser.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
                         help="score this checkpoint for policy NAME in place of the shipped one (repeatable)")
+    parser.add_argument("--figure-only", action="store_true",
+                        help="score nothing: the table and the figure from the scores in --json")
     args = parser.parse_args()
+    if args.figure_only:
+        report = json.loads(args.json.read_text())
+        policies = tuple(name for name in POLICIES if name in next(iter(report.values())))
+        draw(report, policies, args.figure, f"{len(next(iter(report.values()))['pi']['per_ic'])} ICs")
+        print_table(report, policies)
+        return
     if args.family < 0 or args.optimum_ics < 0:
         parser.error("--family and --optimum-ics must be >= 0")
     overrides = checkpoint_overrides(args.checkpoint)
@@ -120,6 +131,23 @@ def main() -> None:
               flush=True)
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=1))       # as it goes: a long run keeps what it scored
+    draw(report, policies, args.figure, f"{len(coefficients)} ICs of {args.ics.name}")
+    print_table(report, policies)
+
+
+def draw(report: dict[str, dict], policies: tuple[str, ...], path: Path, ics: str) -> None:
+    """The learned policies against PI on each plant (needs PI among the policies)."""
+    names = [name for name in policies if name != "pi"]
+    if "pi" not in policies or not names:
+        return
+    from packcool_sim.plotting import plants_figure, save_figure
+
+    save_figure(plants_figure(list(report), {name: np.array([100 * row[name]["vs_pi"] for row in report.values()])
+                                             for name in names}, title=f"Against PI on each plant, {ics}"), path)
+
+
+def print_table(report: dict[str, dict], policies: tuple[str, ...]) -> None:
+    """The markdown table of a report."""
     print("\nmean reward (higher is better; against PI; gap to the optimum), bounded episodes of n\n")
     header = "| plant | " + " | ".join(policies) + " | optimum |"
     print(header + "\n|" + "---|" * (len(policies) + 2))

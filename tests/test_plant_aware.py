@@ -77,9 +77,12 @@ def test_a_plant_aware_checkpoint_round_trips_and_a_bad_one_is_refused(tmp_path)
 
 
 @pytest.mark.parametrize("policy", sorted(POLICY_ALGORITHMS))
-def test_checkpoints_of_todays_format_still_load_and_run_without_plant_inputs(policy):
-    """The shipped files carry no plant_inputs key: they load as networks of the state alone and run."""
-    checkpoint = load_for_policy(None, policy)
+def test_checkpoints_of_todays_format_still_load_and_run_without_plant_inputs(policy, data_dir):
+    """Files without a plant_inputs key (the shipped ones but hjbppo; for hjbppo the single-plant file it
+    replaced, kept in tests/data) load as networks of the state alone and run."""
+    path = data_dir / "hjbppo-single-plant.pt" if policy == "hjbppo" else None
+    checkpoint = load_for_policy(path, policy)
+    assert "plant_inputs" not in torch.load(checkpoint.path, weights_only=True)
     assert checkpoint.plant_inputs == ()
     assert checkpoint.critic.obs_dim == 2 * checkpoint.plant.nx
     u, w = initial_state(np.random.default_rng(0).uniform(-2, 2, (3, 10)), DEFAULT)
@@ -232,31 +235,67 @@ def test_family_members_cost_pi_the_same_order_as_the_default_plant():
         assert cost / default < 8.0, member
 
 
-def test_distill_teaches_a_plant_aware_actor_and_resumes(tmp_path):
-    """A tiny plant-aware critic, then two distillation rounds with the search as teacher and a third resumed:
-    the hjbppo checkpoint carries the critic's plant inputs and shape and runs on a family plant."""
-    from packcool_trainer import distill, greedy_dagger
+def test_distill_teaches_a_plant_aware_actor_and_critic_and_resumes(tmp_path):
+    """Two distillation rounds with the search as teacher and no critic given, and a third resumed: the actor
+    and a critic fitted to the same labels; the hjbppo checkpoint and the hjb-greedy one (best-greedy.pt) carry
+    the plant inputs and run on a family plant; a critic's greedy law is not what --teacher search needs."""
+    from packcool_trainer import distill
 
-    critic_dir, actor_dir = tmp_path / "critic", tmp_path / "actor"
-    assert greedy_dagger.main(["--out", str(critic_dir), "--rounds", "1", "--plants", "1", "--episodes", "1",
-                               "--search-episodes", "0", "--fit-steps", "2", "--value-steps", "5", "--hidden", "8",
-                               "8", "--validation-plants", "1", "--validation-ics", "1"]) == 0
-    argv = ["--critic", str(critic_dir / "best.pt"), "--out", str(actor_dir), "--plants", "2", "--episodes", "1",
-            "--stride", "50", "--fit-steps", "2", "--validation-plants", "1", "--validation-ics", "1",
-            "--teacher", "search"]
+    actor_dir = tmp_path / "actor"
+    argv = ["--out", str(actor_dir), "--plants", "2", "--episodes", "1", "--stride", "50", "--fit-steps", "2",
+            "--critic-fit-steps", "3", "--value-steps", "5", "--hidden", "8", "8", "--validation-plants", "1",
+            "--validation-ics", "1", "--teacher", "search", "--greedy-episodes", "1", "--critic-episodes", "1",
+            "--critic-stride", "50"]
     assert distill.main(argv + ["--rounds", "2"]) == 0
-    assert distill.main(argv + ["--rounds", "3"]) == 0
+    critic_after_two = load_checkpoint(actor_dir / "round-01.pt").critic.state_dict()
+    assert distill.main(argv + ["--rounds", "3", "--critic-rounds", "1"]) == 0
+    assert distill.main(argv + ["--rounds", "3", "--critic-rounds", "2"]) == 0       # the critic stage resumes
     report = json.loads((actor_dir / "report.json").read_text())
     assert [entry["round"] for entry in report["rounds"]] == [0, 1, 2]
+    assert [entry["round"] for entry in report["critic_rounds"]] == [0, 1]
+    assert all(np.isfinite(entry["greedy_validation"]) for entry in report["rounds"])
+    with np.load(actor_dir / "data" / "critic-round-00.npz") as data:      # labelled by the actor: no search gap
+        assert np.all(np.abs(data["gap"]) <= 1.0) and np.all((data["gap"] > 0) == (data["label"] == 1.0))
+    best_greedy = max([entry["greedy_validation"] for entry in report["rounds"]]
+                      + [entry["validation"] for entry in report["critic_rounds"]])
+    stored = load_checkpoint(actor_dir / "best-greedy.pt").extra["greedy_dagger"]        # the best of both stages
+    assert stored.get("greedy_validation", stored["validation"]) == best_greedy
     with np.load(actor_dir / "data" / "round-00.npz") as data:
         assert set(np.unique(data["label"]).tolist()) <= {0.0, 1.0}
         assert data["observation"].shape[1] == 2 * DEFAULT.nx + len(PLANT_INPUTS)
-    checkpoint = load_for_policy(actor_dir / "best.pt", "hjbppo")
-    assert checkpoint.plant_inputs == PLANT_INPUTS and checkpoint.hidden == [8, 8] and checkpoint.actor is not None
+        assert data["direction"].shape == (len(data["label"]), DEFAULT.nx) and np.all(data["value"] < 0.0)
+    resumed = load_checkpoint(actor_dir / "round-02.pt").critic.state_dict()
+    assert any(not torch.equal(resumed[key], critic_after_two[key]) for key in resumed)    # fitted on from round 1
     plant = family_member(np.random.default_rng(4))
     u, w = initial_state(np.ones((3, 10)), plant)
-    assert make_policy("hjbppo", plant, checkpoint, grid=plant.x)(u, w).shape == (3,)
+    for policy, name in (("hjbppo", "best.pt"), ("hjb-greedy", "best-greedy.pt")):
+        checkpoint = load_for_policy(actor_dir / name, policy)
+        assert checkpoint.plant_inputs == PLANT_INPUTS and checkpoint.hidden == [8, 8]
+        assert make_policy(policy, plant, checkpoint, grid=plant.x)(u, w).shape == (3,)
+    assert distill.main(["--out", str(tmp_path / "x"), "--teacher", "greedy"]) == 2
     assert distill.main(["--critic", str(load_for_policy(None, "hjb-greedy").path), "--out", str(tmp_path / "x")]) == 2
+
+
+def test_the_critics_fit_on_search_labels_learns_the_sign_of_its_switching_function():
+    """Decisions that depend on the state (cool where u_0 > 0) and a direction that is a function of w: fitted by
+    distill's critic fit, the sign of grad_W V . direction follows the decisions (-S > 0 where cooling)."""
+    from packcool_trainer import distill
+
+    nx, count = 4, 2000
+    rng = np.random.default_rng(0)
+    observation = torch.from_numpy(rng.normal(size=(count, 2 * nx)))
+    direction = observation[:, nx:] + 0.5
+    decision = (observation[:, 0] > 0.0).double()
+    data = {"observation": observation, "direction": direction, "label": decision,
+            "gap": torch.from_numpy(rng.uniform(0.5, 2.0, count)) * (2 * decision - 1),
+            "value": -observation[:, :nx].square().sum(dim=-1)}
+    data["gap"][:5] = float("nan")                       # a state the search could not label is left out
+    torch.manual_seed(0)
+    critic = Critic(2 * nx, [32, 32], torch.zeros(2 * nx, dtype=torch.float64), torch.ones(2 * nx, dtype=torch.float64))
+    options = distill.Options(teacher="search", critic_fit_steps=600, batch_size=256, lr=3e-3)
+    fitted = distill.fit_critic(critic, data, DEFAULT.replace(nx=nx, fourier_modes=nx), options, torch.Generator().manual_seed(0))
+    assert fitted["critic_states"] == count - 5
+    assert fitted["critic_sign_agreement"] > 0.9 and np.isfinite(fitted["critic_value_nmse"])
 
 
 def test_gap_logistic_imitation_follows_the_costlier_decision_and_saturates():
@@ -286,3 +325,35 @@ def test_gap_logistic_imitation_follows_the_costlier_decision_and_saturates():
     assert np.all(fitted("gap-logistic", agreeing) == 1.0)
     with pytest.raises(ValueError, match="gap-logistic"):
         distill.Options(teacher="greedy", loss="gap-logistic").validate()
+
+
+@pytest.mark.parametrize("policy", ["hjbppo"])
+def test_the_shipped_controllers_beat_pi_where_the_single_plant_ones_lost(policy, data_dir):
+    """U x0.5 and R x1.5 on the 20 ICs of ics_public: the shipped plant-aware controller, reading the plant's
+    parameters, scores better than PI built for that plant (the single-plant hjbppo lost by 2.75x and 7.8%).
+    hjb-greedy is not plant-aware yet (docs/findings.md)."""
+    from packcool_controller.evaluate import evaluate_policy
+    from packcool_controller.initial_conditions import load_initial_conditions
+
+    ics = load_initial_conditions(data_dir / "ics_public.npz")
+    for plant in (DEFAULT.replace(inlet_temperature=0.5 * DEFAULT.inlet_temperature),
+                  DEFAULT.replace(resistance=1.5 * DEFAULT.resistance)):
+        ours = evaluate_policy(make_policy(policy, plant), ics, plant)
+        pi = evaluate_policy(make_policy("pi", plant), ics, plant)
+        assert ours.mean > pi.mean and np.all(ours.bounded), (plant, ours.mean, pi.mean)
+
+
+def test_the_plants_figure_draws_one_bar_per_policy_and_plant_on_the_side_it_scored(tmp_path):
+    """robustness.py's figure: a bar per (policy, plant), to the right of zero where a policy beat PI; one beyond
+    the axis limit stops there with its value written beside it."""
+    from packcool_sim.plotting import plants_figure, save_figure
+
+    figure = plants_figure(["default", "U x0.5", "lumped"], {"hjbppo": np.array([5.0, -2.0, np.nan]),
+                                                             "hjb-vi": np.array([1.0, -2561.0, 4.0])}, limit=30.0)
+    bars = figure.axes[0].patches
+    assert len(bars) == 6
+    widths = [bar.get_width() for bar in bars]
+    assert widths[:2] == [5.0, -2.0] and np.isnan(widths[2]) and widths[3:] == [1.0, -30.0, 4.0]
+    assert [text.get_text().strip() for text in figure.axes[0].texts] == ["-2561%"]
+    assert [label.get_text() for label in figure.axes[0].get_yticklabels()] == ["default", "U x0.5", "lumped"]
+    assert save_figure(figure, tmp_path / "plants.png").stat().st_size > 1000

@@ -157,3 +157,36 @@ def identification_figure(series: Sequence[tuple[np.ndarray, np.ndarray, np.ndar
     if title:
         figure.suptitle(title)
     return figure
+
+
+def plants_figure(plants: Sequence[str], against_pi: dict[str, np.ndarray], title: str = "",
+                  limit: float = 30.0) -> Figure:
+    """How much better than PI (%) each policy is on each plant, one group of horizontal bars a plant (right of 0:
+    better than PI built for that plant). Bars beyond +-``limit`` % stop at the edge with their value written
+    there (HJB-VI is 100s of % worse, and would leave the rest unreadable).
+
+    against_pi: policy name -> (len(plants),) percentages; NaN where a policy was not scored.
+    """
+    figure = Figure(figsize=(8, 0.18 * len(plants) * max(2, len(against_pi)) + 1.2), layout="constrained")
+    FigureCanvasAgg(figure)
+    axis = figure.subplots()
+    height = 0.8 / max(1, len(against_pi))
+    rows = np.arange(len(plants))
+    for number, (name, values) in enumerate(against_pi.items()):
+        values = np.asarray(values, dtype=float)
+        offsets = rows + (number - (len(against_pi) - 1) / 2) * height
+        axis.barh(offsets, np.clip(values, -limit, limit), height, label=name)
+        for offset, value in zip(offsets, values):
+            if abs(value) > limit:
+                axis.text(np.sign(value) * limit, offset, f" {value:.0f}% ", va="center", fontsize="x-small",
+                          ha="left" if value < 0 else "right")
+    axis.axvline(0.0, color="0.2", linewidth=1.0)
+    axis.set_xlim(-limit, limit)
+    axis.set_yticks(rows, plants, fontsize="small")
+    axis.invert_yaxis()
+    axis.set_xlabel("better than PI on the plant (%)")
+    axis.grid(axis="x", alpha=0.3)
+    axis.legend(fontsize="small", loc="upper right")
+    if title:
+        axis.set_title(title)
+    return figure

@@ -1,27 +1,33 @@
-"""A plant-aware actor for HJBPPO by distillation: the HJB critic's greedy law, taught to the actor over the family.
+"""Plant-aware HJBPPO and HJB-greedy by distillation: a model search taught to the actor over the family, the
+actor taught to the HJB critic's greedy law.
 
-    python -m packcool_trainer.distill --critic runs/family-greedy/best.pt --out runs/family-hjbppo --rounds 8
-    python -m packcool_controller.evaluate --policy hjbppo --checkpoint runs/family-hjbppo/best.pt --ics FILE
+    python -m packcool_trainer.distill --teacher search --out runs/family --rounds 10 --critic-rounds 8
+    python -m packcool_controller.evaluate --policy hjbppo --checkpoint runs/family/best.pt --ics FILE
+    python -m packcool_controller.evaluate --policy hjb-greedy --checkpoint runs/family/best-greedy.pt --ics FILE
 
 The shipped single-plant HJBPPO is PPO with the HJB critic held fixed and a regression of the actor's
 mean on the greedy actions that dominates its loss (scripts/reproduce.py, SHIPPED). Over a family of
-plants the trainer's PPO would need a vector env of many plants; this module takes the regression
-alone, as DAgger: each round (1) draws plants of the family (packcool_sim.plant.family_member) and runs
-whole episodes under the current actor (part of them with random flips, and round 0 under the greedy law
-itself), (2) labels every visited state with the greedy law of the plant-aware critic on that plant
-(sigma = 1 where grad_W V . B W < 0, greedy.switching_function) or, with ``--teacher search``, with
-greedy_dagger's model search on the plant itself (the first action of the best of its bang-bang
-schedules; the behaviour of round 0 is then PI), (3) fits the actor's mean to 2 sigma - 1
-on all rounds' states (mean squared error, Adam), (4) scores the actor on the validation plants (reward
-relative to PI's, as greedy_dagger) and keeps the best. The checkpoint is algorithm hjbppo with the
-critic it was taught by and the plant inputs of both networks; the actor has the critic's hidden widths
-(a checkpoint describes one shape for both). Rounds are cached under --out: a run
-resumes where it stopped.
+plants this module takes the imitation alone, as DAgger. Each actor round (1) draws plants of the family
+(packcool_sim.plant.family_member) and runs whole episodes under the current actor (round 0: PI), with
+random flips, and with ``--greedy-episodes`` some under the critic's greedy law; (2) labels every
+stride-th state with greedy_dagger's model search on the plant itself (``--teacher search``: the first
+action of the best of its bang-bang schedules with a PI tail, and the gap between its best cooling and
+non-cooling branches) or with the greedy law of a given critic (``--teacher greedy``); (3) fits the actor's
+mean to those decisions on all rounds' states (gap-weighted logistic or mean squared error, Adam) and, with
+teacher search, the critic too (greedy_dagger's loss: the sign of the switching function grad_W V . B W
+against the decision, weighted by the gap, plus its value on the behaviour's costs to go); (4) scores the
+actor and the greedy law on the validation plants (reward relative to PI's, as greedy_dagger) and keeps the
+best of each (best.pt, best-greedy.pt). Then ``--critic-rounds`` rounds of the critic alone
+(``teach_critic``): its greedy law is run and the best actor labels what it visits, which costs a forward
+pass where the search cost seconds. The hjbppo checkpoint holds the actor with the critic of its round and
+the plant inputs of both networks (one shape for both). Everything is cached under --out: a run resumes
+where it stopped, and a finished stage returns at once.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -37,18 +43,22 @@ from packcool_controller.checkpoint import Checkpoint, CheckpointError, load_che
 from packcool_controller.classical import PIPolicy
 from packcool_controller.greedy import greedy_sigma
 from packcool_controller.mlp_math import FlatMLP
-from packcool_controller.networks import Actor, default_normalisation
+from packcool_controller.networks import PLANT_INPUTS, Actor, Critic, default_normalisation
 from packcool_controller.policies import ActorPolicy
+from packcool_sim.config import load_plant
 from packcool_sim.plant import PlantParameters, Stepper, initial_state, sample_coefficients
+from packcool_trainer import greedy_dagger
 from packcool_trainer.config import option
 from packcool_trainer.greedy_dagger import (
     CriticInputs,
     Validation,
+    as_checkpoint,
     in_steps_of,
     label,
     load_report,
     round_plants,
     run_rounds,
+    value_targets,
     write_round,
 )
 
@@ -83,13 +93,30 @@ class Options:
                               "the actor's mean weighted by the search's gap between its best cool and no-cool "
                               "branches (gap-logistic: bang-bang actions, a state where the decision costs more "
                               "counts more; teacher search only)")
+    critic_fit_steps: int = option(2000, "teacher search: Adam steps per round of the critic's fit on the same labels "
+                                         "(the sign of its switching function and its value: greedy_dagger's loss); "
+                                         "0: the critic is kept as given")
+    value_steps: int = option(400, "teacher search: steps run past the episode for the critic's costs to go")
+    greedy_episodes: int = option(0, "teacher search, from round 1: episodes per plant and round under the critic's "
+                                     "greedy law (with flips), besides --episodes under the actor: the states "
+                                     "the greedy law drives itself into get labels too (DAgger for the critic)")
+    hidden: tuple[int, ...] = option((128, 128), "without --critic: the hidden widths of both networks")
+    critic_rounds: int = option(0, "teacher search, after the actor's rounds: DAgger rounds of the critic alone, its "
+                                   "greedy law run and the best actor labelling what it visits (no search: cheap)")
+    critic_episodes: int = option(8, "critic rounds: episodes per plant and round under the critic's greedy law")
+    critic_stride: int = option(4, "critic rounds: keep every critic_stride-th visited state")
 
     def validate(self) -> None:
         """A ValueError naming the first option no run can use."""
         for name in ("rounds", "plants", "episodes", "stride", "fit_steps", "batch_size", "validation_plants",
-                     "validation_ics"):
+                     "validation_ics", "critic_episodes", "critic_stride"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("critic_fit_steps", "value_steps", "greedy_episodes", "critic_rounds"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not self.hidden or min(self.hidden) < 1:
+            raise ValueError(f"hidden must be one or more widths >= 1, got {self.hidden}")
         if not (math.isfinite(self.lr) and self.lr > 0.0 and 0.0 <= self.flip_probability <= 1.0):
             raise ValueError(f"lr must be > 0 and flip_probability in [0, 1], got {self.lr}, {self.flip_probability}")
         if self.teacher not in TEACHERS:
@@ -107,29 +134,44 @@ class Options:
 
 
 def greedy_options(options: Options):
-    """The family draw of greedy_dagger for this run's plants (its Options with plants and seed set)."""
+    """greedy_dagger's Options for this run: its family draw (plants, seed, validation) and the critic's fit (the
+    search's horizon sets the temperature of the sign loss)."""
     from packcool_trainer.greedy_dagger import Options as DaggerOptions
 
     return DaggerOptions(plants=options.plants, seed=options.seed, validation_plants=options.validation_plants,
-                         validation_ics=options.validation_ics)
+                         validation_ics=options.validation_ics, horizon=options.search_horizon,
+                         fit_steps=max(1, options.critic_fit_steps), batch_size=options.batch_size, lr=options.lr,
+                         hidden=options.hidden)
 
 
 def collect(actor: Actor | None, critic: FlatMLP, teacher: Checkpoint, plant: PlantParameters, options: Options,
-            rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """Episodes on ``plant`` under the actor (before there is one: the greedy law, or PI for teacher search),
-    with random flips: every stride-th state in the networks' input units and the teacher's decision there."""
+            rng: np.random.Generator, episodes: int | None = None, greedy_behaviour: bool = False,
+            actor_labels: bool = False) -> dict[str, np.ndarray]:
+    """``episodes`` (default options.episodes) on ``plant`` under the actor (before there is one: the greedy
+    law, or PI for teacher search; ``greedy_behaviour``: the critic's greedy law), with random flips: every
+    stride-th state in the networks' input units and the teacher's decision there. Teacher search also keeps
+    what the critic's fit needs: the switching function's direction on the critic's grid and the value target
+    (the behaviour's cost to go, run value_steps past the episode to be complete). ``actor_labels`` (teacher
+    search's critic stage): the actor labels the states instead of the search (its decision mu > 0, and as the
+    gap its mean clipped to [-1, 1], the sign flipped: cooling is a positive gap)."""
     inputs = CriticInputs.of(plant, teacher.plant, teacher.plant_inputs)
     stepper = Stepper(plant)
-    u, w = initial_state(sample_coefficients(rng, plant, options.episodes), plant)
+    u, w = initial_state(sample_coefficients(rng, plant, options.episodes if episodes is None else episodes), plant)
     kept, labels, kept_u, kept_w = [], [], [], []
     pi = PIPolicy(plant.dt)
     pi.reset(len(u))
-    for step in range(plant.episode_steps):
-        if options.teacher == "greedy":
+    searching = options.teacher == "search"
+    steps = plant.episode_steps + (options.value_steps if searching else 0)
+    costs = np.zeros((len(u), steps))
+    cost_weight = plant.dt / teacher.plant.dt
+    for step in range(steps):
+        if options.teacher == "greedy" or greedy_behaviour:
             observation = torch.from_numpy(np.concatenate([u, w], axis=1))
             greedy = greedy_sigma(critic, observation, plant, inputs.matrix, inputs.features).numpy()
         pi_sigma = pi(u, w)
-        if actor is None:
+        if greedy_behaviour:
+            sigma = greedy
+        elif actor is None:
             sigma = greedy if options.teacher == "greedy" else pi_sigma
         else:
             with torch.no_grad():
@@ -137,7 +179,7 @@ def collect(actor: Actor | None, critic: FlatMLP, teacher: Checkpoint, plant: Pl
             sigma = np.clip((mean + 1.0) / 2.0, 0.0, 1.0)
         flip = rng.random(len(u)) < options.flip_probability
         sigma = np.where(flip, 1.0 - np.round(sigma), sigma)
-        if step % options.stride == 0:
+        if step % options.stride == 0 and step < plant.episode_steps:
             kept.append(inputs.observation(u, w))
             if options.teacher == "greedy":
                 labels.append(greedy)
@@ -145,13 +187,26 @@ def collect(actor: Actor | None, critic: FlatMLP, teacher: Checkpoint, plant: Pl
                 kept_u.append(u)
                 kept_w.append(w)
         u, w, _ = stepper.step(u, w, sigma)
-    if options.teacher == "search":              # one batched search over every kept state
-        search = in_steps_of(options.search_options(), plant, teacher.plant)
-        decision, gap = label(np.concatenate(kept_u), np.concatenate(kept_w), plant, search)
-        labels, gaps = [decision], gap * plant.dt / teacher.plant.dt     # a cost per step of dt: per base step
+        costs[:, step] = cost_weight * plant.dx * np.sum(u ** 2, axis=1)
+    observation = np.concatenate(kept)
+    bounded = np.isfinite(observation).all(axis=1) & (np.abs(observation[:, :2 * teacher.plant.nx])
+                                                        .max(axis=1) < plant.blowup_limit)
+    if not searching:
+        return {"observation": observation[bounded], "label": np.concatenate(labels)[bounded],
+                "gap": np.full(int(bounded.sum()), np.nan)}
+    observation = observation[bounded]
+    kept_u, kept_w = np.concatenate(kept_u)[bounded], np.concatenate(kept_w)[bounded]
+    if actor_labels:
+        with torch.no_grad():
+            mean = actor(torch.from_numpy(observation)).squeeze(-1).numpy()
+        decision, gap = (mean > 0.0).astype(np.float64), np.clip(mean, -1.0, 1.0)
     else:
-        gaps = np.full(sum(len(part) for part in kept), np.nan)
-    return {"observation": np.concatenate(kept), "label": np.concatenate(labels), "gap": gaps}
+        search = in_steps_of(options.search_options(), plant, teacher.plant)  # one batched search over every state
+        decision, gap = label(kept_u, kept_w, plant, search)
+        gap = gap * cost_weight                                          # a cost per step of dt: per base step
+    value = value_targets(costs, cost_weight)[:, :plant.episode_steps:options.stride].T.reshape(-1)[bounded]
+    return {"observation": observation, "label": decision, "gap": gap, "direction": inputs.direction(kept_w, plant),
+            "value": np.where(np.isfinite(value), value, np.nan)}
 
 
 def run_round(index: int, actor: Actor | None, teacher: Checkpoint, params: PlantParameters, options: Options,
@@ -161,26 +216,46 @@ def run_round(index: int, actor: Actor | None, teacher: Checkpoint, params: Plan
     if path.is_file():
         return path
     critic = FlatMLP(teacher.critic)
+    greedy_episodes = options.greedy_episodes if index > 0 and fits_critic(options) else 0
     parts: dict[str, list[np.ndarray]] = {}
     for number, plant in enumerate(round_plants(index, params, greedy_options(options)) if plants is None else plants):
         rng = np.random.default_rng([options.seed, index, 3, number])
-        for key, value in collect(actor if index > 0 else None, critic, teacher, plant, options, rng).items():
-            parts.setdefault(key, []).append(value)
+        batches = [collect(actor if index > 0 else None, critic, teacher, plant, options, rng)]
+        if greedy_episodes:
+            batches.append(collect(actor, critic, teacher, plant, options, np.random.default_rng(
+                [options.seed, index, 4, number]), greedy_episodes, greedy_behaviour=True))
+        for batch in batches:
+            for key, value in batch.items():
+                parts.setdefault(key, []).append(value)
     write_round(path, {key: np.concatenate(value) for key, value in parts.items()})
     return path
 
 
 def load_rounds(out: Path, count: int) -> dict[str, torch.Tensor]:
     """The first ``count`` rounds' states, labels and the search's gaps (NaN where none), stacked (DAgger
-    aggregates)."""
+    aggregates); with the critic's direction and value targets where every round has them (teacher search)."""
     parts: dict[str, list[np.ndarray]] = {}
     for index in range(count):
         with np.load(out / "data" / f"round-{index:02d}.npz") as sample:
-            for key in ("observation", "label"):
-                parts.setdefault(key, []).append(sample[key])
+            for key in ("observation", "label", "direction", "value"):
+                if key in sample:
+                    parts.setdefault(key, []).append(sample[key])
             parts.setdefault("gap", []).append(sample["gap"] if "gap" in sample else np.full(len(sample["label"]),
                                                                                               np.nan))
-    return {key: torch.from_numpy(np.concatenate(value)) for key, value in parts.items()}
+    return {key: torch.from_numpy(np.concatenate(value)) for key, value in parts.items() if len(value) == count}
+
+
+def fit_critic(critic: Critic, data: dict[str, torch.Tensor], params: PlantParameters, options: Options,
+               generator: torch.Generator) -> dict[str, float]:
+    """The critic fitted to the same labels as the actor, with greedy_dagger's loss (the gap-weighted sign of
+    its switching function grad_W V . B W against the search's decision, and its value on the behaviour's
+    costs to go), on the states with a finite gap: its greedy law learns the teacher the actor learns."""
+    labelled = torch.isfinite(data["gap"])
+    rows = {"observation": data["observation"], "decision": data["label"], "gap": data["gap"],
+            "value": data["value"], "direction": data["direction"], "kind": torch.zeros_like(data["label"])}
+    fitted = greedy_dagger.fit(critic, {key: value[labelled] for key, value in rows.items()}, params,
+                        greedy_options(options), generator)
+    return {f"critic_{key}": value for key, value in fitted.items()}
 
 
 def fit(actor: Actor, data: dict[str, torch.Tensor], options: Options, generator: torch.Generator) -> dict[str, float]:
@@ -234,8 +309,23 @@ def policy_of(actor: Actor, teacher: Checkpoint) -> Callable[[PlantParameters], 
     return lambda plant: ActorPolicy(checkpoint, "hjbppo", plant.x, plant)
 
 
+def fits_critic(options: Options) -> bool:
+    """Whether a run fits its critic to the search's labels (and scores and keeps its greedy law)."""
+    return options.teacher == "search" and options.critic_fit_steps > 0
+
+
+def new_critic(params: PlantParameters, options: Options) -> Checkpoint:
+    """An untrained plant-aware critic on params' grid (what teacher search starts from without --critic)."""
+    torch.manual_seed(options.seed)
+    centre, scale = default_normalisation(params, PLANT_INPUTS)
+    critic = Critic(2 * params.nx + len(PLANT_INPUTS), list(options.hidden), centre, scale)
+    return as_checkpoint(critic, params, PLANT_INPUTS)
+
+
 def train(out: Path, teacher: Checkpoint, options: Options) -> dict:
-    """All rounds; returns the report (also out/report.json). Resumes from out/round-NN.pt."""
+    """All rounds; returns the report (also out/report.json). Resumes from out/round-NN.pt. With teacher search
+    and critic_fit_steps the critic is fitted too each round, its greedy law scored, and the best critic by that
+    score written as best-greedy.pt (an hjb-greedy checkpoint)."""
     torch.set_num_threads(1)
     torch.manual_seed(options.seed)
     out.mkdir(parents=True, exist_ok=True)
@@ -246,31 +336,102 @@ def train(out: Path, teacher: Checkpoint, options: Options) -> dict:
     centre, scale = default_normalisation(params, teacher.plant_inputs)
     actor = Actor(2 * params.nx + len(teacher.plant_inputs), list(teacher.hidden), centre, scale)
     if report["rounds"]:
-        actor = load_checkpoint(out / f"round-{len(report['rounds']) - 1:02d}.pt").actor
+        last = load_checkpoint(out / f"round-{len(report['rounds']) - 1:02d}.pt")
+        actor, teacher = last.actor, dataclasses.replace(teacher, critic=last.critic)
     generator = torch.Generator().manual_seed(options.seed)
+    critic_generator = torch.Generator().manual_seed(options.seed + 1)   # the actor's draws do not depend on it
+    best_greedy = max((entry.get("greedy_validation", -np.inf) for entry in report["rounds"]), default=-np.inf)
 
     def one_round(index: int) -> dict:
+        nonlocal best_greedy
         start = time.time()
         run_round(index, actor, teacher, params, options, out)
         data_seconds = time.time() - start
-        fitted = fit(actor, load_rounds(out, index + 1), options, generator)
-        return {"validation": validation.score(policy_of(actor, teacher)), **fitted, "data_seconds": data_seconds,
-                "seconds": time.time() - start}
+        data = load_rounds(out, index + 1)
+        entry = fit(actor, data, options, generator)
+        entry["validation"] = validation.score(policy_of(actor, teacher))
+        if fits_critic(options):
+            entry |= fit_critic(teacher.critic, data, params, options, critic_generator)
+            entry["greedy_validation"] = validation(teacher.critic, teacher.plant_inputs)
+            if entry["greedy_validation"] > best_greedy:
+                best_greedy = entry["greedy_validation"]
+                greedy_dagger.save(out / "best-greedy.pt", teacher.critic, params, greedy_options(options),
+                            {"round": index, **entry}, teacher.plant_inputs)
+        return entry | {"data_seconds": data_seconds, "seconds": time.time() - start}
 
-    return run_rounds(out, report, options.rounds, "distill", one_round,
-                      lambda path, entry: save(path, actor, teacher, options, entry))
+    report = run_rounds(out, report, options.rounds, "distill", one_round,
+                        lambda path, entry: save(path, actor, teacher, options, entry))
+    if fits_critic(options) and options.critic_rounds:
+        report = teach_critic(out, report, teacher, options, validation, best_greedy, critic_generator)
+    return report
+
+
+def teach_critic(out: Path, report: dict, teacher: Checkpoint, options: Options, validation: Validation,
+                 best: float, generator: torch.Generator) -> dict:
+    """The critic rounds: DAgger of the critic's greedy law with the best actor as its teacher. Each round runs
+    the greedy law (with flips) on the --config plant and fresh family plants (the family's draws never give the
+    base plant itself: at nx 101 and v dt / dx = 1 the greedy law of a critic fitted on family plants alone cost
+    1.6 times PI's, better than PI on 6 of the 7 others), has the actor label every critic_stride-th state (its
+    decision; as the gap its mean clipped to [-1, 1] in units of the search's median gap) and fits the critic on
+    these and as many of the search's labels of the actor's rounds, drawn at random (all of those outnumbered the
+    actor's labels ten to one, and the greedy law stayed behind PI). A critic fitted on the actor's states alone sees few of
+    those its greedy law drives itself into (its validation stalled around twice PI's cost); the actor, which
+    learned the search, labels them at the cost of a forward pass."""
+    params = teacher.plant
+    actor = load_checkpoint(out / "best.pt").actor
+    if report.get("critic_rounds"):
+        teacher = dataclasses.replace(teacher, critic=load_checkpoint(
+            out / f"critic-round-{len(report['critic_rounds']) - 1:02d}.pt").critic)
+    searched = load_rounds(out, options.rounds)
+    median_gap = float(searched["gap"][torch.isfinite(searched["gap"])].abs().median())
+    behaviour = dataclasses.replace(options, stride=options.critic_stride)
+    dagger_options = greedy_options(options)
+
+    def one_round(index: int) -> dict:
+        start = time.time()
+        path = out / "data" / f"critic-round-{index:02d}.npz"
+        if not path.is_file():
+            law, parts = FlatMLP(teacher.critic), {}
+            for number, plant in enumerate([params] + round_plants(options.rounds + index, params, dagger_options)):
+                rng = np.random.default_rng([options.seed, index, 5, number])
+                batch = collect(actor, law, teacher, plant, behaviour, rng, options.critic_episodes,
+                                greedy_behaviour=True, actor_labels=True)
+                for key, value in batch.items():
+                    parts.setdefault(key, []).append(value)
+            write_round(path, {key: np.concatenate(value) for key, value in parts.items()})
+        data_seconds = time.time() - start
+        labelled = []
+        for number in range(index + 1):
+            with np.load(out / "data" / f"critic-round-{number:02d}.npz") as sample:
+                taught = {key: torch.from_numpy(sample[key]) for key in searched}
+            labelled.append(taught | {"gap": taught["gap"] * median_gap})
+        count = min(len(searched["label"]), sum(len(part["label"]) for part in labelled))
+        rows = torch.randperm(len(searched["label"]), generator=torch.Generator().manual_seed(index))[:count]
+        labelled.append({key: value[rows] for key, value in searched.items()})     # as many as the actor's
+        data = {key: torch.cat([part[key] for part in labelled]) for key in searched}
+        entry = fit_critic(teacher.critic, data, params, options, generator)
+        return {**entry, "validation": validation(teacher.critic, teacher.plant_inputs),
+                "data_seconds": data_seconds, "seconds": time.time() - start}
+
+    return run_rounds(out, report, options.critic_rounds, "critic", one_round,
+                      lambda path, entry: greedy_dagger.save(path, teacher.critic, params, dagger_options, entry,
+                                                             teacher.plant_inputs),
+                      key="critic_rounds", best=best, names=("critic-round-{:02d}.pt", "best-greedy.pt"))
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m packcool_trainer.distill", description=__doc__.splitlines()[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--critic", type=Path, required=True,
-                        help="the plant-aware hjb-greedy checkpoint whose greedy law is taught (greedy_dagger --plants)")
+    parser.add_argument("--critic", type=Path,
+                        help="the plant-aware hjb-greedy checkpoint whose greedy law is taught (greedy_dagger --plants) "
+                             "or, with --teacher search, fitted further; without it (teacher search only) a new critic "
+                             "of --hidden widths on the --config plant's grid")
+    parser.add_argument("--config", help="without --critic: plant file or config folder (default config/plant.yaml)")
     parser.add_argument("--out", type=Path, default=Path("runs") / "distill",
                         help="output folder: data/round-NN.npz, round-NN.pt, best.pt, report.json (resumable)")
     for entry in fields(Options):
         flag, text = f"--{entry.name.replace('_', '-')}", entry.metadata["help"]
-        if entry.name == "search_switches":
+        if entry.name in ("search_switches", "hidden"):
             parser.add_argument(flag, type=int, nargs="+", default=list(entry.default), help=text)
         elif entry.name in CHOICES:
             parser.add_argument(flag, choices=CHOICES[entry.name], default=entry.default, help=text)
@@ -278,17 +439,22 @@ def main(argv: list[str] | None = None) -> int:
             parser.add_argument(flag, type=type(entry.default), default=entry.default, help=text)
     args = parser.parse_args(argv)
     values = {entry.name: getattr(args, entry.name) for entry in fields(Options)}
-    values["search_switches"] = tuple(values["search_switches"])
+    values["search_switches"], values["hidden"] = tuple(values["search_switches"]), tuple(values["hidden"])
     options = Options(**values)
     try:
         options.validate()
-        teacher = load_checkpoint(args.critic)
+        if args.critic is None and options.teacher != "search":
+            raise ValueError("--teacher greedy teaches a critic's greedy law: give it with --critic")
+        teacher = load_checkpoint(args.critic) if args.critic is not None else new_critic(load_plant(args.config),
+                                                                                           options)
         if not teacher.plant_inputs:
             raise ValueError(f"{args.critic}: the critic reads no plant parameters; train a plant-aware one with "
                              "python -m packcool_trainer.greedy_dagger --plants N")
         report = train(args.out, teacher, options)
+        greedy = [entry[name] for key, name in (("rounds", "greedy_validation"), ("critic_rounds", "validation"))
+                  for entry in report.get(key, []) if name in entry]
         print(json.dumps({"best_validation": max(entry["validation"] for entry in report["rounds"]),
-                          "seconds": report["seconds"]}))
+                          "best_greedy_validation": max(greedy, default=None), "seconds": report["seconds"]}))
     except (ValueError, CheckpointError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

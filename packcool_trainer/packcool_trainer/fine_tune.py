@@ -10,7 +10,7 @@ also what the critic left), both DAgger on that plant alone with the modules tha
    plant's states are resampled onto them);
 2. the actor (distill --teacher search): episodes under the current actor (PI in round 0), every 4th state
    labelled by the same search, the actor's mean regressed on them, warm-started from the shipped actor. The
-   checkpoint is hjbppo with the critic of stage 1.
+   checkpoint is hjbppo with the critic of stage 1 (the shipped hjbppo's own where the two read other inputs).
 
 A round runs about 8000 plant steps of episodes (a plant with short episodes runs more of them). Each stage keeps
 its best network by mean reward on the tuning ICs, the shipped network scored first, so what comes out is never
@@ -126,14 +126,15 @@ def tune_critic(plant: PlantParameters, score: Callable[[Policy], float], second
 def tune_actor(plant: PlantParameters, teacher: Checkpoint, score: Callable[[Policy], float], seconds: float,
                work: Path, progress: Callable[[str], None]) -> tuple[Checkpoint, Stage]:
     """Stage 2: the shipped actor taught the model search on ``plant``, in one checkpoint with ``teacher`` (the
-    critic of stage 1); the best of it and the shipped actor."""
+    critic of stage 1) where both read the same inputs, else with the shipped hjbppo's own critic (a plant-aware
+    actor beside a single-plant critic: one checkpoint holds one set of plant inputs); the best of it and the
+    shipped actor."""
     started = time.monotonic()
-    options = round_options(plant, teacher.plant)[1]
     shipped = load_for_policy(None, "hjbppo")
-    expected = 2 * teacher.plant.nx + len(teacher.plant_inputs)
-    if shipped.actor.obs_dim != expected:
-        raise ValueError(f"the shipped hjbppo actor reads {shipped.actor.obs_dim} inputs, the critic {expected}: "
-                         f"they cannot share one checkpoint")
+    if (shipped.actor.obs_dim, shipped.plant_inputs) != (2 * teacher.plant.nx + len(teacher.plant_inputs),
+                                                         teacher.plant_inputs):
+        teacher = shipped
+    options = round_options(plant, teacher.plant)[1]
     actor = copy.deepcopy(shipped.actor)
     checkpoint = dataclasses.replace(teacher, algorithm="hjbppo", actor=actor, hidden=list(actor.hidden))
 

@@ -288,15 +288,23 @@ def collect(critic: Critic | None, params: PlantParameters, options: Options, rn
         u, w = transition.u, transition.w
         alive &= ~transition.terminated
         costs[:, step] = cost_weight * params.dx * np.sum(u ** 2, axis=1)
-    to_go = np.zeros((episodes, costs.shape[1] + 1))
-    discount = GAMMA ** cost_weight
-    for step in range(costs.shape[1] - 1, -1, -1):
-        to_go[:, step] = costs[:, step] + discount * to_go[:, step + 1]
+    to_go = value_targets(costs, cost_weight)
     on_policy = ((kinds == (0 if critic is not None else 2)) | searching) & alive
-    value = np.where(on_policy[None], -REWARD_SCALE * to_go[:, :steps:options.stride].T, np.nan)
+    value = np.where(on_policy[None], to_go[:, :steps:options.stride].T, np.nan)
     kept = np.concatenate(kept_alive)
     return {"u": np.concatenate(kept_u)[kept], "w": np.concatenate(kept_w)[kept],
             "kind": np.tile(kinds, len(kept_u))[kept], "value": value.reshape(-1)[kept]}
+
+
+def value_targets(costs: np.ndarray, cost_weight: float = 1.0) -> np.ndarray:
+    """The critic's value target at every step of (episodes, steps) per-step costs (each already in units of the
+    critic plant's step): minus the cost to go discounted by GAMMA per critic step, times REWARD_SCALE."""
+    to_go = np.zeros_like(costs)
+    discount, later = GAMMA ** cost_weight, np.zeros(len(costs))
+    for step in range(costs.shape[1] - 1, -1, -1):
+        later = costs[:, step] + discount * later
+        to_go[:, step] = later
+    return -REWARD_SCALE * to_go
 
 
 def labeller_key(options: Options) -> str:
@@ -506,22 +514,26 @@ def load_report(out: Path) -> dict:
 
 
 def run_rounds(out: Path, report: dict, rounds: int, desc: str, one_round: Callable[[int], dict],
-               save_as: Callable[[Path, dict], None]) -> dict:
+               save_as: Callable[[Path, dict], None], key: str = "rounds", best: float = -np.inf,
+               names: tuple[str, str] = ("round-{:02d}.pt", "best.pt")) -> dict:
     """The DAgger loop of this module and of distill: ``one_round(index)`` collects, fits and scores (its entry
     holds "validation" and "seconds"); each round's network is saved as round-NN.pt and the best by validation
-    as best.pt (``save_as(path, entry)``); report.json is written after every round, so a run resumes there."""
+    (better than ``best`` too) as best.pt (``save_as(path, entry)``); report.json is written after every round,
+    so a run resumes there. ``key``: the report's list of these rounds; ``names``: the round's file (a format)
+    and the best's."""
     from tqdm import tqdm
 
-    done = len(report["rounds"])
-    best = max((entry["validation"] for entry in report["rounds"]), default=-np.inf)
+    report.setdefault(key, [])
+    done = len(report[key])
+    best = max([entry["validation"] for entry in report[key]] + [best])
     for index in tqdm(range(done, rounds), desc=desc, unit="round", file=sys.stderr, initial=done, total=rounds):
         entry = {"round": index, **one_round(index)}
-        report["rounds"].append(entry)
+        report[key].append(entry)
         report["seconds"] += entry["seconds"]
-        save_as(out / f"round-{index:02d}.pt", entry)
+        save_as(out / names[0].format(index), entry)
         if entry["validation"] > best:
             best = entry["validation"]
-            save_as(out / "best.pt", entry | {"training_seconds": report["seconds"]})
+            save_as(out / names[1], entry | {"training_seconds": report["seconds"]})
         (out / "report.json").write_text(json.dumps(report, indent=1))
         print(json.dumps(entry), file=sys.stderr, flush=True)
     return report
