@@ -91,9 +91,13 @@ def main() -> None:
                         help="score nothing: the table and the figure from the scores in --json")
     args = parser.parse_args()
     if args.figure_only:
-        report = json.loads(args.json.read_text())
-        policies = tuple(name for name in POLICIES if name in next(iter(report.values())))
-        draw(report, policies, args.figure, f"{len(next(iter(report.values()))['pi']['per_ic'])} ICs")
+        try:
+            report = json.loads(args.json.read_text())
+            first = next(iter(report.values()), None) if isinstance(report, dict) else None
+            policies = tuple(name for name in POLICIES if isinstance(first, dict) and name in first)
+            draw(report, policies, args.figure, f"{len(first['pi']['per_ic'])} ICs")
+        except (OSError, ValueError, KeyError, TypeError) as error:
+            parser.error(f"--figure-only: {args.json} holds no robustness scores with PI's ({error!r})")
         print_table(report, policies)
         return
     if args.family < 0 or args.optimum_ics < 0:
