@@ -96,9 +96,9 @@ def main() -> None:
             first = next(iter(report.values()), None) if isinstance(report, dict) else None
             policies = tuple(name for name in POLICIES if isinstance(first, dict) and name in first)
             draw(report, policies, args.figure, f"{len(first['pi']['per_ic'])} ICs")
+            print_table(report, policies)
         except (OSError, ValueError, KeyError, TypeError) as error:
             parser.error(f"--figure-only: {args.json} holds no robustness scores with PI's ({error!r})")
-        print_table(report, policies)
         return
     if args.family < 0 or args.optimum_ics < 0:
         parser.error("--family and --optimum-ics must be >= 0")

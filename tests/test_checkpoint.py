@@ -52,9 +52,14 @@ def test_corrupt_truncated_and_mismatched_files_give_one_line_errors(tmp_path):
     payload = torch.load(good, weights_only=True)
     payload["network"]["obs_dim"] = 100
     torch.save(payload, tmp_path / "mismatch.pt")
+    for network, buffer, value in (("actor", "scale", 0.0), ("critic", "centre", float("nan"))):
+        payload = torch.load(good, weights_only=True)          # a normalisation that makes every output NaN
+        payload[network][buffer][:] = value
+        torch.save(payload, tmp_path / f"{network}-{buffer}.pt")
     for name, fragment in [("truncated.pt", "corrupt or truncated"), ("garbage.pt", "corrupt or truncated"),
                            ("foreign.pt", "not a packcool checkpoint"), ("mismatch.pt", "does not match"),
-                           ("missing.pt", "not found")]:
+                           ("missing.pt", "not found"), ("actor-scale.pt", "normalisation"),
+                           ("critic-centre.pt", "normalisation")]:
         with pytest.raises(CheckpointError, match=fragment) as error:
             load_checkpoint(tmp_path / name)
         assert "\n" not in str(error.value)

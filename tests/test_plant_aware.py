@@ -260,6 +260,12 @@ def test_distill_teaches_a_plant_aware_actor_and_critic_and_resumes(tmp_path):
                       + [entry["validation"] for entry in report["critic_rounds"]])
     stored = load_checkpoint(actor_dir / "best-greedy.pt").extra["greedy_dagger"]        # the best of both stages
     assert stored.get("greedy_validation", stored["validation"]) == best_greedy
+    unbroken = tmp_path / "unbroken"                      # the same run in one go: resuming changed nothing
+    assert distill.main([*argv[:1], str(unbroken), *argv[2:], "--rounds", "3", "--critic-rounds", "2"]) == 0
+    for name, network in (("round-02.pt", "actor"), ("critic-round-01.pt", "critic")):
+        once = getattr(load_checkpoint(unbroken / name), network).state_dict()
+        resumed = getattr(load_checkpoint(actor_dir / name), network).state_dict()
+        assert all(torch.equal(once[key], resumed[key]) for key in once), name
     with np.load(actor_dir / "data" / "round-00.npz") as data:
         assert set(np.unique(data["label"]).tolist()) <= {0.0, 1.0}
         assert data["observation"].shape[1] == 2 * DEFAULT.nx + len(PLANT_INPUTS)

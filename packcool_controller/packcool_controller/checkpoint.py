@@ -155,6 +155,9 @@ def load_checkpoint(path: str | Path, expect_algorithm: str | tuple[str, ...] | 
             module.eval()
             for parameter in module.parameters():
                 _require(bool(torch.isfinite(parameter).all()), path, "network weights contain NaN or inf")
+            _require(bool(torch.isfinite(module.centre).all() and (torch.isfinite(module.scale)
+                                                                    & (module.scale > 0.0)).all()), path,
+                     "input normalisation has a non-finite centre or a scale that is not a positive number")
     return Checkpoint(algorithm=algorithm, plant=plant, critic=critic, actor=actor, hidden=hidden,
                       steps=int(payload.get("steps", 0)), seed=int(payload.get("seed", -1)),
                       action_std=float(payload.get("action_std", 0.0)),

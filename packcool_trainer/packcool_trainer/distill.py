@@ -1,5 +1,6 @@
-"""Plant-aware HJBPPO and HJB-greedy by distillation: a model search taught to the actor over the family, the
-actor taught to the HJB critic's greedy law.
+"""Plant-aware HJBPPO (and an HJB critic) by distillation of a model search over the plant family.
+
+A model search is taught to the actor over the family, and the actor to the HJB critic's greedy law.
 
     python -m packcool_trainer.distill --teacher search --out runs/family --rounds 10 --critic-rounds 8
     python -m packcool_controller.evaluate --policy hjbppo --checkpoint runs/family/best.pt --ics FILE
@@ -121,8 +122,13 @@ class Options:
             raise ValueError(f"lr must be > 0 and flip_probability in [0, 1], got {self.lr}, {self.flip_probability}")
         if self.teacher not in TEACHERS:
             raise ValueError(f"teacher must be one of {TEACHERS}, got {self.teacher!r}")
-        if self.loss not in LOSSES or (self.loss == "gap-logistic" and self.teacher != "search"):
-            raise ValueError(f"loss must be one of {LOSSES} (gap-logistic with teacher search), got {self.loss!r}")
+        if self.loss not in LOSSES:
+            raise ValueError(f"--loss must be one of {', '.join(LOSSES)}, got {self.loss!r}")
+        for name, used in (("loss", self.loss == "gap-logistic"), ("greedy_episodes", self.greedy_episodes),
+                           ("critic_rounds", self.critic_rounds)):
+            if used and self.teacher != "search":
+                raise ValueError(f"--{name.replace('_', '-')} {getattr(self, name)} needs --teacher search (the "
+                                 "search's gaps and a critic fitted beside the actor)")
         self.search_options().validate()
 
     def search_options(self):
@@ -340,6 +346,8 @@ def train(out: Path, teacher: Checkpoint, options: Options) -> dict:
         actor, teacher = last.actor, dataclasses.replace(teacher, critic=last.critic)
     generator = torch.Generator().manual_seed(options.seed)
     critic_generator = torch.Generator().manual_seed(options.seed + 1)   # the actor's draws do not depend on it
+    if report["rounds"]:
+        restore_generators(out / f"rng-{len(report['rounds']) - 1:02d}.pt", actor=generator, critic=critic_generator)
     best_greedy = max((entry.get("greedy_validation", -np.inf) for entry in report["rounds"]), default=-np.inf)
 
     def one_round(index: int) -> dict:
@@ -357,18 +365,35 @@ def train(out: Path, teacher: Checkpoint, options: Options) -> dict:
                 best_greedy = entry["greedy_validation"]
                 greedy_dagger.save(out / "best-greedy.pt", teacher.critic, params, greedy_options(options),
                             {"round": index, **entry}, teacher.plant_inputs)
+        save_generators(out / f"rng-{index:02d}.pt", actor=generator, critic=critic_generator)
         return entry | {"data_seconds": data_seconds, "seconds": time.time() - start}
 
     report = run_rounds(out, report, options.rounds, "distill", one_round,
                         lambda path, entry: save(path, actor, teacher, options, entry))
     if fits_critic(options) and options.critic_rounds:
-        report = teach_critic(out, report, teacher, options, validation, best_greedy, critic_generator)
+        report = teach_critic(out, report, teacher, actor, options, validation, best_greedy, critic_generator)
     return report
 
 
-def teach_critic(out: Path, report: dict, teacher: Checkpoint, options: Options, validation: Validation,
-                 best: float, generator: torch.Generator) -> dict:
-    """The critic rounds: DAgger of the critic's greedy law with the best actor as its teacher. Each round runs
+def save_generators(path: Path, **generators: torch.Generator) -> None:
+    """The fits' random streams after a round (atomically), so that a resumed run draws what an unbroken one
+    would: re-seeded on resume, its rounds differed from the uninterrupted run's (an outside check's finding)."""
+    temporary = path.with_suffix(".tmp")
+    torch.save({name: generator.get_state() for name, generator in generators.items()}, temporary)
+    temporary.replace(path)
+
+
+def restore_generators(path: Path, **generators: torch.Generator) -> None:
+    """The streams saved after the round a run resumes from (none saved: a run from before they were)."""
+    if path.is_file():
+        states = torch.load(path, weights_only=True)
+        for name, generator in generators.items():
+            generator.set_state(states[name])
+
+
+def teach_critic(out: Path, report: dict, teacher: Checkpoint, actor: Actor, options: Options,
+                 validation: Validation, best: float, generator: torch.Generator) -> dict:
+    """The critic rounds: DAgger of the critic's greedy law with the final actor as its teacher. Each round runs
     the greedy law (with flips) on the --config plant and fresh family plants (the family's draws never give the
     base plant itself: at nx 101 and v dt / dx = 1 the greedy law of a critic fitted on family plants alone cost
     1.6 times PI's, better than PI on 6 of the 7 others), has the actor label every critic_stride-th state (its
@@ -378,10 +403,10 @@ def teach_critic(out: Path, report: dict, teacher: Checkpoint, options: Options,
     those its greedy law drives itself into (its validation stalled around twice PI's cost); the actor, which
     learned the search, labels them at the cost of a forward pass."""
     params = teacher.plant
-    actor = load_checkpoint(out / "best.pt").actor
     if report.get("critic_rounds"):
-        teacher = dataclasses.replace(teacher, critic=load_checkpoint(
-            out / f"critic-round-{len(report['critic_rounds']) - 1:02d}.pt").critic)
+        done = len(report["critic_rounds"])
+        teacher = dataclasses.replace(teacher, critic=load_checkpoint(out / f"critic-round-{done - 1:02d}.pt").critic)
+        restore_generators(out / f"critic-rng-{done - 1:02d}.pt", critic=generator)
     searched = load_rounds(out, options.rounds)
     median_gap = float(searched["gap"][torch.isfinite(searched["gap"])].abs().median())
     behaviour = dataclasses.replace(options, stride=options.critic_stride)
@@ -410,6 +435,7 @@ def teach_critic(out: Path, report: dict, teacher: Checkpoint, options: Options,
         labelled.append({key: value[rows] for key, value in searched.items()})     # as many as the actor's
         data = {key: torch.cat([part[key] for part in labelled]) for key in searched}
         entry = fit_critic(teacher.critic, data, params, options, generator)
+        save_generators(out / f"critic-rng-{index:02d}.pt", critic=generator)
         return {**entry, "validation": validation(teacher.critic, teacher.plant_inputs),
                 "data_seconds": data_seconds, "seconds": time.time() - start}
 
@@ -458,6 +484,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, CheckpointError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"interrupted: the rounds done are in {args.out}; the same command resumes there", file=sys.stderr)
+        return 130
     except OSError as error:
         print(f"error: {error.filename or args.out}: {error.strerror or error}", file=sys.stderr)
         return 2
