@@ -174,19 +174,20 @@ def collect(actor: Actor | None, critic: FlatMLP, teacher: Checkpoint, plant: Pl
         if options.teacher == "greedy" or greedy_behaviour:
             observation = torch.from_numpy(np.concatenate([u, w], axis=1))
             greedy = greedy_sigma(critic, observation, plant, inputs.matrix, inputs.features).numpy()
-        pi_sigma = pi(u, w)
+        keep = step % options.stride == 0 and step < plant.episode_steps
+        network_input = inputs.observation(u, w) if keep or (actor is not None and not greedy_behaviour) else None
         if greedy_behaviour:
             sigma = greedy
         elif actor is None:
-            sigma = greedy if options.teacher == "greedy" else pi_sigma
+            sigma = greedy if options.teacher == "greedy" else pi(u, w)    # PI runs only while it behaves
         else:
             with torch.no_grad():
-                mean = actor(torch.from_numpy(inputs.observation(u, w))).squeeze(-1).numpy()
+                mean = actor(torch.from_numpy(network_input)).squeeze(-1).numpy()
             sigma = np.clip((mean + 1.0) / 2.0, 0.0, 1.0)
         flip = rng.random(len(u)) < options.flip_probability
         sigma = np.where(flip, 1.0 - np.round(sigma), sigma)
-        if step % options.stride == 0 and step < plant.episode_steps:
-            kept.append(inputs.observation(u, w))
+        if keep:
+            kept.append(network_input)
             if options.teacher == "greedy":
                 labels.append(greedy)
             else:
