@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.records import Message
+from mcap.stream_reader import StreamReader
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from packcool_bag.cli import bag_info, bag_summary, main
@@ -153,6 +155,45 @@ def test_truncated_bag_is_refused_then_recovered(tmp_path):
     with pytest.raises(BagError):
         recover(cut, tmp_path / "recovered")                        # refuses to overwrite
     shutil.rmtree(tmp_path / "recovered")
+
+
+def test_recover_takes_the_complete_records_before_a_cut_anywhere(tmp_path):
+    """A full disk or a kill cuts the file at any byte, inside a record's opcode, length field or data: recover
+    keeps exactly the messages of the chunks before the cut, byte for byte (a cut inside a message index's length
+    field raised struct.error, seen once in ten full-disk runs), or refuses in one BagError when no channel is left."""
+    write_bag(tmp_path / "bag", episodes=2, steps=150, retransmit=False)
+    (mcap,) = (tmp_path / "bag").glob("*.mcap")
+    data = mcap.read_bytes()
+    original = recover(tmp_path / "bag", tmp_path / "whole")
+    written = [message.data for message in StreamReader(str(mcap)).records if isinstance(message, Message)]
+    assert original.messages == len(written) == 2 * 151
+    starts = record_offsets(data)
+    cuts = sorted({start + delta for start in starts for delta in (0, 1, 5, 9, 12)} | set(range(8, len(data), 1999)))
+    previous, counts = 0, set()
+    for number, cut in enumerate(cut for cut in cuts if cut < len(data)):
+        folder = tmp_path / f"cut{number}"
+        folder.mkdir()
+        (folder / "cut.mcap").write_bytes(data[:cut])
+        try:
+            recovered = recover(folder, tmp_path / f"out{number}")
+        except BagError as error:
+            assert "no readable channel" in str(error) and previous == 0, (cut, error)
+            continue
+        copied = [message.data for message in StreamReader(str(next((tmp_path / f"out{number}").glob("*.mcap"))))
+                  .records if isinstance(message, Message)]
+        assert copied == written[:len(copied)] and recovered.messages == len(copied) >= previous, cut
+        previous = len(copied)
+        counts.add(previous)
+    assert previous == len(written) and counts == {100, 251, 302}   # a cut in the summary section keeps every message
+
+
+def record_offsets(data: bytes) -> list[int]:
+    """Where each top-level record of an .mcap file's bytes starts (after the 8-byte magic; opcode, length, data)."""
+    offsets, position = [], 8
+    while position + 9 <= len(data):
+        offsets.append(position)
+        position += 9 + int.from_bytes(data[position + 1:position + 9], "little")
+    return offsets
 
 
 def test_plot_and_compare(tmp_path):

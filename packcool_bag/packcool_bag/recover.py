@@ -1,15 +1,19 @@
 """Salvage a bag whose writer was killed: copy every complete record into a new, finalised bag.
 
-A killed writer leaves an .mcap without summary or footer and no metadata.yaml. The mcap stream
-reader walks the file record by record (chunks are self-contained and CRC-checked) up to the cut;
-everything read is written again with the rosbags writer, which adds the index, the summary and
-metadata.yaml.
+A killed writer (or a full disk) leaves an .mcap without summary or footer and no metadata.yaml,
+cut anywhere, even inside a record's length field. The mcap stream reader walks the file record by
+record (chunks are self-contained) up to the last complete record before the cut; everything read is
+written again with the rosbags writer, which adds the index, the summary and metadata.yaml. The
+rosbags writer stores no chunk CRCs, so damage inside a chunk is not detected here: the bag readers
+skip a message that does not deserialise.
 """
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Schema
@@ -27,6 +31,21 @@ class Recovery:
     messages: int                  # messages copied
     per_topic: dict[str, int]
     stopped_by: str                # why reading ended: "end of file" or the error at the cut
+
+
+class ExactReads:
+    """A binary file whose ``read(n)`` returns n bytes or raises EOFError: the mcap reader takes a short read at
+    the cut for the whole field (a record cut inside its data would be copied truncated, one cut inside a length
+    field raised struct.error)."""
+
+    def __init__(self, handle: BinaryIO) -> None:
+        self.handle = handle
+
+    def read(self, length: int = -1) -> bytes:
+        data = self.handle.read(length)
+        if data and 0 <= length != len(data):     # nothing at all: the mcap reader's own end of file
+            raise EOFError(f"the file ends inside a record ({len(data)} of its {length} bytes)")
+        return data
 
 
 def find_mcap(path: Path) -> Path:
@@ -49,15 +68,15 @@ def recover(source: str | Path, output: str | Path) -> Recovery:
     stopped_by = "end of file"
     with mcap_path.open("rb") as handle:
         try:
-            for record in StreamReader(handle, skip_magic=False).records:
+            for record in StreamReader(ExactReads(handle), skip_magic=False).records:
                 if isinstance(record, Schema):
                     schemas[record.id] = record
                 elif isinstance(record, Channel):
                     channels[record.id] = record
                 elif isinstance(record, Message):
                     messages.append(record)
-        except (McapError, EOFError, ValueError, OverflowError, MemoryError) as error:   # the cut, or damage:
-            # a partial record, or random bytes whose length fields overflow or ask for more than exists
+        except (McapError, EOFError, ValueError, OverflowError, MemoryError, struct.error) as error:   # the cut,
+            # or damage: a partial record, or random bytes whose length fields overflow or ask for more than exists
             stopped_by = f"{type(error).__name__} at the cut" if not str(error) else str(error).splitlines()[0]
     if not channels:
         raise BagError(f"{mcap_path}: no readable channel in the file")
