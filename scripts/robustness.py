@@ -2,7 +2,7 @@
 
     python scripts/robustness.py [--ics tests/data/ics_public.npz] [--family 8] [--optimum-ics 20]
                                  [--checkpoint hjb-greedy=runs/family/best-greedy.pt] [--json docs/robustness.json]
-                                 [--figure docs/robustness.png]
+                                 [--figure docs/robustness.png] [--only 'lumped, 8 cells' ...]
 
 Plants: the default; D, R, U and the heat-generation rate k at +-50%; the PDE on nx = 51 and 201
 (dt = 0.005 on 201 so that v dt / dx <= 1); the 8-cell lumped plant; and ``--family`` plants drawn
@@ -87,6 +87,9 @@ def main() -> None:
                         help="ICs per PDE plant whose open-loop optimum is computed (0: no optimum; minutes per IC)")
     parser.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
                         help="score this checkpoint for policy NAME in place of the shipped one (repeatable)")
+    parser.add_argument("--only", nargs="+", metavar="PLANT", default=[],
+                        help="score only these plants (names as in the table, e.g. 'lumped, 8 cells') and replace "
+                             "their rows in --json, keeping the others")
     parser.add_argument("--figure-only", action="store_true",
                         help="score nothing: the table and the figure from the scores in --json")
     args = parser.parse_args()
@@ -107,8 +110,21 @@ def main() -> None:
     default = load_plant()
     coefficients = load_initial_conditions(args.ics)
     optimum_count = min(args.optimum_ics, len(coefficients))
+    variants = plants(default, args.family)
     report: dict[str, dict] = {}
-    for plant_name, plant in plants(default, args.family).items():
+    if args.only:
+        unknown = [name for name in args.only if name not in variants]
+        if unknown:
+            parser.error(f"--only: no plant {unknown[0]!r}; the plants: {', '.join(variants)}")
+        try:
+            report = json.loads(args.json.read_text())
+            if not (isinstance(report, dict) and all(isinstance(row, dict) for row in report.values())):
+                raise ValueError("not a table of plants")
+        except (OSError, ValueError) as error:
+            parser.error(f"--only: {args.json} holds no robustness table to update ({error!r})")
+    for plant_name, plant in variants.items():
+        if args.only and plant_name not in args.only:
+            continue
         row: dict = {"plant": describe(plant.params, default) if plant_name.startswith("family") else plant_name}
         scale = plant.params.dt / default.dt
         for name in policies:

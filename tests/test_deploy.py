@@ -607,5 +607,5 @@ def test_every_policy_runs_in_process_on_other_grids_and_parameters():
     u = np.zeros((1, 21))
     own = HJBGreedyPolicy(checkpoint, plant=UpwindPlant().described())
     against_trained_u = HJBGreedyPolicy(checkpoint, plant=UpwindPlant().described().replace(inlet_temperature=-5.0))
-    assert own.matrix is not None and own.matrix.shape == (101, 21)
+    assert own.grid_map is not None and own.grid_map.u_matrix.shape == (101, 21)
     assert float(own(u, warm)[0]) == 0.0 and float(against_trained_u(u, warm)[0]) == 1.0

@@ -4,6 +4,7 @@ the greedy law and the controller node feeding them what the plant reports."""
 from __future__ import annotations
 
 import json
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -14,6 +15,7 @@ import torch
 
 from packcool_controller.checkpoint import CheckpointError, load_checkpoint, load_for_policy, save_checkpoint
 from packcool_controller.greedy import switching_function
+from packcool_controller.grids import GridMap
 from packcool_controller.mlp_math import FlatMLP
 from packcool_controller.networks import PLANT_INPUTS, Critic, default_normalisation, plant_features
 from packcool_controller.policies import POLICY_ALGORITHMS, make_policy
@@ -94,14 +96,13 @@ def test_the_switching_function_with_plant_inputs_is_the_critics_derivative_alon
     """grad_W V . M B W by autograd on the critic of (M u, M w, features), against the closed-form pass."""
     critic = plant_aware_critic(1)
     plant = family_member(np.random.default_rng(3))
-    from packcool_controller.policies import grid_map
-
-    matrix = grid_map(plant.x, DEFAULT.x)
+    grid_map = GridMap.between(plant.x, DEFAULT.x)
+    matrix = grid_map.u_matrix
     features = plant_features(plant, PLANT_INPUTS)
     u, w = initial_state(np.random.default_rng(1).uniform(-2, 2, (4, 10)), plant)
     w = w + np.random.default_rng(2).normal(0.0, 0.5, w.shape)
     observation = torch.from_numpy(np.concatenate([u, w], axis=1))
-    _, switch = switching_function(FlatMLP(critic), observation, plant, matrix, features=features)
+    _, switch = switching_function(FlatMLP(critic), observation, plant, grid_map, features=features)
     grid_u, grid_w = observation[:, :plant.nx] @ matrix.T, observation[:, plant.nx:] @ matrix.T
     inputs = torch.cat([grid_u, grid_w, features.expand(4, -1)], dim=1).requires_grad_(True)
     (gradient,) = torch.autograd.grad(critic(inputs).sum(), inputs)
@@ -347,6 +348,53 @@ def test_the_shipped_controllers_beat_pi_where_the_single_plant_ones_lost(policy
         ours = evaluate_policy(make_policy(policy, plant), ics, plant)
         pi = evaluate_policy(make_policy("pi", plant), ics, plant)
         assert ours.mean > pi.mean and np.all(ours.bounded), (plant, ours.mean, pi.mean)
+
+
+def test_a_grid_without_the_inlet_node_maps_the_coolant_to_the_inlet_temperature_there():
+    """Cell centres (no node at x = 0 or 1): u held at both ends (insulated), w held at the outlet and equal to U at
+    x = 0, linear in between; a grid from 0 to 1 maps u and w alike (no U term), as np.interp does."""
+    cells = (np.arange(8) + 0.5) / 8
+    target = DEFAULT.x
+    grid_map = GridMap.between(cells, target)
+    u, w = np.linspace(1.0, 2.0, 8)[None], np.linspace(-3.0, -1.0, 8)[None]
+    mapped_u, mapped_w = grid_map.states(u, w, -5.0)
+    assert mapped_u[0, 0] == u[0, 0] and mapped_u[0, -1] == u[0, -1] and mapped_w[0, -1] == w[0, -1]
+    assert mapped_w[0, 0] == -5.0
+    inside = (target >= cells[0]) & (target <= cells[-1])
+    assert np.allclose(mapped_w[0, inside], np.interp(target[inside], cells, w[0]), atol=1e-12)
+    assert np.allclose(mapped_w[0, target < cells[0]], np.interp(target[target < cells[0]], [0.0, cells[0]], [-5.0, w[0, 0]]))
+    torch_u, torch_w = grid_map.states(torch.from_numpy(u), torch.from_numpy(w), -5.0)
+    assert torch.equal(torch_u, torch.from_numpy(mapped_u)) and torch.equal(torch_w, torch.from_numpy(mapped_w))
+    nodes = GridMap.between(np.linspace(0.0, 1.0, 21), target)
+    assert not nodes.anchors_inlet and torch.equal(nodes.u_matrix, nodes.w_matrix)
+    assert np.allclose(nodes.states(np.linspace(0, 1, 21)[None], np.zeros((1, 21)), -5.0)[0], target[None], atol=1e-12)
+    assert GridMap.between(target, target) is None
+
+
+def test_the_shipped_hjbppo_beats_pi_on_the_lumped_plant(data_dir):
+    """The 8-cell lumped plant (its coolant well-mixed cells in series, on cell centres), 20 ICs of ics_public: the
+    shipped hjbppo, its states mapped with w(0) = U, scores better than PI (2.6 % behind with w's first cell held)."""
+    from packcool_controller.evaluate import evaluate_policy
+    from packcool_controller.initial_conditions import load_initial_conditions
+    from packcool_sim.lumped import LumpedPack
+
+    ics = load_initial_conditions(data_dir / "ics_public.npz")
+    plant = LumpedPack(DEFAULT)
+    ours = evaluate_policy(make_policy("hjbppo", plant.params, grid=plant.x), ics, plant.params, plant=plant)
+    pi = evaluate_policy(make_policy("pi", plant.params), ics, plant.params, plant=plant)
+    assert ours.mean > pi.mean + 0.03 * abs(pi.mean) and np.all(ours.bounded), (ours.mean, pi.mean)
+
+
+def test_robustness_only_refuses_an_unknown_plant_or_a_missing_table_in_one_line(tmp_path):
+    """--only re-scores rows of an existing table: a plant not in the table's list, or no table to update, is one
+    usage error (exit 2) before anything is scored."""
+    script = Path(__file__).resolve().parent.parent / "scripts" / "robustness.py"
+    for extra, expected in ((["--only", "lumped"], "no plant 'lumped'"),
+                            (["--only", "lumped, 8 cells", "--json", str(tmp_path / "none.json")], "no robustness table")):
+        result = subprocess.run([sys.executable, str(script), *extra], capture_output=True, text=True, timeout=120)
+        assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+        assert expected in result.stderr.strip().splitlines()[-1]
+    assert not (tmp_path / "none.json").exists()
 
 
 def test_the_plants_figure_draws_one_bar_per_policy_and_plant_on_the_side_it_scored(tmp_path):

@@ -11,19 +11,20 @@ from __future__ import annotations
 
 import torch
 
+from packcool_controller.grids import GridMap
 from packcool_controller.mlp_math import FlatMLP
 from packcool_controller.networks import NormalisedMLP
 from packcool_sim.plant import PlantParameters, coolant_direction
 
 
 def switching_function(critic: FlatMLP | NormalisedMLP, observation: torch.Tensor, params: PlantParameters,
-                       resampling: torch.Tensor | None = None, inputs: torch.Tensor | None = None,
+                       grid_map: GridMap | None = None, inputs: torch.Tensor | None = None,
                        features: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(V, grad_W V . B W) at observations concat(u, w) (B, 2 nx) on params' nodes.
 
-    ``resampling`` (M, params' nodes -> the critic's grid): V is evaluated at (M u, M w) and the
-    direction mapped by M too, which is the chain rule: the sign is that of d/dsigma dV/dt on the
-    plant's own dynamics. ``features``: a plant-aware critic's plant inputs (networks.plant_features),
+    ``grid_map`` (params' nodes -> the critic's grid, grids.GridMap): V is evaluated at the mapped state and
+    the direction mapped by its linear part too, which is the chain rule: the sign is that of d/dsigma dV/dt
+    on the plant's own dynamics. ``features``: a plant-aware critic's plant inputs (networks.plant_features),
     appended to every observation; the direction has no component along them. ``inputs``: the
     observations already in the critic's input units (the trainer's collection shares them with the
     actor; no resampling then).
@@ -31,9 +32,10 @@ def switching_function(critic: FlatMLP | NormalisedMLP, observation: torch.Tenso
     flat = critic if isinstance(critic, FlatMLP) else FlatMLP(critic)
     nx = params.nx
     direction = coolant_direction(observation[..., nx:], params)
-    if resampling is not None:
-        observation = torch.cat([observation[..., :nx] @ resampling.T, observation[..., nx:] @ resampling.T], dim=-1)
-        direction = torch.cat([direction[..., :nx] @ resampling.T, direction[..., nx:] @ resampling.T], dim=-1)
+    if grid_map is not None:
+        observation = torch.cat(grid_map.states(observation[..., :nx], observation[..., nx:], params.inlet_temperature),
+                                dim=-1)
+        direction = torch.cat(grid_map.directions(direction[..., :nx], direction[..., nx:]), dim=-1)
     if features is not None:
         observation = torch.cat([observation, features.expand(*observation.shape[:-1], len(features))], dim=-1)
         direction = torch.cat([direction, torch.zeros_like(observation[..., direction.shape[-1]:])], dim=-1)
@@ -45,7 +47,7 @@ def switching_function(critic: FlatMLP | NormalisedMLP, observation: torch.Tenso
 
 
 def greedy_sigma(critic: FlatMLP | NormalisedMLP, observation: torch.Tensor, params: PlantParameters,
-                 resampling: torch.Tensor | None = None, features: torch.Tensor | None = None) -> torch.Tensor:
+                 grid_map: GridMap | None = None, features: torch.Tensor | None = None) -> torch.Tensor:
     """sigma in {0, 1} per observation: full cooling where grad_W V . B W < 0."""
-    _, switch = switching_function(critic, observation, params, resampling, features=features)
+    _, switch = switching_function(critic, observation, params, grid_map, features=features)
     return (switch < 0.0).to(observation.dtype)

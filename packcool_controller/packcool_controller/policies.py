@@ -24,6 +24,7 @@ from packcool_controller.checkpoint import (
 )
 from packcool_controller.classical import BangBangPolicy, ConstantPolicy, PIPolicy, Policy, ProbePolicy
 from packcool_controller.greedy import greedy_sigma
+from packcool_controller.grids import GridMap
 from packcool_controller.mlp_math import FlatMLP
 from packcool_controller.names import POLICY_NAMES
 from packcool_controller.networks import plant_features
@@ -37,26 +38,11 @@ from packcool_sim.plant import (
 )
 
 
-def resampling_matrix(source_x: np.ndarray, target_x: np.ndarray) -> np.ndarray:
-    """M with M @ f(source_x) = linear interpolation of f at target_x (np.interp: held constant
-    beyond the source's ends). A state on the plant's nodes maps to a checkpoint's grid by u @ M.T."""
-    return np.stack([np.interp(target_x, source_x, column) for column in np.eye(len(source_x))], axis=1)
-
-
-def grid_map(source_x: np.ndarray, target_x: np.ndarray) -> torch.Tensor | None:
-    """The resampling matrix from source_x to target_x as a tensor, or None where the grids are the same."""
-    source_x, target_x = np.asarray(source_x, dtype=np.float64), np.asarray(target_x, dtype=np.float64)
-    if source_x.shape == target_x.shape and np.allclose(source_x, target_x, rtol=0.0, atol=1e-12):
-        return None
-    return torch.from_numpy(resampling_matrix(source_x, target_x))
-
-
-def _grid_note(matrix: torch.Tensor | None, source_nodes: int, checkpoint: Checkpoint) -> str:
+def _grid_note(grid_map: GridMap | None, source_nodes: int, checkpoint: Checkpoint) -> str:
     """How states reach the checkpoint's grid, for the mismatch warning."""
-    if matrix is None:
+    if grid_map is None:
         return f"states on the checkpoint's own {checkpoint.plant.nx} nodes"
-    return (f"states resampled from the plant's {source_nodes} nodes to the checkpoint's {checkpoint.plant.nx} "
-            f"by linear interpolation")
+    return grid_map.note(source_nodes, checkpoint.plant.nx)
 
 
 def _input_note(checkpoint: Checkpoint, network: str) -> str:
@@ -80,9 +66,9 @@ class ActorPolicy:
         self.name, self.checkpoint, self.actor = name, checkpoint, checkpoint.actor
         self.plant = checkpoint.plant if plant is None else plant
         grid = checkpoint.plant.x if grid is None else np.asarray(grid, dtype=np.float64)
-        self.matrix = grid_map(grid, checkpoint.plant.x)
+        self.grid_map = GridMap.between(grid, checkpoint.plant.x)
         self.features = plant_features(self.plant, checkpoint.plant_inputs)
-        self.adaptation = f"{_grid_note(self.matrix, len(grid), checkpoint)}; {_input_note(checkpoint, 'the actor')}"
+        self.adaptation = f"{_grid_note(self.grid_map, len(grid), checkpoint)}; {_input_note(checkpoint, 'the actor')}"
 
     def reset(self, batch_size: int) -> None:
         pass
@@ -90,8 +76,8 @@ class ActorPolicy:
     @torch.no_grad()
     def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
         u, w = torch.from_numpy(np.asarray(u, dtype=np.float64)), torch.from_numpy(np.asarray(w, dtype=np.float64))
-        if self.matrix is not None:
-            u, w = u @ self.matrix.T, w @ self.matrix.T
+        if self.grid_map is not None:
+            u, w = self.grid_map.states(u, w, self.plant.inlet_temperature)
         features = self.features.expand(*u.shape[:-1], len(self.features))
         mean = self.actor(torch.cat([u, w, features], dim=-1)).squeeze(-1).numpy()
         return np.clip((mean + 1.0) / 2.0, 0.0, 1.0)
@@ -112,9 +98,9 @@ class HJBGreedyPolicy:
         grid = self.plant.x if grid is None else np.asarray(grid, dtype=np.float64)
         if len(grid) != self.plant.nx:
             raise ValueError(f"grid has {len(grid)} nodes, the plant {self.plant.nx}")
-        self.matrix = grid_map(grid, checkpoint.plant.x)
+        self.grid_map = GridMap.between(grid, checkpoint.plant.x)
         self.features = plant_features(self.plant, checkpoint.plant_inputs) if checkpoint.plant_inputs else None
-        self.adaptation = (f"{_grid_note(self.matrix, len(grid), checkpoint)} for V; B W is the plant's v w_x on "
+        self.adaptation = (f"{_grid_note(self.grid_map, len(grid), checkpoint)} for V; B W is the plant's v w_x on "
                            f"its {self.plant.nx} nodes (v = {self.plant.coolant_speed:g}, inlet U = "
                            f"{self.plant.inlet_temperature:g}); {_input_note(checkpoint, 'V')}")
 
@@ -124,7 +110,7 @@ class HJBGreedyPolicy:
     @torch.no_grad()
     def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
         observation = torch.from_numpy(np.concatenate([u, w], axis=-1))
-        return greedy_sigma(self.critic, observation, self.plant, self.matrix, self.features).numpy()
+        return greedy_sigma(self.critic, observation, self.plant, self.grid_map, self.features).numpy()
 
 
 def make_policy(name: str, plant: PlantParameters, checkpoint: str | Path | Checkpoint | None = None, *,

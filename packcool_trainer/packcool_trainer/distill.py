@@ -173,7 +173,7 @@ def collect(actor: Actor | None, critic: FlatMLP, teacher: Checkpoint, plant: Pl
     for step in range(steps):
         if options.teacher == "greedy" or greedy_behaviour:
             observation = torch.from_numpy(np.concatenate([u, w], axis=1))
-            greedy = greedy_sigma(critic, observation, plant, inputs.matrix, inputs.features).numpy()
+            greedy = greedy_sigma(critic, observation, plant, inputs.grid_map, inputs.features).numpy()
         keep = step % options.stride == 0 and step < plant.episode_steps
         network_input = inputs.observation(u, w) if keep or (actor is not None and not greedy_behaviour) else None
         if greedy_behaviour:

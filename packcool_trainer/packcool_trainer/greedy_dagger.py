@@ -48,10 +48,11 @@ from packcool_controller.checkpoint import Checkpoint, load_checkpoint, save_che
 from packcool_controller.classical import PIPolicy, Policy, closed_loop
 from packcool_controller.evaluate import evaluate_policy
 from packcool_controller.greedy import greedy_sigma
+from packcool_controller.grids import GridMap
 from packcool_controller.initial_conditions import VALIDATION_SEED, load_initial_conditions, validation_coefficients
 from packcool_controller.mlp_math import FlatMLP
 from packcool_controller.networks import PLANT_INPUTS, Critic, default_normalisation, plant_features
-from packcool_controller.policies import HJBGreedyPolicy, grid_map
+from packcool_controller.policies import HJBGreedyPolicy
 from packcool_sim.config import load_plant
 from packcool_sim.plant import (
     PlantParameters,
@@ -134,18 +135,19 @@ def in_steps_of(options: Options, plant: PlantParameters, base: PlantParameters)
 class CriticInputs:
     """How a plant's states reach the critic: resampled onto the critic's grid, the plant's features after them."""
 
-    matrix: torch.Tensor | None           # plant nodes -> the critic's grid (None: the same nodes)
+    grid_map: GridMap | None              # plant nodes -> the critic's grid (None: the same nodes)
     features: torch.Tensor | None         # the plant inputs (None: a critic of one plant)
+    inlet_temperature: float = 0.0        # the plant's U (where the grid map anchors w at x = 0)
 
     @classmethod
     def of(cls, plant: PlantParameters, base: PlantParameters, plant_inputs: tuple[str, ...]) -> "CriticInputs":
-        return cls(grid_map(plant.x, base.x), plant_features(plant, plant_inputs) if plant_inputs else None)
+        return cls(GridMap.between(plant.x, base.x), plant_features(plant, plant_inputs) if plant_inputs else None,
+                   plant.inlet_temperature)
 
     def observation(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
-        """concat(M u, M w, features) per row: the critic's input."""
-        if self.matrix is not None:
-            matrix = self.matrix.numpy()
-            u, w = u @ matrix.T, w @ matrix.T
+        """concat(mapped u, mapped w, features) per row: the critic's input."""
+        if self.grid_map is not None:
+            u, w = self.grid_map.states(u, w, self.inlet_temperature)
         parts = [u, w] + ([np.broadcast_to(self.features.numpy(), (len(u), len(self.features)))]
                           if self.features is not None else [])
         return np.concatenate(parts, axis=1)
@@ -153,7 +155,7 @@ class CriticInputs:
     def direction(self, w: np.ndarray, plant: PlantParameters) -> np.ndarray:
         """M B W: the plant's coolant gradient on the critic's grid (the switching function's w part)."""
         slope = coolant_gradient(w, plant)
-        return slope @ self.matrix.numpy().T if self.matrix is not None else slope
+        return self.grid_map.directions(slope, slope)[1] if self.grid_map is not None else slope
 
 
 def schedules(options: Options) -> tuple[np.ndarray, int]:
@@ -272,7 +274,7 @@ def collect(critic: Critic | None, params: PlantParameters, options: Options, rn
         pi_sigma = pi(u, w)
         if critic is not None:
             observation = torch.from_numpy(np.concatenate([u, w], axis=1))
-            greedy = greedy_sigma(law, observation, params, inputs.matrix, inputs.features).detach().numpy()
+            greedy = greedy_sigma(law, observation, params, inputs.grid_map, inputs.features).detach().numpy()
         else:
             greedy = pi_sigma
         renew = pulse_left <= 0

@@ -27,7 +27,8 @@ from packcool_msgs.msg import CoolingCommand, PackState
 from packcool_msgs.srv import ResetEpisode
 from rclpy.node import Node
 
-from packcool_controller.policies import ReportedPlant, resampling_matrix
+from packcool_controller.grids import GridMap
+from packcool_controller.policies import ReportedPlant
 from packcool_ros.ros_common import COMMAND_QOS, STATE_QOS, AnswerWait, all_finite, drain
 from packcool_sim.authenticity import RunKey, command_topic
 from packcool_sim.plant import PlantConfigError, PlantParameters, sample_coefficients
@@ -52,7 +53,7 @@ class RosRolloutSource:
         self.command_timeout = command_timeout       # the watchdog each reset asks of a plant
         self.params: PlantParameters | None = None    # the plant trained on, set by discover()
         self.plant: ReportedPlant | None = None       # as its first state described it
-        self.resample: np.ndarray | None = None       # plant nodes -> the training grid, where they differ
+        self.resample: GridMap | None = None          # plant nodes -> the training grid, where they differ
         self.rngs: list[np.random.Generator] = []     # initial conditions of the following episodes, per plant
         self.discovered: tuple[int, np.ndarray] | None = None   # (seed, observations) of discover()'s reset
         # the first reset waits for the simulators to start (a process loading its compiled kernels on a loaded
@@ -143,7 +144,7 @@ class RosRolloutSource:
             raise RolloutError(f"{self.namespaces[index]} episode {message.episode} step {message.step}: the state "
                                f"holds NaN or inf (u, w or reward); training needs a plant that stays finite")
         if self.resample is not None:
-            u, w = self.resample @ u, self.resample @ w
+            u, w = self.resample.states(u, w, self.params.inlet_temperature)
         return np.concatenate([u, w])
 
     def discover(self, seed: int) -> tuple[PlantParameters, str]:
@@ -168,7 +169,7 @@ class RosRolloutSource:
             params = params.from_dict(params.to_dict() | {"nx": self.configured.nx,
                                                           "fourier_modes": self.configured.fourier_modes},
                                       stepper_limit=False)
-            self.resample = resampling_matrix(plant.grid, params.x)
+            self.resample = GridMap.between(plant.grid, params.x)
             grid = f"its {plant.nx} nodes on [{plant.x0:g}, {plant.grid[-1]:g}] resampled onto {params.nx} on [0, 1]"
         self.params = params
         for rng in self.rngs:            # the draw the plant made from seed + i (PackCoolingVectorEnv's first)
