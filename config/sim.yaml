@@ -9,7 +9,7 @@
     seed: 0                    # episode k starts from the initial condition drawn with seed + k
     episodes: 0                # stop after this many episodes (0 = run until shut down)
     start_next_episode: true   # false: after an episode, wait for a reset (run_system.py sets it for training)
-    plant_name: pde
+    plant_name: ""             # name published in PackState.plant ("": the plant_model, pde or lumped)
     retransmit_interval: 0.1   # [wall s] lockstep: republish an unanswered state (late joiners)
     startup_grace: 30.0        # [wall s] the watchdog waits this long for the very first command
     max_command_lag: 5         # realtime: a command may answer a state at most this many steps old

@@ -369,6 +369,25 @@ def test_a_grid_without_the_inlet_node_maps_the_coolant_to_the_inlet_temperature
     assert not nodes.anchors_inlet and torch.equal(nodes.u_matrix, nodes.w_matrix)
     assert np.allclose(nodes.states(np.linspace(0, 1, 21)[None], np.zeros((1, 21)), -5.0)[0], target[None], atol=1e-12)
     assert GridMap.between(target, target) is None
+    for bad in (cells[::-1], np.r_[cells[:4], cells[3:]], np.r_[cells[:-1], np.nan], cells[:1]):
+        with pytest.raises(ValueError, match="strictly increasing"):
+            GridMap.between(bad, target)
+
+
+@pytest.mark.parametrize("policy", ["hjbppo", "hjb-greedy"])
+def test_learned_policies_refuse_a_grid_unlike_the_plant_and_take_float32_states(policy):
+    """A grid of another length than the plant's nodes, or one out of order, is refused when the policy is built
+    (one ValueError, not a shape error at the first state); float32 states act as their float64 values do."""
+    plant = DEFAULT.replace(nx=8, fourier_modes=8)
+    cells = (np.arange(8) + 0.5) / 8
+    for grid, message in ((cells[:7], "7 nodes"), (cells[::-1], "strictly increasing")):
+        with pytest.raises(ValueError, match=message):
+            make_policy(policy, plant, grid=grid)
+    controller = make_policy(policy, plant, grid=cells)
+    u, w = np.random.default_rng(0).uniform(-2, 2, (2, 4, 8))
+    w = w - 4.0
+    assert np.array_equal(controller(u.astype(np.float32), w.astype(np.float32)),
+                          controller(u.astype(np.float32).astype(np.float64), w.astype(np.float32).astype(np.float64)))
 
 
 def test_the_shipped_hjbppo_beats_pi_on_the_lumped_plant(data_dir):

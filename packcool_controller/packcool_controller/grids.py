@@ -35,8 +35,13 @@ class GridMap:
 
     @classmethod
     def between(cls, source_x: np.ndarray, target_x: np.ndarray) -> "GridMap | None":
-        """The map from the plant's nodes ``source_x`` to ``target_x``; None where the grids are the same."""
+        """The map from the plant's nodes ``source_x`` to ``target_x``; None where the grids are the same.
+        ValueError for a grid that is not finite and strictly increasing (np.interp would answer nonsense)."""
         source_x, target_x = np.asarray(source_x, dtype=np.float64), np.asarray(target_x, dtype=np.float64)
+        for name, grid in (("the plant's grid", source_x), ("the checkpoint's grid", target_x)):
+            if grid.ndim != 1 or len(grid) < 2 or not np.all(np.isfinite(grid)) or np.any(np.diff(grid) <= 0.0):
+                raise ValueError(f"{name} must be at least 2 finite, strictly increasing node positions, got "
+                                 f"{np.array2string(grid, threshold=8, precision=4)}")
         if source_x.shape == target_x.shape and np.allclose(source_x, target_x, rtol=0.0, atol=1e-12):
             return None
         u_matrix = resampling_matrix(source_x, target_x)

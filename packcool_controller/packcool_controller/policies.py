@@ -55,8 +55,9 @@ def _input_note(checkpoint: Checkpoint, network: str) -> str:
 class ActorPolicy:
     """Deterministic mean of a trained actor (PPO or HJBPPO): sigma = (mu + 1)/2.
 
-    ``grid``: node positions of the states it will get (default: the checkpoint's grid); states on
-    other nodes are resampled onto the checkpoint's grid first.
+    ``grid``: node positions of the states it will get (default: the plant's nodes, the checkpoint's
+    plant's without ``plant``); states on other nodes are mapped onto the checkpoint's grid first
+    (grids.GridMap).
     """
 
     def __init__(self, checkpoint: Checkpoint, name: str, grid: np.ndarray | None = None,
@@ -65,7 +66,9 @@ class ActorPolicy:
             raise CheckpointError(f"{checkpoint.path}: {checkpoint.algorithm} checkpoint has no actor")
         self.name, self.checkpoint, self.actor = name, checkpoint, checkpoint.actor
         self.plant = checkpoint.plant if plant is None else plant
-        grid = checkpoint.plant.x if grid is None else np.asarray(grid, dtype=np.float64)
+        grid = self.plant.x if grid is None else np.asarray(grid, dtype=np.float64)
+        if len(grid) != self.plant.nx:
+            raise ValueError(f"grid has {len(grid)} nodes, the plant {self.plant.nx}")
         self.grid_map = GridMap.between(grid, checkpoint.plant.x)
         self.features = plant_features(self.plant, checkpoint.plant_inputs)
         self.adaptation = f"{_grid_note(self.grid_map, len(grid), checkpoint)}; {_input_note(checkpoint, 'the actor')}"
@@ -109,7 +112,8 @@ class HJBGreedyPolicy:
 
     @torch.no_grad()
     def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
-        observation = torch.from_numpy(np.concatenate([u, w], axis=-1))
+        observation = torch.from_numpy(np.concatenate([np.asarray(u, dtype=np.float64),
+                                                       np.asarray(w, dtype=np.float64)], axis=-1))
         return greedy_sigma(self.critic, observation, self.plant, self.grid_map, self.features).numpy()
 
 

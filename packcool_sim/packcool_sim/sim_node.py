@@ -82,7 +82,7 @@ class SimNode(Node):
         self.fail_safe_sigma = declare(self, "fail_safe_sigma", 1.0, "sigma applied when the watchdog trips", (0.0, 1.0))
         self.base_seed = declare(self, "seed", 0, "episode k draws its initial condition with seed + k", (0, 2**31 - 1))
         self.max_episodes = declare(self, "episodes", 0, "stop stepping after this many episodes (0 = never)", (0, 10**9))
-        self.plant_name = declare(self, "plant_name", "pde", "name published in PackState.plant")
+        self.plant_name = declare(self, "plant_name", "", "name published in PackState.plant (default: plant_model)")
         self.clock_topic = declare(self, "clock_topic", "/clock", "where sim time is published")
         self.retransmit_interval = declare(self, "retransmit_interval", 0.1,
                                            "lockstep: republish the waiting state after this many wall seconds",
@@ -98,6 +98,7 @@ class SimNode(Node):
         conductance = declare(self, "conductance", 0.5, "lumped plant: cell-to-cell conductance [1/s]", (0.0, 1e6))
         if plant_model not in PLANT_MODELS:
             raise NodeConfigError(f"parameter plant_model must be one of {PLANT_MODELS}, got {plant_model!r}")
+        self.plant_name = self.plant_name or plant_model
         self.plant: Plant
         if plant_model == "lumped":
             self.plant = LumpedPack(self.params, LumpedParameters(cells=cells, conductance=conductance))
