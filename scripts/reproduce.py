@@ -3,12 +3,13 @@
     python scripts/reproduce.py [--steps 1000000] [--seeds 5] [--jobs 2] [--out runs/reproduce] [--figures-only]
                                 [--docs DIR]
     python scripts/reproduce.py --recipe shipped --ship      # train and ship the pretrained checkpoints
-    python scripts/reproduce.py --recipe family [--ship]     # the plant-aware hjbppo (and ships it)
+    python scripts/reproduce.py --recipe family [--ship]     # the plant-aware hjbppo and hjb-greedy
 
 ``--recipe paper`` (default) is the paper's protocol with our defaults. ``--recipe shipped`` trains
 what ``packcool_controller/pretrained`` holds into runs/pretrained: PPO and HJB-VI with the trainer
-(``SHIPPED``), the plant-aware HJBPPO actor with packcool_trainer.distill (``FAMILY``; ``--recipe
-family`` runs that part alone, under an hour on 2 cores), and draws PPO's
+(``SHIPPED``), the plant-aware HJBPPO actor and HJB-greedy critic with packcool_trainer.distill
+(``FAMILY`` and ``CRITIC_PHASES``; ``--recipe family`` runs that part alone, about 85 minutes on 2
+cores), and draws PPO's
 validation curves and the shipped HJBPPO's trajectory (docs/*_shipped.png).
 
 Runs are independent processes (``--jobs`` at a time, one per core), each resumable: rerunning the
@@ -70,28 +71,36 @@ SHIPPED: dict[str, tuple[tuple[int, ...], int, list[str]]] = {
 }
 
 
-# What ships as hjbppo: the plant-aware actor, one distill run under OUT/family. It is taught a 60-step model
-# search with a 1 s PI tail on 12 family plants a round (16 episodes under the actor and 4 under the greedy law
-# of the critic fitted beside it, per plant; gap-weighted logistic loss); the final round's actor ships, as the
-# trainer's final networks do (docs/findings.md, "Plant-aware HJBPPO ships"). The critic fitted beside it is not
-# yet a greedy law worth shipping (hjb-greedy stays the single-plant critic; ``--critic-rounds`` there).
+# What ships as hjbppo and hjb-greedy: one distill run under OUT/family. The plant-aware actor is taught a 60-step
+# model search with a 1 s PI tail on 12 family plants a round (16 episodes under the actor and 4 under the greedy
+# law of the critic fitted beside it, per plant; gap-weighted logistic loss); the final round's actor ships, as
+# the trainer's final networks do (docs/findings.md, "Plant-aware HJBPPO ships"). The critic is then taught by
+# that actor in critic rounds, in the three phases this recipe grew in (each resumes the run): 8 rounds as
+# session 18 ran them, 6 with 6 of each round's plants again at the stepper limit, 8 more without the greedy
+# law's flips; the final critic round ships as hjb-greedy (docs/findings.md, "The plant-aware critic's greedy
+# law").
 FAMILY = ["--rounds", "12", "--plants", "12", "--episodes", "16", "--greedy-episodes", "4", "--stride", "16",
           "--teacher", "search", "--search-tail", "100", "--loss", "gap-logistic"]
-FAMILY_SHIPS = {"hjbppo": f"round-{int(FAMILY[FAMILY.index('--rounds') + 1]) - 1:02d}.pt"}
+CRITIC_PHASES = [["--critic-rounds", "8"],
+                 ["--critic-rounds", "14", "--critic-limit-plants", "6"],
+                 ["--critic-rounds", "22", "--critic-limit-plants", "6", "--critic-flip-probability", "0"]]
+FAMILY_SHIPS = {"hjbppo": f"round-{int(FAMILY[FAMILY.index('--rounds') + 1]) - 1:02d}.pt",
+                "hjb-greedy": f"critic-round-{int(CRITIC_PHASES[-1][1]) - 1:02d}.pt"}
 
 
 def train_family(out: Path) -> None:
-    """The plant-aware actor and critic (resumes where it stopped; a finished run returns at once)."""
-    command = [sys.executable, "-m", "packcool_trainer.distill", "--out", str(out / "family"), *FAMILY]
-    print(f"training the plant-aware hjbppo: {' '.join(command[1:])}", flush=True)
+    """The plant-aware actor, then its critic's phases (each resumes where it stopped; a finished one returns)."""
     start = time.time()
-    if subprocess.run(command, cwd=REPO).returncode != 0:
-        raise SystemExit("the plant-aware run failed")
+    for phase in [[]] + CRITIC_PHASES:
+        command = [sys.executable, "-m", "packcool_trainer.distill", "--out", str(out / "family"), *FAMILY, *phase]
+        print(f"training the plant-aware hjbppo and hjb-greedy: {' '.join(command[1:])}", flush=True)
+        if subprocess.run(command, cwd=REPO).returncode != 0:
+            raise SystemExit("the plant-aware run failed")
     print(f"done in {time.time() - start:.0f} s", flush=True)
 
 
 def ship_family(out: Path) -> None:
-    """The family run's final actor as hjbppo."""
+    """The family run's final actor as hjbppo and its final critic round as hjb-greedy."""
     from packcool_controller.checkpoint import PRETRAINED_DIR, save_for_inference
 
     for policy, name in FAMILY_SHIPS.items():

@@ -75,7 +75,7 @@ def test_corrupt_truncated_and_mismatched_files_give_one_line_errors(tmp_path):
 def test_shipped_checkpoints_are_trained_1m_steps_and_hjbppo_beats_pi_by_3_percent(data_dir):
     """The quality bars on the shipped files: >= 1M training steps for the trainer's (PPO, HJB-VI); HJBPPO is the
     plant-aware actor (distilled, no trainer steps) and costs at least 3% less than PI on ics_public (so it beats
-    bang-bang too). Scored here."""
+    bang-bang too); so does HJB-greedy's plant-aware critic. Scored here."""
     from packcool_controller.checkpoint import pretrained_path
     from packcool_controller.initial_conditions import load_initial_conditions
     from packcool_controller.networks import PLANT_INPUTS
@@ -89,5 +89,6 @@ def test_shipped_checkpoints_are_trained_1m_steps_and_hjbppo_beats_pi_by_3_perce
     def score(name: str) -> float:
         return evaluate_policy(make_policy(name, params), ics, params).mean
 
-    hjbppo, pi = score("hjbppo"), score("pi")
+    hjbppo, greedy, pi = score("hjbppo"), score("hjb-greedy"), score("pi")
     assert hjbppo >= 0.97 * pi and hjbppo > score("bang-bang"), (hjbppo, pi)
+    assert load_checkpoint(pretrained_path("hjb-greedy")).plant_inputs == PLANT_INPUTS and greedy >= 0.97 * pi

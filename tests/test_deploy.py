@@ -602,7 +602,7 @@ def test_every_policy_runs_in_process_on_other_grids_and_parameters():
             sigma = make_policy(name, plant, grid=reported.grid)(u, w)
             assert sigma.shape == (1,) and 0.0 <= sigma[0] <= 1.0, (name, nx)
         assert make_policy("pi", plant).dt == dt
-    checkpoint = load_checkpoint(PRETRAINED_DIR / "hjb-greedy.pt")
+    checkpoint = load_checkpoint(REPO / "tests" / "data" / "hjb-greedy-single-plant.pt")    # single-plant: reads no U
     warm = np.full((1, 21), -4.0)                       # coolant at the foreign plant's inlet temperature
     u = np.zeros((1, 21))
     own = HJBGreedyPolicy(checkpoint, plant=UpwindPlant().described())

@@ -24,11 +24,13 @@ def test_shipped_hjb_greedy_beats_pi_on_ics_public(data_dir):
     assert greedy.sigma[1, :20].mean() > 0.5
 
 
-def test_shipped_hjb_greedy_critic_is_small_and_has_no_actor():
-    """What ships for hjb-greedy: the 2 x 64 critic alone, no optimiser state."""
+def test_shipped_hjb_greedy_critic_is_small_plant_aware_and_has_no_actor():
+    """What ships for hjb-greedy: the plant-aware 2 x 128 critic alone, no optimiser state."""
+    from packcool_controller.networks import PLANT_INPUTS
+
     checkpoint = load_for_policy(None, "hjb-greedy")
-    assert checkpoint.actor is None and checkpoint.hidden == [64, 64]
-    assert pretrained_path("hjb-greedy").stat().st_size < 200_000
+    assert checkpoint.actor is None and checkpoint.hidden == [128, 128] and checkpoint.plant_inputs == PLANT_INPUTS
+    assert pretrained_path("hjb-greedy").stat().st_size < 400_000
 
 
 def test_dagger_labeller_prefers_cooling_a_hot_pack():

@@ -80,9 +80,9 @@ def test_a_plant_aware_checkpoint_round_trips_and_a_bad_one_is_refused(tmp_path)
 
 @pytest.mark.parametrize("policy", sorted(POLICY_ALGORITHMS))
 def test_checkpoints_of_todays_format_still_load_and_run_without_plant_inputs(policy, data_dir):
-    """Files without a plant_inputs key (the shipped ones but hjbppo; for hjbppo the single-plant file it
-    replaced, kept in tests/data) load as networks of the state alone and run."""
-    path = data_dir / "hjbppo-single-plant.pt" if policy == "hjbppo" else None
+    """Files without a plant_inputs key (the shipped ones but hjbppo and hjb-greedy; for those the single-plant
+    files they replaced, kept in tests/data) load as networks of the state alone and run."""
+    path = data_dir / f"{policy}-single-plant.pt" if policy in ("hjbppo", "hjb-greedy") else None
     checkpoint = load_for_policy(path, policy)
     assert "plant_inputs" not in torch.load(checkpoint.path, weights_only=True)
     assert checkpoint.plant_inputs == ()
@@ -236,6 +236,24 @@ def test_family_members_cost_pi_the_same_order_as_the_default_plant():
         assert cost / default < 8.0, member
 
 
+def test_a_plant_at_the_stepper_limit_moves_its_coolant_one_node_a_step():
+    """at_stepper_limit: v dt / dx = 1 and a 10 s episode; with no exchange and full cooling the upwind coolant is
+    shifted by exactly one node a step (the sharp fronts the critic rounds add), which it is not at the family's dt."""
+    from packcool_sim.plant import Stepper, at_stepper_limit
+
+    member = family_member(np.random.default_rng(11))
+    limit = at_stepper_limit(member)
+    assert limit.coolant_speed * limit.dt / limit.dx == pytest.approx(1.0)
+    assert limit.episode_steps * limit.dt == pytest.approx(10.0, abs=limit.dt)
+    isolated = limit.replace(resistance=1e9)
+    u = np.zeros((1, limit.nx))
+    w = np.linspace(0.0, 1.0, limit.nx)[None] ** 3
+    moved = Stepper(isolated).advance(u, w, np.ones(1)).w[0]
+    assert np.allclose(moved[1:], w[0, :-1], atol=1e-9) and moved[0] == pytest.approx(isolated.inlet_temperature)
+    smeared = Stepper(member.replace(resistance=1e9)).advance(u, w, np.ones(1)).w[0]
+    assert member.coolant_speed * member.dt / member.dx < 0.9 and not np.allclose(smeared[1:], w[0, :-1], atol=1e-3)
+
+
 def test_distill_teaches_a_plant_aware_actor_and_critic_and_resumes(tmp_path):
     """Two distillation rounds with the search as teacher and no critic given, and a third resumed: the actor
     and a critic fitted to the same labels; the hjbppo checkpoint and the hjb-greedy one (best-greedy.pt) carry
@@ -249,20 +267,23 @@ def test_distill_teaches_a_plant_aware_actor_and_critic_and_resumes(tmp_path):
             "--critic-stride", "50"]
     assert distill.main(argv + ["--rounds", "2"]) == 0
     critic_after_two = load_checkpoint(actor_dir / "round-01.pt").critic.state_dict()
-    assert distill.main(argv + ["--rounds", "3", "--critic-rounds", "1"]) == 0
-    assert distill.main(argv + ["--rounds", "3", "--critic-rounds", "2"]) == 0       # the critic stage resumes
+    critic_stage = ["--rounds", "3", "--critic-limit-plants", "1", "--critic-flip-probability", "0"]
+    assert distill.main(argv + critic_stage + ["--critic-rounds", "1"]) == 0
+    assert distill.main(argv + critic_stage + ["--critic-rounds", "2"]) == 0       # the critic stage resumes
     report = json.loads((actor_dir / "report.json").read_text())
     assert [entry["round"] for entry in report["rounds"]] == [0, 1, 2]
     assert [entry["round"] for entry in report["critic_rounds"]] == [0, 1]
     assert all(np.isfinite(entry["greedy_validation"]) for entry in report["rounds"])
     with np.load(actor_dir / "data" / "critic-round-00.npz") as data:      # labelled by the actor: no search gap
         assert np.all(np.abs(data["gap"]) <= 1.0) and np.all((data["gap"] > 0) == (data["label"] == 1.0))
+        features = np.unique(data["observation"][:, 2 * DEFAULT.nx:], axis=0)
+        assert len(features) == 4          # the base plant, 2 family plants and the first again at the stepper limit
     best_greedy = max([entry["greedy_validation"] for entry in report["rounds"]]
                       + [entry["validation"] for entry in report["critic_rounds"]])
     stored = load_checkpoint(actor_dir / "best-greedy.pt").extra["greedy_dagger"]        # the best of both stages
     assert stored.get("greedy_validation", stored["validation"]) == best_greedy
     unbroken = tmp_path / "unbroken"                      # the same run in one go: resuming changed nothing
-    assert distill.main([*argv[:1], str(unbroken), *argv[2:], "--rounds", "3", "--critic-rounds", "2"]) == 0
+    assert distill.main([*argv[:1], str(unbroken), *argv[2:], *critic_stage, "--critic-rounds", "2"]) == 0
     for name, network in (("round-02.pt", "actor"), ("critic-round-01.pt", "critic")):
         once = getattr(load_checkpoint(unbroken / name), network).state_dict()
         resumed = getattr(load_checkpoint(actor_dir / name), network).state_dict()
@@ -280,7 +301,8 @@ def test_distill_teaches_a_plant_aware_actor_and_critic_and_resumes(tmp_path):
         assert checkpoint.plant_inputs == PLANT_INPUTS and checkpoint.hidden == [8, 8]
         assert make_policy(policy, plant, checkpoint, grid=plant.x)(u, w).shape == (3,)
     assert distill.main(["--out", str(tmp_path / "x"), "--teacher", "greedy"]) == 2
-    assert distill.main(["--critic", str(load_for_policy(None, "hjb-greedy").path), "--out", str(tmp_path / "x")]) == 2
+    single_plant = Path(__file__).with_name("data") / "hjb-greedy-single-plant.pt"      # reads no plant parameters
+    assert distill.main(["--critic", str(single_plant), "--out", str(tmp_path / "x")]) == 2
 
 
 def test_the_critics_fit_on_search_labels_learns_the_sign_of_its_switching_function():
@@ -334,17 +356,20 @@ def test_gap_logistic_imitation_follows_the_costlier_decision_and_saturates():
         distill.Options(teacher="greedy", loss="gap-logistic").validate()
 
 
-@pytest.mark.parametrize("policy", ["hjbppo"])
+@pytest.mark.parametrize("policy", ["hjbppo", "hjb-greedy"])
 def test_the_shipped_controllers_beat_pi_where_the_single_plant_ones_lost(policy, data_dir):
-    """U x0.5 and R x1.5 on the 20 ICs of ics_public: the shipped plant-aware controller, reading the plant's
-    parameters, scores better than PI built for that plant (the single-plant hjbppo lost by 2.75x and 7.8%).
-    hjb-greedy is not plant-aware yet (docs/findings.md)."""
+    """U x0.5 and R x1.5 (hjbppo), U x0.5 and family 3 (hjb-greedy) on the 20 ICs of ics_public: the shipped
+    plant-aware controller, reading the plant's parameters, scores better than PI built for that plant (the
+    single-plant hjbppo lost by 2.75x and 7.8% on the first two; the single-plant hjb-greedy by 59% on U x0.5).
+    The plant-aware hjb-greedy is still 10% behind PI on R x1.5 (docs/deploy.md)."""
     from packcool_controller.evaluate import evaluate_policy
     from packcool_controller.initial_conditions import load_initial_conditions
 
     ics = load_initial_conditions(data_dir / "ics_public.npz")
+    rng = np.random.default_rng(2026)                      # scripts/robustness.py's family plants: its family 3
+    family_3 = [family_member(rng, DEFAULT) for _ in range(4)][3]
     for plant in (DEFAULT.replace(inlet_temperature=0.5 * DEFAULT.inlet_temperature),
-                  DEFAULT.replace(resistance=1.5 * DEFAULT.resistance)):
+                  DEFAULT.replace(resistance=1.5 * DEFAULT.resistance) if policy == "hjbppo" else family_3):
         ours = evaluate_policy(make_policy(policy, plant), ics, plant)
         pi = evaluate_policy(make_policy("pi", plant), ics, plant)
         assert ours.mean > pi.mean and np.all(ours.bounded), (plant, ours.mean, pi.mean)

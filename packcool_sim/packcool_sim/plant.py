@@ -787,6 +787,14 @@ FAMILY_DT = (0.005, 0.05)              # dt [s], log-uniform, within the stepper
 FAMILY_EPISODE_SECONDS = 10.0          # every member's episode lasts 10 s of plant time (t in [0, 10])
 
 
+def at_stepper_limit(plant: PlantParameters) -> PlantParameters:
+    """``plant`` with dt at the stepper's limit, v dt / dx = 1 (its episode still 10 s): the upwind coolant then
+    moves one node a step with no numerical diffusion, and its fronts stay sharp, as at the paper's plant and its
+    variants; the family's log-uniform dt seldom comes close."""
+    dt = plant.dx / plant.coolant_speed
+    return plant.replace(dt=dt, episode_steps=int(round(FAMILY_EPISODE_SECONDS / dt)))
+
+
 def family_member(rng: np.random.Generator, base: PlantParameters | None = None) -> PlantParameters:
     """One plant of the family around ``base`` (default: the paper's plant): D, R, U, k, C, v at 0.5-1.5 times
     base, a within FAMILY_HEAT_OFFSET of base's (plus the base load LINEAR_BASE_LOAD for the other kind: a

@@ -47,7 +47,7 @@ from packcool_controller.mlp_math import FlatMLP
 from packcool_controller.networks import PLANT_INPUTS, Actor, Critic, default_normalisation
 from packcool_controller.policies import ActorPolicy
 from packcool_sim.config import load_plant
-from packcool_sim.plant import PlantParameters, Stepper, initial_state, sample_coefficients
+from packcool_sim.plant import PlantParameters, Stepper, at_stepper_limit, initial_state, sample_coefficients
 from packcool_trainer import greedy_dagger
 from packcool_trainer.config import option
 from packcool_trainer.greedy_dagger import (
@@ -106,6 +106,11 @@ class Options:
                                    "greedy law run and the best actor labelling what it visits (no search: cheap)")
     critic_episodes: int = option(8, "critic rounds: episodes per plant and round under the critic's greedy law")
     critic_stride: int = option(4, "critic rounds: keep every critic_stride-th visited state")
+    critic_flip_probability: float = option(0.1, "critic rounds: flip probability of the greedy law's episodes (0: "
+                                                 "its own states; with flips it never drifted where it fails)")
+    critic_limit_plants: int = option(0, "critic rounds: as many of the round's family plants again with dt at the "
+                                         "stepper limit (v dt / dx = 1, sharp coolant fronts: the paper's plant and "
+                                         "its variants, which the family's dt seldom draws)")
 
     def validate(self) -> None:
         """A ValueError naming the first option no run can use."""
@@ -113,13 +118,15 @@ class Options:
                      "validation_ics", "critic_episodes", "critic_stride"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("critic_fit_steps", "value_steps", "greedy_episodes", "critic_rounds"):
+        for name in ("critic_fit_steps", "value_steps", "greedy_episodes", "critic_rounds", "critic_limit_plants"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not self.hidden or min(self.hidden) < 1:
             raise ValueError(f"hidden must be one or more widths >= 1, got {self.hidden}")
-        if not (math.isfinite(self.lr) and self.lr > 0.0 and 0.0 <= self.flip_probability <= 1.0):
-            raise ValueError(f"lr must be > 0 and flip_probability in [0, 1], got {self.lr}, {self.flip_probability}")
+        if not (math.isfinite(self.lr) and self.lr > 0.0 and 0.0 <= self.flip_probability <= 1.0
+                and 0.0 <= self.critic_flip_probability <= 1.0):
+            raise ValueError(f"lr must be > 0 and flip_probabilities in [0, 1], got {self.lr}, {self.flip_probability}, "
+                             f"{self.critic_flip_probability}")
         if self.teacher not in TEACHERS:
             raise ValueError(f"teacher must be one of {TEACHERS}, got {self.teacher!r}")
         if self.loss not in LOSSES:
@@ -395,14 +402,16 @@ def restore_generators(path: Path, **generators: torch.Generator) -> None:
 def teach_critic(out: Path, report: dict, teacher: Checkpoint, actor: Actor, options: Options,
                  validation: Validation, best: float, generator: torch.Generator) -> dict:
     """The critic rounds: DAgger of the critic's greedy law with the final actor as its teacher. Each round runs
-    the greedy law (with flips) on the --config plant and fresh family plants (the family's draws never give the
-    base plant itself: at nx 101 and v dt / dx = 1 the greedy law of a critic fitted on family plants alone cost
-    1.6 times PI's, better than PI on 6 of the 7 others), has the actor label every critic_stride-th state (its
-    decision; as the gap its mean clipped to [-1, 1] in units of the search's median gap) and fits the critic on
-    these and as many of the search's labels of the actor's rounds, drawn at random (all of those outnumbered the
-    actor's labels ten to one, and the greedy law stayed behind PI). A critic fitted on the actor's states alone sees few of
-    those its greedy law drives itself into (its validation stalled around twice PI's cost); the actor, which
-    learned the search, labels them at the cost of a forward pass."""
+    the greedy law (flipped with critic_flip_probability) on the --config plant, fresh family plants and
+    critic_limit_plants of them again at the stepper limit (the family's draws never give the base plant itself: at
+    nx 101 and v dt / dx = 1 the greedy law of a critic fitted on family plants alone cost 1.6 times PI's, better
+    than PI on 6 of the 7 others; with flips, the states it visited were those where it agreed with the actor,
+    98 %, while unflipped it drifted within 600 steps to where it disagreed on 75 %), has the actor label every
+    critic_stride-th state (its decision; as the gap its mean clipped to [-1, 1] in units of the search's median
+    gap) and fits the critic on these and as many of the search's labels of the actor's rounds, drawn at random
+    (all of those outnumbered the actor's labels ten to one, and the greedy law stayed behind PI). A critic fitted
+    on the actor's states alone sees few of those its greedy law drives itself into (its validation stalled around
+    twice PI's cost); the actor, which learned the search, labels them at the cost of a forward pass."""
     params = teacher.plant
     if report.get("critic_rounds"):
         done = len(report["critic_rounds"])
@@ -410,7 +419,8 @@ def teach_critic(out: Path, report: dict, teacher: Checkpoint, actor: Actor, opt
         restore_generators(out / f"critic-rng-{done - 1:02d}.pt", critic=generator)
     searched = load_rounds(out, options.rounds)
     median_gap = float(searched["gap"][torch.isfinite(searched["gap"])].abs().median())
-    behaviour = dataclasses.replace(options, stride=options.critic_stride)
+    behaviour = dataclasses.replace(options, stride=options.critic_stride,
+                                    flip_probability=options.critic_flip_probability)
     dagger_options = greedy_options(options)
 
     def one_round(index: int) -> dict:
@@ -418,7 +428,9 @@ def teach_critic(out: Path, report: dict, teacher: Checkpoint, actor: Actor, opt
         path = out / "data" / f"critic-round-{index:02d}.npz"
         if not path.is_file():
             law, parts = FlatMLP(teacher.critic), {}
-            for number, plant in enumerate([params] + round_plants(options.rounds + index, params, dagger_options)):
+            family = round_plants(options.rounds + index, params, dagger_options)
+            plants = [params] + family + [at_stepper_limit(plant) for plant in family[:options.critic_limit_plants]]
+            for number, plant in enumerate(plants):
                 rng = np.random.default_rng([options.seed, index, 5, number])
                 batch = collect(actor, law, teacher, plant, behaviour, rng, options.critic_episodes,
                                 greedy_behaviour=True, actor_labels=True)
