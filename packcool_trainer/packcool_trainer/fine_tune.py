@@ -49,6 +49,11 @@ CRITIC_OPTIONS = greedy_dagger.Options(episodes=8, search_episodes=1, fit_steps=
 ACTOR_OPTIONS = distill.Options(episodes=8, stride=4, fit_steps=1500, teacher="search", search_horizon=30,
                                 search_switches=(1, 3, 10, 30), search_tail=100)
 STEPS_PER_ROUND = 8000   # plant steps of behaviour episodes per round: a plant with short episodes runs more of them
+# CRITIC_OPTIONS.fit_steps is for a critic of this many weights (2 x 64 on 202 inputs, the single-plant critic that
+# shipped when the budget was set); a larger critic takes fewer Adam steps, as many weight-steps in all (the
+# plant-aware 2 x 128 critic's 1000 steps made a round 35 s on an idle machine, 146-178 s on a loaded one; 393
+# steps: 21 s idle, and the actor stage of `--minutes 1` gets two rounds where it got one)
+FIT_WEIGHTS = 202 * 64 + 64 + 64 * 64 + 64 + 64 + 1
 
 
 def round_options(plant: PlantParameters, base: PlantParameters) -> tuple[greedy_dagger.Options, distill.Options]:
@@ -101,6 +106,8 @@ def tune_critic(plant: PlantParameters, score: Callable[[Policy], float], second
     base, inputs = shipped.plant, shipped.plant_inputs
     options = round_options(plant, base)[0]
     critic = copy.deepcopy(shipped.critic)
+    weights = sum(parameter.numel() for parameter in critic.parameters())
+    options = dataclasses.replace(options, fit_steps=max(100, round(options.fit_steps * min(1.0, FIT_WEIGHTS / weights))))
     checkpoint = greedy_dagger.as_checkpoint(critic, base, inputs)
 
     def greedy_score() -> float:
