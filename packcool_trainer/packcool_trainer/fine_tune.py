@@ -1,7 +1,7 @@
 """The shipped learned controllers fine-tuned on one plant's model, within a wall-time budget (packcool-design --minutes).
 
-The shipped hjb-greedy critic and hjbppo actor were trained on packcool's default plant; on another plant (a
-user's, identified from a bag) their greedy law is a guess. Two stages share the budget (half each, the actor
+The shipped hjb-greedy critic and hjbppo actor were trained over packcool's plant family; on a plant outside it
+(a user's, identified from a bag) their decisions are an extrapolation. Two stages share the budget (half each, the actor
 also what the critic left), both DAgger on that plant alone with the modules that trained them:
 
 1. the critic (greedy_dagger): episodes of the behaviour mix under the current critic's greedy law on the plant,
