@@ -68,8 +68,14 @@ class GridMap:
     def directions(self, u_direction, w_direction):
         """A change of (u, w) mapped (the linear part: U is a constant of the plant)."""
         if isinstance(u_direction, torch.Tensor):
-            return u_direction @ self.u_matrix.T, w_direction @ self.w_matrix.T
-        return u_direction @ self.u_matrix.numpy().T, w_direction @ self.w_matrix.numpy().T
+            return u_direction @ self.u_matrix.T, self.w_direction(w_direction)
+        return u_direction @ self.u_matrix.numpy().T, self.w_direction(w_direction)
+
+    def w_direction(self, w_direction):
+        """A change of w alone mapped (what the switching function's direction B W has)."""
+        if isinstance(w_direction, torch.Tensor):
+            return w_direction @ self.w_matrix.T
+        return w_direction @ self.w_matrix.numpy().T
 
     def note(self, source_nodes: int, target_nodes: int) -> str:
         """How states reach the network's grid, for the adaptation line."""

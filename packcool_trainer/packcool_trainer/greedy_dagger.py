@@ -155,7 +155,7 @@ class CriticInputs:
     def direction(self, w: np.ndarray, plant: PlantParameters) -> np.ndarray:
         """M B W: the plant's coolant gradient on the critic's grid (the switching function's w part)."""
         slope = coolant_gradient(w, plant)
-        return self.grid_map.directions(slope, slope)[1] if self.grid_map is not None else slope
+        return self.grid_map.w_direction(slope) if self.grid_map is not None else slope
 
 
 def schedules(options: Options) -> tuple[np.ndarray, int]:
