@@ -6,7 +6,8 @@
    the episode summaries) and the state-to-command latency the sim measures (state published ->
    its command received), p50 / p99 from the sim's /diagnostics.
 2. training over ROS: the trainer node (PPO, lockstep, resets every episode) with 1 and with 4 sims,
-   each sim with its recorder, as run_system.py --train runs it; steps/s of each update after the
+   each sim with its recorder, as run_system.py --train runs it, and 4 sims with one recorder for
+   all (its ``namespaces``); steps/s of each update after the
    first (progress.csv: collection and update together), median.
 3. realtime at 100 Hz and 1 kHz (rate x real-time factor): steps done against steps expected over
    the interval between two diagnostics messages; how many steps the sim did late (a late timer
@@ -98,14 +99,19 @@ def lockstep(executor, ros_node, logs: Path, steps: int) -> dict[str, float]:
             "latency_p99_ms": float(values["command_latency_p99_ms"])}
 
 
-def training(logs: Path, sims: int, steps: int) -> dict[str, float]:
+def training(logs: Path, sims: int, steps: int, one_recorder: bool = False) -> dict[str, float]:
+    """``one_recorder``: one recorder for all the sims (its ``namespaces``), else one beside each."""
     import csv
 
-    base = f"/bench_train{sims}"
+    base = f"/bench_train{sims}{'r' if one_recorder else ''}"
     namespaces = [f"{base}/sim{index}" for index in range(sims)]
-    out = logs / f"training{sims}"
+    out = logs / f"training{sims}{'r' if one_recorder else ''}"
     group = NodeProcesses(logs, cwd=REPO)
-    for index, namespace in enumerate(namespaces):
+    if one_recorder:
+        group.start(f"recorder_train{sims}r", node("packcool_bag.recorder_node", base, None,
+                                                   bag_path=str(logs / f"bag_train{sims}r"),
+                                                   namespaces=[f"sim{index}" for index in range(sims)]))
+    for index, namespace in enumerate([] if one_recorder else namespaces):
         group.start(f"recorder_train{sims}_{index}", node("packcool_bag.recorder_node", namespace, None,
                                                           bag_path=str(logs / f"bag_train{sims}_{index}")))
     group.start(f"trainer{sims}", node("packcool_trainer.trainer_node", base, "trainer.yaml", algorithm="ppo",
@@ -113,7 +119,8 @@ def training(logs: Path, sims: int, steps: int) -> dict[str, float]:
                                        tensorboard=False))
     for index, namespace in enumerate(namespaces):
         group.start(f"sim_train{sims}_{index}", node("packcool_sim.sim_node", namespace, "sim.yaml", episodes=0,
-                                                     start_next_episode=False, wait_for_nodes="recorder"))
+                                                     start_next_episode=False,
+                                                     wait_for_nodes=f"{base}/recorder" if one_recorder else "recorder"))
     trainer = group.running[f"trainer{sims}"]
     try:
         trainer.wait(timeout=900)
@@ -178,9 +185,10 @@ def main() -> None:
         print(f"lockstep, sim + PI controller + recorder: {result['steps']} steps in {result['seconds']:.2f} s = "
               f"{result['steps_per_s']:.0f} steps/s; state-to-command latency p50 {result['latency_p50_ms']:.2f} ms, "
               f"p99 {result['latency_p99_ms']:.2f} ms", flush=True)
-        for sims in (1, 4) if args.training_steps else ():
-            result = training(logs, sims, args.training_steps)
-            print(f"training over ROS (PPO), {sims} sim(s) + recorder(s): {result['steps_per_s']:.0f} steps/s median "
+        for sims, one_recorder in ((1, False), (4, False), (4, True)) if args.training_steps else ():
+            result = training(logs, sims, args.training_steps, one_recorder)
+            recorders = "one recorder" if one_recorder else "recorder(s)"
+            print(f"training over ROS (PPO), {sims} sim(s) + {recorders}: {result['steps_per_s']:.0f} steps/s median "
                   f"over {result['updates']} updates after the first ({result['min']:.0f}-{result['max']:.0f})",
                   flush=True)
         for rate in (100.0, 1000.0):

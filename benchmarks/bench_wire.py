@@ -1,10 +1,13 @@
-"""What a CoolingCommand costs the sim to take and check: rclpy's message vs the raw bytes (packcool_ros.wire).
+"""What the lockstep loop's messages cost to read and write: rclpy's messages vs the raw bytes (packcool_ros.wire).
 
     .venv/bin/python benchmarks/bench_wire.py [--rate 20000] [--seconds 5]
 
-Prints (1) the in-process cost of one decode, rclpy.serialization vs wire.decode_command, and (2)
-for a second process publishing at --rate, the CPU this process spends per command taken (DDS
-threads included) and the rate it keeps up with, taking deserialised messages vs raw bytes.
+Prints (1) the in-process cost of one decode of a CoolingCommand (the sim) and of a 101-node
+PackState (the controller, the trainer), rclpy.serialization vs packcool_ros.wire, and of one
+encode of each (a rosidl message filled and serialised vs the wire's encoders: what publishing a
+message costs before DDS); (2) for a second process publishing commands at --rate, the CPU this
+process spends per command taken (DDS threads included) and the rate it keeps up with, taking
+deserialised messages vs raw bytes.
 """
 
 from __future__ import annotations
@@ -18,26 +21,49 @@ import time
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 os.environ.setdefault("ROS_DOMAIN_ID", "97")
 
+import numpy as np  # noqa: E402
 import rclpy  # noqa: E402
-from packcool_msgs.msg import CoolingCommand  # noqa: E402
+from packcool_msgs.msg import CoolingCommand, PackState  # noqa: E402
 from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
 
-from packcool_ros.ros_common import COMMAND_QOS, COMMAND_SUBSCRIPTION_QOS, NODE_OPTIONS  # noqa: E402
-from packcool_ros.wire import decode_command  # noqa: E402
+from packcool_ros.ros_common import COMMAND_QOS, COMMAND_SUBSCRIPTION_QOS, NODE_OPTIONS, float_array  # noqa: E402
+from packcool_ros.wire import StateEncoder, decode_command, decode_state, encode_command  # noqa: E402
+from packcool_sim.plant import PlantParameters  # noqa: E402
 
 COMMAND = CoolingCommand(episode=0, step=5, sigma=0.5, policy="pi", controller_id="/pack/controller pid 4242",
                          authenticator="ab" * 32)
 
 
-def decode_costs(repeats: int = 50_000) -> tuple[float, float]:
-    data = serialize_message(COMMAND)
-    costs = []
-    for decode in (lambda: deserialize_message(data, CoolingCommand), lambda: decode_command(data)):
-        start = time.perf_counter()
-        for _ in range(repeats):
-            decode()
-        costs.append((time.perf_counter() - start) / repeats * 1e6)
-    return costs[0], costs[1]
+def cost_us(work, repeats: int = 20_000) -> float:
+    start = time.perf_counter()
+    for _ in range(repeats):
+        work()
+    return (time.perf_counter() - start) / repeats * 1e6
+
+
+def message_costs() -> dict[str, tuple[float, float]]:
+    """(rclpy us, wire us) of each way a lockstep step reads or writes a message."""
+    names, values = PlantParameters().report()
+    u, w = np.linspace(0.0, 1.0, 101), np.linspace(-1.0, 0.0, 101)
+    state = PackState(dt=0.01, dx=0.01, plant="pde", parameter_names=list(names), parameter_values=list(values))
+    state.header.frame_id = "pde"
+    encoder = StateEncoder("pde", 101, 0, ("pde", list(names), np.asarray(values), np.zeros(0)))
+
+    def fill_and_serialise() -> bytes:
+        state.episode, state.step, state.t, state.sigma, state.reward = 0, 5, 0.05, 0.5, -1.0
+        state.u, state.w = float_array(u), float_array(w)
+        return serialize_message(state)
+
+    data, command = fill_and_serialise(), serialize_message(COMMAND)
+    return {
+        "decode a CoolingCommand": (cost_us(lambda: deserialize_message(command, CoolingCommand)),
+                                    cost_us(lambda: decode_command(command))),
+        "decode a PackState": (cost_us(lambda: deserialize_message(data, PackState)), cost_us(lambda: decode_state(data))),
+        "encode a PackState": (cost_us(fill_and_serialise), cost_us(lambda: encoder.encode(
+            (0, 0), 0, 5, (0.05, 0.01, 0.0, 0.01), u, w, 0.5, -1.0, (False, False, False)))),
+        "encode a CoolingCommand": (cost_us(lambda: serialize_message(COMMAND)), cost_us(lambda: encode_command(
+            (0, 0), 0, 5, 0.5, COMMAND.policy, COMMAND.controller_id, COMMAND.authenticator))),
+    }
 
 
 def publish(rate: float, seconds: float) -> None:
@@ -91,8 +117,8 @@ def main() -> None:
     options = parser.parse_args()
     if options.publish:
         return publish(options.rate, options.seconds)
-    message_us, wire_us = decode_costs()
-    print(f"decode one CoolingCommand: rclpy {message_us:.1f} us, wire {wire_us:.1f} us")
+    for what, (message_us, wire_us) in message_costs().items():
+        print(f"{what}: rclpy {message_us:.1f} us, wire {wire_us:.1f} us")
     rclpy.init()
     for raw in (False, True):
         cpu_us, rate = take_cost(raw, options.rate, options.seconds)

@@ -8,8 +8,8 @@
 ``--recipe paper`` (default) is the paper's protocol with our defaults. ``--recipe shipped`` trains
 what ``packcool_controller/pretrained`` holds into runs/pretrained: PPO and HJB-VI with the trainer
 (``SHIPPED``), the plant-aware HJBPPO actor and HJB-greedy critic with packcool_trainer.distill
-(``FAMILY`` and ``CRITIC_PHASES``; ``--recipe family`` runs that part alone, about 85 minutes on 2
-cores), and draws PPO's
+(``FAMILY`` and ``CRITIC_PHASES``; ``--recipe family`` runs that part alone, about 50 minutes on 2
+cores, ``--jobs`` processes), and draws PPO's
 validation curves and the shipped HJBPPO's trajectory (docs/*_shipped.png).
 
 Runs are independent processes (``--jobs`` at a time, one per core), each resumable: rerunning the
@@ -88,11 +88,13 @@ FAMILY_SHIPS = {"hjbppo": f"round-{int(FAMILY[FAMILY.index('--rounds') + 1]) - 1
                 "hjb-greedy": f"critic-round-{int(CRITIC_PHASES[-1][1]) - 1:02d}.pt"}
 
 
-def train_family(out: Path) -> None:
-    """The plant-aware actor, then its critic's phases (each resumes where it stopped; a finished one returns)."""
+def train_family(out: Path, jobs: int) -> None:
+    """The plant-aware actor, then its critic's phases (each resumes where it stopped; a finished one returns),
+    a round's parts on ``jobs`` processes (the same rounds for any number)."""
     start = time.time()
     for phase in [[]] + CRITIC_PHASES:
-        command = [sys.executable, "-m", "packcool_trainer.distill", "--out", str(out / "family"), *FAMILY, *phase]
+        command = [sys.executable, "-m", "packcool_trainer.distill", "--out", str(out / "family"), *FAMILY, *phase,
+                   "--jobs", str(jobs)]
         print(f"training the plant-aware hjbppo and hjb-greedy: {' '.join(command[1:])}", flush=True)
         if subprocess.run(command, cwd=REPO).returncode != 0:
             raise SystemExit("the plant-aware run failed")
@@ -325,7 +327,7 @@ def main() -> None:
     out = args.out or REPO / "runs" / ("pretrained" if args.recipe != "paper" else "reproduce")
     if args.recipe == "family":
         if not args.figures_only:
-            train_family(out)
+            train_family(out, args.jobs)
         if args.ship:
             ship_family(out)
         return
@@ -333,7 +335,7 @@ def main() -> None:
     if not args.figures_only:
         train_all(out, shipped_runs() if shipped else paper_runs(args.steps, args.seeds), args.jobs)
         if shipped:
-            train_family(out)
+            train_family(out, args.jobs)
     if shipped:
         shipped_figures(out, docs)
     else:

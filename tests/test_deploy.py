@@ -11,6 +11,7 @@ sigma = 0 and sigma = 1 from the same initial condition.
 """
 from __future__ import annotations
 
+import struct
 import subprocess
 import sys
 import time
@@ -24,6 +25,7 @@ from packcool_msgs.msg import CheckpointAnnouncement, CoolingCommand, PackState
 from packcool_msgs.srv import ResetEpisode
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.serialization import serialize_message
 from ros_util import REPO, spin_until
 
 from packcool_controller.checkpoint import PRETRAINED_DIR, CheckpointError, load_checkpoint
@@ -439,14 +441,19 @@ def test_controller_answers_each_step_once_and_warns_while_rejecting(ros_node, p
     bad = (state(1, 1, dt=0.0), state(1, 2, plant_parameters=[1.0, 2.0, 3.0]), state(1, 3, u=[0.5] * 2, w=[0.5] * 2),
            state(1, 4, plant_parameters=[0.01, -2.0, -4.0, 0.1]),
            state(1, 4, parameter_names=["resistance", "heat_capacity"], parameter_values=[2.0]))
+    whole = serialize_message(state(1, 4))
+    count_at = whole.index(struct.pack("<I", 101), 36)            # u's count, after the header, step and grid
+    forged = (whole[:len(whole) // 2], whole[:count_at] + b"\xff" * 4 + whole[count_at + 4:],
+              b"\x00\x01\x00\x00" + b"\xff" * 40)
     end = time.monotonic() + 2.5
     while time.monotonic() < end:            # keep rejecting for two diagnostic periods
-        for message in bad:
+        for message in bad + forged:         # bytes that are no PackState (cut short, a forged count) last
             publisher.publish(message)
         spin_until(ros_node, lambda: False, 0.1)
     assert len(commands) == 5
     warned = [s for s in diagnostics if s.level == b"\x01" and "rejected" in s.message]
     assert len(warned) >= 2, [(s.level, s.message) for s in diagnostics]
+    assert any("malformed state" in s.message for s in warned), [s.message for s in warned]
     values = {kv.key: kv.value for kv in diagnostics[-1].values}
     assert int(values["rejected_states"]) >= 4 and int(values["ignored_states"]) == 1
     assert int(values["resent_commands"]) == 1

@@ -439,6 +439,16 @@ def test_a_node_refuses_bad_parameters_with_one_line(tmp_path, parameters):
     one_error_line(result)
 
 
+@pytest.mark.parametrize("namespaces", ["['/abs']", "['sim 0']", "['a//b']", "['ok', '9x']"])
+@pytest.mark.ros
+def test_the_recorder_refuses_namespaces_that_are_no_relative_names_and_creates_no_bag(tmp_path, namespaces):
+    result = subprocess.run([sys.executable, "-m", "packcool_bag.recorder_node", "--ros-args", "-r", "__ns:=/badns",
+                             "-p", f"bag_path:={tmp_path / 'bag'}", "-p", f"namespaces:={namespaces}"],
+                            capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert result.returncode == 2 and "namespaces" in one_error_line(result)
+    assert not (tmp_path / "bag").exists()
+
+
 # ---------------------------------------------------------------------------------------------- --help
 NODE_MODULES = {"packcool-sim": "packcool_sim.sim_node", "packcool-controller": "packcool_controller.controller_node",
                 "packcool-trainer": "packcool_trainer.trainer_node", "packcool-recorder": "packcool_bag.recorder_node"}

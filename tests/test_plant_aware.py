@@ -257,14 +257,15 @@ def test_a_plant_at_the_stepper_limit_moves_its_coolant_one_node_a_step():
 def test_distill_teaches_a_plant_aware_actor_and_critic_and_resumes(tmp_path):
     """Two distillation rounds with the search as teacher and no critic given, and a third resumed: the actor
     and a critic fitted to the same labels; the hjbppo checkpoint and the hjb-greedy one (best-greedy.pt) carry
-    the plant inputs and run on a family plant; a critic's greedy law is not what --teacher search needs."""
+    the plant inputs and run on a family plant; a critic's greedy law is not what --teacher search needs. The
+    same run in one go on two processes (a round's parts in workers) gives the same networks bit for bit."""
     from packcool_trainer import distill
 
     actor_dir = tmp_path / "actor"
     argv = ["--out", str(actor_dir), "--plants", "2", "--episodes", "1", "--stride", "50", "--fit-steps", "2",
             "--critic-fit-steps", "3", "--value-steps", "5", "--hidden", "8", "8", "--validation-plants", "1",
             "--validation-ics", "1", "--teacher", "search", "--greedy-episodes", "1", "--critic-episodes", "1",
-            "--critic-stride", "50"]
+            "--critic-stride", "50", "--jobs", "1"]
     assert distill.main(argv + ["--rounds", "2"]) == 0
     critic_after_two = load_checkpoint(actor_dir / "round-01.pt").critic.state_dict()
     critic_stage = ["--rounds", "3", "--critic-limit-plants", "1", "--critic-flip-probability", "0"]
@@ -282,9 +283,10 @@ def test_distill_teaches_a_plant_aware_actor_and_critic_and_resumes(tmp_path):
                       + [entry["validation"] for entry in report["critic_rounds"]])
     stored = load_checkpoint(actor_dir / "best-greedy.pt").extra["greedy_dagger"]        # the best of both stages
     assert stored.get("greedy_validation", stored["validation"]) == best_greedy
-    unbroken = tmp_path / "unbroken"                      # the same run in one go: resuming changed nothing
-    assert distill.main([*argv[:1], str(unbroken), *argv[2:], *critic_stage, "--critic-rounds", "2"]) == 0
-    for name, network in (("round-02.pt", "actor"), ("critic-round-01.pt", "critic")):
+    unbroken = tmp_path / "unbroken"      # the same run in one go on 2 processes: resuming and workers changed nothing
+    assert distill.main([*argv[:1], str(unbroken), *argv[2:-2], *critic_stage, "--critic-rounds", "2",
+                         "--jobs", "2"]) == 0
+    for name, network in (("round-02.pt", "actor"), ("round-02.pt", "critic"), ("critic-round-01.pt", "critic")):
         once = getattr(load_checkpoint(unbroken / name), network).state_dict()
         resumed = getattr(load_checkpoint(actor_dir / name), network).state_dict()
         assert all(torch.equal(once[key], resumed[key]) for key in once), name
@@ -325,6 +327,31 @@ def test_the_critics_fit_on_search_labels_learns_the_sign_of_its_switching_funct
     fitted = distill.fit_critic(critic, data, DEFAULT.replace(nx=nx, fourier_modes=nx), options, torch.Generator().manual_seed(0))
     assert fitted["critic_states"] == count - 5
     assert fitted["critic_sign_agreement"] > 0.9 and np.isfinite(fitted["critic_value_nmse"])
+
+
+def test_the_fits_run_on_one_thread_after_the_steppers_parallel_kernel():
+    """The batched stepper's parallel kernel (numba's OpenMP) resets OpenMP's thread count, torch's with it: the
+    fits of a round after its search ran on every core, a resumed round's on one, and the recipe's networks
+    depended on where it had been resumed. Each fit now sets one thread itself."""
+    from packcool_controller.networks import Actor
+    from packcool_sim.plant import Stepper
+    from packcool_trainer import distill
+
+    u, w = initial_state(np.ones((128, 10)), DEFAULT)
+    nx = 3
+    observation = torch.from_numpy(np.random.default_rng(0).normal(size=(64, 2 * nx)))
+    data = {"observation": observation, "label": (observation[:, 0] > 0).double(), "gap": torch.ones(64).double(),
+            "value": -observation.square().sum(dim=-1), "direction": observation[:, nx:]}
+    centre, scale = torch.zeros(2 * nx, dtype=torch.float64), torch.ones(2 * nx, dtype=torch.float64)
+    for fit in (lambda: distill.fit(Actor(2 * nx, [8], centre, scale), data, distill.Options(fit_steps=2, batch_size=8),
+                                    torch.Generator()),
+                lambda: distill.fit_critic(Critic(2 * nx, [8], centre, scale), data, DEFAULT.replace(
+                    nx=nx, fourier_modes=nx), distill.Options(teacher="search", critic_fit_steps=2, batch_size=8),
+                    torch.Generator())):
+        torch.set_num_threads(2)        # as the kernel leaves it on a machine of two or more cores
+        Stepper(DEFAULT).step(u, w, np.ones(128))
+        fit()
+        assert torch.get_num_threads() == 1
 
 
 def test_gap_logistic_imitation_follows_the_costlier_decision_and_saturates():

@@ -257,8 +257,17 @@ def test_recorder_sigterm_finalises_and_sigkill_keeps_all_but_the_last_second(ro
 
 
 def test_several_sims_side_by_side_and_trainer_sees_every_transition_once(ros_node, processes, tmp_path):
+    """Two sims, one trainer, one recorder for both (``namespaces``): every state the trainer took is in the bag."""
     namespaces = ["/p1", "/p2"]
     listeners = [Listener(ros_node, ns) for ns in namespaces]
+    processes.start("recorder", node_command("packcool_bag.recorder_node", "/", f"bag_path:={tmp_path / 'bag'}",
+                                             "namespaces:=[p1, p2]"))
+
+    def recorded(topic: str) -> bool:
+        return any(info.node_name == "recorder" for info in ros_node.get_subscriptions_info_by_topic(topic))
+
+    assert spin_until(ros_node, lambda: all(recorded(f"{ns}/state") and recorded(f"{ns}/cooling_command")
+                                            for ns in namespaces), 60), processes.log("recorder")
     for ns in namespaces:
         processes.start(f"sim{ns[1:]}", node_command("packcool_sim.sim_node", ns, "command_timeout:=300.0",
                                                      f"clock_topic:={ns}/clock", node_file="sim.yaml"))
@@ -287,6 +296,12 @@ def test_several_sims_side_by_side_and_trainer_sees_every_transition_once(ros_no
         assert set(taken) <= published
         assert len(taken) == 2048 // 2 + len(episodes)       # one per command, plus each episode's first state
         listener.close()
+    assert processes.stop("recorder") == 0, processes.log("recorder")
+    in_bag = {(episode.topic, int(episode.episode), int(step)) for episode in read_episodes(tmp_path / "bag")
+              for step in episode.step}
+    for index, namespace in enumerate(namespaces):
+        taken = {(f"{namespace}/state", int(row[1]), int(row[2])) for row in log if row[0] == index}
+        assert taken <= in_bag, sorted(taken - in_bag)[:5]
 
 
 @pytest.mark.ros

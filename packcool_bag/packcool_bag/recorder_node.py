@@ -1,5 +1,6 @@
 """Recorder node (the packcool-recorder command): writes the packcool topics and /diagnostics of one
-namespace to a rosbag2 folder with MCAP storage.
+namespace (or, with ``namespaces``, of several beneath it: one recorder for several sims) to a rosbag2
+folder with MCAP storage.
 
 Subscriptions are raw: the CDR bytes received are written unchanged (no re-serialisation), in
 batches: woken by a message, it takes what is queued on every topic and writes, in the order of
@@ -22,6 +23,7 @@ Start it before the plant, or give the plant a way to wait for it (docs/plant-in
 from __future__ import annotations
 
 import bisect
+import re
 import sys
 import time
 from datetime import datetime
@@ -72,6 +74,7 @@ DEFAULT_TOPICS = [name for name in TOPICS if name != "/clock"]
 # A message received within this window before a batch is taken waits for the next batch, so that one which
 # reached its queue late (its listener thread preempted on a loaded machine) is still written in time order.
 REORDER_WINDOW_NS = 50_000_000
+RELATIVE_NAMESPACE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*")   # e.g. sim0, fleet/sim1
 
 
 def _received(info: dict) -> int:
@@ -103,6 +106,10 @@ class RecorderNode(Node):
         unknown = [name for name in names if name not in TOPICS]
         if unknown:
             raise NodeConfigError(f"parameter topics: unknown topic(s) {unknown}; known: {list(TOPICS)}")
+        spaces = declare(self, "namespaces", [""], "record the relative topics under each of these namespaces, "
+                         "relative to the recorder's (\"\": its own), e.g. [sim0, sim1]: one recorder for several sims")
+        if not spaces or not all(space == "" or RELATIVE_NAMESPACE.fullmatch(space) for space in spaces):
+            raise NodeConfigError(f"parameter namespaces: {spaces!r}: give relative names (sim0, fleet/sim1) or \"\"")
         if self.bag_path.exists():
             raise NodeConfigError(f"bag_path {self.bag_path} already exists; choose a new folder")
         self.closed = True                  # until the writer is open: nothing to finalise
@@ -119,21 +126,24 @@ class RecorderNode(Node):
         self.subscriptions_by_topic: dict[str, tuple[object, object]] = {}   # topic -> (subscription, connection)
         self.held: list[tuple[int, str, bytes]] = []       # taken, not written yet: (received [ns], topic, data)
         self.pending = False
-        for name in names:
-            message_class, type_name, qos = TOPICS[name]
-            recording_qos = RECORDING_QOS[name]
-            if name == "cooling_command":          # a run_system.py run's commands travel on the run's own topic
-                name = command_topic(RunKey.from_environment())
-            topic = self.resolve_topic_name(name)
-            connection = self.writer.add_connection(topic, type_name, typestore=typestore,
-                                                    offered_qos_profiles=[bag_qos(qos)])
-            self.counts[topic] = 0
-            subscription = self.create_subscription(message_class, name, self._receiver(topic), recording_qos, raw=True)
-            self.subscriptions_by_topic[topic] = (subscription, connection)
+        for base in names:
+            message_class, type_name, qos = TOPICS[base]
+            recording_qos = RECORDING_QOS[base]
+            if base == "cooling_command":          # a run_system.py run's commands travel on the run's own topic
+                base = command_topic(RunKey.from_environment())
+            for space in [""] if base.startswith("/") else spaces:
+                name = f"{space}/{base}" if space else base
+                topic = self.resolve_topic_name(name)
+                connection = self.writer.add_connection(topic, type_name, typestore=typestore,
+                                                        offered_qos_profiles=[bag_qos(qos)])
+                self.counts[topic] = 0
+                subscription = self.create_subscription(message_class, name, self._receiver(topic), recording_qos,
+                                                        raw=True)
+                self.subscriptions_by_topic[topic] = (subscription, connection)
         self.create_timer(self.flush_interval, self.flush)
         self.closed = False
         self.write_failed = False
-        self.get_logger().info(f"recording {len(names)} topics to {self.bag_path}")
+        self.get_logger().info(f"recording {len(self.counts)} topics to {self.bag_path}")
 
     def _receiver(self, topic: str) -> Callable[[bytes, dict], None]:
         def receive(data: bytes, info: dict) -> None:

@@ -6,8 +6,8 @@ states describe (grid, dt and the parameters the plant reports by name) and rebu
 changes; its own grid and parameters come from its checkpoint. The plant.* parameters
 (plant.yaml, optional) supply only what states do not carry and are checked against the states;
 a reported parameter this controller does not know is ignored with one warning. Malformed
-states (wrong size, NaN, no dt) are rejected with a diagnostic and no command. Each state gets one
-decision: a retransmit of the state just answered gets the same command again (the plant re-sends
+states (bytes that are no PackState, wrong size, NaN, no dt) are rejected with a diagnostic and no
+command. Each state gets one decision: a retransmit of the state just answered gets the same command again (the plant re-sends
 because it did not hear it: at start-up, discovery matches the two directions at different times),
 and a step counter that went back within its episode is not answered. States that queued up
 (a realtime plant steps on its own clock) get one decision, for the newest: an older state that
@@ -55,6 +55,7 @@ from packcool_ros.ros_common import (
     node_names,
     run_node,
 )
+from packcool_ros.wire import State, WireError, decode_state, encode_command
 from packcool_sim.authenticity import RunKey, command_topic
 from packcool_sim.plant import PlantConfigError, PlantParameters
 from packcool_sim.ros_plant import declare_plant_parameters
@@ -94,7 +95,8 @@ class ControllerNode(Node):
         self.deferred_episode = -1      # the episode in which reported parameters changed (adopted at the next)
         self.run_key = RunKey.from_environment()   # run_system.py's: answer only its sim's states, sign the commands
         self.command_publisher = self.create_publisher(CoolingCommand, command_topic(self.run_key), COMMAND_QOS)
-        self.command = CoolingCommand(controller_id=f"{self.get_fully_qualified_name()} pid {os.getpid()}")   # reused
+        self.controller_id = f"{self.get_fully_qualified_name()} pid {os.getpid()}"
+        self.command = b""           # the last command sent, as CDR bytes (packcool_ros.wire): a re-send sends it again
         self.unauthenticated = 0
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
         self.wait_for_command_subscribers = declare(
@@ -147,36 +149,46 @@ class ControllerNode(Node):
             self._subscribe_states()
 
     def _subscribe_states(self) -> Subscription:
-        self.state_subscription = self.create_subscription(PackState, "state", self.on_states, STATE_QOS)
+        self.state_subscription = self.create_subscription(PackState, "state", self.on_states, STATE_QOS, raw=True)
         self.answer_wait = AnswerWait(self, self.state_subscription)
         return self.state_subscription
 
-    def on_states(self, message: PackState) -> None:
+    def on_states(self, data: bytes) -> None:
         """The states queued now (``answer_states``), then each next state as it comes for a while (the lockstep hot
         path, AnswerWait: the plant's next state is the answer to the command just sent)."""
-        self.answer_states(message)
+        self.answer_states(data)
         self.answer_wait.run(self._on_next_state)
 
-    def _on_next_state(self, message: PackState) -> bool:
-        self.answer_states(message)
+    def _on_next_state(self, data: bytes) -> bool:
+        self.answer_states(data)
         return True
 
-    def answer_states(self, message: PackState) -> None:
+    def answer_states(self, data: bytes) -> None:
         """This state and every one queued behind it: forged states from another process (500/s each from
         two intruders on a machine under load) cost an executor wait each otherwise, and the plant's
         states queued behind them until the answers came steps late (issue 26). Of the run's states taken
         together, only the newest gets a new decision (``superseded``): a realtime plant has moved on from
         the older ones, and answering each in turn (a re-plan each, for mpc) answered states of finished
-        episodes while the current ones went unanswered."""
-        batch = [message]
-        drain(self.state_subscription, batch.append)
-        live = [self._is_live(state) for state in batch]
+        episodes while the current ones went unanswered. States are taken raw and read from their bytes
+        (packcool_ros.wire: rclpy's deserialisation cost a third of the controller's time a step); bytes that
+        are no PackState are rejected."""
+        received = [data]
+        drain(self.state_subscription, received.append)
+        batch: list[State | WireError] = []
+        for item in received:
+            try:
+                batch.append(decode_state(item))
+            except WireError as error:
+                batch.append(error)
+        live = [not isinstance(state, WireError) and self._is_live(state) for state in batch]
         flags = superseded([(state.episode, state.step) if ok else None for state, ok in zip(batch, live)])
         for state, ok, is_superseded in zip(batch, live, flags):
-            if ok:
+            if isinstance(state, WireError):
+                self._reject(f"malformed state ({state})")
+            elif ok:
                 self.on_state(state, is_superseded)
 
-    def _is_live(self, message: PackState) -> bool:
+    def _is_live(self, message: State) -> bool:
         """A state of a running episode from the run's own plant (the others get no answer)."""
         if message.terminated or message.truncated:
             return False  # the episode is over: nothing to answer
@@ -239,7 +251,7 @@ class ControllerNode(Node):
         self.reject_reason = reason
         self.get_logger().warn(f"rejected state: {reason}", throttle_duration_sec=1.0)
 
-    def on_state(self, message: PackState, is_superseded: bool = False) -> None:
+    def on_state(self, message: State, is_superseded: bool = False) -> None:
         """Answer one live state; ``is_superseded``: a newer state of the run is queued behind it, so it gets no new
         decision (a re-send of the state just answered still gets its command, a bad state its rejection)."""
         start = time.perf_counter()
@@ -252,16 +264,15 @@ class ControllerNode(Node):
             self.ignored += 1
             self.order_problem = f"episode {episode}: step {message.step} after step {step} was answered; ignored"
             return
-        u = np.frombuffer(message.u, dtype=np.float64) if len(message.u) else np.zeros(0)
-        w = np.frombuffer(message.w, dtype=np.float64) if len(message.w) else np.zeros(0)
+        u, w = message.u, message.w
         if w.size != u.size:
             return self._reject(f"u has {u.size} and w {w.size} nodes: need the same number")
         if not all_finite(u, w):
             return self._reject("state contains NaN or inf")
         plant = ReportedPlant(nx=u.size, x0=message.x0, dx=message.dx, dt=message.dt, name=message.plant,
                               parameter_names=tuple(message.parameter_names),
-                              parameter_values=tuple(message.parameter_values),
-                              positional=tuple(message.plant_parameters))
+                              parameter_values=tuple(message.parameter_values.tolist()),
+                              positional=tuple(message.plant_parameters.tolist()))
         if plant != self.plant and (problem := plant.problem()) is not None:
             return self._reject(problem)
         if is_superseded:
@@ -277,15 +288,12 @@ class ControllerNode(Node):
             sigma = float(np.asarray(self.policy(u[None], w[None])).reshape(-1)[0])
         if not np.isfinite(sigma):
             return self._reject("policy produced a non-finite sigma")
-        command = self.command
-        command.header.stamp = message.header.stamp
-        command.episode, command.step = message.episode, message.step
-        command.sigma = min(max(sigma, 0.0), 1.0)
-        command.policy = self.policy_name
-        if self.run_key is not None:
-            command.authenticator = self.run_key.command_tag(command.episode, command.step, command.sigma,
-                                                             command.policy, command.controller_id)
-        self.command_publisher.publish(command)
+        sigma = min(max(sigma, 0.0), 1.0)
+        tag = "" if self.run_key is None else self.run_key.command_tag(message.episode, message.step, sigma,
+                                                                       self.policy_name, self.controller_id)
+        self.command = encode_command(message.stamp, message.episode, message.step, sigma, self.policy_name,
+                                      self.controller_id, tag)
+        self.command_publisher.publish(self.command)
         self.answered += 1
         self.last_answered = (message.episode, message.step)
         self.latencies.append(time.perf_counter() - start)

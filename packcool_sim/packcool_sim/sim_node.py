@@ -46,7 +46,7 @@ from packcool_ros.ros_common import (
     node_names,
     run_node,
 )
-from packcool_ros.wire import Command, WireError, decode_command
+from packcool_ros.wire import Command, StateEncoder, WireError, decode_command
 from packcool_sim.authenticity import RunKey, command_topic
 from packcool_sim.lumped import LumpedPack, LumpedParameters
 from packcool_sim.plant import Plant, Stepper, sample_coefficients
@@ -114,6 +114,7 @@ class SimNode(Node):
         self.state_message = PackState(dt=self.params.dt, x0=x0, dx=dx, plant=self.plant_name,
                                        parameter_names=list(parameter_names), parameter_values=list(parameter_values))
         self.state_message.header.frame_id = self.plant_name
+        self.state_encoder: StateEncoder | None = None   # the states published, as CDR bytes (packcool_ros.wire)
         self.state_publisher = self.create_publisher(PackState, "state", STATE_QOS)
         self.episode_publisher = self.create_publisher(EpisodeSummary, "episode", EPISODE_QOS)
         self.clock_publisher = self.create_publisher(Clock, self.clock_topic, CLOCK_QOS)
@@ -204,12 +205,15 @@ class SimNode(Node):
         self.latest_command_step = -1
         self.publish_state()
 
-    def _state_message(self) -> PackState:
-        """The current state as a PackState; one message object is reused (its fields are overwritten)."""
-        message = self.state_message
+    def _stamp(self) -> tuple[int, int]:
+        """(sec, nanosec) of the simulation time of the current state."""
         sim_time = self.total_steps * self.params.dt
-        message.header.stamp.sec = int(sim_time)
-        message.header.stamp.nanosec = int(round((sim_time - int(sim_time)) * 1e9)) % 1_000_000_000
+        return int(sim_time), int(round((sim_time - int(sim_time)) * 1e9)) % 1_000_000_000
+
+    def _state_message(self) -> PackState:
+        """The current state as a PackState (the reset service's answer); one message object is reused."""
+        message = self.state_message
+        message.header.stamp.sec, message.header.stamp.nanosec = self._stamp()
         message.episode, message.step = self.episode, self.step
         message.t = self.step * self.params.dt
         message.u, message.w = float_array(self.u), float_array(self.w)
@@ -222,15 +226,28 @@ class SimNode(Node):
                 self.signed_plant)
         return message
 
-    def publish_state(self) -> PackState:
-        message = self._state_message()
-        self.state_publisher.publish(message)
+    def _state_bytes(self) -> bytes:
+        """The current state as PackState CDR bytes: the fields _state_message writes, without a rosidl message
+        (filling one and rclpy's serialisation cost ~20 us a step, the template's copy ~5)."""
+        message, stamp, t = self.state_message, self._stamp(), self.step * self.params.dt
+        flags = (self.terminated, self.truncated, self.last_fail_safe)
+        tag = "" if self.run_key is None else self.run_key.state_tag(
+            self.episode, self.step, t, message.dt, message.x0, message.dx, self.u, self.w, self.last_sigma,
+            self.last_reward, flags, self.signed_plant)
+        encoder = self.state_encoder
+        if encoder is None or encoder.nx != len(self.u) or encoder.authenticator_length != len(tag):
+            encoder = self.state_encoder = StateEncoder(self.plant_name, len(self.u), len(tag), (
+                self.plant_name, list(message.parameter_names), np.asarray(message.parameter_values), np.zeros(0)))
+        return encoder.encode(stamp, self.episode, self.step, (t, message.dt, message.x0, message.dx), self.u,
+                              self.w, self.last_sigma, self.last_reward, flags, tag)
+
+    def publish_state(self) -> None:
+        self.state_publisher.publish(self._state_bytes())
         self.state_published_wall = time.monotonic()
         if self.clock_publisher.get_subscription_count():   # sim time for whoever uses it
             clock = Clock()
-            clock.clock = message.header.stamp
+            clock.clock.sec, clock.clock.nanosec = self._stamp()
             self.clock_publisher.publish(clock)
-        return message
 
     def advance(self, sigma: float, fail_safe: bool) -> None:
         """Step the plant with sigma; publish the state; end and restart episodes."""
@@ -244,13 +261,13 @@ class SimNode(Node):
         self.cumulative_reward += self.last_reward
         self.terminated = bool(result.terminated[0])
         self.truncated = self.step >= self.params.episode_steps and not self.terminated
+        self.publish_state()                    # the answer first (lockstep waits for it), the episode's statistics after
         self.u_min, self.u_max = min(self.u_min, float(self.u.min())), max(self.u_max, float(self.u.max()))
         self.u_sum += float(self.u.mean())
         self.sigma_sum += sigma
         if fail_safe:
             self.fail_safe_episode += 1
             self.fail_safe_total += 1
-        self.publish_state()
         if self.terminated or self.truncated:
             self.publish_summary()
             if self.max_episodes and self.episode + 1 >= self.max_episodes:
@@ -263,7 +280,7 @@ class SimNode(Node):
 
     def publish_summary(self) -> None:
         summary = EpisodeSummary()
-        summary.header.stamp = self._state_message().header.stamp
+        summary.header.stamp.sec, summary.header.stamp.nanosec = self._stamp()
         summary.episode, summary.seed = self.episode, self.seed
         summary.coefficients = float_array(self.coefficients)
         summary.steps, summary.cumulative_reward = self.step, self.cumulative_reward
@@ -370,7 +387,7 @@ class SimNode(Node):
         if self._in_startup_grace() or waited <= self.command_timeout:
             if now - self.last_retransmit_wall > self.retransmit_interval and waited > self.retransmit_interval:
                 self.last_retransmit_wall = now
-                self.state_publisher.publish(self._state_message())
+                self.state_publisher.publish(self._state_bytes())
             return
         self._trip_watchdog()
         self.advance(self.fail_safe_sigma, fail_safe=True)

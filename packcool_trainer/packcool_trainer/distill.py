@@ -31,11 +31,15 @@ import argparse
 import dataclasses
 import json
 import math
+import multiprocessing
+import os
+import pickle
 import sys
 import time
+from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -67,6 +71,58 @@ TEACHERS = ("greedy", "search")
 LOSSES = ("mse", "gap-logistic")
 CHOICES = {"teacher": TEACHERS, "loss": LOSSES}     # the options whose flag takes one of a few names
 LOGISTIC_SHARPNESS = 4.0   # gap-logistic: softplus(-4 y mu): a label met with |mu| >= 1 costs <= 0.02
+
+
+def _run_pickled(task: bytes) -> Any:
+    """A worker's task: (function, args, kwargs) pickled when it was submitted."""
+    function, args, kwargs = pickle.loads(task)
+    return function(*args, **kwargs)
+
+
+def _start_worker() -> None:
+    """One core a worker: torch's threads and the batched stepper's (numba), so the workers do not contend (its
+    rows are independent: the same results on any number of threads)."""
+    import numba
+
+    torch.set_num_threads(1)
+    numba.set_num_threads(1)
+
+
+class Workers:
+    """Processes for a round's independent parts (a plant's episodes, the critic's fit beside the actor's, a
+    score). Every part is seeded where it runs and its inputs are pickled when it is submitted, so a run gives
+    the same rounds, bit for bit, with any number of jobs; jobs 1 runs each part at once, in this process."""
+
+    def __init__(self, jobs: int) -> None:
+        if jobs < 1:
+            raise ValueError(f"jobs must be >= 1, got {jobs}")
+        self.inline = jobs == 1
+        self.pool = None if self.inline else ProcessPoolExecutor(
+            jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_start_worker)
+
+    def submit(self, function: Callable, *args: Any, **kwargs: Any) -> Future:
+        if self.pool is not None:
+            return self.pool.submit(_run_pickled, pickle.dumps((function, args, kwargs)))
+        future: Future = Future()
+        try:
+            future.set_result(function(*args, **kwargs))
+        except Exception as error:   # raised again by result(), where a worker's would be
+            future.set_exception(error)
+        return future
+
+    def close(self, abort: bool = False) -> None:
+        """Shut the processes down; ``abort`` (an interrupted or failed run): at once, their parts unfinished."""
+        if self.pool is None:
+            return
+        if abort:       # the pool has no public way to stop a running part (Python 3.14 adds terminate_workers)
+            for process in list(getattr(self.pool, "_processes", {}).values()):
+                process.terminate()
+        self.pool.shutdown(cancel_futures=True)
+
+
+def default_jobs() -> int:
+    """One process per core, at most 4 (a round's parts are a dozen plants and two fits)."""
+    return max(1, min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
 
 
 @dataclass
@@ -167,6 +223,7 @@ def collect(actor: Actor | None, critic: FlatMLP, teacher: Checkpoint, plant: Pl
     (the behaviour's cost to go, run value_steps past the episode to be complete). ``actor_labels`` (teacher
     search's critic stage): the actor labels the states instead of the search (its decision mu > 0, and as the
     gap its mean clipped to [-1, 1], the sign flipped: cooling is a positive gap)."""
+    torch.set_num_threads(1)                 # see greedy_dagger.fit
     inputs = CriticInputs.of(plant, teacher.plant, teacher.plant_inputs)
     stepper = Stepper(plant)
     u, w = initial_state(sample_coefficients(rng, plant, options.episodes if episodes is None else episodes), plant)
@@ -223,25 +280,51 @@ def collect(actor: Actor | None, critic: FlatMLP, teacher: Checkpoint, plant: Pl
             "value": np.where(np.isfinite(value), value, np.nan)}
 
 
+def collect_seeded(actor: Actor | None, teacher: Checkpoint, plant: PlantParameters, options: Options,
+                   seed: list[int], episodes: int | None = None, **kinds: bool) -> dict[str, np.ndarray]:
+    """``collect`` under the greedy law of teacher's critic as it is now, its randomness drawn from ``seed`` (a
+    worker's part of a round)."""
+    return collect(actor, FlatMLP(teacher.critic), teacher, plant, options, np.random.default_rng(seed), episodes,
+                   **kinds)
+
+
+def gather(futures: list[Future]) -> dict[str, np.ndarray]:
+    """The parts' states in the order they were submitted, one array per key."""
+    parts: dict[str, list[np.ndarray]] = {}
+    for future in futures:
+        for key, value in future.result().items():
+            parts.setdefault(key, []).append(value)
+    return {key: np.concatenate(value) for key, value in parts.items()}
+
+
+def round_parts(index: int, actor: Actor | None, teacher: Checkpoint, options: Options,
+                plants: list[PlantParameters], workers: Workers, greedy: bool = False) -> list[Future]:
+    """A round's episodes of one behaviour, a plant's a part: under the actor (PI in round 0), or ``greedy``
+    (--greedy-episodes) under the greedy law of teacher's critic. The actor's do not read the critic."""
+    if greedy:
+        return [workers.submit(collect_seeded, actor, teacher, plant, options, [options.seed, index, 4, number],
+                               options.greedy_episodes, greedy_behaviour=True) for number, plant in enumerate(plants)]
+    return [workers.submit(collect_seeded, actor if index > 0 else None, teacher, plant, options,
+                           [options.seed, index, 3, number]) for number, plant in enumerate(plants)]
+
+
 def run_round(index: int, actor: Actor | None, teacher: Checkpoint, params: PlantParameters, options: Options,
-              out: Path, plants: list[PlantParameters] | None = None) -> Path:
-    """Collect and label one round's states (cached); ``plants``: instead of round_plants' (fine_tune: one)."""
+              out: Path, plants: list[PlantParameters] | None = None, workers: Workers | None = None,
+              under_actor: list[Future] | None = None) -> Path:
+    """Collect and label one round's states (cached), a plant's episodes a part of ``workers`` (default: here);
+    ``plants``: instead of round_plants' (fine_tune: one); ``under_actor``: the actor's parts, started already."""
     path = out / "data" / f"round-{index:02d}.npz"
     if path.is_file():
         return path
-    critic = FlatMLP(teacher.critic)
-    greedy_episodes = options.greedy_episodes if index > 0 and fits_critic(options) else 0
-    parts: dict[str, list[np.ndarray]] = {}
-    for number, plant in enumerate(round_plants(index, params, greedy_options(options)) if plants is None else plants):
-        rng = np.random.default_rng([options.seed, index, 3, number])
-        batches = [collect(actor if index > 0 else None, critic, teacher, plant, options, rng)]
-        if greedy_episodes:
-            batches.append(collect(actor, critic, teacher, plant, options, np.random.default_rng(
-                [options.seed, index, 4, number]), greedy_episodes, greedy_behaviour=True))
-        for batch in batches:
-            for key, value in batch.items():
-                parts.setdefault(key, []).append(value)
-    write_round(path, {key: np.concatenate(value) for key, value in parts.items()})
+    workers = Workers(1) if workers is None else workers
+    plants = round_plants(index, params, greedy_options(options)) if plants is None else plants
+    if under_actor is None:
+        under_actor = round_parts(index, actor, teacher, options, plants, workers)
+    greedy = index > 0 and fits_critic(options) and options.greedy_episodes > 0
+    under_greedy = round_parts(index, actor, teacher, options, plants, workers, greedy=True) if greedy else []
+    parts = [part for number in range(len(plants))
+             for part in [under_actor[number]] + ([under_greedy[number]] if greedy else [])]
+    write_round(path, gather(parts))
     return path
 
 
@@ -272,6 +355,21 @@ def fit_critic(critic: Critic, data: dict[str, torch.Tensor], params: PlantParam
     return {f"critic_{key}": value for key, value in fitted.items()}
 
 
+def fit_and_score_critic(critic: Critic, data: dict[str, torch.Tensor] | tuple[Path, int], params: PlantParameters,
+                         options: Options, generator_state: torch.Tensor, validation: Validation,
+                         plant_inputs: tuple[str, ...]) -> tuple[dict[str, torch.Tensor], torch.Tensor, dict]:
+    """An actor round's critic part (a worker's, beside the actor's fit): fit_critic on ``data`` (or the first
+    n rounds under a folder) from the fit's random stream where it stood, and its greedy law's validation score.
+    Returns the fitted weights, the stream's state after the fit and the entry."""
+    generator = torch.Generator()
+    generator.set_state(generator_state)
+    if isinstance(data, tuple):
+        data = load_rounds(*data)
+    entry = fit_critic(critic, data, params, options, generator)
+    entry["greedy_validation"] = validation(critic, plant_inputs)
+    return critic.state_dict(), generator.get_state(), entry
+
+
 def fit(actor: Actor, data: dict[str, torch.Tensor], options: Options, generator: torch.Generator) -> dict[str, float]:
     """mse: the actor's mean regressed on y = 2 sigma_teacher - 1 (the teacher's actions in the actor's units).
     gap-logistic: softplus(-LOGISTIC_SHARPNESS y mu) weighted by |gap| / mean |gap| (at most 10, as greedy_dagger's
@@ -279,6 +377,7 @@ def fit(actor: Actor, data: dict[str, torch.Tensor], options: Options, generator
     bang-bang and an error costs what the gap between its branches says. Regressed on +-1, the mean sits between
     them near every switch and the clipped sigma (mu + 1) / 2 cools by halves: 4 default-plant ICs, that actor
     0.4% worse than PI, its sign 6.6% better; here |mu| grows past 1 wherever the teacher is sure."""
+    torch.set_num_threads(1)                 # see greedy_dagger.fit: the same sums whatever ran before
     target = 2.0 * data["label"] - 1.0
     weight = torch.ones_like(target)
     if options.loss == "gap-logistic":
@@ -336,10 +435,22 @@ def new_critic(params: PlantParameters, options: Options) -> Checkpoint:
     return as_checkpoint(critic, params, PLANT_INPUTS)
 
 
-def train(out: Path, teacher: Checkpoint, options: Options) -> dict:
+def train(out: Path, teacher: Checkpoint, options: Options, jobs: int = 1) -> dict:
     """All rounds; returns the report (also out/report.json). Resumes from out/round-NN.pt. With teacher search
     and critic_fit_steps the critic is fitted too each round, its greedy law scored, and the best critic by that
-    score written as best-greedy.pt (an hjb-greedy checkpoint)."""
+    score written as best-greedy.pt (an hjb-greedy checkpoint). ``jobs``: processes (Workers): the same rounds."""
+    workers = Workers(jobs)
+    try:
+        report = train_with(workers, out, teacher, options)
+    except BaseException:
+        workers.close(abort=True)
+        raise
+    workers.close()
+    return report
+
+
+def train_with(workers: Workers, out: Path, teacher: Checkpoint, options: Options) -> dict:
+    """train() on ``workers``."""
     torch.set_num_threads(1)
     torch.manual_seed(options.seed)
     out.mkdir(parents=True, exist_ok=True)
@@ -358,17 +469,29 @@ def train(out: Path, teacher: Checkpoint, options: Options) -> dict:
         restore_generators(out / f"rng-{len(report['rounds']) - 1:02d}.pt", actor=generator, critic=critic_generator)
     best_greedy = max((entry.get("greedy_validation", -np.inf) for entry in report["rounds"]), default=-np.inf)
 
+    started: dict[int, list[Future]] = {}       # the next round's episodes under the actor, begun beside the critic
+
     def one_round(index: int) -> dict:
         nonlocal best_greedy
         start = time.time()
-        run_round(index, actor, teacher, params, options, out)
+        run_round(index, actor, teacher, params, options, out, workers=workers, under_actor=started.pop(index, None))
         data_seconds = time.time() - start
         data = load_rounds(out, index + 1)
+        critic_part = None
+        if fits_critic(options):      # the critic's fit and score, beside the actor's (their streams are their own)
+            critic_part = workers.submit(fit_and_score_critic, teacher.critic, data if workers.inline else
+                                         (out, index + 1), params, options, critic_generator.get_state(),
+                                         validation, teacher.plant_inputs)
         entry = fit(actor, data, options, generator)
         entry["validation"] = validation.score(policy_of(actor, teacher))
-        if fits_critic(options):
-            entry |= fit_critic(teacher.critic, data, params, options, critic_generator)
-            entry["greedy_validation"] = validation(teacher.critic, teacher.plant_inputs)
+        if index + 1 < options.rounds and not (out / "data" / f"round-{index + 1:02d}.npz").is_file():
+            started[index + 1] = round_parts(index + 1, actor, teacher, options, round_plants(
+                index + 1, params, greedy_options(options)), workers)     # the actor is this round's final one
+        if critic_part is not None:
+            weights, stream, critic_entry = critic_part.result()
+            teacher.critic.load_state_dict(weights)
+            critic_generator.set_state(stream)
+            entry |= critic_entry
             if entry["greedy_validation"] > best_greedy:
                 best_greedy = entry["greedy_validation"]
                 greedy_dagger.save(out / "best-greedy.pt", teacher.critic, params, greedy_options(options),
@@ -379,7 +502,8 @@ def train(out: Path, teacher: Checkpoint, options: Options) -> dict:
     report = run_rounds(out, report, options.rounds, "distill", one_round,
                         lambda path, entry: save(path, actor, teacher, options, entry))
     if fits_critic(options) and options.critic_rounds:
-        report = teach_critic(out, report, teacher, actor, options, validation, best_greedy, critic_generator)
+        report = teach_critic(out, report, teacher, actor, options, validation, best_greedy, critic_generator,
+                              workers)
     return report
 
 
@@ -400,7 +524,7 @@ def restore_generators(path: Path, **generators: torch.Generator) -> None:
 
 
 def teach_critic(out: Path, report: dict, teacher: Checkpoint, actor: Actor, options: Options,
-                 validation: Validation, best: float, generator: torch.Generator) -> dict:
+                 validation: Validation, best: float, generator: torch.Generator, workers: Workers | None = None) -> dict:
     """The critic rounds: DAgger of the critic's greedy law with the final actor as its teacher. Each round runs
     the greedy law (flipped with critic_flip_probability) on the --config plant, fresh family plants and
     critic_limit_plants of them again at the stepper limit (the family's draws never give the base plant itself: at
@@ -411,8 +535,11 @@ def teach_critic(out: Path, report: dict, teacher: Checkpoint, actor: Actor, opt
     gap) and fits the critic on these and as many of the search's labels of the actor's rounds, drawn at random
     (all of those outnumbered the actor's labels ten to one, and the greedy law stayed behind PI). A critic fitted
     on the actor's states alone sees few of those its greedy law drives itself into (its validation stalled around
-    twice PI's cost); the actor, which learned the search, labels them at the cost of a forward pass."""
+    twice PI's cost); the actor, which learned the search, labels them at the cost of a forward pass. With
+    ``workers``, a round's greedy law is scored while the next round's episodes run under it, both beside the
+    fit."""
     params = teacher.plant
+    workers = Workers(1) if workers is None else workers
     if report.get("critic_rounds"):
         done = len(report["critic_rounds"])
         teacher = dataclasses.replace(teacher, critic=load_checkpoint(out / f"critic-round-{done - 1:02d}.pt").critic)
@@ -422,35 +549,39 @@ def teach_critic(out: Path, report: dict, teacher: Checkpoint, actor: Actor, opt
     behaviour = dataclasses.replace(options, stride=options.critic_stride,
                                     flip_probability=options.critic_flip_probability)
     dagger_options = greedy_options(options)
+    pending: dict[int, list[Future]] = {}          # a round's episodes, started under the critic that runs them
+    loaded: dict[int, dict[str, torch.Tensor]] = {}    # the critic rounds' states read so far
+
+    def episodes(index: int) -> list[Future]:
+        """The round's greedy-law episodes under the critic as it is now, a plant's a part."""
+        family = round_plants(options.rounds + index, params, dagger_options)
+        plants = [params] + family + [at_stepper_limit(plant) for plant in family[:options.critic_limit_plants]]
+        return [workers.submit(collect_seeded, actor, teacher, plant, behaviour, [options.seed, index, 5, number],
+                               options.critic_episodes, greedy_behaviour=True, actor_labels=True)
+                for number, plant in enumerate(plants)]
 
     def one_round(index: int) -> dict:
         start = time.time()
         path = out / "data" / f"critic-round-{index:02d}.npz"
         if not path.is_file():
-            law, parts = FlatMLP(teacher.critic), {}
-            family = round_plants(options.rounds + index, params, dagger_options)
-            plants = [params] + family + [at_stepper_limit(plant) for plant in family[:options.critic_limit_plants]]
-            for number, plant in enumerate(plants):
-                rng = np.random.default_rng([options.seed, index, 5, number])
-                batch = collect(actor, law, teacher, plant, behaviour, rng, options.critic_episodes,
-                                greedy_behaviour=True, actor_labels=True)
-                for key, value in batch.items():
-                    parts.setdefault(key, []).append(value)
-            write_round(path, {key: np.concatenate(value) for key, value in parts.items()})
+            write_round(path, gather(pending.pop(index, None) or episodes(index)))
         data_seconds = time.time() - start
-        labelled = []
         for number in range(index + 1):
-            with np.load(out / "data" / f"critic-round-{number:02d}.npz") as sample:
-                taught = {key: torch.from_numpy(sample[key]) for key in searched}
-            labelled.append(taught | {"gap": taught["gap"] * median_gap})
+            if number not in loaded:
+                with np.load(out / "data" / f"critic-round-{number:02d}.npz") as sample:
+                    taught = {key: torch.from_numpy(sample[key]) for key in searched}
+                loaded[number] = taught | {"gap": taught["gap"] * median_gap}
+        labelled = [loaded[number] for number in range(index + 1)]
         count = min(len(searched["label"]), sum(len(part["label"]) for part in labelled))
         rows = torch.randperm(len(searched["label"]), generator=torch.Generator().manual_seed(index))[:count]
         labelled.append({key: value[rows] for key, value in searched.items()})     # as many as the actor's
         data = {key: torch.cat([part[key] for part in labelled]) for key in searched}
         entry = fit_critic(teacher.critic, data, params, options, generator)
         save_generators(out / f"critic-rng-{index:02d}.pt", critic=generator)
-        return {**entry, "validation": validation(teacher.critic, teacher.plant_inputs),
-                "data_seconds": data_seconds, "seconds": time.time() - start}
+        score = workers.submit(validation, teacher.critic, teacher.plant_inputs)
+        if index + 1 < options.critic_rounds and not (out / "data" / f"critic-round-{index + 1:02d}.npz").is_file():
+            pending[index + 1] = episodes(index + 1)
+        return {**entry, "validation": score.result(), "data_seconds": data_seconds, "seconds": time.time() - start}
 
     return run_rounds(out, report, options.critic_rounds, "critic", one_round,
                       lambda path, entry: greedy_dagger.save(path, teacher.critic, params, dagger_options, entry,
@@ -476,6 +607,9 @@ def main(argv: list[str] | None = None) -> int:
             parser.add_argument(flag, choices=CHOICES[entry.name], default=entry.default, help=text)
         else:
             parser.add_argument(flag, type=type(entry.default), default=entry.default, help=text)
+    parser.add_argument("--jobs", type=int, default=default_jobs(),
+                        help="processes for a round's parts (a plant's episodes, the critic's fit beside the actor's); "
+                             "the rounds are the same for any number")
     args = parser.parse_args(argv)
     values = {entry.name: getattr(args, entry.name) for entry in fields(Options)}
     values["search_switches"], values["hidden"] = tuple(values["search_switches"]), tuple(values["hidden"])
@@ -489,7 +623,7 @@ def main(argv: list[str] | None = None) -> int:
         if not teacher.plant_inputs:
             raise ValueError(f"{args.critic}: the critic reads no plant parameters; train a plant-aware one with "
                              "python -m packcool_trainer.greedy_dagger --plants N")
-        report = train(args.out, teacher, options)
+        report = train(args.out, teacher, options, args.jobs)
         greedy = [entry[name] for key, name in (("rounds", "greedy_validation"), ("critic_rounds", "validation"))
                   for entry in report.get(key, []) if name in entry]
         print(json.dumps({"best_validation": max(entry["validation"] for entry in report["rounds"]),

@@ -68,6 +68,7 @@ from packcool_trainer.config import TrainConfig, changed_options, describe_chang
 GAMMA = TrainConfig.gamma                # the trainer's discount per step: a critic made here serves HJBPPO
 REWARD_SCALE = TrainConfig.reward_scale  # the trainer's critic units
 BEHAVIOURS = ("greedy", "noisy-greedy", "pi", "zero-then-greedy", "pulses", "search")
+MEASURED_ROWS = 100_000                # the fit's value error and sign agreement are measured on at most this many rows
 CHOICES = {"family": ("switch", "pulse"), "tail_policy": ("zero", "pi")}
 
 
@@ -396,7 +397,12 @@ def load_rounds(out: Path, count: int, params: PlantParameters) -> dict[str, tor
 def fit(critic: Critic, data: dict[str, torch.Tensor], params: PlantParameters, options: Options,
         generator: torch.Generator) -> dict[str, float]:
     """Value error on the rows with a value target + gap-weighted logistic loss on sign(-S) against the decision,
-    S = grad_W V . M B W with the direction stored per row (each row's own plant)."""
+    S = grad_W V . M B W with the direction stored per row (each row's own plant). Returns the fit's measures
+    (value error, sign agreement) on at most MEASURED_ROWS of the rows (a fixed sample; the fit is the same)."""
+    # One intra-op thread, set here: a launch of the batched stepper's parallel kernel (numba's OpenMP, the
+    # search) sets OpenMP's thread count, torch's with it, so a fit after a search ran on every core and a
+    # resumed run's fit (its data cached: no search before it) on one, with other sums (session 20).
+    torch.set_num_threads(1)
     nx = params.nx
     has_value = torch.isfinite(data["value"])
     value_rows = torch.nonzero(has_value).squeeze(-1)
@@ -426,13 +432,16 @@ def fit(critic: Critic, data: dict[str, torch.Tensor], params: PlantParameters, 
         optimizer.step()
         schedule.step()
     critic.eval()
-    observation = data["observation"].clone().requires_grad_(True)
+    rows = torch.arange(count)
+    if count > MEASURED_ROWS:    # the fit's measures on a fixed sample: on every row they took a third of a round
+        rows = torch.randperm(count, generator=torch.Generator().manual_seed(0))[:MEASURED_ROWS]
+    observation = data["observation"][rows].clone().requires_grad_(True)
     value = critic(observation)
     (gradient,) = torch.autograd.grad(value.sum(), observation)
-    value = value.detach()
-    switch = (gradient[:, nx:2 * nx] * data["direction"]).sum(dim=-1)
-    agree = ((switch < 0.0).double() == data["decision"]).double()
-    return {"states": count, "value_nmse": float((value[has_value] - data["value"][has_value]).square().mean()
+    value, has_value, weight = value.detach(), has_value[rows], weight[rows]
+    switch = (gradient[:, nx:2 * nx] * data["direction"][rows]).sum(dim=-1)
+    agree = ((switch < 0.0).double() == data["decision"][rows]).double()
+    return {"states": count, "value_nmse": float((value[has_value] - data["value"][rows][has_value]).square().mean()
                                                  / value_scale),
             "sign_agreement": float(agree.mean()),
             "weighted_sign_agreement": float((agree * weight).sum() / weight.sum())}

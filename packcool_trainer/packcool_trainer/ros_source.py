@@ -6,7 +6,8 @@ dt and the parameters it reports (the rest from ``plant.*``, e.g. an identified 
 conditions drawn as PackCoolingVectorEnv draws them (plant i seeded with seed + i), so that one seed
 gives the same episodes over ROS as locally; each reset asks for the watchdog ``command_timeout``
 that the trainer's pauses need. ``step_sigma(sigma)`` sends one CoolingCommand per plant for its
-current step and spins until every plant has published its next state. Same-step autoreset as
+current step (as CDR bytes, packcool_ros.wire) and spins until every plant has published its next state (taken
+raw and read from the bytes: bytes that are no PackState are counted and ignored). Same-step autoreset as
 PackCoolingVectorEnv: a terminal state goes to ``info["final_obs"]``, the new episode's first state is
 returned. Every state taken is logged as (sim, episode, step), so that tests can prove nothing was
 duplicated or skipped.
@@ -18,7 +19,7 @@ import math
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import rclpy
@@ -30,6 +31,7 @@ from rclpy.node import Node
 from packcool_controller.grids import GridMap
 from packcool_controller.policies import ReportedPlant
 from packcool_ros.ros_common import COMMAND_QOS, STATE_QOS, AnswerWait, all_finite, drain
+from packcool_ros.wire import State, WireError, decode_state, encode_command
 from packcool_sim.authenticity import RunKey, command_topic
 from packcool_sim.plant import PlantConfigError, PlantParameters, sample_coefficients
 
@@ -38,11 +40,12 @@ class RolloutError(RuntimeError):
     """A simulator did not answer in time, or did not apply the commanded sigma."""
 
 
-def reported_plant(message: PackState) -> ReportedPlant:
+def reported_plant(message: PackState | State) -> ReportedPlant:
     """What a state says of its plant (grid, dt, name, parameters)."""
     return ReportedPlant(nx=len(message.u), x0=message.x0, dx=message.dx, dt=message.dt, name=message.plant,
                          parameter_names=tuple(message.parameter_names),
-                         parameter_values=tuple(message.parameter_values), positional=tuple(message.plant_parameters))
+                         parameter_values=tuple(message.parameter_values.tolist()),
+                         positional=tuple(message.plant_parameters.tolist()))
 
 
 class RosRolloutSource:
@@ -63,29 +66,36 @@ class RosRolloutSource:
         self.policy_name = policy_name
         self.controller_id = f"{node.get_fully_qualified_name()} pid {os.getpid()}"   # who commands, in summaries
         self.run_key = RunKey.from_environment()     # run_system.py's: its sims' states only, commands signed
-        self.inbox: list[dict[tuple[int, int], PackState]] = [{} for _ in namespaces]
-        self.current: list[PackState | None] = [None] * self.num_envs
+        self.inbox: list[dict[tuple[int, int], State]] = [{} for _ in namespaces]
+        self.current: list[State | None] = [None] * self.num_envs
+        self.malformed = 0                               # bytes on a state topic that were no PackState
         self.log: list[tuple[int, int, int]] = []        # (sim index, episode, step) of every state taken
         self.publishers = []
-        self.sent: list[CoolingCommand | None] = [None] * len(namespaces)   # the last command to each sim
-        self.commands = [CoolingCommand(controller_id=self.controller_id, policy=policy_name) for _ in namespaces]
+        self.sent: list[tuple[int, int, bytes] | None] = [None] * len(namespaces)   # the last command to each sim
         self.clients = []
         self.state_subscriptions = []
         for index, namespace in enumerate(namespaces):
             self.state_subscriptions.append(node.create_subscription(PackState, f"{namespace}/state",
-                                                                     self._receiver(index), STATE_QOS))
+                                                                     self._receiver(index), STATE_QOS, raw=True))
             self.publishers.append(node.create_publisher(CoolingCommand, f"{namespace}/{command_topic(self.run_key)}",
                                                          COMMAND_QOS))
             self.clients.append(node.create_client(ResetEpisode, f"{namespace}/reset"))
         self.state_wait = AnswerWait(node, *self.state_subscriptions)
 
     def _receiver(self, index: int):
-        def receive(message: PackState) -> None:
+        def receive(data: bytes) -> None:
+            try:
+                message = decode_state(data)
+            except WireError as error:
+                self.malformed += 1
+                self.node.get_logger().warn(f"{self.namespaces[index]}/state: ignored bytes that are no PackState "
+                                            f"({error}; {self.malformed} so far)", throttle_duration_sec=5.0)
+                return
             if self.run_key is not None and not self.run_key.state_is_authentic(message):
                 return                                 # another publisher on the domain
             sent = self.sent[index]
-            if sent is not None and (message.episode, message.step) == (sent.episode, sent.step):
-                self.publishers[index].publish(sent)   # a re-send: the sim did not hear the command, so again
+            if sent is not None and (message.episode, message.step) == sent[:2]:
+                self.publishers[index].publish(sent[2])   # a re-send: the sim did not hear the command, so again
                 return
             self.inbox[index][(message.episode, message.step)] = message
         return receive
@@ -95,24 +105,25 @@ class RosRolloutSource:
         """How long a wait for the simulators may last now: the start-up timeout until the first episode began."""
         return self.timeout if self.started else self.startup_timeout
 
-    def _spin_until(self, condition, what: str, states_only: bool = False) -> None:
-        """Spin until ``condition()``; ``states_only``: wait on the state subscriptions alone, outside the executor
-        (the lockstep hot path, AnswerWait: the executor's wait cost more than a plant's step)."""
+    def _spin_until(self, condition, what: Callable[[], str], states_only: bool = False) -> None:
+        """Spin until ``condition()``; ``what()`` names it in the error when it does not come in time;
+        ``states_only``: wait on the state subscriptions alone, outside the executor (the lockstep hot path,
+        AnswerWait: the executor's wait cost more than a plant's step)."""
         limit = self.wait_limit
         deadline = time.monotonic() + limit
         while not condition():
             if time.monotonic() > deadline:
-                raise RolloutError(f"no answer from the simulator(s) within {limit:g} s while waiting for {what}")
+                raise RolloutError(f"no answer from the simulator(s) within {limit:g} s while waiting for {what()}")
             if states_only:
                 for subscription in self.state_wait.wait(0.01):
                     drain(subscription, subscription.callback)
             else:
                 rclpy.spin_once(self.node, timeout_sec=0.01)
 
-    def _take(self, index: int, episode: int, step: int) -> PackState:
+    def _take(self, index: int, episode: int, step: int) -> State:
         key = (episode, step)
-        self._spin_until(lambda: key in self.inbox[index], f"{self.namespaces[index]} episode {episode} step {step}",
-                         states_only=True)
+        self._spin_until(lambda: key in self.inbox[index], lambda: f"{self.namespaces[index]} episode {episode} step "
+                         f"{step}", states_only=True)
         message = self.inbox[index].pop(key)
         for stale in [k for k in self.inbox[index] if k <= key]:
             del self.inbox[index][stale]          # retransmissions of states already taken
@@ -130,9 +141,9 @@ class RosRolloutSource:
         """The (sim, episode, step) of every state taken, for tests that check nothing was lost."""
         np.save(path, np.asarray(self.log, dtype=np.int64).reshape(-1, 3))
 
-    def _observation(self, index: int, message: PackState) -> np.ndarray:
+    def _observation(self, index: int, message: State) -> np.ndarray:
         """u and w on the training grid; a state whose grid or dt differs from the first one's is refused."""
-        u, w = np.frombuffer(message.u, dtype=np.float64), np.frombuffer(message.w, dtype=np.float64)
+        u, w = message.u, message.w
         plant = self.plant
         if plant is not None and (u.size != plant.nx or w.size != plant.nx or message.dt != plant.dt
                                   or message.x0 != plant.x0 or message.dx != plant.dx):
@@ -186,7 +197,7 @@ class RosRolloutSource:
         return (f"model of plant '{plant.name if plant else '?'}' (packcool's PDE with "
                 + ("the parameters it reports)" if reports else "the plant.* parameters: it reports none)"))
 
-    def _reset_all(self, seed: int | None) -> list[PackState]:
+    def _reset_all(self, seed: int | None) -> list[State]:
         """Reset every plant with seed + i (None: each plant's own next seed); their first states."""
         for index, client in enumerate(self.clients):
             if not client.wait_for_service(timeout_sec=self.wait_limit):
@@ -198,13 +209,13 @@ class RosRolloutSource:
         self.started = True
         return messages
 
-    def _reset(self, indices: list[int], requests: list[ResetEpisode.Request]) -> list[PackState]:
+    def _reset(self, indices: list[int], requests: list[ResetEpisode.Request]) -> list[State]:
         """Send the reset requests (with this trainer's command timeout) and take each new episode's first state."""
         futures = []
         for index, request in zip(indices, requests):
             request.command_timeout = float(self.command_timeout)
             futures.append(self.clients[index].call_async(request))
-        self._spin_until(lambda: all(f.done() for f in futures), "reset responses")
+        self._spin_until(lambda: all(f.done() for f in futures), lambda: "reset responses")
         states = []
         for index, future in zip(indices, futures):
             response = future.result()
@@ -230,13 +241,12 @@ class RosRolloutSource:
 
     def step_sigma(self, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         for index, publisher in enumerate(self.publishers):
-            state, command = self.current[index], self.commands[index]    # one command object per sim, reused
-            command.episode, command.step, command.sigma = state.episode, state.step, float(sigma[index])
-            if self.run_key is not None:
-                command.authenticator = self.run_key.command_tag(command.episode, command.step, command.sigma,
-                                                                 command.policy, command.controller_id)
+            episode, step, value = self.current[index].episode, self.current[index].step, float(sigma[index])
+            tag = "" if self.run_key is None else self.run_key.command_tag(episode, step, value, self.policy_name,
+                                                                           self.controller_id)
+            command = encode_command((0, 0), episode, step, value, self.policy_name, self.controller_id, tag)
             publisher.publish(command)
-            self.sent[index] = command
+            self.sent[index] = (episode, step, command)
         results = [self._take(i, self.current[i].episode, self.current[i].step + 1) for i in range(self.num_envs)]
         for index, message in enumerate(results):
             if message.fail_safe or abs(message.sigma - float(sigma[index])) > 1e-12:
