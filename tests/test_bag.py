@@ -379,3 +379,27 @@ def test_summary_names_who_commanded_each_episode(tmp_path, capsys):
     assert row["senders"] == ["/pack/controller pid 7 (pi)", "stray (pi)"]
     assert main(["summary", str(tmp_path / "commanded")]) == 0
     assert "/pack/controller pid 7 (pi)" in capsys.readouterr().out
+
+
+def test_info_names_the_policy_of_every_command_topic(tmp_path, capsys):
+    """A bag of two plants (one recorder, ``namespaces``), each commanded by another policy, no summaries."""
+    store = packcool_typestore()
+    write_bag(tmp_path / "bag", episodes=1, steps=5, retransmit=False)
+    from rosbags.rosbag2 import Reader
+    with Reader(tmp_path / "bag") as reader:
+        records = [(t, raw) for _, t, raw in reader.messages()]
+    writer = Writer(tmp_path / "two", version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    Command, Header = store.types["packcool_msgs/msg/CoolingCommand"], store.types["std_msgs/msg/Header"]
+    header = Header(stamp=store.types["builtin_interfaces/msg/Time"](sec=0, nanosec=0), frame_id="")
+    for namespace, policy in (("/a/sim0", "pi"), ("/a/sim1", "hjbppo")):
+        states = writer.add_connection(f"{namespace}/state", "packcool_msgs/msg/PackState", typestore=store)
+        commands = writer.add_connection(f"{namespace}/cooling_command", Command.__msgtype__, typestore=store)
+        for stamp, raw in records:
+            writer.write(states, stamp, raw)
+            writer.write(commands, stamp, store.serialize_cdr(Command(
+                header=header, episode=0, step=0, sigma=0.5, policy=policy, controller_id=policy,
+                authenticator=""), Command.__msgtype__))
+    writer.close()
+    assert main(["info", str(tmp_path / "two")]) == 0
+    assert "policies: hjbppo, pi" in capsys.readouterr().out

@@ -439,7 +439,7 @@ def test_a_node_refuses_bad_parameters_with_one_line(tmp_path, parameters):
     one_error_line(result)
 
 
-@pytest.mark.parametrize("namespaces", ["['/abs']", "['sim 0']", "['a//b']", "['ok', '9x']"])
+@pytest.mark.parametrize("namespaces", ["['/abs']", "['sim 0']", "['a//b']", "['ok', '9x']", "['a', 'a']"])
 @pytest.mark.ros
 def test_the_recorder_refuses_namespaces_that_are_no_relative_names_and_creates_no_bag(tmp_path, namespaces):
     result = subprocess.run([sys.executable, "-m", "packcool_bag.recorder_node", "--ros-args", "-r", "__ns:=/badns",

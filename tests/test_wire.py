@@ -145,6 +145,7 @@ def test_decoded_states_equal_rclpy_serialisation():
             value = getattr(state, name)
             assert value.dtype == np.float64 and np.array_equal(value, np.array(getattr(message, name)),
                                                                 equal_nan=True), name
+            assert value.flags.writeable, name            # torch.from_numpy warns on a read-only array
 
 
 def test_every_cut_of_a_state_and_random_bytes_are_a_wire_error_never_another_exception():

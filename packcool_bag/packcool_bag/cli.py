@@ -49,11 +49,16 @@ def bag_info(path: Path) -> dict:
             policies.add(message.policy)
             summarised.add((connection.topic, int(message.episode)))
         commands = [c for c in reader.connections if c.msgtype == COMMAND_TYPE]
+        commanded: set[str] = set()          # the first authentic command of each topic names its policy
         for connection, _, raw in reader.messages(connections=commands) if commands else ():
+            if connection.topic in commanded:
+                continue
             message = authentic_message(reader, raw, connection.msgtype, key_for_bag(path))
             if message is not None:
                 policies.add(message.policy)
-                break
+                commanded.add(connection.topic)
+                if len(commanded) == len({c.topic for c in commands}):
+                    break
     if not any(t["type"].startswith("packcool_msgs/") for t in topics.values()):
         raise BagError(f"{path}: no packcool topics in the bag")
     episodes = list(read_episodes(path)) if any(t["type"] == "packcool_msgs/msg/PackState"

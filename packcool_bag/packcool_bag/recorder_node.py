@@ -110,6 +110,8 @@ class RecorderNode(Node):
                          "relative to the recorder's (\"\": its own), e.g. [sim0, sim1]: one recorder for several sims")
         if not spaces or not all(space == "" or RELATIVE_NAMESPACE.fullmatch(space) for space in spaces):
             raise NodeConfigError(f"parameter namespaces: {spaces!r}: give relative names (sim0, fleet/sim1) or \"\"")
+        if len(set(spaces)) != len(spaces):
+            raise NodeConfigError(f"parameter namespaces: {spaces!r} names one twice")
         if self.bag_path.exists():
             raise NodeConfigError(f"bag_path {self.bag_path} already exists; choose a new folder")
         self.closed = True                  # until the writer is open: nothing to finalise

@@ -76,8 +76,8 @@ def decode_command(data: bytes) -> Command:
 
 class State:
     """The fields of a PackState (the rosidl message's names; the header as ``stamp`` (sec, nanosec) and
-    ``frame_id``; parameter_names a tuple). u, w, parameter_values and plant_parameters are read-only float64
-    arrays (views of the bytes where they are little endian)."""
+    ``frame_id``; parameter_names a tuple). u, w, parameter_values and plant_parameters are float64 arrays
+    (copies: torch.from_numpy warns on the read-only views of bytes)."""
 
     __slots__ = ("stamp", "frame_id", "episode", "step", "t", "dt", "x0", "dx", "u", "w", "sigma", "reward",
                  "terminated", "truncated", "fail_safe", "authenticator", "plant", "parameter_names",
@@ -114,7 +114,7 @@ def _float64s(data: bytes, offset: int, layout: dict) -> tuple[np.ndarray, int]:
     if offset + 8 * count > len(data):
         raise WireError("message cut short")
     values = np.frombuffer(data, dtype=layout["float64"], count=count, offset=offset)
-    return (values if values.dtype.isnative else values.astype(np.float64)), offset + 8 * count
+    return values.astype(np.float64), offset + 8 * count      # a writable copy (torch warns on read-only arrays)
 
 
 def _description(data: bytes, offset: int, layout: dict) -> tuple[str, tuple[str, ...], np.ndarray, np.ndarray]:

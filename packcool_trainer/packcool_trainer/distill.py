@@ -81,9 +81,13 @@ def _run_pickled(task: bytes) -> Any:
 
 def _start_worker() -> None:
     """One core a worker: torch's threads and the batched stepper's (numba), so the workers do not contend (its
-    rows are independent: the same results on any number of threads)."""
+    rows are independent: the same results on any number of threads). Ctrl-C is the run's to handle: it stops
+    the workers (Workers.close), which would otherwise each print their interruption."""
+    import signal
+
     import numba
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(1)
     numba.set_num_threads(1)
 
