@@ -269,10 +269,7 @@ class ControllerNode(Node):
             return self._reject(f"u has {u.size} and w {w.size} nodes: need the same number")
         if not all_finite(u, w):
             return self._reject("state contains NaN or inf")
-        plant = ReportedPlant(nx=u.size, x0=message.x0, dx=message.dx, dt=message.dt, name=message.plant,
-                              parameter_names=tuple(message.parameter_names),
-                              parameter_values=tuple(message.parameter_values.tolist()),
-                              positional=tuple(message.plant_parameters.tolist()))
+        plant = ReportedPlant.of_state(message)
         if plant != self.plant and (problem := plant.problem()) is not None:
             return self._reject(problem)
         if is_superseded:

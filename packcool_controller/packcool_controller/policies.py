@@ -178,6 +178,14 @@ class ReportedPlant:
     parameter_values: tuple[float, ...] = ()
     positional: tuple[float, ...] = ()       # PackState.plant_parameters, read where no names are given
 
+    @classmethod
+    def of_state(cls, message) -> ReportedPlant:
+        """What a state says of its plant: a PackState (rclpy, rosbags) or packcool_ros.wire.State."""
+        return cls(nx=len(message.u), x0=message.x0, dx=message.dx, dt=message.dt, name=message.plant,
+                   parameter_names=tuple(message.parameter_names),
+                   parameter_values=tuple(message.parameter_values.tolist()),
+                   positional=tuple(message.plant_parameters.tolist()))
+
     @property
     def grid(self) -> np.ndarray:
         return self.x0 + self.dx * np.arange(self.nx)

@@ -40,14 +40,6 @@ class RolloutError(RuntimeError):
     """A simulator did not answer in time, or did not apply the commanded sigma."""
 
 
-def reported_plant(message: PackState | State) -> ReportedPlant:
-    """What a state says of its plant (grid, dt, name, parameters)."""
-    return ReportedPlant(nx=len(message.u), x0=message.x0, dx=message.dx, dt=message.dt, name=message.plant,
-                         parameter_names=tuple(message.parameter_names),
-                         parameter_values=tuple(message.parameter_values.tolist()),
-                         positional=tuple(message.plant_parameters.tolist()))
-
-
 class RosRolloutSource:
     def __init__(self, node: Node, namespaces: list[str], params: PlantParameters, timeout: float = 10.0,
                  policy_name: str = "trainer", startup_timeout: float = 120.0, command_timeout: float = 300.0) -> None:
@@ -163,7 +155,7 @@ class RosRolloutSource:
         plant's nodes where they span [0, 1], else ``plant.nx`` nodes the states are resampled onto), their dt
         and the parameters they report, the rest as configured. Returns it and one line on where it comes from."""
         messages = self._reset_all(seed)
-        plants = [reported_plant(message) for message in messages]
+        plants = [ReportedPlant.of_state(message) for message in messages]
         for namespace, plant in zip(self.namespaces, plants):
             if (problem := plant.problem()) is not None:
                 raise RolloutError(f"{namespace}: its first state cannot be trained on: {problem}")
