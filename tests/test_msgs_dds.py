@@ -125,9 +125,17 @@ def test_reset_service_round_trips_across_processes(ros_node):
         request = ResetEpisode.Request()
         request.seed = 42
         request.coefficients = FIELD[:10].tolist()
-        future = client.call_async(request)
-        rclpy.spin_until_future_complete(ros_node, future, timeout_sec=30.0)
-        response = future.result()
+        # wait_for_service sees the server's request reader; its response writer may match this client's reader
+        # later, and a response sent before that is lost (a clean-clone CI run, once): call again (the server's
+        # answer does not depend on how often it is asked)
+        response = None
+        for _ in range(6):
+            future = client.call_async(request)
+            rclpy.spin_until_future_complete(ros_node, future, timeout_sec=5.0)
+            response = future.result()
+            if response is not None:
+                break
+            client.remove_pending_request(future)
         assert response is not None
         assert response.success and response.message == "seed 42"
         assert response.state.episode == 7 and response.state.t == 0.1 + 0.2
