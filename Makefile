@@ -31,9 +31,10 @@ $(VENV)/.packages-stamp: $(VENV)/.deps-stamp $(SETUP_FILES)
 	$(VPY) -m pip install --quiet --no-deps --no-build-isolation --config-settings editable_mode=compat $(foreach p,$(PACKAGES),-e ./$(p))
 	touch $@
 
-# The compiled (numba) training kernels and plant stepper, compiled once here into numba's cache
-# (about 30 s) by one short HJBPPO and one short PPO training update, instead of in a user's first run.
-KERNEL_FILES := $(wildcard packcool_trainer/packcool_trainer/*.py) packcool_sim/packcool_sim/plant.py
+# The compiled (numba) training kernels, plant stepper and PI step, compiled once here into numba's cache
+# (about 30 s) by one short HJBPPO and one short PPO training update and a PI, instead of in a user's first run.
+KERNEL_FILES := $(wildcard packcool_trainer/packcool_trainer/*.py) packcool_sim/packcool_sim/plant.py \
+	packcool_controller/packcool_controller/classical.py
 $(VENV)/.kernels-stamp: $(VENV)/.packages-stamp $(KERNEL_FILES)
 	rm -rf build/kernel-warm-up
 	for algorithm in hjbppo ppo; do \
@@ -42,6 +43,7 @@ $(VENV)/.kernels-stamp: $(VENV)/.packages-stamp $(KERNEL_FILES)
 			|| { tail -n 20 build/kernel-warm-up.log; exit 1; }; \
 	done
 	rm -rf build/kernel-warm-up
+	$(VPY) -c "from packcool_controller.classical import PIPolicy; PIPolicy(0.01)"
 	touch $@
 
 run: setup

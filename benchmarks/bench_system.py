@@ -12,7 +12,9 @@
 3. realtime at 100 Hz and 1 kHz (rate x real-time factor): steps done against steps expected over
    the interval between two diagnostics messages; how many steps the sim did late (a late timer
    tick catches up) and dropped (more than 10 steps behind).
-This process listens only to low-rate topics, so it adds no load at the step rate.
+This process listens only to low-rate topics, so it adds no load at the step rate. First, the DDS floor of
+the same minutes (benchmarks/bench_dds.py: two bare processes answering each other with the loop's messages,
+with and without a recorder-like listener), which the lockstep loop cannot beat.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from bench_dds import measure as dds_floor
 
 from packcool_ros.processes import NodeProcesses, node_command
 
@@ -159,11 +162,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--lockstep-steps", type=int, default=5000)
     parser.add_argument("--realtime-seconds", type=float, default=10.0)
+    parser.add_argument("--dds-round-trips", type=int, default=5000, help="the DDS floor's round trips; 0: none")
     parser.add_argument("--training-steps", type=int, default=20480, help="per trainer run; 0: no training runs")
     parser.add_argument("--logs", type=Path, help="keep the node logs and the bag in this folder")
     parser.add_argument("--profile", type=Path, help="run each node under cProfile; its statistics go to this folder "
                         "(read them with python -m pstats)")
     args = parser.parse_args()
+    if 0 < args.dds_round_trips < 10:
+        parser.error("--dds-round-trips must be 0 (none) or >= 10")
     if args.profile:
         args.profile.mkdir(parents=True, exist_ok=True)
         PROFILE.append(args.profile.resolve())
@@ -181,6 +187,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as folder:
         logs = args.logs or Path(folder)
         logs.mkdir(parents=True, exist_ok=True)
+        for listeners in (0, 1) if args.dds_round_trips else ():
+            dds_floor(args.dds_round_trips, listeners)
         result = lockstep(executor, ros_node, logs, args.lockstep_steps)
         print(f"lockstep, sim + PI controller + recorder: {result['steps']} steps in {result['seconds']:.2f} s = "
               f"{result['steps_per_s']:.0f} steps/s; state-to-command latency p50 {result['latency_p50_ms']:.2f} ms, "

@@ -8,7 +8,7 @@
 ``--recipe paper`` (default) is the paper's protocol with our defaults. ``--recipe shipped`` trains
 what ``packcool_controller/pretrained`` holds into runs/pretrained: PPO and HJB-VI with the trainer
 (``SHIPPED``), the plant-aware HJBPPO actor and HJB-greedy critic with packcool_trainer.distill
-(``FAMILY`` and ``CRITIC_PHASES``; ``--recipe family`` runs that part alone, about 50 minutes on 2
+(``FAMILY`` and ``CRITIC_PHASES``; ``--recipe family`` runs that part alone, about 60 minutes on 2
 cores, ``--jobs`` processes), and draws PPO's
 validation curves and the shipped HJBPPO's trajectory (docs/*_shipped.png).
 
@@ -76,14 +76,14 @@ SHIPPED: dict[str, tuple[tuple[int, ...], int, list[str]]] = {
 # law of the critic fitted beside it, per plant; gap-weighted logistic loss); the final round's actor ships, as
 # the trainer's final networks do (docs/findings.md, "Plant-aware HJBPPO ships"). The critic is then taught by
 # that actor in critic rounds, in the three phases this recipe grew in (each resumes the run): 8 rounds as
-# session 18 ran them, 6 with 6 of each round's plants again at the stepper limit, 8 more without the greedy
-# law's flips; the final critic round ships as hjb-greedy (docs/findings.md, "The plant-aware critic's greedy
-# law").
+# session 18 ran them, 6 with 6 of each round's plants again at the stepper limit, 16 more without the greedy
+# law's flips (8 until session 21: the 8 after them took hjb-greedy past PI on R and D x1.5); the final critic
+# round ships as hjb-greedy (docs/findings.md, "The plant-aware critic's greedy law", "More critic rounds").
 FAMILY = ["--rounds", "12", "--plants", "12", "--episodes", "16", "--greedy-episodes", "4", "--stride", "16",
           "--teacher", "search", "--search-tail", "100", "--loss", "gap-logistic"]
 CRITIC_PHASES = [["--critic-rounds", "8"],
                  ["--critic-rounds", "14", "--critic-limit-plants", "6"],
-                 ["--critic-rounds", "22", "--critic-limit-plants", "6", "--critic-flip-probability", "0"]]
+                 ["--critic-rounds", "30", "--critic-limit-plants", "6", "--critic-flip-probability", "0"]]
 FAMILY_SHIPS = {"hjbppo": f"round-{int(FAMILY[FAMILY.index('--rounds') + 1]) - 1:02d}.pt",
                 "hjb-greedy": f"critic-round-{int(CRITIC_PHASES[-1][1]) - 1:02d}.pt"}
 

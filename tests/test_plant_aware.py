@@ -385,18 +385,19 @@ def test_gap_logistic_imitation_follows_the_costlier_decision_and_saturates():
 
 @pytest.mark.parametrize("policy", ["hjbppo", "hjb-greedy"])
 def test_the_shipped_controllers_beat_pi_where_the_single_plant_ones_lost(policy, data_dir):
-    """U x0.5 and R x1.5 (hjbppo), U x0.5 and family 3 (hjb-greedy) on the 20 ICs of ics_public: the shipped
-    plant-aware controller, reading the plant's parameters, scores better than PI built for that plant (the
-    single-plant hjbppo lost by 2.75x and 7.8% on the first two; the single-plant hjb-greedy by 59% on U x0.5).
-    The plant-aware hjb-greedy is still 10% behind PI on R x1.5 (docs/deploy.md)."""
+    """U x0.5 and R x1.5 (both), family 3 (hjb-greedy) on the 20 ICs of ics_public: the shipped plant-aware
+    controller, reading the plant's parameters, scores better than PI built for that plant (the single-plant
+    hjbppo lost by 2.75x and 7.8% on the first two; the single-plant hjb-greedy by 59% on U x0.5, session 19's
+    plant-aware one by 10% on R x1.5)."""
     from packcool_controller.evaluate import evaluate_policy
     from packcool_controller.initial_conditions import load_initial_conditions
 
     ics = load_initial_conditions(data_dir / "ics_public.npz")
     rng = np.random.default_rng(2026)                      # scripts/robustness.py's family plants: its family 3
     family_3 = [family_member(rng, DEFAULT) for _ in range(4)][3]
-    for plant in (DEFAULT.replace(inlet_temperature=0.5 * DEFAULT.inlet_temperature),
-                  DEFAULT.replace(resistance=1.5 * DEFAULT.resistance) if policy == "hjbppo" else family_3):
+    plants = [DEFAULT.replace(inlet_temperature=0.5 * DEFAULT.inlet_temperature),
+              DEFAULT.replace(resistance=1.5 * DEFAULT.resistance)] + ([family_3] if policy == "hjb-greedy" else [])
+    for plant in plants:
         ours = evaluate_policy(make_policy(policy, plant), ics, plant)
         pi = evaluate_policy(make_policy("pi", plant), ics, plant)
         assert ours.mean > pi.mean and np.all(ours.bounded), (plant, ours.mean, pi.mean)

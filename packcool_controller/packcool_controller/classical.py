@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from typing import Callable, Protocol
 
+import numba
 import numpy as np
 
 from packcool_controller.options import DEFAULT_OPTIONS
@@ -83,19 +84,32 @@ class PIPolicy:
         self.dt, self.kp, self.ki = float(dt), float(kp), float(ki)
         self.integral = np.zeros(1)
         self.adaptation = f"integrates with the plant's dt = {self.dt:g} s"
+        # the compiled step loaded here, not at a node's first state (about 1 s the first time in a process)
+        _pi_step(np.zeros(1), np.zeros(1), self.dt, self.kp, self.ki, np.empty(1))
 
     def reset(self, batch_size: int) -> None:
         self.integral = np.zeros(batch_size)
 
     def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
-        m = u.sum(axis=-1) / u.shape[-1]        # np.mean's arithmetic, without its overhead (a ROS node's B = 1)
+        m = np.asarray(u.sum(axis=-1) / u.shape[-1], dtype=np.float64)   # np.mean's arithmetic, without its overhead
         if self.integral.shape != m.shape:
             self.reset(m.shape[0])
-        tentative = self.integral + m * self.dt
-        raw = 0.5 + self.kp * m + self.ki * tentative
-        saturated = ((raw > 1.0) & (m > 0.0)) | ((raw < 0.0) & (m < 0.0))
-        self.integral = np.where(saturated, self.integral, tentative)
-        return np.minimum(np.maximum(0.5 + self.kp * m + self.ki * self.integral, 0.0), 1.0)
+        sigma = np.empty_like(m)
+        _pi_step(m, self.integral, self.dt, self.kp, self.ki, sigma)
+        return sigma
+
+
+@numba.njit(cache=True, nogil=True)
+def _pi_step(m: np.ndarray, integral: np.ndarray, dt: float, kp: float, ki: float, sigma: np.ndarray) -> None:
+    """PIPolicy's step per row, ``integral`` updated in place: the numpy expressions' arithmetic, element by
+    element (the same numbers; a ROS controller's batch of one took ~20 us in a dozen array operations)."""
+    for b in range(m.shape[0]):
+        tentative = integral[b] + m[b] * dt
+        raw = 0.5 + kp * m[b] + ki * tentative
+        if not ((raw > 1.0 and m[b] > 0.0) or (raw < 0.0 and m[b] < 0.0)):
+            integral[b] = tentative
+        value = 0.5 + kp * m[b] + ki * integral[b]
+        sigma[b] = value if value != value else min(max(value, 0.0), 1.0)      # NaN stays NaN, as np.minimum's
 
 
 class ProbePolicy:

@@ -35,6 +35,8 @@ from packcool_ros.wire import State, WireError, decode_state, encode_command
 from packcool_sim.authenticity import RunKey, command_topic
 from packcool_sim.plant import PlantConfigError, PlantParameters, sample_coefficients
 
+RESET_RESEND = 2.0     # [s] a reset request unanswered this long is sent again (_reset)
+
 
 class RolloutError(RuntimeError):
     """A simulator did not answer in time, or did not apply the commanded sigma."""
@@ -61,6 +63,7 @@ class RosRolloutSource:
         self.inbox: list[dict[tuple[int, int], State]] = [{} for _ in namespaces]
         self.current: list[State | None] = [None] * self.num_envs
         self.malformed = 0                               # bytes on a state topic that were no PackState
+        self.resent_resets = 0                           # reset requests sent again (a lost response)
         self.log: list[tuple[int, int, int]] = []        # (sim index, episode, step) of every state taken
         self.publishers = []
         self.sent: list[tuple[int, int, bytes] | None] = [None] * len(namespaces)   # the last command to each sim
@@ -202,12 +205,30 @@ class RosRolloutSource:
         return messages
 
     def _reset(self, indices: list[int], requests: list[ResetEpisode.Request]) -> list[State]:
-        """Send the reset requests (with this trainer's command timeout) and take each new episode's first state."""
-        futures = []
-        for index, request in zip(indices, requests):
+        """Send the reset requests (with this trainer's command timeout) and take each new episode's first state.
+
+        A request unanswered after RESET_RESEND seconds is sent again: wait_for_service sees a service's request
+        reader, and its response writer can match this client's reader later, so the first response can be lost
+        (seen once in a clean-clone test run). A second reset with the same request starts the same episode (the
+        same seed or coefficients); the response that comes names the episode taken."""
+        for request in requests:
             request.command_timeout = float(self.command_timeout)
-            futures.append(self.clients[index].call_async(request))
-        self._spin_until(lambda: all(f.done() for f in futures), lambda: "reset responses")
+        futures = [self.clients[index].call_async(request) for index, request in zip(indices, requests)]
+        sent = [time.monotonic()]
+
+        def answered() -> bool:
+            if all(future.done() for future in futures):
+                return True
+            if time.monotonic() - sent[0] > RESET_RESEND:
+                for position, (index, request) in enumerate(zip(indices, requests)):
+                    if not futures[position].done():
+                        self.clients[index].remove_pending_request(futures[position])
+                        futures[position] = self.clients[index].call_async(request)
+                        self.resent_resets += 1
+                sent[0] = time.monotonic()
+            return False
+
+        self._spin_until(answered, lambda: "reset responses")
         states = []
         for index, future in zip(indices, futures):
             response = future.result()
