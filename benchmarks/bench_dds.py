@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from packcool_ros.processes import PARENT_PID_ENV
+
 NX = 101
 
 
@@ -32,9 +34,10 @@ def role(name: str, round_trips: int, listeners: int) -> None:
     from rclpy._rclpy_pybind11 import RCLError
     from rclpy.executors import ExternalShutdownException
 
-    from packcool_ros.ros_common import COMMAND_QOS, NODE_OPTIONS, RECORDING_QOS, STATE_QOS, AnswerWait
+    from packcool_ros.ros_common import COMMAND_QOS, NODE_OPTIONS, RECORDING_QOS, STATE_QOS, AnswerWait, die_with_parent
     from packcool_ros.wire import StateEncoder, encode_command
 
+    die_with_parent()                  # a killed benchmark leaves no role spinning
     rclpy.init()
     node = rclpy.create_node(f"dds_floor_{name}", **NODE_OPTIONS)
     if name == "listener":
@@ -55,7 +58,7 @@ def role(name: str, round_trips: int, listeners: int) -> None:
                 if wait.next(1.0) is not None:
                     publisher.publish(command)
         except (KeyboardInterrupt, ExternalShutdownException, RCLError):
-            return                         # stopped by measure()
+            return                         # stopped by measure() (SIGINT) or by its death (SIGTERM)
     publisher = node.create_publisher(PackState, "/dds_floor/state", STATE_QOS)
     subscription = node.create_subscription(CoolingCommand, "/dds_floor/command", lambda data: None, COMMAND_QOS,
                                             raw=True)
@@ -88,11 +91,12 @@ def role(name: str, round_trips: int, listeners: int) -> None:
 def measure(round_trips: int, listeners: int) -> None:
     """The three roles as processes; the plant's line printed."""
     command = [sys.executable, str(Path(__file__).resolve()), "--role"]
-    others = [subprocess.Popen(command + ["controller"])]
-    others += [subprocess.Popen(command + ["listener"]) for _ in range(listeners)]
+    environment = dict(os.environ, **{PARENT_PID_ENV: str(os.getpid())})
+    others = [subprocess.Popen(command + ["controller"], env=environment)]
+    others += [subprocess.Popen(command + ["listener"], env=environment) for _ in range(listeners)]
     try:
         subprocess.run(command + ["plant", "--round-trips", str(round_trips), "--listeners", str(listeners)],
-                       check=True, timeout=300)
+                       check=True, timeout=300, env=environment)
     finally:
         for process in others:
             process.send_signal(signal.SIGINT)
@@ -110,11 +114,14 @@ def main() -> None:
         parser.error("--round-trips must be >= 10 and --listeners >= 0")
     os.environ.setdefault("ROS_DOMAIN_ID", "44")
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    if args.role:
-        role(args.role, args.round_trips, args.listeners)
-        return
-    for listeners in range(args.listeners + 1):
-        measure(args.round_trips, listeners)
+    try:
+        if args.role:
+            role(args.role, args.round_trips, args.listeners)
+            return
+        for listeners in range(args.listeners + 1):
+            measure(args.round_trips, listeners)
+    except KeyboardInterrupt:
+        raise SystemExit(130) from None
 
 
 if __name__ == "__main__":

@@ -40,6 +40,8 @@ def test_the_compiled_pi_step_is_the_array_form_number_for_number():
     finite = np.array(outputs)[:, :5]
     assert np.isnan(expected[5]) and np.any(finite == 1.0) and np.any(finite == 0.0)
     assert np.any((finite > 0.0) & (finite < 1.0))
+    with pytest.raises(ValueError, match="batch, nodes"):
+        pi(np.zeros((2, 3, 11)), None)
 
 
 def test_pi_conditional_integration_stops_windup():

@@ -91,6 +91,8 @@ class PIPolicy:
         self.integral = np.zeros(batch_size)
 
     def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+        if np.ndim(u) != 2:
+            raise ValueError(f"PI takes u of shape (batch, nodes), got {np.shape(u)}")
         m = np.asarray(u.sum(axis=-1) / u.shape[-1], dtype=np.float64)   # np.mean's arithmetic, without its overhead
         if self.integral.shape != m.shape:
             self.reset(m.shape[0])
@@ -102,7 +104,8 @@ class PIPolicy:
 @numba.njit(cache=True, nogil=True)
 def _pi_step(m: np.ndarray, integral: np.ndarray, dt: float, kp: float, ki: float, sigma: np.ndarray) -> None:
     """PIPolicy's step per row, ``integral`` updated in place: the numpy expressions' arithmetic, element by
-    element (the same numbers; a ROS controller's batch of one took ~20 us in a dozen array operations)."""
+    element (the same numbers in float64; a float32 u's mean is taken to float64 first, where the array form
+    multiplied in float32; a ROS controller's batch of one took ~20 us in a dozen array operations)."""
     for b in range(m.shape[0]):
         tentative = integral[b] + m[b] * dt
         raw = 0.5 + kp * m[b] + ki * tentative

@@ -35,7 +35,7 @@ from packcool_ros.wire import State, WireError, decode_state, encode_command
 from packcool_sim.authenticity import RunKey, command_topic
 from packcool_sim.plant import PlantConfigError, PlantParameters, sample_coefficients
 
-RESET_RESEND = 2.0     # [s] a reset request unanswered this long is sent again (_reset)
+RESET_RESEND = 2.0     # [s] a reset request unanswered this long is sent again, then after 4 s, 8 s, ... (_reset)
 
 
 class RolloutError(RuntimeError):
@@ -207,25 +207,29 @@ class RosRolloutSource:
     def _reset(self, indices: list[int], requests: list[ResetEpisode.Request]) -> list[State]:
         """Send the reset requests (with this trainer's command timeout) and take each new episode's first state.
 
-        A request unanswered after RESET_RESEND seconds is sent again: wait_for_service sees a service's request
-        reader, and its response writer can match this client's reader later, so the first response can be lost
-        (seen once in a clean-clone test run). A second reset with the same request starts the same episode (the
-        same seed or coefficients); the response that comes names the episode taken."""
+        A request unanswered after RESET_RESEND seconds is sent again, then after twice as long, and so on:
+        wait_for_service sees a service's request reader, and its response writer can match this client's reader
+        later, so the first response can be lost (seen once in a clean-clone test run). Only the latest request's
+        response is taken: a plant answers its requests in order, so that response names the episode the plant is
+        in (the same seed or coefficients: the same episode); a slow plant that answers all of them has started
+        an empty episode for each earlier one (in its bag as episodes of 0 steps). The backoff keeps a plant whose
+        every reset outlasts RESET_RESEND from being asked faster than it answers."""
         for request in requests:
             request.command_timeout = float(self.command_timeout)
         futures = [self.clients[index].call_async(request) for index, request in zip(indices, requests)]
-        sent = [time.monotonic()]
+        resend = [time.monotonic() + RESET_RESEND, RESET_RESEND]      # when, and the interval after it
 
         def answered() -> bool:
             if all(future.done() for future in futures):
                 return True
-            if time.monotonic() - sent[0] > RESET_RESEND:
+            if time.monotonic() > resend[0]:
                 for position, (index, request) in enumerate(zip(indices, requests)):
                     if not futures[position].done():
                         self.clients[index].remove_pending_request(futures[position])
                         futures[position] = self.clients[index].call_async(request)
                         self.resent_resets += 1
-                sent[0] = time.monotonic()
+                resend[1] *= 2.0
+                resend[0] = time.monotonic() + resend[1]
             return False
 
         self._spin_until(answered, lambda: "reset responses")
