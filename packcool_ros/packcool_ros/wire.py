@@ -194,52 +194,18 @@ def _put_string(out: bytearray, text: str) -> None:
     out.extend(b"\x00")
 
 
-_COMMAND_NUMBERS = struct.Struct("<II")
-
-
-class _CommandLayout(NamedTuple):
-    template: bytes         # the command with zeros for its numbers and authenticator
-    counters: int           # offset of episode, step (sigma 8-aligned after them)
-    sigma: int
-    authenticator: int      # offset of the authenticator's bytes
-
-
-def _command_layout(frame_id: str, policy: str, controller_id: str, authenticator_length: int) -> _CommandLayout:
-    out = bytearray(b"\x00\x01\x00\x00")
-    out.extend(_STAMP.pack(0, 0))
-    _put_string(out, frame_id)
-    out.extend(b"\x00" * (-len(out) % 4))
-    counters = len(out)
-    out.extend(_COMMAND_NUMBERS.pack(0, 0))
-    out.extend(b"\x00" * (-(len(out) - 4) % 8))
-    sigma = len(out)
-    out.extend(struct.pack("<d", 0.0))
-    _put_string(out, policy)
-    _put_string(out, controller_id)
-    _put_string(out, "\x00" * authenticator_length)
-    return _CommandLayout(bytes(out), counters, sigma, len(out) - 1 - authenticator_length)
-
-
-# A sender's commands differ only in their numbers and authenticator: the layout, by what fixes it
-_COMMAND_LAYOUTS: dict[tuple[str, str, str, int], _CommandLayout] = {}
-
-
 def encode_command(stamp: tuple[int, int], episode: int, step: int, sigma: float, policy: str, controller_id: str,
                    authenticator: str = "", frame_id: str = "") -> bytes:
-    """A CoolingCommand as little-endian CDR (what rclpy's serialisation writes), for a raw publish: the sender's
-    template (cached by its strings) with the numbers and the authenticator written in place."""
-    tag = authenticator.encode()
-    key = (frame_id, policy, controller_id, len(tag))
-    layout = _COMMAND_LAYOUTS.get(key)
-    if layout is None:
-        layout = _COMMAND_LAYOUTS[key] = _command_layout(*key)
-        if len(_COMMAND_LAYOUTS) > 16:
-            del _COMMAND_LAYOUTS[next(iter(_COMMAND_LAYOUTS))]
-    out = bytearray(layout.template)
-    _STAMP.pack_into(out, 4, *stamp)
-    _COMMAND_NUMBERS.pack_into(out, layout.counters, episode, step)
-    _FLOAT64.pack_into(out, layout.sigma, sigma)
-    out[layout.authenticator:layout.authenticator + len(tag)] = tag
+    """A CoolingCommand as little-endian CDR (what rclpy's serialisation writes), for a raw publish."""
+    out = bytearray(b"\x00\x01\x00\x00")
+    out.extend(_STAMP.pack(*stamp))
+    _put_string(out, frame_id)
+    out.extend(b"\x00" * (-len(out) % 4))
+    out.extend(_COUNTERS.pack(episode, step))
+    out.extend(b"\x00" * (-(len(out) - 4) % 8))
+    out.extend(_FLOAT64.pack(sigma))
+    for text in (policy, controller_id, authenticator):
+        _put_string(out, text)
     return bytes(out)
 
 
@@ -252,8 +218,6 @@ def _put_float64s(out: bytearray, values: np.ndarray) -> int:
     start = len(out)
     out.extend(np.ascontiguousarray(values, dtype="<f8").tobytes())
     return start
-
-
 
 
 class StateEncoder:

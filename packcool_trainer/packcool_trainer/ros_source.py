@@ -217,19 +217,21 @@ class RosRolloutSource:
         for request in requests:
             request.command_timeout = float(self.command_timeout)
         futures = [self.clients[index].call_async(request) for index, request in zip(indices, requests)]
-        resend = [time.monotonic() + RESET_RESEND, RESET_RESEND]      # when, and the interval after it
+        interval = RESET_RESEND
+        resend_at = time.monotonic() + interval
 
         def answered() -> bool:
+            nonlocal interval, resend_at
             if all(future.done() for future in futures):
                 return True
-            if time.monotonic() > resend[0]:
+            if time.monotonic() > resend_at:
                 for position, (index, request) in enumerate(zip(indices, requests)):
                     if not futures[position].done():
                         self.clients[index].remove_pending_request(futures[position])
                         futures[position] = self.clients[index].call_async(request)
                         self.resent_resets += 1
-                resend[1] *= 2.0
-                resend[0] = time.monotonic() + resend[1]
+                interval *= 2.0
+                resend_at = time.monotonic() + interval
             return False
 
         self._spin_until(answered, lambda: "reset responses")
