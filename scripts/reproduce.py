@@ -75,15 +75,18 @@ SHIPPED: dict[str, tuple[tuple[int, ...], int, list[str]]] = {
 # model search with a 1 s PI tail on 12 family plants a round (16 episodes under the actor and 4 under the greedy
 # law of the critic fitted beside it, per plant; gap-weighted logistic loss); the final round's actor ships, as
 # the trainer's final networks do (docs/findings.md, "Plant-aware HJBPPO ships"). The critic is then taught by
-# that actor in critic rounds, in the three phases this recipe grew in (each resumes the run): 8 rounds as
-# session 18 ran them, 6 with 6 of each round's plants again at the stepper limit, 16 more without the greedy
-# law's flips (8 until session 21: the 8 after them took hjb-greedy past PI on R and D x1.5); the final critic
-# round ships as hjb-greedy (docs/findings.md, "The plant-aware critic's greedy law", "More critic rounds").
+# that actor in critic rounds, in the four phases this recipe grew in (each resumes the run): 8 rounds as
+# session 18 ran them, 6 with 6 of each round's plants again at the stepper limit, 8 more without the greedy
+# law's flips, and 8 with 6 one-at-a-time variants of the base plant besides (session 22: they took hjb-greedy
+# past PI on D x0.5); the final critic round ships as hjb-greedy (docs/findings.md, "The plant-aware critic's
+# greedy law", "More critic rounds", "Axis plants").
 FAMILY = ["--rounds", "12", "--plants", "12", "--episodes", "16", "--greedy-episodes", "4", "--stride", "16",
           "--teacher", "search", "--search-tail", "100", "--loss", "gap-logistic"]
 CRITIC_PHASES = [["--critic-rounds", "8"],
                  ["--critic-rounds", "14", "--critic-limit-plants", "6"],
-                 ["--critic-rounds", "30", "--critic-limit-plants", "6", "--critic-flip-probability", "0"]]
+                 ["--critic-rounds", "22", "--critic-limit-plants", "6", "--critic-flip-probability", "0"],
+                 ["--critic-rounds", "30", "--critic-limit-plants", "6", "--critic-flip-probability", "0",
+                  "--critic-axis-plants", "6"]]
 FAMILY_SHIPS = {"hjbppo": f"round-{int(FAMILY[FAMILY.index('--rounds') + 1]) - 1:02d}.pt",
                 "hjb-greedy": f"critic-round-{int(CRITIC_PHASES[-1][1]) - 1:02d}.pt"}
 

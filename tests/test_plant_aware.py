@@ -254,6 +254,25 @@ def test_a_plant_at_the_stepper_limit_moves_its_coolant_one_node_a_step():
     assert member.coolant_speed * member.dt / member.dx < 0.9 and not np.allclose(smeared[1:], w[0, :-1], atol=1e-3)
 
 
+def test_an_axis_member_changes_one_parameter_within_its_range_on_the_base_grid():
+    """axis_member: the base plant with exactly one of the family's factors changed, in its range, at v dt / dx = 1
+    on the base's nx (the paper's plant is there: its dt stays 0.01 unless v moved); every factor is drawn."""
+    from packcool_sim.plant import FAMILY_FACTORS, axis_member
+
+    rng = np.random.default_rng(3)
+    moved = set()
+    for _ in range(60):
+        member = axis_member(rng, DEFAULT)
+        changed = [name for name in FAMILY_FACTORS if getattr(member, name) != getattr(DEFAULT, name)]
+        assert len(changed) == 1
+        low, high = FAMILY_FACTORS[changed[0]]
+        assert low <= getattr(member, changed[0]) / getattr(DEFAULT, changed[0]) <= high
+        assert member.nx == DEFAULT.nx and member.coolant_speed * member.dt / member.dx == pytest.approx(1.0)
+        assert member.dt == DEFAULT.dt or changed == ["coolant_speed"]
+        moved.add(changed[0])
+    assert moved == set(FAMILY_FACTORS)
+
+
 def test_distill_teaches_a_plant_aware_actor_and_critic_and_resumes(tmp_path):
     """Two distillation rounds with the search as teacher and no critic given, and a third resumed: the actor
     and a critic fitted to the same labels; the hjbppo checkpoint and the hjb-greedy one (best-greedy.pt) carry
@@ -268,7 +287,8 @@ def test_distill_teaches_a_plant_aware_actor_and_critic_and_resumes(tmp_path):
             "--critic-stride", "50", "--jobs", "1"]
     assert distill.main(argv + ["--rounds", "2"]) == 0
     critic_after_two = load_checkpoint(actor_dir / "round-01.pt").critic.state_dict()
-    critic_stage = ["--rounds", "3", "--critic-limit-plants", "1", "--critic-flip-probability", "0"]
+    critic_stage = ["--rounds", "3", "--critic-limit-plants", "1", "--critic-axis-plants", "1",
+                    "--critic-flip-probability", "0"]
     assert distill.main(argv + critic_stage + ["--critic-rounds", "1"]) == 0
     assert distill.main(argv + critic_stage + ["--critic-rounds", "2"]) == 0       # the critic stage resumes
     report = json.loads((actor_dir / "report.json").read_text())
@@ -278,7 +298,8 @@ def test_distill_teaches_a_plant_aware_actor_and_critic_and_resumes(tmp_path):
     with np.load(actor_dir / "data" / "critic-round-00.npz") as data:      # labelled by the actor: no search gap
         assert np.all(np.abs(data["gap"]) <= 1.0) and np.all((data["gap"] > 0) == (data["label"] == 1.0))
         features = np.unique(data["observation"][:, 2 * DEFAULT.nx:], axis=0)
-        assert len(features) == 4          # the base plant, 2 family plants and the first again at the stepper limit
+        assert len(features) == 5          # the base plant, 2 family plants, the first again at the stepper limit, and
+        #                                    one axis plant
     best_greedy = max([entry["greedy_validation"] for entry in report["rounds"]]
                       + [entry["validation"] for entry in report["critic_rounds"]])
     stored = load_checkpoint(actor_dir / "best-greedy.pt").extra["greedy_dagger"]        # the best of both stages
@@ -385,10 +406,10 @@ def test_gap_logistic_imitation_follows_the_costlier_decision_and_saturates():
 
 @pytest.mark.parametrize("policy", ["hjbppo", "hjb-greedy"])
 def test_the_shipped_controllers_beat_pi_where_the_single_plant_ones_lost(policy, data_dir):
-    """U x0.5 and R x1.5 (both), family 3 (hjb-greedy) on the 20 ICs of ics_public: the shipped plant-aware
-    controller, reading the plant's parameters, scores better than PI built for that plant (the single-plant
-    hjbppo lost by 2.75x and 7.8% on the first two; the single-plant hjb-greedy by 59% on U x0.5, session 19's
-    plant-aware one by 10% on R x1.5)."""
+    """U x0.5 and R x1.5 (both), family 3 and D x0.5 (hjb-greedy) on the 20 ICs of ics_public: the shipped
+    plant-aware controller, reading the plant's parameters, scores better than PI built for that plant (the
+    single-plant hjbppo lost by 2.75x and 7.8% on the first two; the single-plant hjb-greedy by 59% on U x0.5,
+    session 19's plant-aware one by 10% on R x1.5, session 21's by 2.2% on D x0.5)."""
     from packcool_controller.evaluate import evaluate_policy
     from packcool_controller.initial_conditions import load_initial_conditions
 
@@ -396,7 +417,9 @@ def test_the_shipped_controllers_beat_pi_where_the_single_plant_ones_lost(policy
     rng = np.random.default_rng(2026)                      # scripts/robustness.py's family plants: its family 3
     family_3 = [family_member(rng, DEFAULT) for _ in range(4)][3]
     plants = [DEFAULT.replace(inlet_temperature=0.5 * DEFAULT.inlet_temperature),
-              DEFAULT.replace(resistance=1.5 * DEFAULT.resistance)] + ([family_3] if policy == "hjb-greedy" else [])
+              DEFAULT.replace(resistance=1.5 * DEFAULT.resistance)]
+    if policy == "hjb-greedy":
+        plants += [family_3, DEFAULT.replace(diffusion=0.5 * DEFAULT.diffusion)]
     for plant in plants:
         ours = evaluate_policy(make_policy(policy, plant), ics, plant)
         pi = evaluate_policy(make_policy("pi", plant), ics, plant)

@@ -795,6 +795,18 @@ def at_stepper_limit(plant: PlantParameters) -> PlantParameters:
     return plant.replace(dt=dt, episode_steps=int(round(FAMILY_EPISODE_SECONDS / dt)))
 
 
+def axis_member(rng: np.random.Generator, base: PlantParameters | None = None) -> PlantParameters:
+    """``base`` (default: the paper's plant) with one physical parameter of FAMILY_FACTORS (drawn at even odds)
+    scaled within its range, on base's grid at the stepper limit: the one-at-a-time variants a robustness table
+    scores (D x0.5 at nx 101, dt 0.01), which the family's all-at-once draws, on their own grids, seldom come
+    near."""
+    base = PlantParameters() if base is None else base
+    name = list(FAMILY_FACTORS)[int(rng.integers(len(FAMILY_FACTORS)))]
+    changes = {name: getattr(base, name) * rng.uniform(*FAMILY_FACTORS[name])}
+    dt = base.dx / changes.get("coolant_speed", base.coolant_speed)     # in one replace: a faster v is valid only so
+    return base.replace(**changes, dt=dt, episode_steps=int(round(FAMILY_EPISODE_SECONDS / dt)))
+
+
 def family_member(rng: np.random.Generator, base: PlantParameters | None = None) -> PlantParameters:
     """One plant of the family around ``base`` (default: the paper's plant): D, R, U, k, C, v at 0.5-1.5 times
     base, a within FAMILY_HEAT_OFFSET of base's (plus the base load LINEAR_BASE_LOAD for the other kind: a

@@ -51,7 +51,7 @@ from packcool_controller.mlp_math import FlatMLP
 from packcool_controller.networks import PLANT_INPUTS, Actor, Critic, default_normalisation
 from packcool_controller.policies import ActorPolicy
 from packcool_sim.config import load_plant
-from packcool_sim.plant import PlantParameters, Stepper, at_stepper_limit, initial_state, sample_coefficients
+from packcool_sim.plant import PlantParameters, Stepper, at_stepper_limit, axis_member, initial_state, sample_coefficients
 from packcool_trainer import greedy_dagger
 from packcool_trainer.config import option
 from packcool_trainer.greedy_dagger import (
@@ -171,6 +171,9 @@ class Options:
     critic_limit_plants: int = option(0, "critic rounds: as many of the round's family plants again with dt at the "
                                          "stepper limit (v dt / dx = 1, sharp coolant fronts: the paper's plant and "
                                          "its variants, which the family's dt seldom draws)")
+    critic_axis_plants: int = option(0, "critic rounds: plants besides the family's: the --config plant with one "
+                                        "physical parameter scaled within the family's range, on its grid at the "
+                                        "stepper limit (the one-at-a-time variants a robustness table scores)")
 
     def validate(self) -> None:
         """A ValueError naming the first option no run can use."""
@@ -178,7 +181,8 @@ class Options:
                      "validation_ics", "critic_episodes", "critic_stride"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("critic_fit_steps", "value_steps", "greedy_episodes", "critic_rounds", "critic_limit_plants"):
+        for name in ("critic_fit_steps", "value_steps", "greedy_episodes", "critic_rounds", "critic_limit_plants",
+                     "critic_axis_plants"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not self.hidden or min(self.hidden) < 1:
@@ -531,9 +535,10 @@ def teach_critic(out: Path, report: dict, teacher: Checkpoint, actor: Actor, opt
                  validation: Validation, best: float, generator: torch.Generator, workers: Workers | None = None) -> dict:
     """The critic rounds: DAgger of the critic's greedy law with the final actor as its teacher. Each round runs
     the greedy law (flipped with critic_flip_probability) on the --config plant, fresh family plants and
-    critic_limit_plants of them again at the stepper limit (the family's draws never give the base plant itself: at
-    nx 101 and v dt / dx = 1 the greedy law of a critic fitted on family plants alone cost 1.6 times PI's, better
-    than PI on 6 of the 7 others; with flips, the states it visited were those where it agreed with the actor,
+    critic_limit_plants of them again at the stepper limit, and critic_axis_plants one-at-a-time variants of the
+    --config plant (the family's draws never give the base plant itself: at nx 101 and v dt / dx = 1 the greedy
+    law of a critic fitted on family plants alone cost 1.6 times PI's, better than PI on 6 of the 7 others; the
+    one-at-a-time variants took it past PI on D x0.5; with flips, the states it visited were those where it agreed with the actor,
     98 %, while unflipped it drifted within 600 steps to where it disagreed on 75 %), has the actor label every
     critic_stride-th state (its decision; as the gap its mean clipped to [-1, 1] in units of the search's median
     gap) and fits the critic on these and as many of the search's labels of the actor's rounds, drawn at random
@@ -559,7 +564,9 @@ def teach_critic(out: Path, report: dict, teacher: Checkpoint, actor: Actor, opt
     def episodes(index: int) -> list[Future]:
         """The round's greedy-law episodes under the critic as it is now, a plant's a part."""
         family = round_plants(options.rounds + index, params, dagger_options)
-        plants = [params] + family + [at_stepper_limit(plant) for plant in family[:options.critic_limit_plants]]
+        axis_rng = np.random.default_rng([options.seed, options.rounds + index, 6])
+        plants = ([params] + family + [at_stepper_limit(plant) for plant in family[:options.critic_limit_plants]]
+                  + [axis_member(axis_rng, params) for _ in range(options.critic_axis_plants)])
         return [workers.submit(collect_seeded, actor, teacher, plant, behaviour, [options.seed, index, 5, number],
                                options.critic_episodes, greedy_behaviour=True, actor_labels=True)
                 for number, plant in enumerate(plants)]
