@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -142,6 +143,10 @@ def main() -> None:
             for name in policies:
                 ours = np.array(row[name]["per_ic"][:optimum_count])
                 row[name]["gap"] = float(np.mean((optimum - ours) / np.abs(optimum)))
+        elif args.only and "optimum" in report.get(plant_name, {}):
+            print(f"warning: {plant_name!r}: its row in {args.json} had an optimum over {report[plant_name]['optimum']['n']} "
+                  "ICs; with --optimum-ics 0 the new row has none (give --optimum-ics to keep it: cached ICs cost "
+                  "nothing)", file=sys.stderr)
         if "pi" in row:
             for name in policies:
                 row[name]["vs_pi"] = float((row[name]["mean"] - row["pi"]["mean"]) / abs(row["pi"]["mean"]))

@@ -53,6 +53,20 @@ def test_family_members_lie_in_the_stated_ranges_and_the_stepper_takes_them():
     assert family_member(again) == members[0]
 
 
+def test_a_fast_coolant_draws_only_members_the_stepper_takes_or_says_why_none_fit():
+    """A base whose v x1.5 leaves no (nx, dt) of the family's ranges within the stepper limit (v <= 10 fits at
+    nx 21, dt 0.005): every member is drawn, v again where no grid fits (a run used to die at a random round);
+    a base too fast for any member is one PlantConfigError that names the limit."""
+    from packcool_sim.plant import PlantConfigError
+
+    fast = DEFAULT.replace(coolant_speed=7.0, dt=0.001, episode_steps=10_000)
+    rng = np.random.default_rng(1)
+    members = [family_member(rng, fast) for _ in range(300)]
+    assert all(m.courant_number <= 1.0 and 3.5 <= m.coolant_speed <= 10.0 for m in members)
+    with pytest.raises(PlantConfigError, match="v <= 10"):
+        family_member(rng, DEFAULT.replace(coolant_speed=30.0, dt=0.0003, episode_steps=30_000))
+
+
 def plant_aware_critic(seed: int = 0, hidden: tuple[int, ...] = (16, 16)) -> Critic:
     torch.manual_seed(seed)
     centre, scale = default_normalisation(DEFAULT, PLANT_INPUTS)
@@ -271,6 +285,10 @@ def test_an_axis_member_changes_one_parameter_within_its_range_on_the_base_grid(
         assert member.dt == DEFAULT.dt or changed == ["coolant_speed"]
         moved.add(changed[0])
     assert moved == set(FAMILY_FACTORS)
+    from packcool_trainer import distill
+
+    with pytest.raises(ValueError, match="critic_axis_plants must be <= plants"):     # not a hang building them
+        distill.Options(plants=2, critic_axis_plants=10**20).validate()
 
 
 def test_distill_teaches_a_plant_aware_actor_and_critic_and_resumes(tmp_path):
@@ -490,6 +508,13 @@ def test_robustness_only_refuses_an_unknown_plant_or_a_missing_table_in_one_line
         assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
         assert expected in result.stderr.strip().splitlines()[-1]
     assert not (tmp_path / "none.json").exists()
+    table = tmp_path / "table.json"           # a row that had an optimum loses it only with a warning that says so
+    table.write_text(json.dumps({"U x0.5": {"plant": "U x0.5", "optimum": {"mean": -1.0, "per_ic": [-1.0], "n": 1}}}))
+    result = subprocess.run([sys.executable, str(script), "--only", "U x0.5", "--policies", "pi", "--optimum-ics", "0",
+                             "--json", str(table), "--figure", str(tmp_path / "table.png")], capture_output=True,
+                            text=True, timeout=300)
+    assert result.returncode == 0 and "'U x0.5': its row" in result.stderr and "--optimum-ics" in result.stderr
+    assert "optimum" not in json.loads(table.read_text())["U x0.5"]
 
 
 def test_the_plants_figure_draws_one_bar_per_policy_and_plant_on_the_side_it_scored(tmp_path):

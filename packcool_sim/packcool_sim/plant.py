@@ -797,9 +797,9 @@ def at_stepper_limit(plant: PlantParameters) -> PlantParameters:
 
 def axis_member(rng: np.random.Generator, base: PlantParameters | None = None) -> PlantParameters:
     """``base`` (default: the paper's plant) with one physical parameter of FAMILY_FACTORS (drawn at even odds)
-    scaled within its range, on base's grid at the stepper limit: the one-at-a-time variants a robustness table
-    scores (D x0.5 at nx 101, dt 0.01), which the family's all-at-once draws, on their own grids, seldom come
-    near."""
+    scaled within its range (a parameter that is 0 stays 0), on base's grid at the stepper limit (dt = dx / v,
+    whatever base's dt): the one-at-a-time variants a robustness table scores (D x0.5 at nx 101, dt 0.01), which
+    the family's all-at-once draws, on their own grids, seldom come near."""
     base = PlantParameters() if base is None else base
     name = list(FAMILY_FACTORS)[int(rng.integers(len(FAMILY_FACTORS)))]
     changes = {name: getattr(base, name) * rng.uniform(*FAMILY_FACTORS[name])}
@@ -812,7 +812,7 @@ def family_member(rng: np.random.Generator, base: PlantParameters | None = None)
     base, a within FAMILY_HEAT_OFFSET of base's (plus the base load LINEAR_BASE_LOAD for the other kind: a
     linear member of an exp base), h exp or linear (even odds), nx and dt log-uniform in their ranges, drawn
     again until v dt / dx <= 1 (the stepper's limit: at nx = 201 and v = 1.5, dt <= 0.0033 is out of range,
-    so fine grids come with the smaller dt and v)."""
+    so fine grids come with the smaller dt and v); v is drawn again where 1000 grids did not fit (a fast base)."""
     base = PlantParameters() if base is None else base
     changes: dict[str, Any] = {name: getattr(base, name) * rng.uniform(*factors)
                                for name, factors in FAMILY_FACTORS.items()}
@@ -820,12 +820,19 @@ def family_member(rng: np.random.Generator, base: PlantParameters | None = None)
     changes["heat_generation"] = HEAT_GENERATION_KINDS[int(rng.integers(2))]
     if changes["heat_generation"] != base.heat_generation:
         changes["heat_offset"] += LINEAR_BASE_LOAD if changes["heat_generation"] == "linear" else -LINEAR_BASE_LOAD
-    for _ in range(1000):
-        nx = int(round(math.exp(rng.uniform(math.log(FAMILY_NODES[0]), math.log(FAMILY_NODES[1])))))
-        dt = math.exp(rng.uniform(math.log(FAMILY_DT[0]), math.log(FAMILY_DT[1])))
-        if changes["coolant_speed"] * dt * (nx - 1) <= 1.0:
-            break
+    for _ in range(100):
+        for _ in range(1000):
+            nx = int(round(math.exp(rng.uniform(math.log(FAMILY_NODES[0]), math.log(FAMILY_NODES[1])))))
+            dt = math.exp(rng.uniform(math.log(FAMILY_DT[0]), math.log(FAMILY_DT[1])))
+            if changes["coolant_speed"] * dt * (nx - 1) <= 1.0:
+                break
+        else:       # a fast base's v drawn where hardly any grid fits: v again (draws that fit are unchanged)
+            changes["coolant_speed"] = base.coolant_speed * rng.uniform(*FAMILY_FACTORS["coolant_speed"])
+            continue
+        break
     else:
-        raise PlantConfigError("no (nx, dt) of the family within the stepper limit for this coolant speed")
+        raise PlantConfigError(f"no (nx, dt) of the family within the stepper limit v dt (nx - 1) <= 1 for coolant "
+                               f"speeds around {base.coolant_speed:g} (nx >= {FAMILY_NODES[0]}, dt >= {FAMILY_DT[0]}: "
+                               f"v <= {1.0 / (FAMILY_DT[0] * (FAMILY_NODES[0] - 1)):g})")
     return base.replace(**changes, nx=nx, dt=dt, episode_steps=int(round(FAMILY_EPISODE_SECONDS / dt)),
                         fourier_modes=min(base.fourier_modes, nx))

@@ -171,9 +171,10 @@ class Options:
     critic_limit_plants: int = option(0, "critic rounds: as many of the round's family plants again with dt at the "
                                          "stepper limit (v dt / dx = 1, sharp coolant fronts: the paper's plant and "
                                          "its variants, which the family's dt seldom draws)")
-    critic_axis_plants: int = option(0, "critic rounds: plants besides the family's: the --config plant with one "
-                                        "physical parameter scaled within the family's range, on its grid at the "
-                                        "stepper limit (the one-at-a-time variants a robustness table scores)")
+    critic_axis_plants: int = option(0, "critic rounds: plants besides the family's (at most --plants): the --config "
+                                        "plant with one physical parameter scaled within the family's range, on its "
+                                        "grid at the stepper limit (the one-at-a-time variants a robustness table "
+                                        "scores)")
 
     def validate(self) -> None:
         """A ValueError naming the first option no run can use."""
@@ -185,6 +186,9 @@ class Options:
                      "critic_axis_plants"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.critic_axis_plants > self.plants:
+            raise ValueError(f"critic_axis_plants must be <= plants ({self.plants}): each is a plant's episodes of a "
+                             f"round, besides its family plants; got {self.critic_axis_plants}")
         if not self.hidden or min(self.hidden) < 1:
             raise ValueError(f"hidden must be one or more widths >= 1, got {self.hidden}")
         if not (math.isfinite(self.lr) and self.lr > 0.0 and 0.0 <= self.flip_probability <= 1.0
