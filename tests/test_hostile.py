@@ -118,13 +118,15 @@ def test_intruders_change_no_episode_and_cannot_falsify_the_record(tmp_path):
 @pytest.mark.ros
 def test_an_intruder_on_the_run_command_topic_commands_nothing(tmp_path):
     """An intruder that finds the run's own command topic in the graph and floods it (the controller's id
-    copied): every command refused (not signed with the run's key), the rewards those of a clean run."""
+    copied): every command refused (not signed with the run's key), the rewards those of a clean run. It joins
+    after the run's first state and command: the first episode (under a second of lockstep on an idle machine)
+    may end before its publisher has matched the sim, and did once in CI; the last of four is flooded."""
     namespace = "/hostile_topic"
     config, watchdog = config_with_scaled_watchdog(tmp_path / "config")
     print(f"sim watchdog {watchdog} s")
     processes = intruders(namespace, 1, RUN_TOPIC_RATE, 0.0, "run")
     try:
-        result = subprocess.run([sys.executable, "run_system.py", "--policy", "pi", "--episodes", "2", "--seed", "0",
+        result = subprocess.run([sys.executable, "run_system.py", "--policy", "pi", "--episodes", "4", "--seed", "0",
                                  "--namespace", namespace, "--out", str(tmp_path / "runs"), "--timeout", "400",
                                  "--figures", "0", "--config", str(config)], cwd=REPO, capture_output=True, text=True,
                                 timeout=460)
@@ -135,8 +137,9 @@ def test_an_intruder_on_the_run_command_topic_commands_nothing(tmp_path):
     print(f"intruder on the run's topic: {sent['commands'] / sent['seconds']:.0f} commands/s")
     (run_dir,) = (tmp_path / "runs").iterdir()
     episodes = json.loads((run_dir / "summary.json").read_text())["episodes"]
-    assert [e["cumulative_reward"] for e in episodes] == pytest.approx(clean_rewards([0, 1]), rel=1e-9)
-    assert all(e["fail_safe_steps"] == 0 and e["rejected_commands"] > 0 for e in episodes)
+    print("rejected commands per episode:", [e["rejected_commands"] for e in episodes])
+    assert [e["cumulative_reward"] for e in episodes] == pytest.approx(clean_rewards([0, 1, 2, 3]), rel=1e-9)
+    assert all(e["fail_safe_steps"] == 0 for e in episodes) and episodes[-1]["rejected_commands"] > 0
     assert all(len(e["controllers"]) == 1 and e["controllers"] == episodes[0]["controllers"] for e in episodes)
 
 
