@@ -542,15 +542,15 @@ def teach_critic(out: Path, report: dict, teacher: Checkpoint, actor: Actor, opt
     critic_limit_plants of them again at the stepper limit, and critic_axis_plants one-at-a-time variants of the
     --config plant (the family's draws never give the base plant itself: at nx 101 and v dt / dx = 1 the greedy
     law of a critic fitted on family plants alone cost 1.6 times PI's, better than PI on 6 of the 7 others; the
-    one-at-a-time variants took it past PI on D x0.5; with flips, the states it visited were those where it agreed with the actor,
-    98 %, while unflipped it drifted within 600 steps to where it disagreed on 75 %), has the actor label every
-    critic_stride-th state (its decision; as the gap its mean clipped to [-1, 1] in units of the search's median
-    gap) and fits the critic on these and as many of the search's labels of the actor's rounds, drawn at random
-    (all of those outnumbered the actor's labels ten to one, and the greedy law stayed behind PI). A critic fitted
-    on the actor's states alone sees few of those its greedy law drives itself into (its validation stalled around
-    twice PI's cost); the actor, which learned the search, labels them at the cost of a forward pass. With
-    ``workers``, a round's greedy law is scored while the next round's episodes run under it, both beside the
-    fit."""
+    one-at-a-time variants took it past PI on D x0.5; with flips, the states it visited were those where it
+    agreed with the actor, 98 %, while unflipped it drifted within 600 steps to where it disagreed on 75 %), has
+    the actor label every critic_stride-th state (its decision; as the gap its mean clipped to [-1, 1] in units of
+    the search's median gap) and fits the critic on these and as many of the search's labels of the actor's
+    rounds, drawn at random (all of those outnumbered the actor's labels ten to one, and the greedy law stayed
+    behind PI). A critic fitted on the actor's states alone sees few of those its greedy law drives itself into
+    (its validation stalled around twice PI's cost); the actor, which learned the search, labels them at the cost
+    of a forward pass. With ``workers``, a round's greedy law is scored while the next round's episodes run under
+    it, both beside the fit."""
     params = teacher.plant
     workers = Workers(1) if workers is None else workers
     if report.get("critic_rounds"):
