@@ -527,4 +527,6 @@ class SystemLauncher:
 
 if __name__ == "__main__":
     use_project_python()
-    sys.exit(main())
+    from packcool_sim.cli import quiet_broken_pipe
+
+    sys.exit(quiet_broken_pipe(main)())

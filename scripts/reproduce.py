@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from packcool_controller.names import ALGORITHMS
+from packcool_sim.cli import quiet_broken_pipe
 
 REPO = Path(__file__).resolve().parent.parent
 LABELS = {"ppo": "PPO", "hjb-vi": "HJB value iteration", "hjbppo": "HJBPPO"}
@@ -303,6 +304,7 @@ def figures_folder(docs: Path | None, out: Path, shipped: bool, steps: int, seed
     return REPO / "docs" if shipped or (steps >= 1_000_000 and seeds >= 5) else out / "figures"
 
 
+@quiet_broken_pipe
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter,
@@ -351,4 +353,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -11,9 +11,11 @@ a seed no training or selection uses). States on another grid are resampled to t
 by linear interpolation, as the controller node does; a plant-aware policy also reads the plant's
 parameters. Rewards are per 0.01 s of plant time, so every row is on the default's scale. PI is
 built for each plant (its dt). The optimum (packcool_controller.optimal, cached under runs/cache) is
-computed for the PDE plants on the first ``--optimum-ics`` ICs; "gap" is the policies' mean gap to it
-on those ICs. Prints a markdown table: mean cumulative reward (higher is better), its change against
-PI, the gap to the optimum, and how many episodes stayed bounded (|u| < 10 throughout).
+computed for the PDE plants on the first ``--optimum-ics`` ICs, from the optimiser's own starts and from
+the closed-loop schedule of the policy that scored best on each IC (a local optimiser: a policy's
+schedule can lie in a better basin); "gap" is the policies' mean gap to it on those ICs. Prints a
+markdown table: mean cumulative reward (higher is better), its change against PI, the gap to the
+optimum, and how many episodes stayed bounded (|u| < 10 throughout).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import numpy as np
 from packcool_controller.evaluate import evaluate_policy
 from packcool_controller.initial_conditions import load_initial_conditions
 from packcool_controller.policies import make_policy
+from packcool_sim.cli import quiet_broken_pipe
 from packcool_sim.config import load_plant
 from packcool_sim.lumped import LumpedPack
 from packcool_sim.plant import Plant, PlantParameters, Stepper, family_member
@@ -75,6 +78,7 @@ def checkpoint_overrides(items: list[str]) -> dict[str, Path]:
     return overrides
 
 
+@quiet_broken_pipe
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ics", type=Path, default=REPO / "tests" / "data" / "ics_public.npz")
@@ -101,6 +105,8 @@ def main() -> None:
             policies = tuple(name for name in POLICIES if isinstance(first, dict) and name in first)
             draw(report, policies, args.figure, f"{len(first['pi']['per_ic'])} ICs")
             print_table(report, policies)
+        except BrokenPipeError:
+            raise                          # the reader of stdout went away: quiet_broken_pipe's, not a bad file
         except (OSError, ValueError, KeyError, TypeError) as error:
             parser.error(f"--figure-only: {args.json} holds no robustness scores with PI's ({error!r})")
         return
@@ -128,18 +134,23 @@ def main() -> None:
             continue
         row: dict = {"plant": describe(plant.params, default) if plant_name.startswith("family") else plant_name}
         scale = plant.params.dt / default.dt
+        schedules = {}
         for name in policies:
             policy = make_policy(name, plant.params, overrides.get(name), grid=plant.x)
-            result = evaluate_policy(policy, coefficients, plant.params, plant=plant)
+            result = evaluate_policy(policy, coefficients, plant.params, keep_trajectories=True, plant=plant)
             total = result.per_ic * scale
             max_u = np.where(result.bounded, result.max_abs_temperature, np.inf)
             row[name] = {"mean": float(total.mean()), "per_ic": total.tolist(), "max_u": float(np.max(max_u)),
                          "bounded": int(np.sum(max_u < BOUND)), "n": len(total)}
+            schedules[name] = (np.where(max_u < BOUND, total, -np.inf), result.sigma)
         if optimum_count and isinstance(plant, Stepper):
             from packcool_controller.optimal import optimal_control
 
-            optimum = optimal_control(coefficients[:optimum_count], plant.params).per_ic * scale
-            row["optimum"] = {"mean": float(optimum.mean()), "per_ic": optimum.tolist(), "n": optimum_count}
+            plain = optimal_control(coefficients[:optimum_count], plant.params).per_ic * scale
+            optimum = optimal_control(coefficients[:optimum_count], plant.params,
+                                      starts=best_schedules(schedules, optimum_count)).per_ic * scale
+            row["optimum"] = {"mean": float(optimum.mean()), "per_ic": optimum.tolist(), "n": optimum_count,
+                              "tightened": int(np.sum(optimum > plain))}
             for name in policies:
                 ours = np.array(row[name]["per_ic"][:optimum_count])
                 row[name]["gap"] = float(np.mean((optimum - ours) / np.abs(optimum)))
@@ -158,6 +169,15 @@ def main() -> None:
         args.json.write_text(json.dumps(report, indent=1))       # as it goes: a long run keeps what it scored
     draw(report, policies, args.figure, f"{len(coefficients)} ICs of {args.ics.name}")
     print_table(report, policies)
+
+
+def best_schedules(schedules: dict[str, tuple[np.ndarray, np.ndarray]], count: int) -> np.ndarray:
+    """Per IC, the closed-loop sigma of the policy that scored best there (bounded episodes only): the optimum's
+    extra start, so that the optimum is never below a scored policy."""
+    names = list(schedules)
+    scores = np.stack([schedules[name][0][:count] for name in names])
+    best = np.argmax(scores, axis=0)
+    return np.stack([schedules[names[choice]][1][index] for index, choice in enumerate(best)])
 
 
 def draw(report: dict[str, dict], policies: tuple[str, ...], path: Path, ics: str) -> None:
@@ -191,4 +211,4 @@ def print_table(report: dict[str, dict], policies: tuple[str, ...]) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import re
+import signal
+import subprocess
 import sys
 from pathlib import Path
 
@@ -53,3 +56,23 @@ def test_cli_help_lists_each_option_once(help_output, command):
     options = re.findall(r"^  (--[\w-]+)", text, flags=re.MULTILINE)
     assert len(options) == len(set(options)), options
     assert not FORBIDDEN.search(text), FORBIDDEN.search(text)
+
+
+
+def test_a_cli_ends_quietly_when_its_reader_has_gone(tmp_path):
+    """`cmd | head` closes the pipe early: the command ends with status 128 + SIGPIPE and no traceback (it was a
+    BrokenPipeError traceback). Real output, since argparse's --help swallows the error itself."""
+    commands = [[sys.executable, "-m", "packcool_controller.evaluate", "--policy", "pi", "--ics",
+                 str(REPO / "tests" / "data" / "ics_public.npz")],
+                [sys.executable, str(REPO / "scripts" / "robustness.py"), "--figure-only", "--json",
+                 str(REPO / "docs" / "robustness.json"), "--figure", str(tmp_path / "robustness.png")]]
+    read_end, write_end = os.pipe()
+    os.close(read_end)                       # no reader from the start: the first write fails, deterministically
+    try:
+        launched = [(command, subprocess.Popen(command, stdout=write_end, stderr=subprocess.PIPE, text=True))
+                    for command in commands]
+    finally:
+        os.close(write_end)
+    for command, process in launched:
+        _, stderr = process.communicate(timeout=300)
+        assert process.returncode == 128 + signal.SIGPIPE and "Traceback" not in stderr, (command, stderr)

@@ -71,6 +71,28 @@ def test_optimum_beats_pi_and_is_cached(public_ics, tmp_path):
     np.testing.assert_allclose(-rollout(u0, w0, first.sigma, params, gradient=False).cost, first.per_ic, rtol=1e-12)
 
 
+def test_a_controller_schedule_tightens_the_optimum_and_is_cached(public_ics, tmp_path):
+    """The optimiser is local: a better schedule from elsewhere (a controller's closed loop; here a stronger
+    optimiser's) as one more start and candidate gives an optimum never below it, here above the weak
+    optimiser's own (2 iterations, no polish)."""
+    params = PlantParameters(episode_steps=200)
+    weak = OptimalOptions(max_iterations=2, polish=False)
+    better = optimal_control(public_ics[1:3], params, OptimalOptions(max_iterations=100, polish_iterations=50), None,
+                             progress=False)
+    plain = optimal_control(public_ics[1:3], params, weak, tmp_path, progress=False)
+    tightened = optimal_control(public_ics[1:3], params, weak, tmp_path, progress=False, starts=better.sigma)
+    assert np.any(plain.per_ic < better.per_ic)            # the weak optimiser alone falls below the other schedule
+    assert np.all(tightened.per_ic >= np.maximum(plain.per_ic, better.per_ic) - 1e-9 * np.abs(better.per_ic))
+    u0, w0 = initial_state(public_ics[1:3], params)
+    np.testing.assert_allclose(-rollout(u0, w0, tightened.sigma, params, gradient=False).cost, tightened.per_ic,
+                               rtol=1e-12)
+    assert len(list(tmp_path.glob("*-from-*.npz"))) == 2 and len(list(tmp_path.glob("*.npz"))) == 4
+    again = optimal_control(public_ics[1:3], params, weak, tmp_path, progress=False, starts=better.sigma)
+    np.testing.assert_array_equal(again.per_ic, tightened.per_ic)
+    with pytest.raises(ValueError, match="one schedule per IC"):
+        optimal_control(public_ics[1:3], params, weak, tmp_path, progress=False, starts=better.sigma[:, :100])
+
+
 def test_mpc_beats_pi_on_three_initial_conditions(public_ics):
     params = PlantParameters(episode_steps=300)
     pi = evaluate_policy(PIPolicy(params.dt), public_ics[:3], params)

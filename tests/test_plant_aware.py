@@ -531,3 +531,27 @@ def test_the_plants_figure_draws_one_bar_per_policy_and_plant_on_the_side_it_sco
     assert [text.get_text().strip() for text in figure.axes[0].texts] == ["-2561%"]
     assert [label.get_text() for label in figure.axes[0].get_yticklabels()] == ["default", "U x0.5", "lumped"]
     assert save_figure(figure, tmp_path / "plants.png").stat().st_size > 1000
+
+
+def test_the_optimum_of_the_robustness_table_is_never_below_a_policy_it_scored():
+    """docs/robustness.json: the optimum of each IC is the best of the optimiser's starts and of the best scored
+    policy's schedule, so no bounded policy episode scores above it (before session 23 the learned policies beat
+    the optimum on 8 of the 20 ICs of family 4 and of U x1.5)."""
+    report = json.loads((Path(__file__).resolve().parent.parent / "docs" / "robustness.json").read_text())
+    rows = {name: row for name, row in report.items() if "optimum" in row}
+    assert len(rows) >= 19
+    for name, row in rows.items():
+        optimum = np.array(row["optimum"]["per_ic"])
+        for policy in ("hjbppo", "hjb-greedy", "pi"):
+            scored = np.array(row[policy]["per_ic"][:len(optimum)])
+            assert np.all(scored <= optimum + 1e-9 * np.abs(optimum)), (name, policy, np.max(scored - optimum))
+
+
+def test_the_robustness_optimum_starts_from_the_best_bounded_policy_of_each_ic():
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
+    import robustness
+
+    schedules = {"a": (np.array([-1.0, -5.0, -np.inf]), np.array([[0.1], [0.2], [0.3]])),
+                 "b": (np.array([-2.0, -4.0, -3.0]), np.array([[0.4], [0.5], [0.6]]))}
+    np.testing.assert_array_equal(robustness.best_schedules(schedules, 3), [[0.1], [0.5], [0.6]])
+    np.testing.assert_array_equal(robustness.best_schedules(schedules, 2), [[0.1], [0.5]])

@@ -32,6 +32,7 @@ from packcool_bag.reader import COMMAND_TYPE, SUMMARY_TYPE, BagError, authentic_
 from packcool_bag.recover import recover
 from packcool_bag.summary import bag_summary
 from packcool_sim.authenticity import key_for_bag
+from packcool_sim.cli import quiet_broken_pipe
 
 
 def bag_info(path: Path) -> dict:
@@ -111,6 +112,7 @@ HELP = {"info": "Topics, types, message counts, duration, episodes (partial ones
                    "fields are described in docs/system.md (Bags)."}
 
 
+@quiet_broken_pipe
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="packcool-bag", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)

@@ -19,6 +19,7 @@ import numpy as np
 import yaml
 
 from packcool_bag.reader import BagError, Episode, read_episodes
+from packcool_sim.cli import quiet_broken_pipe
 from packcool_sim.config import ConfigError, load_plant
 from packcool_sim.identify import Identification, IdentificationError, Recording, identify
 from packcool_sim.plant import PlantParameters
@@ -76,6 +77,7 @@ def draw_identification(result: Identification, recording: Recording, path: Path
     return save_figure(identification_figure(series, title=title), path)
 
 
+@quiet_broken_pipe
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="packcool-identify", description=__doc__.splitlines()[0])
     parser.add_argument("bag", type=Path)

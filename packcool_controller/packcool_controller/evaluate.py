@@ -25,6 +25,7 @@ from packcool_controller.initial_conditions import load_initial_conditions
 from packcool_controller.names import POLICY_NAMES
 from packcool_controller.options import ControllerOptions
 from packcool_controller.policies import make_policy
+from packcool_sim.cli import quiet_broken_pipe
 from packcool_sim.config import ConfigError, load_plant
 from packcool_sim.plant import Plant, PlantParameters
 from packcool_sim.vector_env import PackCoolingVectorEnv
@@ -84,6 +85,7 @@ def evaluate_policy(policy: Policy, coefficients: np.ndarray, params: PlantParam
     return result
 
 
+@quiet_broken_pipe
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m packcool_controller.evaluate", description=__doc__.splitlines()[0])
     parser.add_argument("--policy", required=True, choices=POLICY_NAMES)

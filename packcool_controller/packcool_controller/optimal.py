@@ -23,12 +23,14 @@ import json
 import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from scipy.optimize import minimize
 
 from packcool_controller.classical import PIPolicy, closed_loop
 from packcool_controller.options import DEFAULT_OPTIONS
+from packcool_sim.cli import quiet_broken_pipe
 from packcool_sim.plant import INLET_KINDS, PlantParameters, Stepper, initial_state, rollout
 
 CACHE_VERSION = 1
@@ -162,27 +164,67 @@ def cache_key(coefficients: np.ndarray, params: PlantParameters, options: Optima
     return digest.hexdigest()[:24]
 
 
+def refine_from(coefficients: np.ndarray, params: PlantParameters, start: np.ndarray,
+                options: OptimalOptions) -> tuple[np.ndarray, float]:
+    """The better of a given schedule and L-BFGS-B per step from it; returns (schedule, cumulative reward).
+
+    The optimiser from its usual starts finds a local optimum: a learned policy's closed-loop schedule can beat it
+    (its bang-bang switches lie in another basin). Replayed open loop, that schedule costs what the policy scored,
+    so it is itself a candidate, never worse than the policy."""
+    u0, w0 = initial_state(coefficients, params)
+    start = np.clip(np.asarray(start, dtype=np.float64), 0.0, 1.0)
+    best_sigma, best_cost = start, schedule_cost(u0, w0, start, params)
+    if not np.isfinite(best_cost):                 # a schedule that blows the plant up starts nothing
+        return best_sigma, -np.inf
+    sigma, cost = optimise_schedule(u0, w0, start, params, 1, options.max_iterations)
+    if cost < best_cost:
+        best_sigma, best_cost = sigma, cost
+    return best_sigma, -best_cost
+
+
+def _cached(path: Path | None, compute: Callable[[], tuple[np.ndarray, float]]) -> tuple[np.ndarray, float]:
+    """compute() once per cache file (written atomically: an interrupted run resumes)."""
+    if path is not None and path.is_file():
+        with np.load(path) as cached:
+            return cached["sigma"], float(cached["reward"])
+    sigma, reward = compute()
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        temporary = path.with_suffix(".tmp.npz")
+        np.savez(temporary, sigma=sigma, reward=reward)
+        temporary.replace(path)
+    return sigma, reward
+
+
 def optimal_control(coefficients: np.ndarray, params: PlantParameters, options: OptimalOptions = OptimalOptions(),
-                    cache_dir: Path | None = DEFAULT_CACHE_DIR, progress: bool = True) -> OptimalResult:
-    """Open-loop optimum of every IC (cached per IC when cache_dir is given)."""
+                    cache_dir: Path | None = DEFAULT_CACHE_DIR, progress: bool = True,
+                    starts: np.ndarray | None = None) -> OptimalResult:
+    """Open-loop optimum of every IC (cached per IC when cache_dir is given). ``starts`` (N, steps): one more
+    schedule per IC, such as the best controller's closed-loop sigma (``refine_from``); the optimum is then the
+    best of both, so no controller that gave its schedule scores above it."""
     from tqdm import tqdm
 
     options.validate()
     coefficients = np.atleast_2d(np.asarray(coefficients, dtype=np.float64))
+    if starts is not None:
+        starts = np.asarray(starts, dtype=np.float64)
+        if starts.shape != (len(coefficients), params.episode_steps) or not np.isfinite(starts).all():
+            raise ValueError(f"starts must be finite, of shape ({len(coefficients)}, {params.episode_steps}) (one "
+                             f"schedule per IC and step), got {starts.shape}")
     per_ic = np.empty(len(coefficients))
     sigma = np.empty((len(coefficients), params.episode_steps))
     for index in tqdm(range(len(coefficients)), desc="optimal", unit="IC", disable=not progress, file=sys.stderr):
-        path = None if cache_dir is None else Path(cache_dir) / f"{cache_key(coefficients[index], params, options)}.npz"
-        if path is not None and path.is_file():
-            with np.load(path) as cached:
-                sigma[index], per_ic[index] = cached["sigma"], float(cached["reward"])
+        key = cache_key(coefficients[index], params, options)
+        path = None if cache_dir is None else Path(cache_dir) / f"{key}.npz"
+        sigma[index], per_ic[index] = _cached(path, lambda: optimise_initial_condition(coefficients[index], params,
+                                                                                        options))
+        if starts is None:
             continue
-        sigma[index], per_ic[index] = optimise_initial_condition(coefficients[index], params, options)
-        if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            temporary = path.with_suffix(".tmp.npz")
-            np.savez(temporary, sigma=sigma[index], reward=per_ic[index])
-            temporary.replace(path)
+        start_key = hashlib.sha256(np.ascontiguousarray(np.clip(starts[index], 0.0, 1.0)).tobytes()).hexdigest()[:16]
+        path = None if cache_dir is None else Path(cache_dir) / f"{key}-from-{start_key}.npz"
+        refined, reward = _cached(path, lambda: refine_from(coefficients[index], params, starts[index], options))
+        if reward > per_ic[index]:
+            sigma[index], per_ic[index] = refined, reward
     return OptimalResult(per_ic, sigma)
 
 
@@ -210,6 +252,7 @@ def load_optimum(path: str | Path, count: int | None = None, inlet: str | None =
     return per_ic
 
 
+@quiet_broken_pipe
 def main(argv: list[str] | None = None) -> int:
     from packcool_controller.initial_conditions import load_initial_conditions
     from packcool_sim.config import ConfigError, load_plant

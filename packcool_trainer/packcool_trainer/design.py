@@ -33,6 +33,7 @@ from scipy.optimize import minimize
 from packcool_controller.checkpoint import CheckpointError, load_checkpoint
 from packcool_controller.classical import BangBangPolicy, PIPolicy, Policy
 from packcool_controller.options import DEFAULT_OPTIONS, ControllerOptions
+from packcool_sim.cli import quiet_broken_pipe
 from packcool_sim.plant import PlantParameters, Stepper, sample_coefficients
 
 TUNING_SEED, SCORING_SEED = 1000, 2000     # the two IC sets: never the same ICs for tuning and scoring
@@ -203,6 +204,7 @@ def report(candidates: list[Candidate], optimal: np.ndarray | None) -> list[dict
     return rows
 
 
+@quiet_broken_pipe
 def main(argv: list[str] | None = None) -> int:
     from packcool_sim.config import ConfigError, defaulted_physics, load_plant
 

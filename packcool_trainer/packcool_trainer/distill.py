@@ -50,6 +50,7 @@ from packcool_controller.greedy import greedy_sigma
 from packcool_controller.mlp_math import FlatMLP
 from packcool_controller.networks import PLANT_INPUTS, Actor, Critic, default_normalisation
 from packcool_controller.policies import ActorPolicy
+from packcool_sim.cli import quiet_broken_pipe
 from packcool_sim.config import load_plant
 from packcool_sim.plant import PlantParameters, Stepper, at_stepper_limit, axis_member, initial_state, sample_coefficients
 from packcool_trainer import greedy_dagger
@@ -604,6 +605,7 @@ def teach_critic(out: Path, report: dict, teacher: Checkpoint, actor: Actor, opt
                       key="critic_rounds", best=best, names=("critic-round-{:02d}.pt", "best-greedy.pt"))
 
 
+@quiet_broken_pipe
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m packcool_trainer.distill", description=__doc__.splitlines()[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)

@@ -53,6 +53,7 @@ from packcool_controller.initial_conditions import VALIDATION_SEED, load_initial
 from packcool_controller.mlp_math import FlatMLP
 from packcool_controller.networks import PLANT_INPUTS, Critic, default_normalisation, plant_features
 from packcool_controller.policies import HJBGreedyPolicy
+from packcool_sim.cli import quiet_broken_pipe
 from packcool_sim.config import load_plant
 from packcool_sim.plant import (
     PlantParameters,
@@ -581,6 +582,7 @@ def train(out: Path, params: PlantParameters, options: Options, public: np.ndarr
                       lambda path, entry: save(path, critic, params, options, entry, plant_inputs))
 
 
+@quiet_broken_pipe
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m packcool_trainer.greedy_dagger", description=__doc__.splitlines()[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)

@@ -33,6 +33,7 @@ from packcool_controller.evaluate import evaluate_policy
 from packcool_controller.initial_conditions import validation_coefficients
 from packcool_controller.networks import Actor, Critic, default_normalisation
 from packcool_controller.policies import make_policy
+from packcool_sim.cli import quiet_broken_pipe
 from packcool_sim.config import ConfigError, load_plant
 from packcool_sim.env import action_to_sigma
 from packcool_sim.plant import PlantParameters, Stepper
@@ -408,6 +409,7 @@ def train(config: TrainConfig, params: PlantParameters, source: Any | None = Non
     return trainer
 
 
+@quiet_broken_pipe
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m packcool_trainer.train", description=__doc__.splitlines()[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)

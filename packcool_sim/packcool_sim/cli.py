@@ -1,0 +1,36 @@
+"""What every command-line tool of packcool shares: a reader that stops reading ends it quietly.
+
+``evaluate ... | head`` closes the pipe after a few lines; Python then raises BrokenPipeError at the next
+write (or at exit, flushing stdout) and prints a traceback. Unix tools end silently there with status
+128 + SIGPIPE; so do ours (the pattern of Python's signal documentation: SIGPIPE itself is left alone,
+so a node's sockets never kill it).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import signal
+import sys
+from typing import Callable, TypeVar
+
+BROKEN_PIPE_STATUS = 128 + signal.SIGPIPE
+Main = TypeVar("Main", bound=Callable[..., "int | None"])
+
+
+def quiet_broken_pipe(main: Main) -> Main:
+    """``main`` returning BROKEN_PIPE_STATUS, with no traceback, where its stdout's reader went away."""
+
+    @functools.wraps(main)
+    def wrapper(*args, **kwargs):
+        try:
+            try:
+                return main(*args, **kwargs)
+            finally:
+                sys.stdout.flush()         # inside: a write buffered until exit fails here, not at shutdown
+        except BrokenPipeError:
+            devnull = os.open(os.devnull, os.O_WRONLY)      # the interpreter's own last flush goes nowhere
+            os.dup2(devnull, sys.stdout.fileno())
+            return BROKEN_PIPE_STATUS
+
+    return wrapper  # type: ignore[return-value]
