@@ -9,6 +9,7 @@ PI-controlled plant, then times the summary (read, deserialise, episodes, recomp
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -19,6 +20,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from packcool_bag.cli import bag_summary
 from packcool_bag.typestore import packcool_typestore
 from packcool_controller.classical import PIPolicy
+from packcool_sim.cli import quiet_broken_pipe
 from packcool_sim.plant import PlantParameters, Stepper, initial_state, sample_coefficients
 
 NAMES, VALUES = PlantParameters().report()
@@ -57,6 +59,7 @@ def write_bag(path: Path, steps: int) -> int:
     return written
 
 
+@quiet_broken_pipe
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=100_000)
@@ -76,4 +79,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from packcool_ros.processes import PARENT_PID_ENV
+from packcool_sim.cli import quiet_broken_pipe
 
 NX = 101
 
@@ -104,6 +105,7 @@ def measure(round_trips: int, listeners: int) -> None:
             process.wait(timeout=20)
 
 
+@quiet_broken_pipe
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--round-trips", type=int, default=5000)
@@ -125,4 +127,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -15,6 +15,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from dense_baseline import DenseStepper  # noqa: E402
 
+from packcool_sim.cli import quiet_broken_pipe
 from packcool_sim.env import PackCoolingEnv  # noqa: E402
 from packcool_sim.plant import PlantParameters, Stepper, initial_state  # noqa: E402
 from packcool_sim.vector_env import PackCoolingVectorEnv  # noqa: E402
@@ -28,6 +29,7 @@ def timed(function, repeats: int) -> float:
     return (time.perf_counter() - start) / repeats
 
 
+@quiet_broken_pipe
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repetitions")
@@ -101,4 +103,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -11,12 +11,14 @@ budget at 100 Hz is 10 ms a step, of which the ROS round trip takes under 1 ms (
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import numpy as np
 import torch
 
 from packcool_controller.policies import make_policy
+from packcool_sim.cli import quiet_broken_pipe
 from packcool_sim.plant import PlantParameters, Stepper, family_member, initial_state
 
 POLICIES = ("hjbppo", "hjb-greedy", "ppo", "pi")
@@ -41,6 +43,7 @@ def decision_times(policy_name: str, plant: PlantParameters, decisions: int) -> 
     return times
 
 
+@quiet_broken_pipe
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--decisions", type=int, default=2000)
@@ -57,4 +60,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

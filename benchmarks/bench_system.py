@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -29,6 +30,7 @@ import numpy as np
 from bench_dds import measure as dds_floor
 
 from packcool_ros.processes import NodeProcesses, node_command
+from packcool_sim.cli import quiet_broken_pipe
 
 REPO = Path(__file__).resolve().parent.parent
 CONFIG = REPO / "config"
@@ -158,6 +160,7 @@ def realtime(executor, ros_node, logs: Path, rate: float, seconds: float) -> dic
             "dropped": int(v1["missed_steps"]) - int(v0["missed_steps"])}
 
 
+@quiet_broken_pipe
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--lockstep-steps", type=int, default=5000)
@@ -209,4 +212,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

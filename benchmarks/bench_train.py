@@ -21,6 +21,7 @@ from pathlib import Path
 
 import torch
 
+from packcool_sim.cli import quiet_broken_pipe
 from packcool_sim.config import load_plant
 from packcool_trainer.config import TrainConfig
 from packcool_trainer.train import train
@@ -54,6 +55,7 @@ def time_stable_baselines3(steps: int) -> float:
     return time.perf_counter() - start
 
 
+@quiet_broken_pipe
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=102_400, help="timesteps per trainer (a multiple of 1024)")

@@ -28,6 +28,7 @@ from rclpy.serialization import deserialize_message, serialize_message  # noqa: 
 
 from packcool_ros.ros_common import COMMAND_QOS, COMMAND_SUBSCRIPTION_QOS, NODE_OPTIONS, float_array  # noqa: E402
 from packcool_ros.wire import StateEncoder, decode_command, decode_state, encode_command  # noqa: E402
+from packcool_sim.cli import quiet_broken_pipe
 from packcool_sim.plant import PlantParameters  # noqa: E402
 
 COMMAND = CoolingCommand(episode=0, step=5, sigma=0.5, policy="pi", controller_id="/pack/controller pid 4242",
@@ -109,6 +110,7 @@ def take_cost(raw: bool, rate: float, seconds: float) -> tuple[float, float]:
     return cpu / taken * 1e6, taken / wall
 
 
+@quiet_broken_pipe
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rate", type=float, default=20_000.0, help="commands/s the other process publishes")
@@ -128,4 +130,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -59,20 +59,30 @@ def test_cli_help_lists_each_option_once(help_output, command):
 
 
 
-def test_a_cli_ends_quietly_when_its_reader_has_gone(tmp_path):
-    """`cmd | head` closes the pipe early: the command ends with status 128 + SIGPIPE and no traceback (it was a
-    BrokenPipeError traceback). Real output, since argparse's --help swallows the error itself."""
+@pytest.mark.parametrize("unbuffered", ["1", ""], ids=["unbuffered", "buffered"])
+def test_a_command_ends_quietly_when_its_reader_has_gone(tmp_path, unbuffered):
+    """`cmd | head` closes the pipe early: the command ends with status 128 + SIGPIPE, no traceback and no error
+    line (it was a BrokenPipeError traceback, or "error: [Errno 32] Broken pipe" where a command caught OSError),
+    whether stdout is buffered (the write fails at the last flush) or not (at the print). Real output: argparse's
+    --help swallows the error itself, so it is a node's --help here."""
     commands = [[sys.executable, "-m", "packcool_controller.evaluate", "--policy", "pi", "--ics",
                  str(REPO / "tests" / "data" / "ics_public.npz")],
                 [sys.executable, str(REPO / "scripts" / "robustness.py"), "--figure-only", "--json",
-                 str(REPO / "docs" / "robustness.json"), "--figure", str(tmp_path / "robustness.png")]]
+                 str(REPO / "docs" / "robustness.json"), "--figure", str(tmp_path / "robustness.png")],
+                [str(BIN / "packcool-design"), "--plant", str(REPO / "config" / "plant.yaml"), "--out",
+                 str(tmp_path / "design"), "--minutes", "0", "--ics", "1", "--optimum-ics", "0", "--controllers", "pi"],
+                [str(BIN / "packcool-controller"), "--help"]]
+    environment = {name: value for name, value in os.environ.items() if name != "PYTHONUNBUFFERED"}
+    if unbuffered:
+        environment["PYTHONUNBUFFERED"] = unbuffered
     read_end, write_end = os.pipe()
     os.close(read_end)                       # no reader from the start: the first write fails, deterministically
     try:
-        launched = [(command, subprocess.Popen(command, stdout=write_end, stderr=subprocess.PIPE, text=True))
-                    for command in commands]
+        launched = [(command, subprocess.Popen(command, stdout=write_end, stderr=subprocess.PIPE, text=True,
+                                               env=environment)) for command in commands]
     finally:
         os.close(write_end)
     for command, process in launched:
         _, stderr = process.communicate(timeout=300)
-        assert process.returncode == 128 + signal.SIGPIPE and "Traceback" not in stderr, (command, stderr)
+        assert process.returncode == 128 + signal.SIGPIPE, (command, process.returncode, stderr)
+        assert "Traceback" not in stderr and "error" not in stderr.lower(), (command, stderr)

@@ -91,6 +91,36 @@ def test_a_controller_schedule_tightens_the_optimum_and_is_cached(public_ics, tm
     np.testing.assert_array_equal(again.per_ic, tightened.per_ic)
     with pytest.raises(ValueError, match="one schedule per IC"):
         optimal_control(public_ics[1:3], params, weak, tmp_path, progress=False, starts=better.sigma[:, :100])
+    with pytest.raises(ValueError, match="finite"):
+        optimal_control(public_ics[1:3], params, weak, tmp_path, progress=False, starts=better.sigma * np.nan)
+    optimal_control(public_ics[1:3], params, weak, tmp_path, progress=False, starts=np.full_like(better.sigma, 0.3))
+    assert len(list(tmp_path.glob("*-from-*.npz"))) == 4                # another start, another file
+    for path in tmp_path.glob("*-from-*.npz"):                         # the cache is read: a planted reward is taken
+        with np.load(path) as cached:
+            sigma = cached["sigma"]
+        np.savez(path, sigma=sigma, reward=0.0)
+    planted = optimal_control(public_ics[1:3], params, weak, tmp_path, progress=False, starts=better.sigma)
+    np.testing.assert_array_equal(planted.per_ic, [0.0, 0.0])
+
+
+def test_a_refined_start_improves_on_it_and_a_bad_cache_or_start_is_survived(public_ics, tmp_path, capsys):
+    params = PlantParameters(episode_steps=200)
+    options = OptimalOptions(max_iterations=20, polish=False)
+    constant = np.full(200, 0.5)
+    u0, w0 = initial_state(public_ics[1], params)
+    sigma, reward = optimal.refine_from(public_ics[1], params, constant, options)
+    assert reward > -rollout(u0[None], w0[None], constant[None], params, gradient=False).cost[0] + 1.0
+    first = optimal_control(public_ics[1:2], params, options, tmp_path, progress=False, starts=constant[None])
+    for path in tmp_path.glob("*.npz"):
+        path.write_bytes(path.read_bytes()[:100])                      # cut short: computed again, with a warning
+    again = optimal_control(public_ics[1:2], params, options, tmp_path, progress=False, starts=constant[None])
+    assert "unreadable cached optimum" in capsys.readouterr().err
+    np.testing.assert_array_equal(first.per_ic, again.per_ic)
+    hot = PlantParameters(episode_steps=300, heat_rate=0.35)           # finite on the plant, NaN on the optimiser's
+    coefficients = np.zeros(hot.fourier_modes)                          # model (its reference inlet): no crash
+    coefficients[:2] = 2.0
+    sigma, reward = optimal.refine_from(coefficients, hot, np.full(300, 0.0902), OptimalOptions(max_iterations=50))
+    assert np.isfinite(reward) and np.all((0.0 <= sigma) & (sigma <= 1.0))
 
 
 def test_mpc_beats_pi_on_three_initial_conditions(public_ics):

@@ -115,6 +115,8 @@ def main(argv: list[str] | None = None) -> int:
             args.out.parent.mkdir(parents=True, exist_ok=True)
             args.out.write_text(plant_file(result.plant, result, args.bag))
             print(f"plant file: {args.out}")
+    except BrokenPipeError:
+        raise                              # stdout's reader went away: quiet_broken_pipe's
     except (BagError, IdentificationError, ConfigError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1

@@ -32,6 +32,7 @@ from rclpy.node import Node
 
 from packcool_ros.ros_common import EPISODE_QOS, NODE_OPTIONS, VIEWER_QOS, NodeConfigError, declare, run_node
 from packcool_sim.authenticity import RunKey, command_topic
+from packcool_sim.cli import quiet_broken_pipe
 
 LAYOUT = Path(__file__).resolve().parents[2] / "config" / "foxglove_layout.json"
 NUMBER, INTEGER, BOOLEAN, STRING = ({"type": kind} for kind in ("number", "integer", "boolean", "string"))
@@ -146,9 +147,10 @@ class LiveNode(Node):
         print(f"live: forwarded {self.forwarded} states", file=sys.stderr, flush=True)
 
 
+@quiet_broken_pipe
 def main(args: list[str] | None = None) -> None:
     sys.exit(run_node(LiveNode, args))
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

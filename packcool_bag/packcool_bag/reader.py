@@ -56,7 +56,7 @@ def open_bag(path: str | Path) -> Iterator[AnyReader]:
         raise BagError(f"{path}: not a readable rosbag2 bag ({_reason(error)}); {RECOVER_HINT}") from None
     try:
         yield reader
-    except BagError:
+    except (BagError, BrokenPipeError):      # the caller's own failures (a reader of stdout gone), not the bag's
         raise
     except Exception as error:  # a file cut after its index was written: the data ends early
         raise BagError(f"{path}: unreadable message data ({_reason(error)}); {RECOVER_HINT}") from None

@@ -55,6 +55,7 @@ from packcool_ros.ros_common import (
     take,
 )
 from packcool_sim.authenticity import RunKey, command_topic
+from packcool_sim.cli import quiet_broken_pipe
 
 # relative topic name -> (message class, ROS type name, QoS the publishers offer)
 TOPICS = {
@@ -227,9 +228,10 @@ class RecorderNode(Node):
             print(f"recorder: wrote {total} messages to {self.bag_path}", file=sys.stderr, flush=True)
 
 
+@quiet_broken_pipe
 def main(args: list[str] | None = None) -> None:
     sys.exit(run_node(RecorderNode, args))
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -57,6 +57,7 @@ from packcool_ros.ros_common import (
 )
 from packcool_ros.wire import State, WireError, decode_state, encode_command
 from packcool_sim.authenticity import RunKey, command_topic
+from packcool_sim.cli import quiet_broken_pipe
 from packcool_sim.plant import PlantConfigError, PlantParameters
 from packcool_sim.ros_plant import declare_plant_parameters
 
@@ -366,9 +367,10 @@ def superseded(keys: list[tuple[int, int] | None]) -> list[bool]:
     return flags
 
 
+@quiet_broken_pipe
 def main(args: list[str] | None = None) -> None:
     sys.exit(run_node(ControllerNode, args))
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

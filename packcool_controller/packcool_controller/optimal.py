@@ -20,7 +20,9 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
 import sys
+import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
@@ -80,6 +82,9 @@ def optimise_schedule(u0: np.ndarray, w0: np.ndarray, initial_sigma: np.ndarray,
         return float(result.cost[0]), padded.reshape(len(segments), segment_steps).sum(axis=1)
 
     start = np.clip(segment_means(np.asarray(initial_sigma, dtype=np.float64), segment_steps), 0.0, 1.0)
+    if not np.isfinite(cost_and_gradient(start)[0]):   # the model blows up from here: no gradient to follow
+        sigma = expand(start, segment_steps, steps)
+        return sigma, schedule_cost(u0[0], w0[0], sigma, params, discount)
     solution = minimize(cost_and_gradient, start, jac=True, method="L-BFGS-B", bounds=[(0.0, 1.0)] * len(start),
                         options={"maxiter": max_iterations, "ftol": tolerance, "gtol": 1e-9, "maxcor": 20})
     sigma = expand(np.clip(solution.x, 0.0, 1.0), segment_steps, steps)
@@ -183,14 +188,19 @@ def refine_from(coefficients: np.ndarray, params: PlantParameters, start: np.nda
 
 
 def _cached(path: Path | None, compute: Callable[[], tuple[np.ndarray, float]]) -> tuple[np.ndarray, float]:
-    """compute() once per cache file (written atomically: an interrupted run resumes)."""
+    """compute() once per cache file (written atomically under a name of this process's own: an interrupted run
+    resumes, two runs may fill one cache); an unreadable file is computed again, with a warning naming it."""
     if path is not None and path.is_file():
-        with np.load(path) as cached:
-            return cached["sigma"], float(cached["reward"])
+        try:
+            with np.load(path) as cached:
+                return np.asarray(cached["sigma"], dtype=np.float64), float(cached["reward"])
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as error:
+            print(f"warning: {path}: unreadable cached optimum ({type(error).__name__}); computing it again",
+                  file=sys.stderr)
     sigma, reward = compute()
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        temporary = path.with_suffix(".tmp.npz")
+        temporary = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
         np.savez(temporary, sigma=sigma, reward=reward)
         temporary.replace(path)
     return sigma, reward
@@ -200,17 +210,19 @@ def optimal_control(coefficients: np.ndarray, params: PlantParameters, options: 
                     cache_dir: Path | None = DEFAULT_CACHE_DIR, progress: bool = True,
                     starts: np.ndarray | None = None) -> OptimalResult:
     """Open-loop optimum of every IC (cached per IC when cache_dir is given). ``starts`` (N, steps): one more
-    schedule per IC, such as the best controller's closed-loop sigma (``refine_from``); the optimum is then the
-    best of both, so no controller that gave its schedule scores above it."""
+    schedule per IC, such as the best controller's closed-loop sigma, clipped to [0, 1] (``refine_from``); the
+    optimum is then the best of both, so no controller that gave its schedule scores above it."""
     from tqdm import tqdm
 
     options.validate()
     coefficients = np.atleast_2d(np.asarray(coefficients, dtype=np.float64))
     if starts is not None:
         starts = np.asarray(starts, dtype=np.float64)
-        if starts.shape != (len(coefficients), params.episode_steps) or not np.isfinite(starts).all():
-            raise ValueError(f"starts must be finite, of shape ({len(coefficients)}, {params.episode_steps}) (one "
-                             f"schedule per IC and step), got {starts.shape}")
+        if starts.shape != (len(coefficients), params.episode_steps):
+            raise ValueError(f"starts must have shape ({len(coefficients)}, {params.episode_steps}) (one schedule "
+                             f"per IC and step), got {starts.shape}")
+        if not np.isfinite(starts).all():
+            raise ValueError("starts must be finite (sigma in [0, 1]; values outside are clipped)")
     per_ic = np.empty(len(coefficients))
     sigma = np.empty((len(coefficients), params.episode_steps))
     for index in tqdm(range(len(coefficients)), desc="optimal", unit="IC", disable=not progress, file=sys.stderr):

@@ -1,21 +1,32 @@
-"""What every command-line tool of packcool shares: a reader that stops reading ends it quietly.
+"""What every command of packcool shares: a reader of its output that stops reading ends it quietly.
 
 ``evaluate ... | head`` closes the pipe after a few lines; Python then raises BrokenPipeError at the next
 write (or at exit, flushing stdout) and prints a traceback. Unix tools end silently there with status
 128 + SIGPIPE; so do ours (the pattern of Python's signal documentation: SIGPIPE itself is left alone,
-so a node's sockets never kill it).
+so a node's sockets never kill it). A broken pipe that is not stdout's (a worker's) stays an error.
 """
 
 from __future__ import annotations
 
 import functools
 import os
+import select
 import signal
 import sys
 from typing import Callable, TypeVar
 
 BROKEN_PIPE_STATUS = 128 + signal.SIGPIPE
 Main = TypeVar("Main", bound=Callable[..., "int | None"])
+
+
+def stdout_reader_gone() -> bool:
+    """Whether stdout is a pipe whose read end has closed (poll reports POLLERR on such a write end)."""
+    try:
+        poller = select.poll()
+        poller.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(events & select.POLLERR for _, events in poller.poll(0))
+    except (OSError, ValueError, AttributeError):     # no stdout, or not a file descriptor
+        return False
 
 
 def quiet_broken_pipe(main: Main) -> Main:
@@ -29,6 +40,8 @@ def quiet_broken_pipe(main: Main) -> Main:
             finally:
                 sys.stdout.flush()         # inside: a write buffered until exit fails here, not at shutdown
         except BrokenPipeError:
+            if not stdout_reader_gone():
+                raise
             devnull = os.open(os.devnull, os.O_WRONLY)      # the interpreter's own last flush goes nowhere
             os.dup2(devnull, sys.stdout.fileno())
             return BROKEN_PIPE_STATUS

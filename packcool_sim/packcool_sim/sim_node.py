@@ -48,6 +48,7 @@ from packcool_ros.ros_common import (
 )
 from packcool_ros.wire import Command, StateEncoder, WireError, decode_command
 from packcool_sim.authenticity import RunKey, command_topic
+from packcool_sim.cli import quiet_broken_pipe
 from packcool_sim.lumped import LumpedPack, LumpedParameters
 from packcool_sim.plant import Plant, Stepper, sample_coefficients
 from packcool_sim.ros_plant import declare_plant_parameters
@@ -464,9 +465,10 @@ class SimNode(Node):
         self.diagnostics_publisher.publish(diagnostic_array(self, self.get_fully_qualified_name(), level, text, values))
 
 
+@quiet_broken_pipe
 def main(args: list[str] | None = None) -> None:
     sys.exit(run_node(SimNode, args))
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -262,6 +262,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nbest on the model: {candidates[0].label}\nparameter file: "
               f"{args.out / 'controller.yaml'}\nrun it: packcool-controller --ros-args -r __ns:=/your_plant "
               f"--params-file {args.out / 'controller.yaml'}")
+    except BrokenPipeError:
+        raise                              # stdout's reader went away: quiet_broken_pipe's
     except (ConfigError, CheckpointError, ValueError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1

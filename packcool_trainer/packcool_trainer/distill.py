@@ -651,6 +651,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"interrupted: the rounds done are in {args.out}; the same command resumes there", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        raise                              # stdout's reader went away: quiet_broken_pipe's
     except OSError as error:
         print(f"error: {error.filename or args.out}: {error.strerror or error}", file=sys.stderr)
         return 2

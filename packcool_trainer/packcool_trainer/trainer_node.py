@@ -35,6 +35,7 @@ from packcool_ros.ros_common import (
     prepare_node,
     stopped_by_signal,
 )
+from packcool_sim.cli import quiet_broken_pipe
 from packcool_sim.ros_plant import declare_plant_parameters
 from packcool_trainer.config import TrainConfig, config_fields
 from packcool_trainer.ros_source import RolloutError, RosRolloutSource
@@ -118,6 +119,7 @@ class TrainerNode(Node):
         self.get_logger().info(f"done: {Path(self.config.out) / 'final.pt'} after {trainer.timesteps} steps")
 
 
+@quiet_broken_pipe
 def main(args: list[str] | None = None) -> None:
     code = prepare_node(sys.modules[__name__], args if args is not None else sys.argv)
     if code is not None:
@@ -151,4 +153,4 @@ def main(args: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
