@@ -121,6 +121,10 @@ def test_a_refined_start_improves_on_it_and_a_bad_cache_or_start_is_survived(pub
     coefficients[:2] = 2.0
     sigma, reward = optimal.refine_from(coefficients, hot, np.full(300, 0.0902), OptimalOptions(max_iterations=50))
     assert np.isfinite(reward) and np.all((0.0 <= sigma) & (sigma <= 1.0))
+    hotter = PlantParameters(episode_steps=300, heat_rate=0.38)        # the constant start blows up (a NaN cost
+    found = optimal_control(coefficients[None], hotter, OptimalOptions(max_iterations=50, polish_iterations=50),
+                            None, progress=False)                      # once hid the P and PI starts' finite ones)
+    assert np.isfinite(found.per_ic[0])
 
 
 def test_mpc_beats_pi_on_three_initial_conditions(public_ics):

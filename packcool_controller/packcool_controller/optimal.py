@@ -93,8 +93,10 @@ def optimise_schedule(u0: np.ndarray, w0: np.ndarray, initial_sigma: np.ndarray,
 
 def schedule_cost(u0: np.ndarray, w0: np.ndarray, sigma: np.ndarray, params: PlantParameters,
                   discount: float = 1.0) -> float:
-    """Cost of one schedule from one state on the plant itself (forward pass only)."""
-    return float(rollout(u0[None], w0[None], sigma[None], params, discount, gradient=False).cost[0])
+    """Cost of one schedule from one state on the plant itself (forward pass only); inf where it blows up (a NaN
+    would lose every comparison and hide the finite schedules)."""
+    cost = float(rollout(u0[None], w0[None], sigma[None], params, discount, gradient=False).cost[0])
+    return cost if np.isfinite(cost) else np.inf
 
 
 def closed_loop_schedules(coefficients: np.ndarray, params: PlantParameters,
@@ -157,6 +159,9 @@ def optimise_initial_condition(coefficients: np.ndarray, params: PlantParameters
         sigma, cost = optimise_schedule(u0, w0, best_sigma, params, 1, options.polish_iterations)
         if cost < best_cost:
             best_sigma, best_cost = sigma, cost
+    if not np.isfinite(best_cost):
+        print("warning: the plant blows up from this IC under every start of the optimiser: its optimum is -inf",
+              file=sys.stderr)
     return best_sigma, -best_cost
 
 
@@ -179,21 +184,23 @@ def refine_from(coefficients: np.ndarray, params: PlantParameters, start: np.nda
     u0, w0 = initial_state(coefficients, params)
     start = np.clip(np.asarray(start, dtype=np.float64), 0.0, 1.0)
     best_sigma, best_cost = start, schedule_cost(u0, w0, start, params)
-    if not np.isfinite(best_cost):                 # a schedule that blows the plant up starts nothing
-        return best_sigma, -np.inf
     sigma, cost = optimise_schedule(u0, w0, start, params, 1, options.max_iterations)
     if cost < best_cost:
         best_sigma, best_cost = sigma, cost
     return best_sigma, -best_cost
 
 
-def _cached(path: Path | None, compute: Callable[[], tuple[np.ndarray, float]]) -> tuple[np.ndarray, float]:
+def _cached(path: Path | None, steps: int, compute: Callable[[], tuple[np.ndarray, float]]
+            ) -> tuple[np.ndarray, float]:
     """compute() once per cache file (written atomically under a name of this process's own: an interrupted run
     resumes, two runs may fill one cache); an unreadable file is computed again, with a warning naming it."""
     if path is not None and path.is_file():
         try:
             with np.load(path) as cached:
-                return np.asarray(cached["sigma"], dtype=np.float64), float(cached["reward"])
+                sigma, reward = np.asarray(cached["sigma"], dtype=np.float64), float(cached["reward"])
+            if sigma.shape != (steps,):
+                raise ValueError(f"a schedule of shape {sigma.shape}, not ({steps},)")
+            return sigma, reward
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as error:
             print(f"warning: {path}: unreadable cached optimum ({type(error).__name__}); computing it again",
                   file=sys.stderr)
@@ -228,13 +235,14 @@ def optimal_control(coefficients: np.ndarray, params: PlantParameters, options: 
     for index in tqdm(range(len(coefficients)), desc="optimal", unit="IC", disable=not progress, file=sys.stderr):
         key = cache_key(coefficients[index], params, options)
         path = None if cache_dir is None else Path(cache_dir) / f"{key}.npz"
-        sigma[index], per_ic[index] = _cached(path, lambda: optimise_initial_condition(coefficients[index], params,
-                                                                                        options))
+        steps = params.episode_steps
+        sigma[index], per_ic[index] = _cached(path, steps, lambda: optimise_initial_condition(coefficients[index],
+                                                                                               params, options))
         if starts is None:
             continue
         start_key = hashlib.sha256(np.ascontiguousarray(np.clip(starts[index], 0.0, 1.0)).tobytes()).hexdigest()[:16]
         path = None if cache_dir is None else Path(cache_dir) / f"{key}-from-{start_key}.npz"
-        refined, reward = _cached(path, lambda: refine_from(coefficients[index], params, starts[index], options))
+        refined, reward = _cached(path, steps, lambda: refine_from(coefficients[index], params, starts[index], options))
         if reward > per_ic[index]:
             sigma[index], per_ic[index] = refined, reward
     return OptimalResult(per_ic, sigma)

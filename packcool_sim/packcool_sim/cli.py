@@ -20,11 +20,11 @@ Main = TypeVar("Main", bound=Callable[..., "int | None"])
 
 
 def stdout_reader_gone() -> bool:
-    """Whether stdout is a pipe whose read end has closed (poll reports POLLERR on such a write end)."""
+    """Whether stdout's reader has gone: POLLERR on a pipe whose read end closed, POLLHUP on a closed socket."""
     try:
         poller = select.poll()
         poller.register(sys.stdout.fileno(), select.POLLOUT)
-        return any(events & select.POLLERR for _, events in poller.poll(0))
+        return any(events & (select.POLLERR | select.POLLHUP) for _, events in poller.poll(0))
     except (OSError, ValueError, AttributeError):     # no stdout, or not a file descriptor
         return False
 
