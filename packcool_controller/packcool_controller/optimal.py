@@ -230,12 +230,12 @@ def optimal_control(coefficients: np.ndarray, params: PlantParameters, options: 
                              f"per IC and step), got {starts.shape}")
         if not np.isfinite(starts).all():
             raise ValueError("starts must be finite (sigma in [0, 1]; values outside are clipped)")
+    steps = params.episode_steps
     per_ic = np.empty(len(coefficients))
-    sigma = np.empty((len(coefficients), params.episode_steps))
+    sigma = np.empty((len(coefficients), steps))
     for index in tqdm(range(len(coefficients)), desc="optimal", unit="IC", disable=not progress, file=sys.stderr):
         key = cache_key(coefficients[index], params, options)
         path = None if cache_dir is None else Path(cache_dir) / f"{key}.npz"
-        steps = params.episode_steps
         sigma[index], per_ic[index] = _cached(path, steps, lambda: optimise_initial_condition(coefficients[index],
                                                                                                params, options))
         if starts is None:
