@@ -4,17 +4,18 @@
                                  [--checkpoint hjb-greedy=runs/family/best-greedy.pt] [--json docs/robustness.json]
                                  [--figure docs/robustness.png] [--only 'lumped, 8 cells' ...]
 
-Plants: the default; D, R, U and the heat-generation rate k at +-50%; the PDE on nx = 51 and 201
-(dt = 0.005 on 201 so that v dt / dx <= 1); the 8-cell lumped plant; and ``--family`` plants drawn
-from the family the plant-aware controllers are trained over (packcool_sim.plant.family_member, with
-a seed no training or selection uses). States on another grid are resampled to the policy's 101 nodes
-by linear interpolation, as the controller node does; a plant-aware policy also reads the plant's
-parameters. Rewards are per 0.01 s of plant time, so every row is on the default's scale. PI is
-built for each plant (its dt). The optimum (packcool_controller.optimal, cached under runs/cache) is
-computed for the PDE plants on the first ``--optimum-ics`` ICs, from the optimiser's own starts and from
-the closed-loop schedule of the policy that scored best on each IC (a local optimiser: a policy's
-schedule can lie in a better basin); "gap" is the policies' mean gap to it on those ICs. Prints a
-markdown table: mean cumulative reward (higher is better), its change against PI, the gap to the
+Plants: the default; D, R, U and the heat-generation rate k at +-50%; the PDE on nx = 51 and 201 (dt =
+0.005 on 201 so that v dt / dx <= 1); the 8-cell lumped plant; and ``--family`` plants drawn from the
+family the plant-aware controllers are trained over (packcool_sim.plant.family_member, with a seed no
+training or selection uses). States on another grid are resampled to the policy's 101 nodes by linear
+interpolation, as the controller node does; a plant-aware policy also reads the plant's parameters.
+Rewards are per 0.01 s of plant time, so every row is on the default's scale. PI is built for each plant
+(its dt); the thermostat is tuned on each plant as packcool-design tunes it (its set point and band: the
+best of a grid on 10 tuning ICs, never the scored ones). The optimum (packcool_controller.optimal, cached
+under runs/cache) is computed for the PDE plants on the first ``--optimum-ics`` ICs, from the optimiser's
+own starts and from the closed-loop schedule of the policy that scored best on each IC (a local optimiser:
+a policy's schedule can lie in a better basin); "gap" is the policies' mean gap to it on those ICs. Prints
+a markdown table: mean cumulative reward (higher is better), its change against PI, the gap to the
 optimum, and how many episodes stayed bounded (|u| < 10 throughout).
 """
 
@@ -28,16 +29,18 @@ from pathlib import Path
 
 import numpy as np
 
+from packcool_controller.classical import BangBangPolicy, tune_thermostat
 from packcool_controller.evaluate import evaluate_policy
-from packcool_controller.initial_conditions import load_initial_conditions
+from packcool_controller.initial_conditions import load_initial_conditions, tuning_coefficients
 from packcool_controller.policies import make_policy
 from packcool_sim.cli import quiet_broken_pipe
 from packcool_sim.config import load_plant
 from packcool_sim.lumped import LumpedPack
 from packcool_sim.plant import Plant, PlantParameters, Stepper, family_member
+from packcool_trainer.distill import THERMOSTAT_TUNING_ICS
 
 REPO = Path(__file__).resolve().parent.parent
-POLICIES = ("hjbppo", "hjb-greedy", "ppo", "hjb-vi", "pi")
+POLICIES = ("hjbppo", "hjb-greedy", "ppo", "hjb-vi", "thermostat", "pi")
 LEARNED = ("hjbppo", "hjb-greedy", "ppo", "hjb-vi")
 BOUND = 10.0
 FAMILY_SEED = 2026        # the family plants scored here; training draws with its run's seed, selection with 999
@@ -136,8 +139,12 @@ def main() -> None:
         scale = plant.params.dt / default.dt
         schedules = {}
         for name in policies:
-            policy = make_policy(name, plant.params, overrides.get(name), grid=plant.x)
-            result = evaluate_policy(policy, coefficients, plant.params, keep_trajectories=True, plant=plant)
+            if name == "thermostat":
+                policy = tuned_thermostat(plant)
+                row["thermostat_options"] = {"set_point": policy.set_point, "band": policy.band}
+            else:
+                policy = make_policy(name, plant.params, overrides.get(name), grid=plant.x)
+            result = evaluate_policy(policy, coefficients, plant.params, keep_sigma=True, plant=plant)
             total = result.per_ic * scale
             max_u = np.where(result.bounded, result.max_abs_temperature, np.inf)
             row[name] = {"mean": float(total.mean()), "per_ic": total.tolist(), "max_u": float(np.max(max_u)),
@@ -169,6 +176,12 @@ def main() -> None:
         args.json.write_text(json.dumps(report, indent=1))       # as it goes: a long run keeps what it scored
     draw(report, policies, args.figure, f"{len(coefficients)} ICs of {args.ics.name}")
     print_table(report, policies)
+
+
+def tuned_thermostat(plant: Plant) -> BangBangPolicy:
+    """The thermostat packcool-design tunes for ``plant`` (on its tuning ICs, not the scored ones)."""
+    tuning = tuning_coefficients(plant.params, THERMOSTAT_TUNING_ICS)
+    return BangBangPolicy(*tune_thermostat(plant, tuning, plant.params.episode_steps))
 
 
 def best_schedules(schedules: dict[str, tuple[np.ndarray, np.ndarray]], count: int) -> np.ndarray:

@@ -12,11 +12,12 @@ import yaml
 
 from packcool_controller.checkpoint import load_checkpoint
 from packcool_controller.classical import PIPolicy
+from packcool_controller.initial_conditions import TUNING_SEED
 from packcool_controller.options import ControllerOptions
 from packcool_controller.policies import make_policy
 from packcool_sim.config import plant_from_mapping
 from packcool_sim.plant import PlantParameters, sample_coefficients
-from packcool_trainer.design import TUNING_SEED, Candidate, controller_file, main, score
+from packcool_trainer.design import Candidate, controller_file, main, score
 
 SMALL = PlantParameters(nx=15, dt=0.05, episode_steps=60, resistance=2.6, heat_offset=0.3, heat_capacity=1.3,
                         coolant_speed=0.8)

@@ -17,7 +17,7 @@ def test_shipped_hjb_greedy_beats_pi_on_ics_public(data_dir):
     and cools the hot IC (ic 1: mean u 1.9 at t = 0) at once."""
     params = PlantParameters()
     ics = load_initial_conditions(data_dir / "ics_public.npz")
-    greedy = evaluate_policy(make_policy("hjb-greedy", params), ics, params, keep_trajectories=True)
+    greedy = evaluate_policy(make_policy("hjb-greedy", params), ics, params, keep_sigma=True)
     pi = evaluate_policy(make_policy("pi", params), ics, params)
     assert greedy.mean > pi.mean
     assert np.all(greedy.bounded)
@@ -94,3 +94,52 @@ def test_dagger_cli_writes_a_greedy_checkpoint_and_resumes(tmp_path, capsys):
     assert "changed options: fit_steps 5 -> 6" in third_err
     stored = json.loads((out / "options.json").read_text())
     assert stored["fit_steps"] == 6 and stored["earlier"][0]["fit_steps"] == 5
+
+
+def _small_plant() -> PlantParameters:
+    return PlantParameters(nx=12, dt=0.05, episode_steps=100)
+
+
+def test_a_batch_of_thermostats_runs_each_row_as_its_own_thermostat():
+    """BangBangPolicy with a set point and band per row (how the tuner scores its grid in one batch) takes, row
+    by row, the actions of the scalar thermostat of that row, the band-0 row included."""
+    from packcool_controller.classical import BangBangPolicy, closed_loop
+    from packcool_sim.plant import Stepper, initial_state, sample_coefficients
+
+    params = _small_plant()
+    coefficients = sample_coefficients(np.random.default_rng(3), params, 3)
+    set_points, bands = np.array([-1.5, -1.0, -0.5]), np.array([0.1, 0.0, 0.5])
+    batch = BangBangPolicy(set_points, bands)
+    batch.reset(3)
+    sigma, *_ = closed_loop(batch, Stepper(params), *initial_state(coefficients, params), params.episode_steps)
+    for row in range(3):
+        single = BangBangPolicy(set_points[row], bands[row])
+        single.reset(1)
+        alone, *_ = closed_loop(single, Stepper(params), *initial_state(coefficients[row:row + 1], params),
+                                params.episode_steps)
+        np.testing.assert_array_equal(sigma[row], alone[0])
+    assert 0.0 < sigma.mean() < 1.0
+    with pytest.raises(ValueError, match="band"):
+        BangBangPolicy(set_points, np.array([0.1, -0.1, 0.0]))
+
+
+def test_the_thermostat_tuner_picks_the_grid_point_of_least_cost():
+    """tune_thermostat's one batch finds the point a loop over scalar thermostats finds, on the small plant and on
+    one with a heat offset (another optimum)."""
+    from packcool_controller.classical import THERMOSTAT_GRID, BangBangPolicy, closed_loop, tune_thermostat
+    from packcool_controller.options import DEFAULT_OPTIONS
+    from packcool_sim.plant import Stepper, initial_state, sample_coefficients
+
+    for params in (_small_plant(), PlantParameters(nx=12, dt=0.05, episode_steps=100, heat_rate=0.3, heat_offset=0.5,
+                                                   blowup_limit=50.0)):
+        coefficients = sample_coefficients(np.random.default_rng(5), params, 4)
+        best, best_cost = None, np.inf
+        points = [(DEFAULT_OPTIONS.bang_bang_set_point, DEFAULT_OPTIONS.bang_bang_band)]
+        points += [(s, b) for s in THERMOSTAT_GRID[0] for b in THERMOSTAT_GRID[1]]
+        for point in points:
+            policy = BangBangPolicy(*point)
+            policy.reset(len(coefficients))
+            cost = closed_loop(policy, Stepper(params), *initial_state(coefficients, params), params.episode_steps)[3]
+            if np.isfinite(cost).all() and cost.mean() < best_cost:
+                best, best_cost = point, cost.mean()
+        assert tune_thermostat(Stepper(params), coefficients, params.episode_steps) == pytest.approx(best)

@@ -29,6 +29,7 @@ from packcool_sim.plant import (
     coolant_direction,
     family_member,
     initial_state,
+    sample_coefficients,
 )
 
 DEFAULT = PlantParameters()
@@ -422,6 +423,55 @@ def test_gap_logistic_imitation_follows_the_costlier_decision_and_saturates():
         distill.Options(teacher="greedy", loss="gap-logistic").validate()
 
 
+def test_the_rollout_teacher_improves_on_its_base_and_prices_a_decision_by_its_cost_over_the_horizon():
+    """distill.rollout_label: its gap is the cost of sigma = 0 for a step then the cheapest base for the rest of the
+    horizon minus that of sigma = 1 (computed here step by step, for three horizons); run closed loop with a
+    thermostat as its one base and the episode's end as horizon, no episode costs more than under that thermostat
+    (the rollout's improvement), and some less; options it cannot use are refused by name."""
+    from packcool_controller.classical import BangBangPolicy, PIPolicy, closed_loop
+    from packcool_trainer import distill
+
+    params = PlantParameters(nx=12, dt=0.05, episode_steps=60)
+    stepper = Stepper(params)
+
+    def thermostat(rows: int, action: float) -> BangBangPolicy:
+        policy = BangBangPolicy(-1.0, 0.25)
+        policy.reset(rows)
+        policy.cooling = np.full(rows, action > 0.5)
+        return policy
+
+    def pi(rows: int, action: float) -> PIPolicy:
+        policy = PIPolicy(params.dt)
+        policy.reset(rows)
+        return policy
+
+    u, w = initial_state(sample_coefficients(np.random.default_rng(4), params, 3), params)
+    left = np.array([60, 25, 1])
+    decision, gap = distill.rollout_label(u, w, left, params, [pi, thermostat], chunk=2)
+    for row in range(3):
+        branch = []
+        for action in (0.0, 1.0):
+            first = stepper.advance(u[row:row + 1], w[row:row + 1], np.array([action]))
+            tails = [closed_loop(make(1, action), stepper, first.u, first.w, left[row] - 1)[3][0] for make in (pi, thermostat)]
+            branch.append(-first.reward[0] + min(tails))
+        assert gap[row] == pytest.approx(branch[0] - branch[1], rel=1e-9, abs=1e-12)
+        assert decision[row] == float(branch[0] > branch[1])
+    coefficients = sample_coefficients(np.random.default_rng(7), params, 3)
+    u, w = initial_state(coefficients, params)
+    rollout_cost = np.zeros(3)
+    for step in range(params.episode_steps):
+        sigma = distill.rollout_label(u, w, np.full(3, params.episode_steps - step), params, [thermostat])[0]
+        result = stepper.advance(u, w, sigma)
+        u, w, rollout_cost = result.u, result.w, rollout_cost - result.reward
+    alone = thermostat(3, 0.0)
+    alone_cost = closed_loop(alone, stepper, *initial_state(coefficients, params), params.episode_steps)[3]
+    assert np.all(rollout_cost <= alone_cost + 1e-9) and np.any(rollout_cost < 0.99 * alone_cost)
+    distill.Options(teacher="rollout", loss="gap-logistic", greedy_episodes=2).validate()
+    for seconds in (0.0, float("nan")):
+        with pytest.raises(ValueError, match="rollout_seconds"):
+            distill.Options(teacher="rollout", rollout_seconds=seconds).validate()
+
+
 @pytest.mark.parametrize("policy", ["hjbppo", "hjb-greedy"])
 def test_the_shipped_controllers_beat_pi_where_the_single_plant_ones_lost(policy, data_dir):
     """U x0.5 and R x1.5 (both), family 3 and D x0.5 (hjb-greedy) on the 20 ICs of ics_public: the shipped
@@ -542,9 +592,30 @@ def test_the_optimum_of_the_robustness_table_is_never_below_a_policy_it_scored()
     assert len(rows) >= 19
     for name, row in rows.items():
         optimum = np.array(row["optimum"]["per_ic"])
-        for policy in ("hjbppo", "hjb-greedy", "pi"):
+        for policy in ("hjbppo", "hjb-greedy", "thermostat", "pi"):
             scored = np.array(row[policy]["per_ic"][:len(optimum)])
             assert np.all(scored <= optimum + 1e-9 * np.abs(optimum)), (name, policy, np.max(scored - optimum))
+
+
+def test_the_robustness_tables_thermostat_is_the_one_tuned_on_each_plant(data_dir):
+    """docs/robustness.json's thermostat column: on the default plant and on family 3 (tuned to another set point),
+    the thermostat tuned here from the tuning ICs has the json's set point and band and scores its rewards."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
+    import robustness
+
+    from packcool_controller.evaluate import evaluate_policy
+    from packcool_controller.initial_conditions import load_initial_conditions
+
+    report = json.loads((Path(__file__).resolve().parent.parent / "docs" / "robustness.json").read_text())
+    variants = robustness.plants(PlantParameters(), 8)
+    ics = load_initial_conditions(data_dir / "ics_public.npz")
+    for name in ("default", "family 3"):
+        plant = variants[name]
+        thermostat = robustness.tuned_thermostat(plant)
+        assert report[name]["thermostat_options"] == {"set_point": thermostat.set_point, "band": thermostat.band}
+        total = evaluate_policy(thermostat, ics, plant.params, plant=plant).per_ic * plant.params.dt / DEFAULT.dt
+        np.testing.assert_allclose(total, report[name]["thermostat"]["per_ic"], rtol=1e-9)
+    assert report["family 3"]["thermostat_options"] != report["default"]["thermostat_options"]
 
 
 def test_the_robustness_optimum_starts_from_the_best_bounded_policy_of_each_ic():

@@ -5,6 +5,7 @@ No torch import: the optimiser, MPC and the launcher use these without the learn
 
 from __future__ import annotations
 
+import itertools
 from typing import Callable, Protocol
 
 import numba
@@ -45,16 +46,18 @@ class ConstantPolicy:
 
 class BangBangPolicy:
     """A thermostat on the mean pack temperature m: sigma = 1 above set_point + band, 0 below set_point - band,
-    the previous sigma in between (band 0, the default: 1 when m > set_point, else 0)."""
+    the previous sigma in between (band 0, the default: 1 when m > set_point, else 0). Set point and band may
+    be arrays of one per row (a batch of thermostats, as design's tuner scores them)."""
 
     name = "bang-bang"
     adaptation = "needs nothing of the plant"
 
-    def __init__(self, set_point: float = DEFAULT_OPTIONS.bang_bang_set_point,
-                 band: float = DEFAULT_OPTIONS.bang_bang_band) -> None:
-        if not band >= 0.0:
+    def __init__(self, set_point: float | np.ndarray = DEFAULT_OPTIONS.bang_bang_set_point,
+                 band: float | np.ndarray = DEFAULT_OPTIONS.bang_bang_band) -> None:
+        if not np.all(np.asarray(band) >= 0.0):
             raise ValueError(f"bang-bang band must be >= 0, got {band}")
-        self.set_point, self.band = float(set_point), float(band)
+        self.set_point = float(set_point) if np.ndim(set_point) == 0 else np.asarray(set_point, dtype=float)
+        self.band = float(band) if np.ndim(band) == 0 else np.asarray(band, dtype=float)
         self.cooling = np.zeros(1, dtype=bool)
 
     def reset(self, batch_size: int) -> None:
@@ -66,8 +69,7 @@ class BangBangPolicy:
             self.reset(m.shape[0])
         self.cooling = np.where(m > self.set_point + self.band, True,
                                 np.where(m < self.set_point - self.band, False, self.cooling))
-        if self.band == 0.0:
-            self.cooling = m > self.set_point
+        self.cooling = np.where(np.asarray(self.band) == 0.0, m > self.set_point, self.cooling)
         return self.cooling.astype(np.float64)
 
 
@@ -149,6 +151,25 @@ class ProbePolicy:
         centre = np.clip(feedback, self.amplitude, 1.0 - self.amplitude) if self.amplitude <= 0.5 else 0.5
         excited = np.clip(centre + self.amplitude * self.sign, 0.0, 1.0)
         return np.where(np.abs(np.mean(u, axis=-1)) <= self.limit, excited, feedback)
+
+
+THERMOSTAT_GRID = (np.linspace(-1.0, 1.0, 9), np.array([0.0, 0.1, 0.25, 0.5, 0.75]))   # set point, band
+
+
+def tune_thermostat(plant: Plant, coefficients: np.ndarray, steps: int) -> tuple[float, float]:
+    """(set point, band) of the thermostat of least mean cost over ``steps`` steps of ``plant`` from the tuning
+    ICs: the default and THERMOSTAT_GRID's points, all run as one batch (a row per point and IC); a point whose
+    cost is not finite on every IC never wins, and the first of equal ones does (packcool-design's tuner)."""
+    points = np.array([(DEFAULT_OPTIONS.bang_bang_set_point, DEFAULT_OPTIONS.bang_bang_band),
+                       *itertools.product(*THERMOSTAT_GRID)])
+    rows = np.repeat(points, len(coefficients), axis=0)
+    policy = BangBangPolicy(rows[:, 0], rows[:, 1])
+    policy.reset(len(rows))
+    u, w = plant.initial_state(np.tile(coefficients, (len(points), 1)))
+    cost = closed_loop(policy, plant, u, w, steps)[3].reshape(len(points), len(coefficients))
+    mean = np.where(np.isfinite(cost).all(axis=1), cost.mean(axis=1), np.inf)
+    best = points[int(np.argmin(mean))]
+    return float(best[0]), float(best[1])
 
 
 def closed_loop(policy: Callable[[np.ndarray, np.ndarray], np.ndarray], plant: Plant, u: np.ndarray, w: np.ndarray,

@@ -52,8 +52,9 @@ class Evaluation:
 
 
 def evaluate_policy(policy: Policy, coefficients: np.ndarray, params: PlantParameters,
-                    keep_trajectories: bool = False, plant: Plant | None = None) -> Evaluation:
-    """Run one full episode from each IC, all ICs as one batch, on ``plant`` (default: the PDE for params)."""
+                    keep_trajectories: bool = False, plant: Plant | None = None, keep_sigma: bool = False) -> Evaluation:
+    """Run one full episode from each IC, all ICs as one batch, on ``plant`` (default: the PDE for params);
+    ``keep_sigma``: keep the actions alone (a schedule per IC, without the states' memory)."""
     batch = coefficients.shape[0]
     env = PackCoolingVectorEnv(batch, params, plant=plant)
     observation, _ = env.reset(options={"coefficients": coefficients})
@@ -62,8 +63,10 @@ def evaluate_policy(policy: Policy, coefficients: np.ndarray, params: PlantParam
     total = np.zeros(batch)
     alive = np.ones(batch, dtype=bool)
     max_u = np.abs(observation[:, :nx]).max(axis=1)
-    if keep_trajectories:
+    keep_sigma = keep_sigma or keep_trajectories
+    if keep_sigma:
         sigmas = np.zeros((batch, steps))
+    if keep_trajectories:
         us = np.zeros((batch, steps + 1, nx))
         ws = np.zeros((batch, steps + 1, nx))
         us[:, 0], ws[:, 0] = observation[:, :nx], observation[:, nx:]
@@ -73,15 +76,18 @@ def evaluate_policy(policy: Policy, coefficients: np.ndarray, params: PlantParam
         final = info["final_obs"] if "final_obs" in info else observation
         total += np.where(alive, reward, 0.0)
         max_u = np.where(alive, np.maximum(max_u, np.abs(final[:, :nx]).max(axis=1)), max_u)
-        if keep_trajectories:
+        if keep_sigma:
             sigmas[:, step] = sigma
+        if keep_trajectories:
             us[:, step + 1], ws[:, step + 1] = final[:, :nx], final[:, nx:]
         alive &= ~terminated
         if np.all(terminated | truncated):
             break
     result = Evaluation(per_ic=total, max_abs_temperature=max_u, bounded=alive)
+    if keep_sigma:
+        result.sigma = sigmas
     if keep_trajectories:
-        result.sigma, result.u, result.w = sigmas, us, ws
+        result.u, result.w = us, ws
     return result
 
 

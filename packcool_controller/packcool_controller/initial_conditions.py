@@ -12,12 +12,18 @@ import numpy as np
 from packcool_sim.plant import PlantParameters, sample_coefficients
 
 VALIDATION_SEED = 999   # held-out random ICs for model selection; the IC files are for scoring only
+TUNING_SEED = 1000      # the ICs a classical controller is tuned on (packcool-design, the search's tail thermostat)
 
 
 def validation_coefficients(params: PlantParameters, count: int = 20) -> np.ndarray:
     """``count`` random ICs from the training distribution, drawn with VALIDATION_SEED (never trained on:
     training draws its ICs from the run's seed)."""
     return sample_coefficients(np.random.default_rng(VALIDATION_SEED), params, count)
+
+
+def tuning_coefficients(params: PlantParameters, count: int) -> np.ndarray:
+    """``count`` random ICs drawn with TUNING_SEED: what packcool-design tunes a classical controller on."""
+    return sample_coefficients(np.random.default_rng(TUNING_SEED), params, count)
 
 
 def load_initial_conditions(path: str | Path) -> np.ndarray:

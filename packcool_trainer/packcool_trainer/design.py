@@ -31,15 +31,15 @@ import yaml
 from scipy.optimize import minimize
 
 from packcool_controller.checkpoint import CheckpointError, load_checkpoint
-from packcool_controller.classical import BangBangPolicy, PIPolicy, Policy
+from packcool_controller.classical import BangBangPolicy, PIPolicy, Policy, tune_thermostat
+from packcool_controller.initial_conditions import tuning_coefficients
 from packcool_controller.options import DEFAULT_OPTIONS, ControllerOptions
 from packcool_sim.cli import quiet_broken_pipe
 from packcool_sim.plant import PlantParameters, Stepper, sample_coefficients
 
-TUNING_SEED, SCORING_SEED = 1000, 2000     # the two IC sets: never the same ICs for tuning and scoring
+SCORING_SEED = 2000     # never initial_conditions.TUNING_SEED's ICs: a controller is not scored where it was tuned
 PI_GRID = (np.geomspace(0.25, 64.0, 9), np.geomspace(0.5, 128.0, 9))      # kp, ki before Nelder-Mead
 DEFAULT_MINUTES = 5.0      # fine-tuning: the whole design then fits in 15 min on a 2-core machine
-THERMOSTAT_GRID = (np.linspace(-1.0, 1.0, 9), np.array([0.0, 0.1, 0.25, 0.5, 0.75]))   # set point, band
 
 
 @dataclass
@@ -93,7 +93,7 @@ def design(params: PlantParameters, ics: int = 8, mpc_horizon_seconds: float = 2
     from packcool_controller.mpc import MPCPolicy
     from packcool_controller.policies import make_policy
 
-    tuning = sample_coefficients(np.random.default_rng(TUNING_SEED), params, ics)
+    tuning = tuning_coefficients(params, ics)
     scoring = sample_coefficients(np.random.default_rng(SCORING_SEED), params, ics)
     candidates = []
 
@@ -119,8 +119,7 @@ def design(params: PlantParameters, ics: int = 8, mpc_horizon_seconds: float = 2
     thermostat: dict[str, float] = {}
 
     def tuned_thermostat() -> Policy:
-        set_point, band = tune(lambda point: BangBangPolicy(point[0], point[1]), list(THERMOSTAT_GRID), params, tuning,
-                               (DEFAULT_OPTIONS.bang_bang_set_point, DEFAULT_OPTIONS.bang_bang_band))
+        set_point, band = tune_thermostat(Stepper(params, substep=True), tuning, params.episode_steps)
         thermostat.update(bang_bang_set_point=float(set_point), bang_bang_band=float(band))
         return BangBangPolicy(set_point, band)
 

@@ -2,27 +2,30 @@
 
 A model search is taught to the actor over the family, and the actor to the HJB critic's greedy law.
 
-    python -m packcool_trainer.distill --teacher search --out runs/family --rounds 10 --critic-rounds 8
+    python -m packcool_trainer.distill --teacher search --out runs/family --rounds 12 --critic-rounds 8
     python -m packcool_controller.evaluate --policy hjbppo --checkpoint runs/family/best.pt --ics FILE
     python -m packcool_controller.evaluate --policy hjb-greedy --checkpoint runs/family/best-greedy.pt --ics FILE
 
-The shipped single-plant HJBPPO is PPO with the HJB critic held fixed and a regression of the actor's
-mean on the greedy actions that dominates its loss (scripts/reproduce.py, SHIPPED). Over a family of
-plants this module takes the imitation alone, as DAgger. Each actor round (1) draws plants of the family
+The shipped single-plant HJBPPO is PPO with the HJB critic held fixed and a regression of the actor's mean
+on the greedy actions that dominates its loss (scripts/reproduce.py, SHIPPED). Over a family of plants this
+module takes the imitation alone, as DAgger. Each actor round (1) draws plants of the family
 (packcool_sim.plant.family_member) and runs whole episodes under the current actor (round 0: PI), with
-random flips, and with ``--greedy-episodes`` some under the critic's greedy law; (2) labels every
-stride-th state with greedy_dagger's model search on the plant itself (``--teacher search``: the first
-action of the best of its bang-bang schedules with a PI tail, and the gap between its best cooling and
-non-cooling branches) or with the greedy law of a given critic (``--teacher greedy``); (3) fits the actor's
-mean to those decisions on all rounds' states (gap-weighted logistic or mean squared error, Adam) and, with
-teacher search, the critic too (greedy_dagger's loss: the sign of the switching function grad_W V . B W
-against the decision, weighted by the gap, plus its value on the behaviour's costs to go); (4) scores the
-actor and the greedy law on the validation plants (reward relative to PI's, as greedy_dagger) and keeps the
-best of each (best.pt, best-greedy.pt). Then ``--critic-rounds`` rounds of the critic alone
-(``teach_critic``): its greedy law is run and the best actor labels what it visits, which costs a forward
-pass where the search cost seconds. The hjbppo checkpoint holds the actor with the critic of its round and
-the plant inputs of both networks (one shape for both). Everything is cached under --out: a run resumes
-where it stopped, and a finished stage returns at once.
+random flips, and with ``--greedy-episodes`` some under the critic's greedy law; (2) labels every stride-th
+state with greedy_dagger's model search on the plant itself (``--teacher search``, the shipped recipe's: the
+first action of the best of its bang-bang schedules with a PI tail, and the gap between its best cooling and
+non-cooling branches), with a rollout on the plant (``--teacher rollout``: sigma = 0 or 1 for one step, then
+the current actor, PI in round 0, or the thermostat tuned on that plant for --rollout-seconds, the same from
+every state; the first action of the cheapest, the gap between the cheapest of each: near optimal closed
+loop, not yet learnt well, docs/findings.md), or with the greedy law of a given critic (``--teacher
+greedy``); (3) fits the actor's mean to those decisions on all rounds' states (gap-weighted logistic or mean squared
+error, Adam) and, with teacher rollout or search, the critic too (greedy_dagger's loss: the sign of the
+switching function grad_W V . B W against the decision, weighted by the gap, plus its value on the
+behaviour's costs to go); (4) scores the actor and the greedy law on the validation plants (reward relative
+to PI's, as greedy_dagger) and keeps the best of each (best.pt, best-greedy.pt). Then ``--critic-rounds``
+rounds of the critic alone (``teach_critic``): its greedy law is run and the best actor labels what it
+visits, which costs a forward pass where the search cost seconds. The hjbppo checkpoint holds the actor with
+the critic of its round and the plant inputs of both networks (one shape for both). Everything is cached
+under --out: a run resumes where it stopped, and a finished stage returns at once.
 """
 
 from __future__ import annotations
@@ -45,14 +48,15 @@ import numpy as np
 import torch
 
 from packcool_controller.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
-from packcool_controller.classical import PIPolicy
+from packcool_controller.classical import BangBangPolicy, PIPolicy, Policy, tune_thermostat
 from packcool_controller.greedy import greedy_sigma
+from packcool_controller.initial_conditions import tuning_coefficients
 from packcool_controller.mlp_math import FlatMLP
 from packcool_controller.networks import PLANT_INPUTS, Actor, Critic, default_normalisation
 from packcool_controller.policies import ActorPolicy
 from packcool_sim.cli import quiet_broken_pipe
 from packcool_sim.config import load_plant
-from packcool_sim.plant import PlantParameters, Stepper, at_stepper_limit, axis_member, initial_state, sample_coefficients
+from packcool_sim.plant import Plant, PlantParameters, Stepper, at_stepper_limit, axis_member, initial_state, sample_coefficients
 from packcool_trainer import greedy_dagger
 from packcool_trainer.config import option
 from packcool_trainer.greedy_dagger import (
@@ -68,7 +72,9 @@ from packcool_trainer.greedy_dagger import (
     write_round,
 )
 
-TEACHERS = ("greedy", "search")
+TEACHERS = ("greedy", "search", "rollout")
+LABELLERS = ("search", "rollout")      # teachers that run the plant model: their labels carry a gap; a critic is fitted
+THERMOSTAT_TUNING_ICS = 10             # teacher rollout: the thermostat base is tuned on this many tuning ICs
 LOSSES = ("mse", "gap-logistic")
 CHOICES = {"teacher": TEACHERS, "loss": LOSSES}     # the options whose flag takes one of a few names
 LOGISTIC_SHARPNESS = 4.0   # gap-logistic: softplus(-4 y mu): a label met with |mu| >= 1 costs <= 0.02
@@ -145,8 +151,12 @@ class Options:
     validation_plants: int = option(8, "validation plants (the --config plant and family members)")
     validation_ics: int = option(5, "validation ICs per validation plant")
     seed: int = option(0, "seed of the plants, the ICs, the exploration and the fit")
-    teacher: str = option("greedy", "what labels the states: the critic's greedy law (greedy) or greedy_dagger's "
-                                    "model search on the plant itself (search)")
+    teacher: str = option("greedy", "what labels the states: the critic's greedy law (greedy), greedy_dagger's "
+                                    "model search on the plant itself (search), or a rollout on the plant of the "
+                                    "current actor and of the plant's tuned thermostat: each action for one step, then "
+                                    "either base for --rollout-seconds, the first action of the cheapest (rollout)")
+    rollout_seconds: float = option(5.0, "teacher rollout: seconds of plant time each branch is costed for, the same "
+                                         "from every state (a receding horizon: the actor sees no clock)")
     search_horizon: int = option(60, "teacher search: horizon in steps of the critic plant's dt")
     search_switches: tuple[int, ...] = option((1, 3, 10, 30, 60), "teacher search: steps the first action is held")
     search_tail: int = option(0, "teacher search: steps of PI run after each candidate schedule (its long-term "
@@ -192,6 +202,8 @@ class Options:
                              f"round, besides its family plants; got {self.critic_axis_plants}")
         if not self.hidden or min(self.hidden) < 1:
             raise ValueError(f"hidden must be one or more widths >= 1, got {self.hidden}")
+        if not (math.isfinite(self.rollout_seconds) and self.rollout_seconds > 0.0):
+            raise ValueError(f"rollout_seconds must be > 0, got {self.rollout_seconds}")
         if not (math.isfinite(self.lr) and self.lr > 0.0 and 0.0 <= self.flip_probability <= 1.0
                 and 0.0 <= self.critic_flip_probability <= 1.0):
             raise ValueError(f"lr must be > 0 and flip_probabilities in [0, 1], got {self.lr}, {self.flip_probability}, "
@@ -202,9 +214,9 @@ class Options:
             raise ValueError(f"--loss must be one of {', '.join(LOSSES)}, got {self.loss!r}")
         for name, used in (("loss", self.loss == "gap-logistic"), ("greedy_episodes", self.greedy_episodes),
                            ("critic_rounds", self.critic_rounds)):
-            if used and self.teacher != "search":
-                raise ValueError(f"--{name.replace('_', '-')} {getattr(self, name)} needs --teacher search (the "
-                                 "search's gaps and a critic fitted beside the actor)")
+            if used and self.teacher not in LABELLERS:
+                raise ValueError(f"--{name.replace('_', '-')} {getattr(self, name)} needs --teacher search or "
+                                 "rollout (the labeller's gaps and a critic fitted beside the actor)")
         self.search_options().validate()
 
     def search_options(self):
@@ -221,9 +233,68 @@ def greedy_options(options: Options):
     from packcool_trainer.greedy_dagger import Options as DaggerOptions
 
     return DaggerOptions(plants=options.plants, seed=options.seed, validation_plants=options.validation_plants,
-                         validation_ics=options.validation_ics, horizon=options.search_horizon,
+                         validation_ics=options.validation_ics,
+                         horizon=1 if options.teacher == "rollout" else options.search_horizon,
                          fit_steps=max(1, options.critic_fit_steps), batch_size=options.batch_size, lr=options.lr,
                          hidden=options.hidden)
+
+
+def closed_loop_cost(policy: Policy, plant: Plant, u: np.ndarray, w: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """Cost (sum of dx |u|^2 per step, undiscounted) of ``policy`` (already reset) run from each row of (u, w) for
+    that row's ``steps``; inf where it is not finite (the plant blew up)."""
+    cost = np.zeros(len(u))
+    with np.errstate(over="ignore", invalid="ignore"):
+        for step in range(int(steps.max(initial=0))):
+            result = plant.advance(u, w, np.clip(policy(u, w), 0.0, 1.0))
+            u, w = result.u, result.w
+            cost -= np.where(step < steps, result.reward, 0.0)
+    return np.where(np.isfinite(cost), cost, np.inf)
+
+
+def rollout_label(u: np.ndarray, w: np.ndarray, horizon: np.ndarray, plant: PlantParameters,
+                  bases: list[Callable[[int, float], Policy]], chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """Teacher rollout: per state, (decision, gap) of sigma = a for one step, then each base policy (``bases[j](rows,
+    a)``, reset, a thermostat in the mode a), ``horizon`` steps in all; the decision is the first action of
+    the cheapest, the gap the cheapest 0-branch's cost minus the cheapest 1-branch's (NaN where a branch has
+    no finite cost). A rollout is at least as good as each base from every state, so its decisions improve on
+    the actor and the thermostat alike (a policy-iteration step). States of like horizons are batched
+    together."""
+    stepper = Stepper(plant)
+    decision, gap = np.zeros(len(u)), np.full(len(u), np.nan)
+    order = np.argsort(horizon, kind="stable")
+    for start in range(0, len(u), chunk):
+        rows = order[start:start + chunk]
+        branch_cost = np.empty((len(rows), 2))
+        for action in (0, 1):
+            first = stepper.advance(u[rows], w[rows], np.full(len(rows), float(action)))
+            costs = [closed_loop_cost(make(len(rows), float(action)), stepper, first.u, first.w, horizon[rows] - 1)
+                     for make in bases]
+            branch_cost[:, action] = np.min(costs, axis=0) - np.where(np.isfinite(first.reward), first.reward, -np.inf)
+        finite = np.isfinite(branch_cost).all(axis=1)
+        gap[rows] = np.where(finite, branch_cost[:, 0] - branch_cost[:, 1], np.nan)
+        decision[rows] = (gap[rows] > 0.0).astype(np.float64)
+    return decision, gap
+
+
+def rollout_bases(actor: Actor | None, teacher: Checkpoint, plant: PlantParameters) -> list[Callable[[int, float], Policy]]:
+    """Teacher rollout's base policies on ``plant``: the actor (PI before there is one) and the thermostat tuned on
+    the plant (packcool-design's tuner), which starts in the mode of the branch's first action."""
+    set_point, band = tune_thermostat(Stepper(plant), tuning_coefficients(plant, THERMOSTAT_TUNING_ICS),
+                                      plant.episode_steps)
+    behaviour = policy_of(actor, teacher)(plant) if actor is not None else None
+
+    def thermostat(rows: int, action: float) -> Policy:
+        policy = BangBangPolicy(set_point, band)
+        policy.reset(rows)
+        policy.cooling = np.full(rows, action > 0.5)
+        return policy
+
+    def actor_or_pi(rows: int, action: float) -> Policy:
+        policy = behaviour if behaviour is not None else PIPolicy(plant.dt)
+        policy.reset(rows)
+        return policy
+
+    return [actor_or_pi, thermostat]
 
 
 def collect(actor: Actor | None, critic: FlatMLP, teacher: Checkpoint, plant: PlantParameters, options: Options,
@@ -243,7 +314,7 @@ def collect(actor: Actor | None, critic: FlatMLP, teacher: Checkpoint, plant: Pl
     kept, labels, kept_u, kept_w = [], [], [], []
     pi = PIPolicy(plant.dt)
     pi.reset(len(u))
-    searching = options.teacher == "search"
+    searching = options.teacher in LABELLERS
     steps = plant.episode_steps + (options.value_steps if searching else 0)
     costs = np.zeros((len(u), steps))
     cost_weight = plant.dt / teacher.plant.dt
@@ -284,6 +355,10 @@ def collect(actor: Actor | None, critic: FlatMLP, teacher: Checkpoint, plant: Pl
         with torch.no_grad():
             mean = actor(torch.from_numpy(observation)).squeeze(-1).numpy()
         decision, gap = (mean > 0.0).astype(np.float64), np.clip(mean, -1.0, 1.0)
+    elif options.teacher == "rollout":
+        horizon = np.full(len(kept_u), max(1, round(options.rollout_seconds / plant.dt)))
+        decision, gap = rollout_label(kept_u, kept_w, horizon, plant, rollout_bases(actor, teacher, plant))
+        gap = gap * cost_weight                                          # a cost per step of dt: per base step
     else:
         search = in_steps_of(options.search_options(), plant, teacher.plant)  # one batched search over every state
         decision, gap = label(kept_u, kept_w, plant, search)
@@ -437,7 +512,7 @@ def policy_of(actor: Actor, teacher: Checkpoint) -> Callable[[PlantParameters], 
 
 def fits_critic(options: Options) -> bool:
     """Whether a run fits its critic to the search's labels (and scores and keeps its greedy law)."""
-    return options.teacher == "search" and options.critic_fit_steps > 0
+    return options.teacher in LABELLERS and options.critic_fit_steps > 0
 
 
 def new_critic(params: PlantParameters, options: Options) -> Checkpoint:
@@ -633,7 +708,7 @@ def main(argv: list[str] | None = None) -> int:
     options = Options(**values)
     try:
         options.validate()
-        if args.critic is None and options.teacher != "search":
+        if args.critic is None and options.teacher not in LABELLERS:
             raise ValueError("--teacher greedy teaches a critic's greedy law: give it with --critic")
         teacher = load_checkpoint(args.critic) if args.critic is not None else new_critic(load_plant(args.config),
                                                                                            options)
