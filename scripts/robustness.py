@@ -11,12 +11,13 @@ training or selection uses). States on another grid are resampled to the policy'
 interpolation, as the controller node does; a plant-aware policy also reads the plant's parameters.
 Rewards are per 0.01 s of plant time, so every row is on the default's scale. PI is built for each plant
 (its dt); the thermostat is tuned on each plant as packcool-design tunes it (its set point and band: the
-best of a grid on 10 tuning ICs, never the scored ones). The optimum (packcool_controller.optimal, cached
-under runs/cache) is computed for the PDE plants on the first ``--optimum-ics`` ICs, from the optimiser's
-own starts and from the closed-loop schedule of the policy that scored best on each IC (a local optimiser:
-a policy's schedule can lie in a better basin); "gap" is the policies' mean gap to it on those ICs. Prints
-a markdown table: mean cumulative reward (higher is better), its change against PI, the gap to the
-optimum, and how many episodes stayed bounded (|u| < 10 throughout).
+best of a grid on 10 tuning ICs, never the scored ones; packcool-design's default is 8). The optimum
+(packcool_controller.optimal, cached under runs/cache) is computed for the PDE plants on the first
+``--optimum-ics`` ICs, from the optimiser's own starts and from the closed-loop schedule of the policy
+that scored best on each IC (a local optimiser: a policy's schedule can lie in a better basin); "gap" is
+the policies' mean gap to it on those ICs. Prints a markdown table: mean cumulative reward (higher is
+better), its change against PI, the gap to the optimum, and how many episodes stayed bounded (|u| < 10
+throughout).
 """
 
 from __future__ import annotations
@@ -31,13 +32,12 @@ import numpy as np
 
 from packcool_controller.classical import BangBangPolicy, tune_thermostat
 from packcool_controller.evaluate import evaluate_policy
-from packcool_controller.initial_conditions import load_initial_conditions, tuning_coefficients
+from packcool_controller.initial_conditions import THERMOSTAT_TUNING_ICS, load_initial_conditions, tuning_coefficients
 from packcool_controller.policies import make_policy
 from packcool_sim.cli import quiet_broken_pipe
 from packcool_sim.config import load_plant
 from packcool_sim.lumped import LumpedPack
 from packcool_sim.plant import Plant, PlantParameters, Stepper, family_member
-from packcool_trainer.distill import THERMOSTAT_TUNING_ICS
 
 REPO = Path(__file__).resolve().parent.parent
 POLICIES = ("hjbppo", "hjb-greedy", "ppo", "hjb-vi", "thermostat", "pi")
@@ -194,8 +194,9 @@ def best_schedules(schedules: dict[str, tuple[np.ndarray, np.ndarray]], count: i
 
 
 def draw(report: dict[str, dict], policies: tuple[str, ...], path: Path, ics: str) -> None:
-    """The learned policies against PI on each plant (needs PI among the policies)."""
-    names = [name for name in policies if name != "pi"]
+    """The policies against PI on each plant (needs PI among the policies; a policy that some row has not scored,
+    as after --only with another --policies, is left out)."""
+    names = [name for name in policies if name != "pi" and all(name in row for row in report.values())]
     if "pi" not in policies or not names:
         return
     from packcool_sim.plotting import plants_figure, save_figure
@@ -212,6 +213,9 @@ def print_table(report: dict[str, dict], policies: tuple[str, ...]) -> None:
     for plant_name, row in report.items():
         cells = []
         for name in policies:
+            if name not in row:
+                cells.append("n/a")
+                continue
             entry = row[name]
             better = "better" if entry.get("vs_pi", 0.0) >= 0.0 else "worse"
             notes = [f"{100 * abs(entry['vs_pi']):.1f}% {better} than PI"] if name != "pi" and "vs_pi" in entry else []

@@ -102,7 +102,8 @@ def _small_plant() -> PlantParameters:
 
 def test_a_batch_of_thermostats_runs_each_row_as_its_own_thermostat():
     """BangBangPolicy with a set point and band per row (how the tuner scores its grid in one batch) takes, row
-    by row, the actions of the scalar thermostat of that row, the band-0 row included."""
+    by row, the actions of the scalar thermostat of that row; a batch of another size or a 2-D set point is an
+    error."""
     from packcool_controller.classical import BangBangPolicy, closed_loop
     from packcool_sim.plant import Stepper, initial_state, sample_coefficients
 
@@ -121,25 +122,37 @@ def test_a_batch_of_thermostats_runs_each_row_as_its_own_thermostat():
     assert 0.0 < sigma.mean() < 1.0
     with pytest.raises(ValueError, match="band"):
         BangBangPolicy(set_points, np.array([0.1, -0.1, 0.0]))
+    with pytest.raises(ValueError, match="a batch of 3 thermostats"):
+        batch(np.zeros((5, params.nx)), np.zeros((5, params.nx)))
+    with pytest.raises(ValueError, match="one per row"):
+        BangBangPolicy(set_points.reshape(3, 1), 0.1)
 
 
-def test_the_thermostat_tuner_picks_the_grid_point_of_least_cost():
-    """tune_thermostat's one batch finds the point a loop over scalar thermostats finds, on the small plant and on
-    one with a heat offset (another optimum)."""
-    from packcool_controller.classical import THERMOSTAT_GRID, BangBangPolicy, closed_loop, tune_thermostat
+def test_the_thermostat_tuner_picks_the_best_grid_point_and_one_that_blows_up_least():
+    """tune_thermostat's one batch finds the point a loop of evaluate_policy over scalar thermostats finds (fewest
+    blown-up ICs, then the most mean reward), on the small plant, with a heat offset, and on a plant where some
+    ICs blow up under every thermostat (where scoring by reward alone prefers one that blows up early); no IC
+    or no step is an error."""
+    from packcool_controller.classical import THERMOSTAT_GRID, BangBangPolicy, tune_thermostat
+    from packcool_controller.evaluate import evaluate_policy
+    from packcool_controller.initial_conditions import tuning_coefficients
     from packcool_controller.options import DEFAULT_OPTIONS
-    from packcool_sim.plant import Stepper, initial_state, sample_coefficients
+    from packcool_sim.plant import Stepper
 
-    for params in (_small_plant(), PlantParameters(nx=12, dt=0.05, episode_steps=100, heat_rate=0.3, heat_offset=0.5,
-                                                   blowup_limit=50.0)):
-        coefficients = sample_coefficients(np.random.default_rng(5), params, 4)
-        best, best_cost = None, np.inf
+    runaway = PlantParameters(nx=12, dt=0.05, episode_steps=100, heat_rate=0.3, heat_offset=0.5, blowup_limit=5.0)
+    for params, count in ((_small_plant(), 4), (PlantParameters(nx=12, dt=0.05, episode_steps=100, heat_rate=0.3,
+                                                                heat_offset=0.5), 4), (runaway, 6)):
+        coefficients = tuning_coefficients(params, count)
         points = [(DEFAULT_OPTIONS.bang_bang_set_point, DEFAULT_OPTIONS.bang_bang_band)]
         points += [(s, b) for s in THERMOSTAT_GRID[0] for b in THERMOSTAT_GRID[1]]
-        for point in points:
-            policy = BangBangPolicy(*point)
-            policy.reset(len(coefficients))
-            cost = closed_loop(policy, Stepper(params), *initial_state(coefficients, params), params.episode_steps)[3]
-            if np.isfinite(cost).all() and cost.mean() < best_cost:
-                best, best_cost = point, cost.mean()
+        scored = [evaluate_policy(BangBangPolicy(*point), coefficients, params) for point in points]
+        keys = [(int(np.sum(~result.bounded)), -result.mean) for result in scored]
+        best = points[keys.index(min(keys))]
         assert tune_thermostat(Stepper(params), coefficients, params.episode_steps) == pytest.approx(best)
+        if params is runaway:
+            by_reward = points[int(np.argmax([result.mean for result in scored]))]
+            assert min(keys)[0] > 0 and by_reward != pytest.approx(best)
+    with pytest.raises(ValueError, match="one IC or more"):
+        tune_thermostat(Stepper(runaway), np.zeros((0, 4)), 10)
+    with pytest.raises(ValueError, match="steps >= 1"):
+        tune_thermostat(Stepper(runaway), tuning_coefficients(runaway, 2), 0)

@@ -427,8 +427,12 @@ def test_the_rollout_teacher_improves_on_its_base_and_prices_a_decision_by_its_c
     """distill.rollout_label: its gap is the cost of sigma = 0 for a step then the cheapest base for the rest of the
     horizon minus that of sigma = 1 (computed here step by step, for three horizons); run closed loop with a
     thermostat as its one base and the episode's end as horizon, no episode costs more than under that thermostat
-    (the rollout's improvement), and some less; options it cannot use are refused by name."""
-    from packcool_controller.classical import BangBangPolicy, PIPolicy, closed_loop
+    (the rollout's improvement), and some less. rollout_bases: PI before there is an actor, then the actor, and
+    the plant's tuned thermostat in the branch's mode; collect labels its states with them; options it cannot
+    use are refused by name."""
+    from packcool_controller.classical import BangBangPolicy, PIPolicy, closed_loop, tune_thermostat
+    from packcool_controller.initial_conditions import THERMOSTAT_TUNING_ICS, tuning_coefficients
+    from packcool_controller.policies import ActorPolicy
     from packcool_trainer import distill
 
     params = PlantParameters(nx=12, dt=0.05, episode_steps=60)
@@ -446,27 +450,39 @@ def test_the_rollout_teacher_improves_on_its_base_and_prices_a_decision_by_its_c
         return policy
 
     u, w = initial_state(sample_coefficients(np.random.default_rng(4), params, 3), params)
-    left = np.array([60, 25, 1])
-    decision, gap = distill.rollout_label(u, w, left, params, [pi, thermostat], chunk=2)
-    for row in range(3):
-        branch = []
-        for action in (0.0, 1.0):
-            first = stepper.advance(u[row:row + 1], w[row:row + 1], np.array([action]))
-            tails = [closed_loop(make(1, action), stepper, first.u, first.w, left[row] - 1)[3][0] for make in (pi, thermostat)]
-            branch.append(-first.reward[0] + min(tails))
-        assert gap[row] == pytest.approx(branch[0] - branch[1], rel=1e-9, abs=1e-12)
-        assert decision[row] == float(branch[0] > branch[1])
+    for horizon in (60, 25, 1):
+        decision, gap = distill.rollout_label(u, w, horizon, params, [pi, thermostat], chunk=2)
+        for row in range(3):
+            branch = []
+            for action in (0.0, 1.0):
+                first = stepper.advance(u[row:row + 1], w[row:row + 1], np.array([action]))
+                tails = [closed_loop(make(1, action), stepper, first.u, first.w, horizon - 1)[3][0]
+                         for make in (pi, thermostat)]
+                branch.append(-first.reward[0] + min(tails))
+            assert gap[row] == pytest.approx(branch[0] - branch[1], rel=1e-9, abs=1e-12)
+            assert decision[row] == float(branch[0] > branch[1])
     coefficients = sample_coefficients(np.random.default_rng(7), params, 3)
     u, w = initial_state(coefficients, params)
     rollout_cost = np.zeros(3)
     for step in range(params.episode_steps):
-        sigma = distill.rollout_label(u, w, np.full(3, params.episode_steps - step), params, [thermostat])[0]
+        sigma = distill.rollout_label(u, w, params.episode_steps - step, params, [thermostat])[0]
         result = stepper.advance(u, w, sigma)
         u, w, rollout_cost = result.u, result.w, rollout_cost - result.reward
     alone = thermostat(3, 0.0)
     alone_cost = closed_loop(alone, stepper, *initial_state(coefficients, params), params.episode_steps)[3]
     assert np.all(rollout_cost <= alone_cost + 1e-9) and np.any(rollout_cost < 0.99 * alone_cost)
     distill.Options(teacher="rollout", loss="gap-logistic", greedy_episodes=2).validate()
+    teacher = load_for_policy(None, "hjbppo")
+    first_base, tuned = distill.rollout_bases(None, teacher, params)
+    assert isinstance(first_base(3, 1.0), PIPolicy)
+    assert tuned(3, 1.0).cooling.tolist() == [True] * 3 and tuned(3, 0.0).cooling.tolist() == [False] * 3
+    assert (tuned(1, 0.0).set_point, tuned(1, 0.0).band) == tune_thermostat(
+        stepper, tuning_coefficients(params, THERMOSTAT_TUNING_ICS), params.episode_steps)
+    assert isinstance(distill.rollout_bases(teacher.actor, teacher, params)[0](3, 0.0), ActorPolicy)
+    options = distill.Options(teacher="rollout", episodes=2, stride=20, rollout_seconds=0.5, value_steps=10)
+    data = distill.collect(None, FlatMLP(teacher.critic), teacher, params, options, np.random.default_rng(0))
+    assert len(data["label"]) == 2 * params.episode_steps // 20 and set(np.unique(data["label"])) <= {0.0, 1.0}
+    assert np.isfinite(data["gap"]).all() and np.all((data["gap"] > 0) == (data["label"] == 1.0))
     for seconds in (0.0, float("nan")):
         with pytest.raises(ValueError, match="rollout_seconds"):
             distill.Options(teacher="rollout", rollout_seconds=seconds).validate()
@@ -616,6 +632,21 @@ def test_the_robustness_tables_thermostat_is_the_one_tuned_on_each_plant(data_di
         total = evaluate_policy(thermostat, ics, plant.params, plant=plant).per_ic * plant.params.dt / DEFAULT.dt
         np.testing.assert_allclose(total, report[name]["thermostat"]["per_ic"], rtol=1e-9)
     assert report["family 3"]["thermostat_options"] != report["default"]["thermostat_options"]
+
+
+def test_a_robustness_table_whose_rows_scored_other_policies_prints_and_draws(tmp_path, capsys):
+    """After --only with a policy the other rows never scored (the thermostat column, new in session 24), the
+    table says n/a in those cells and the figure leaves that policy out (it was a KeyError after the scoring)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
+    import robustness
+
+    entry = {"mean": -800.0, "per_ic": [-800.0], "bounded": 1, "n": 1, "vs_pi": 0.1}
+    report = {"default": {"plant": "default", "hjbppo": entry, "thermostat": entry, "pi": entry},
+              "U x0.5": {"plant": "U x0.5", "hjbppo": entry, "pi": entry}}
+    robustness.print_table(report, ("hjbppo", "thermostat", "pi"))
+    assert "| U x0.5 | -800 (10.0% better than PI) | n/a | -800 | n/a |" in capsys.readouterr().out
+    robustness.draw(report, ("hjbppo", "thermostat", "pi"), tmp_path / "figure.png", "1 IC")
+    assert (tmp_path / "figure.png").stat().st_size > 1000
 
 
 def test_the_robustness_optimum_starts_from_the_best_bounded_policy_of_each_ic():

@@ -56,8 +56,12 @@ class BangBangPolicy:
                  band: float | np.ndarray = DEFAULT_OPTIONS.bang_bang_band) -> None:
         if not np.all(np.asarray(band) >= 0.0):
             raise ValueError(f"bang-bang band must be >= 0, got {band}")
+        if np.ndim(set_point) > 1 or np.ndim(band) > 1:
+            raise ValueError(f"bang-bang set point and band must be numbers or one per row, got shapes "
+                             f"{np.shape(set_point)} and {np.shape(band)}")
         self.set_point = float(set_point) if np.ndim(set_point) == 0 else np.asarray(set_point, dtype=float)
         self.band = float(band) if np.ndim(band) == 0 else np.asarray(band, dtype=float)
+        self.rows = max(np.size(set_point) if np.ndim(set_point) else 1, np.size(band) if np.ndim(band) else 1)
         self.cooling = np.zeros(1, dtype=bool)
 
     def reset(self, batch_size: int) -> None:
@@ -65,6 +69,8 @@ class BangBangPolicy:
 
     def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
         m = np.mean(u, axis=-1)
+        if self.rows > 1 and m.shape != (self.rows,):
+            raise ValueError(f"a batch of {self.rows} thermostats got states of shape {np.shape(u)}")
         if self.cooling.shape != m.shape:
             self.reset(m.shape[0])
         self.cooling = np.where(m > self.set_point + self.band, True,
@@ -157,18 +163,27 @@ THERMOSTAT_GRID = (np.linspace(-1.0, 1.0, 9), np.array([0.0, 0.1, 0.25, 0.5, 0.7
 
 
 def tune_thermostat(plant: Plant, coefficients: np.ndarray, steps: int) -> tuple[float, float]:
-    """(set point, band) of the thermostat of least mean cost over ``steps`` steps of ``plant`` from the tuning
-    ICs: the default and THERMOSTAT_GRID's points, all run as one batch (a row per point and IC); a point whose
-    cost is not finite on every IC never wins, and the first of equal ones does (packcool-design's tuner)."""
+    """(set point, band) of the best thermostat over ``steps`` steps of ``plant`` from the tuning ICs: of the
+    default and THERMOSTAT_GRID's points, all run as one batch (a row per point and IC), the one under which the
+    fewest ICs blew up, then the one of most mean reward counted as evaluate_policy counts it (nothing after a
+    blow-up); the first of equal ones (packcool-design's tuner)."""
+    if len(coefficients) == 0 or steps < 1:
+        raise ValueError(f"tune_thermostat needs one IC or more and steps >= 1, got {len(coefficients)} and {steps}")
     points = np.array([(DEFAULT_OPTIONS.bang_bang_set_point, DEFAULT_OPTIONS.bang_bang_band),
                        *itertools.product(*THERMOSTAT_GRID)])
     rows = np.repeat(points, len(coefficients), axis=0)
     policy = BangBangPolicy(rows[:, 0], rows[:, 1])
     policy.reset(len(rows))
     u, w = plant.initial_state(np.tile(coefficients, (len(points), 1)))
-    cost = closed_loop(policy, plant, u, w, steps)[3].reshape(len(points), len(coefficients))
-    mean = np.where(np.isfinite(cost).all(axis=1), cost.mean(axis=1), np.inf)
-    best = points[int(np.argmin(mean))]
+    reward, blown = np.zeros(len(rows)), np.zeros(len(rows), dtype=bool)
+    for _ in range(steps):
+        result = plant.advance(u, w, policy(u, w))
+        u, w = result.u, result.w
+        reward += np.where(blown, 0.0, result.reward)
+        blown |= result.terminated
+    mean = reward.reshape(len(points), -1).mean(axis=1)
+    blow_ups = blown.reshape(len(points), -1).sum(axis=1)
+    best = points[int(np.lexsort((-mean, blow_ups))[0])]
     return float(best[0]), float(best[1])
 
 

@@ -12,7 +12,8 @@ import numpy as np
 from packcool_sim.plant import PlantParameters, sample_coefficients
 
 VALIDATION_SEED = 999   # held-out random ICs for model selection; the IC files are for scoring only
-TUNING_SEED = 1000      # the ICs a classical controller is tuned on (packcool-design, the search's tail thermostat)
+TUNING_SEED = 1000      # the ICs a classical controller is tuned on (packcool-design, distill's rollout thermostat)
+THERMOSTAT_TUNING_ICS = 10   # how many a thermostat tuned for a table or a teacher takes (packcool-design: its --ics, 8)
 
 
 def validation_coefficients(params: PlantParameters, count: int = 20) -> np.ndarray:

@@ -48,15 +48,15 @@ import numpy as np
 import torch
 
 from packcool_controller.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
-from packcool_controller.classical import BangBangPolicy, PIPolicy, Policy, tune_thermostat
+from packcool_controller.classical import BangBangPolicy, PIPolicy, Policy, closed_loop, tune_thermostat
 from packcool_controller.greedy import greedy_sigma
-from packcool_controller.initial_conditions import tuning_coefficients
+from packcool_controller.initial_conditions import THERMOSTAT_TUNING_ICS, tuning_coefficients
 from packcool_controller.mlp_math import FlatMLP
 from packcool_controller.networks import PLANT_INPUTS, Actor, Critic, default_normalisation
 from packcool_controller.policies import ActorPolicy
 from packcool_sim.cli import quiet_broken_pipe
 from packcool_sim.config import load_plant
-from packcool_sim.plant import Plant, PlantParameters, Stepper, at_stepper_limit, axis_member, initial_state, sample_coefficients
+from packcool_sim.plant import PlantParameters, Stepper, at_stepper_limit, axis_member, initial_state, sample_coefficients
 from packcool_trainer import greedy_dagger
 from packcool_trainer.config import option
 from packcool_trainer.greedy_dagger import (
@@ -74,7 +74,6 @@ from packcool_trainer.greedy_dagger import (
 
 TEACHERS = ("greedy", "search", "rollout")
 LABELLERS = ("search", "rollout")      # teachers that run the plant model: their labels carry a gap; a critic is fitted
-THERMOSTAT_TUNING_ICS = 10             # teacher rollout: the thermostat base is tuned on this many tuning ICs
 LOSSES = ("mse", "gap-logistic")
 CHOICES = {"teacher": TEACHERS, "loss": LOSSES}     # the options whose flag takes one of a few names
 LOGISTIC_SHARPNESS = 4.0   # gap-logistic: softplus(-4 y mu): a label met with |mu| >= 1 costs <= 0.02
@@ -229,49 +228,35 @@ class Options:
 
 def greedy_options(options: Options):
     """greedy_dagger's Options for this run: its family draw (plants, seed, validation) and the critic's fit (the
-    search's horizon sets the temperature of the sign loss)."""
+    search's horizon sets the temperature of the sign loss; the rollout's branches differ in one step)."""
     from packcool_trainer.greedy_dagger import Options as DaggerOptions
 
     return DaggerOptions(plants=options.plants, seed=options.seed, validation_plants=options.validation_plants,
                          validation_ics=options.validation_ics,
-                         horizon=1 if options.teacher == "rollout" else options.search_horizon,
+                         **({"horizon": 1, "switches": (1,)} if options.teacher == "rollout" else
+                            {"horizon": options.search_horizon}),
                          fit_steps=max(1, options.critic_fit_steps), batch_size=options.batch_size, lr=options.lr,
                          hidden=options.hidden)
 
 
-def closed_loop_cost(policy: Policy, plant: Plant, u: np.ndarray, w: np.ndarray, steps: np.ndarray) -> np.ndarray:
-    """Cost (sum of dx |u|^2 per step, undiscounted) of ``policy`` (already reset) run from each row of (u, w) for
-    that row's ``steps``; inf where it is not finite (the plant blew up)."""
-    cost = np.zeros(len(u))
-    with np.errstate(over="ignore", invalid="ignore"):
-        for step in range(int(steps.max(initial=0))):
-            result = plant.advance(u, w, np.clip(policy(u, w), 0.0, 1.0))
-            u, w = result.u, result.w
-            cost -= np.where(step < steps, result.reward, 0.0)
-    return np.where(np.isfinite(cost), cost, np.inf)
-
-
-def rollout_label(u: np.ndarray, w: np.ndarray, horizon: np.ndarray, plant: PlantParameters,
+def rollout_label(u: np.ndarray, w: np.ndarray, horizon: int, plant: PlantParameters,
                   bases: list[Callable[[int, float], Policy]], chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
-    """Teacher rollout: per state, (decision, gap) of sigma = a for one step, then each base policy (``bases[j](rows,
-    a)``, reset, a thermostat in the mode a), ``horizon`` steps in all; the decision is the first action of
-    the cheapest, the gap the cheapest 0-branch's cost minus the cheapest 1-branch's (NaN where a branch has
-    no finite cost). A rollout is at least as good as each base from every state, so its decisions improve on
-    the actor and the thermostat alike (a policy-iteration step). States of like horizons are batched
-    together."""
+    """Teacher rollout: per state, (decision, gap) of sigma = a for one step, then each base policy
+    (``bases[j](rows, a)``, reset; a thermostat in the mode a), ``horizon`` steps in all, undiscounted: the
+    decision is the first action of the cheapest, the gap the cheapest 0-branch's cost minus the cheapest
+    1-branch's. With the horizon to the episode's end a rollout is at least as good as each of its (memoryless)
+    bases from every state, a step of policy iteration; a fixed horizon has no such guarantee."""
     stepper = Stepper(plant)
-    decision, gap = np.zeros(len(u)), np.full(len(u), np.nan)
-    order = np.argsort(horizon, kind="stable")
+    decision, gap = np.zeros(len(u)), np.zeros(len(u))
     for start in range(0, len(u), chunk):
-        rows = order[start:start + chunk]
-        branch_cost = np.empty((len(rows), 2))
+        rows = slice(start, min(start + chunk, len(u)))
+        count = rows.stop - rows.start
+        branch_cost = np.empty((count, 2))
         for action in (0, 1):
-            first = stepper.advance(u[rows], w[rows], np.full(len(rows), float(action)))
-            costs = [closed_loop_cost(make(len(rows), float(action)), stepper, first.u, first.w, horizon[rows] - 1)
-                     for make in bases]
-            branch_cost[:, action] = np.min(costs, axis=0) - np.where(np.isfinite(first.reward), first.reward, -np.inf)
-        finite = np.isfinite(branch_cost).all(axis=1)
-        gap[rows] = np.where(finite, branch_cost[:, 0] - branch_cost[:, 1], np.nan)
+            first = stepper.advance(u[rows], w[rows], np.full(count, float(action)))
+            tails = [closed_loop(make(count, float(action)), stepper, first.u, first.w, horizon - 1)[3] for make in bases]
+            branch_cost[:, action] = -first.reward + np.min(tails, axis=0)
+        gap[rows] = branch_cost[:, 0] - branch_cost[:, 1]
         decision[rows] = (gap[rows] > 0.0).astype(np.float64)
     return decision, gap
 
@@ -300,13 +285,13 @@ def rollout_bases(actor: Actor | None, teacher: Checkpoint, plant: PlantParamete
 def collect(actor: Actor | None, critic: FlatMLP, teacher: Checkpoint, plant: PlantParameters, options: Options,
             rng: np.random.Generator, episodes: int | None = None, greedy_behaviour: bool = False,
             actor_labels: bool = False) -> dict[str, np.ndarray]:
-    """``episodes`` (default options.episodes) on ``plant`` under the actor (before there is one: the greedy
-    law, or PI for teacher search; ``greedy_behaviour``: the critic's greedy law), with random flips: every
-    stride-th state in the networks' input units and the teacher's decision there. Teacher search also keeps
-    what the critic's fit needs: the switching function's direction on the critic's grid and the value target
-    (the behaviour's cost to go, run value_steps past the episode to be complete). ``actor_labels`` (teacher
-    search's critic stage): the actor labels the states instead of the search (its decision mu > 0, and as the
-    gap its mean clipped to [-1, 1], the sign flipped: cooling is a positive gap)."""
+    """``episodes`` (default options.episodes) on ``plant`` under the actor (before there is one: the greedy law, or
+    PI for a model teacher; ``greedy_behaviour``: the critic's greedy law), with random flips: every stride-th
+    state in the networks' input units and the teacher's decision there. A model teacher (search, rollout)
+    also keeps what the critic's fit needs: the switching function's direction on the critic's grid and the
+    value target (the behaviour's cost to go, run value_steps past the episode to be complete).
+    ``actor_labels`` (the critic stage): the actor labels the states instead of the search (its decision mu >
+    0, and as the gap its mean clipped to [-1, 1], the sign flipped: cooling is a positive gap)."""
     torch.set_num_threads(1)                 # see greedy_dagger.fit
     inputs = CriticInputs.of(plant, teacher.plant, teacher.plant_inputs)
     stepper = Stepper(plant)
@@ -356,7 +341,7 @@ def collect(actor: Actor | None, critic: FlatMLP, teacher: Checkpoint, plant: Pl
             mean = actor(torch.from_numpy(observation)).squeeze(-1).numpy()
         decision, gap = (mean > 0.0).astype(np.float64), np.clip(mean, -1.0, 1.0)
     elif options.teacher == "rollout":
-        horizon = np.full(len(kept_u), max(1, round(options.rollout_seconds / plant.dt)))
+        horizon = max(1, round(options.rollout_seconds / plant.dt))
         decision, gap = rollout_label(kept_u, kept_w, horizon, plant, rollout_bases(actor, teacher, plant))
         gap = gap * cost_weight                                          # a cost per step of dt: per base step
     else:
@@ -511,7 +496,7 @@ def policy_of(actor: Actor, teacher: Checkpoint) -> Callable[[PlantParameters], 
 
 
 def fits_critic(options: Options) -> bool:
-    """Whether a run fits its critic to the search's labels (and scores and keeps its greedy law)."""
+    """Whether a run fits its critic to a model teacher's labels (and scores and keeps its greedy law)."""
     return options.teacher in LABELLERS and options.critic_fit_steps > 0
 
 

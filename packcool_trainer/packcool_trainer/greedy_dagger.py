@@ -460,7 +460,7 @@ def score(critic: Critic, params: PlantParameters, coefficients: np.ndarray, pla
     and its sigma(t) (for the hot-IC check)."""
     plant = params if plant is None else plant
     policy = HJBGreedyPolicy(as_checkpoint(critic, params, plant_inputs), plant=plant)
-    result = evaluate_policy(policy, coefficients, plant, keep_trajectories=True)
+    result = evaluate_policy(policy, coefficients, plant, keep_sigma=True)
     return result.mean, result.sigma
 
 
