@@ -30,9 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-from packcool_controller.classical import BangBangPolicy, tune_thermostat
+from packcool_controller.classical import tuned_thermostat
 from packcool_controller.evaluate import evaluate_policy
-from packcool_controller.initial_conditions import THERMOSTAT_TUNING_ICS, load_initial_conditions, tuning_coefficients
+from packcool_controller.initial_conditions import load_initial_conditions
 from packcool_controller.policies import make_policy
 from packcool_sim.cli import quiet_broken_pipe
 from packcool_sim.config import load_plant
@@ -176,12 +176,6 @@ def main() -> None:
         args.json.write_text(json.dumps(report, indent=1))       # as it goes: a long run keeps what it scored
     draw(report, policies, args.figure, f"{len(coefficients)} ICs of {args.ics.name}")
     print_table(report, policies)
-
-
-def tuned_thermostat(plant: Plant) -> BangBangPolicy:
-    """The thermostat packcool-design tunes for ``plant`` (on its tuning ICs, not the scored ones)."""
-    tuning = tuning_coefficients(plant.params, THERMOSTAT_TUNING_ICS)
-    return BangBangPolicy(*tune_thermostat(plant, tuning, plant.params.episode_steps))
 
 
 def best_schedules(schedules: dict[str, tuple[np.ndarray, np.ndarray]], count: int) -> np.ndarray:

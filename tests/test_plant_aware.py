@@ -619,6 +619,7 @@ def test_the_robustness_tables_thermostat_is_the_one_tuned_on_each_plant(data_di
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
     import robustness
 
+    from packcool_controller.classical import tuned_thermostat
     from packcool_controller.evaluate import evaluate_policy
     from packcool_controller.initial_conditions import load_initial_conditions
 
@@ -627,7 +628,7 @@ def test_the_robustness_tables_thermostat_is_the_one_tuned_on_each_plant(data_di
     ics = load_initial_conditions(data_dir / "ics_public.npz")
     for name in ("default", "family 3"):
         plant = variants[name]
-        thermostat = robustness.tuned_thermostat(plant)
+        thermostat = tuned_thermostat(plant)
         assert report[name]["thermostat_options"] == {"set_point": thermostat.set_point, "band": thermostat.band}
         total = evaluate_policy(thermostat, ics, plant.params, plant=plant).per_ic * plant.params.dt / DEFAULT.dt
         np.testing.assert_allclose(total, report[name]["thermostat"]["per_ic"], rtol=1e-9)

@@ -11,6 +11,7 @@ from typing import Callable, Protocol
 import numba
 import numpy as np
 
+from packcool_controller.initial_conditions import THERMOSTAT_TUNING_ICS, tuning_coefficients
 from packcool_controller.options import DEFAULT_OPTIONS
 from packcool_sim.plant import Plant
 
@@ -61,7 +62,7 @@ class BangBangPolicy:
                              f"{np.shape(set_point)} and {np.shape(band)}")
         self.set_point = float(set_point) if np.ndim(set_point) == 0 else np.asarray(set_point, dtype=float)
         self.band = float(band) if np.ndim(band) == 0 else np.asarray(band, dtype=float)
-        self.rows = max(np.size(set_point) if np.ndim(set_point) else 1, np.size(band) if np.ndim(band) else 1)
+        self.rows = max(np.size(set_point), np.size(band))
         self.cooling = np.zeros(1, dtype=bool)
 
     def reset(self, batch_size: int) -> None:
@@ -75,7 +76,7 @@ class BangBangPolicy:
             self.reset(m.shape[0])
         self.cooling = np.where(m > self.set_point + self.band, True,
                                 np.where(m < self.set_point - self.band, False, self.cooling))
-        self.cooling = np.where(np.asarray(self.band) == 0.0, m > self.set_point, self.cooling)
+        self.cooling = np.where(self.band == 0.0, m > self.set_point, self.cooling)
         return self.cooling.astype(np.float64)
 
 
@@ -185,6 +186,13 @@ def tune_thermostat(plant: Plant, coefficients: np.ndarray, steps: int) -> tuple
     blow_ups = blown.reshape(len(points), -1).sum(axis=1)
     best = points[int(np.lexsort((-mean, blow_ups))[0])]
     return float(best[0]), float(best[1])
+
+
+def tuned_thermostat(plant: Plant) -> BangBangPolicy:
+    """The thermostat tuned for ``plant`` over one episode of its THERMOSTAT_TUNING_ICS tuning ICs (what the
+    robustness table scores and distill's rollout teacher runs; never the ICs a table scores)."""
+    tuning = tuning_coefficients(plant.params, THERMOSTAT_TUNING_ICS)
+    return BangBangPolicy(*tune_thermostat(plant, tuning, plant.params.episode_steps))
 
 
 def closed_loop(policy: Callable[[np.ndarray, np.ndarray], np.ndarray], plant: Plant, u: np.ndarray, w: np.ndarray,

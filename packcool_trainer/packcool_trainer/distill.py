@@ -48,9 +48,8 @@ import numpy as np
 import torch
 
 from packcool_controller.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
-from packcool_controller.classical import BangBangPolicy, PIPolicy, Policy, closed_loop, tune_thermostat
+from packcool_controller.classical import BangBangPolicy, PIPolicy, Policy, closed_loop, tuned_thermostat
 from packcool_controller.greedy import greedy_sigma
-from packcool_controller.initial_conditions import THERMOSTAT_TUNING_ICS, tuning_coefficients
 from packcool_controller.mlp_math import FlatMLP
 from packcool_controller.networks import PLANT_INPUTS, Actor, Critic, default_normalisation
 from packcool_controller.policies import ActorPolicy
@@ -264,12 +263,11 @@ def rollout_label(u: np.ndarray, w: np.ndarray, horizon: int, plant: PlantParame
 def rollout_bases(actor: Actor | None, teacher: Checkpoint, plant: PlantParameters) -> list[Callable[[int, float], Policy]]:
     """Teacher rollout's base policies on ``plant``: the actor (PI before there is one) and the thermostat tuned on
     the plant (packcool-design's tuner), which starts in the mode of the branch's first action."""
-    set_point, band = tune_thermostat(Stepper(plant), tuning_coefficients(plant, THERMOSTAT_TUNING_ICS),
-                                      plant.episode_steps)
+    tuned = tuned_thermostat(Stepper(plant))
     behaviour = policy_of(actor, teacher)(plant) if actor is not None else None
 
     def thermostat(rows: int, action: float) -> Policy:
-        policy = BangBangPolicy(set_point, band)
+        policy = BangBangPolicy(tuned.set_point, tuned.band)
         policy.reset(rows)
         policy.cooling = np.full(rows, action > 0.5)
         return policy
