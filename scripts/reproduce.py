@@ -105,13 +105,21 @@ def train_family(out: Path, jobs: int) -> None:
     print(f"done in {time.time() - start:.0f} s", flush=True)
 
 
-def ship_family(out: Path) -> None:
-    """The family run's final actor as hjbppo and its final critic round as hjb-greedy."""
+def ship_family(out: Path, jobs: int) -> None:
+    """The family run's final actor as hjbppo, with the trigger on its mean chosen on the validation plants
+    (distill.ship_with_trigger), and its final critic round as hjb-greedy."""
     from packcool_controller.checkpoint import PRETRAINED_DIR, save_for_inference
+    from packcool_trainer.distill import ship_with_trigger
 
     for policy, name in FAMILY_SHIPS.items():
-        destination = save_for_inference(out / "family" / name, PRETRAINED_DIR / f"{policy}.pt")
-        print(f"shipped {policy}: {out / 'family' / name} -> {destination}", flush=True)
+        source, destination = out / "family" / name, PRETRAINED_DIR / f"{policy}.pt"
+        if policy == "hjbppo":
+            start = time.time()
+            trigger, scores = ship_with_trigger(source, destination, jobs)
+            print(f"hjbppo's trigger {trigger} of validation scores {scores} ({time.time() - start:.0f} s)", flush=True)
+        else:
+            save_for_inference(source, destination)
+        print(f"shipped {policy}: {source} -> {destination}", flush=True)
 
 
 def paper_runs(steps: int, seeds: int) -> list[tuple[str, int, int, list[str]]]:
@@ -262,8 +270,8 @@ def trajectory_plot(algorithm: str, checkpoint: Path, label: str, path: Path) ->
 
 
 def shipped_figures(out: Path, docs: Path) -> None:
-    """Validation curves of the shipped trainer recipe's PPO runs (band: min-max over seeds) and the plant-aware
-    HJBPPO's trajectory, into ``docs``."""
+    """Validation curves of the shipped trainer recipe's PPO runs (band: min-max over seeds) and the shipped
+    plant-aware HJBPPO's trajectory (packcool_controller/pretrained, with its trigger), into ``docs``."""
     from packcool_sim.config import load_plant
     from packcool_sim.plotting import save_figure, validation_curves_figure
 
@@ -277,9 +285,10 @@ def shipped_figures(out: Path, docs: Path) -> None:
     save_figure(validation_curves_figure(curves, validation_references(load_plant()),
                                          title="Shipped recipes: deterministic policy on the 20 validation ICs"),
                 docs / "validation_curves_shipped.png")
-    actor = out / "family" / FAMILY_SHIPS["hjbppo"]
-    if actor.is_file():
-        trajectory_plot("hjbppo", actor, "HJBPPO shipped (plant-aware)", docs / "trajectory_hjbppo_shipped.png")
+    from packcool_controller.checkpoint import pretrained_path
+
+    trajectory_plot("hjbppo", pretrained_path("hjbppo"), "HJBPPO shipped (plant-aware, its trigger)",
+                    docs / "trajectory_hjbppo_shipped.png")
 
 
 def ship(out: Path, seeds: dict[str, range | tuple[int, ...]]) -> None:
@@ -334,7 +343,7 @@ def main() -> None:
         if not args.figures_only:
             train_family(out, args.jobs)
         if args.ship:
-            ship_family(out)
+            ship_family(out, args.jobs)
         return
     docs = figures_folder(args.docs, out, shipped, args.steps, args.seeds)
     if not args.figures_only:
@@ -349,7 +358,7 @@ def main() -> None:
     if args.ship:
         ship(out, {a: SHIPPED[a][0] for a in SHIPPED} if shipped else {a: range(args.seeds) for a in ALGORITHMS})
         if shipped:
-            ship_family(out)
+            ship_family(out, args.jobs)
 
 
 if __name__ == "__main__":

@@ -100,6 +100,10 @@ def main() -> None:
                              "their rows in --json, keeping the others")
     parser.add_argument("--figure-only", action="store_true",
                         help="score nothing: the table and the figure from the scores in --json")
+    parser.add_argument("--rescore", action="store_true",
+                        help="score only --policies and put them into --json's rows (of --only, or all), keeping the "
+                             "other policies' scores and the optimum (where a rescored policy beats it on an IC, "
+                             "refined from that policy's schedule; the gaps against it)")
     args = parser.parse_args()
     if args.figure_only:
         try:
@@ -122,7 +126,7 @@ def main() -> None:
     optimum_count = min(args.optimum_ics, len(coefficients))
     variants = plants(default, args.family)
     report: dict[str, dict] = {}
-    if args.only:
+    if args.only or args.rescore:
         unknown = [name for name in args.only if name not in variants]
         if unknown:
             parser.error(f"--only: no plant {unknown[0]!r}; the plants: {', '.join(variants)}")
@@ -131,11 +135,17 @@ def main() -> None:
             if not (isinstance(report, dict) and all(isinstance(row, dict) for row in report.values())):
                 raise ValueError("not a table of plants")
         except (OSError, ValueError) as error:
-            parser.error(f"--only: {args.json} holds no robustness table to update ({error!r})")
+            parser.error(f"--only, --rescore: {args.json} holds no robustness table to update ({error!r})")
     for plant_name, plant in variants.items():
         if args.only and plant_name not in args.only:
             continue
         row: dict = {"plant": describe(plant.params, default) if plant_name.startswith("family") else plant_name}
+        if args.rescore:
+            kept = report.get(plant_name, {})
+            if "pi" not in kept or kept["pi"].get("n") != len(coefficients):
+                parser.error(f"--rescore: {args.json} has no row {plant_name!r} with PI's scores on {len(coefficients)} "
+                             f"ICs (those of --ics) to keep")
+            row = kept
         scale = plant.params.dt / default.dt
         schedules = {}
         for name in policies:
@@ -150,7 +160,23 @@ def main() -> None:
             row[name] = {"mean": float(total.mean()), "per_ic": total.tolist(), "max_u": float(np.max(max_u)),
                          "bounded": int(np.sum(max_u < BOUND)), "n": len(total)}
             schedules[name] = (np.where(max_u < BOUND, total, -np.inf), result.sigma)
-        if optimum_count and isinstance(plant, Stepper):
+        if args.rescore and "optimum" in row:
+            from packcool_controller.optimal import OptimalOptions, refine_from
+
+            optimum = np.array(row["optimum"]["per_ic"])
+            for name in policies:              # an IC where a rescored policy beats the optimum: refined from its schedule
+                bounded_score, sigma = schedules[name]
+                for index in np.flatnonzero(bounded_score[:len(optimum)] > optimum + 1e-9 * np.abs(optimum)):
+                    reward = refine_from(coefficients[index], plant.params, sigma[index], OptimalOptions())[1] * scale
+                    optimum[index] = max(optimum[index], reward, bounded_score[index])
+                    row["optimum"]["refined"] = row["optimum"].get("refined", 0) + 1    # by --rescore
+                    print(f"{plant_name!r}: IC {index}: {name} beat the stored optimum; refined from its schedule",
+                          file=sys.stderr)
+            row["optimum"] |= {"per_ic": optimum.tolist(), "mean": float(optimum.mean())}
+            for name in [name for name in POLICIES if name in row]:
+                ours = np.array(row[name]["per_ic"][:len(optimum)])
+                row[name]["gap"] = float(np.mean((optimum - ours) / np.abs(optimum)))
+        elif optimum_count and isinstance(plant, Stepper):
             from packcool_controller.optimal import optimal_control
 
             plain = optimal_control(coefficients[:optimum_count], plant.params).per_ic * scale
@@ -161,19 +187,21 @@ def main() -> None:
             for name in policies:
                 ours = np.array(row[name]["per_ic"][:optimum_count])
                 row[name]["gap"] = float(np.mean((optimum - ours) / np.abs(optimum)))
-        elif args.only and "optimum" in report.get(plant_name, {}):
+        elif args.only and not args.rescore and "optimum" in report.get(plant_name, {}):
             print(f"warning: {plant_name!r}: its row in {args.json} had an optimum over {report[plant_name]['optimum']['n']} "
                   "ICs; with --optimum-ics 0 the new row has none (give --optimum-ics to keep it: cached ICs cost "
                   "nothing)", file=sys.stderr)
         if "pi" in row:
-            for name in policies:
+            for name in [name for name in POLICIES if name in row]:
                 row[name]["vs_pi"] = float((row[name]["mean"] - row["pi"]["mean"]) / abs(row["pi"]["mean"]))
         report[plant_name] = row
-        cells = "  ".join(f"{name} {row[name]['mean']:8.1f}" for name in policies)
+        cells = "  ".join(f"{name} {row[name]['mean']:8.1f}" for name in POLICIES if name in row)
         print(f"{plant_name:16s} {cells}" + (f"  optimum {row['optimum']['mean']:8.1f}" if "optimum" in row else ""),
               flush=True)
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=1))       # as it goes: a long run keeps what it scored
+    if args.rescore:                      # the table of every policy the rows hold
+        policies = tuple(name for name in POLICIES if any(name in row for row in report.values()))
     draw(report, policies, args.figure, f"{len(coefficients)} ICs of {args.ics.name}")
     print_table(report, policies)
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
-from packcool_controller.checkpoint import load_checkpoint
+from packcool_controller.checkpoint import load_checkpoint, load_for_policy
 from packcool_controller.classical import PIPolicy
 from packcool_controller.initial_conditions import TUNING_SEED
 from packcool_controller.options import ControllerOptions
@@ -74,6 +74,7 @@ def test_design_fine_tunes_the_learned_controllers_and_never_keeps_a_worse_one(t
     for name in ("hjb-greedy", "hjbppo"):
         checkpoint = load_checkpoint(out / f"{name}.pt")
         assert checkpoint.algorithm == name and checkpoint.extra["fine_tuned_on"] == SMALL.to_dict()
+        assert checkpoint.trigger == load_for_policy(None, name).trigger     # the shipped actor's trigger stays
         improved = checkpoint.extra["tuning_reward"] > checkpoint.extra["shipped_tuning_reward"]
         # a row of its own only where it differs from the shipped network
         assert (f"{name} (fine-tuned)" in rows) == improved and f"{name} (shipped)" in rows

@@ -564,6 +564,41 @@ def test_the_shipped_hjbppo_beats_pi_on_the_lumped_plant(data_dir):
     assert ours.mean > pi.mean + 0.03 * abs(pi.mean) and np.all(ours.bounded), (ours.mean, pi.mean)
 
 
+def test_robustness_rescore_replaces_only_the_policies_it_scores_and_keeps_the_optimum(tmp_path):
+    """--rescore --policies pi on two rows of a copy of docs/robustness.json: PI's scores come out as stored (the
+    same ICs, deterministic), every other policy's and the optimum are kept, the gaps are against that optimum;
+    another number of ICs than the rows were scored on is one usage error."""
+    script = Path(__file__).resolve().parent.parent / "scripts" / "robustness.py"
+    stored = json.loads((Path(__file__).resolve().parent.parent / "docs" / "robustness.json").read_text())
+    table = tmp_path / "table.json"
+    planted = json.loads(json.dumps(stored))
+    for name in ("family 3", "U x0.5"):
+        planted[name]["pi"]["per_ic"] = [0.0] * len(stored[name]["pi"]["per_ic"])    # to be replaced
+        planted[name]["pi"]["mean"] = planted[name]["pi"]["gap"] = 0.0
+    table.write_text(json.dumps(planted))
+    result = subprocess.run([sys.executable, str(script), "--rescore", "--policies", "pi", "--only", "family 3",
+                             "U x0.5", "--json", str(table), "--figure", str(tmp_path / "table.png")],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    rescored = json.loads(table.read_text())
+    assert rescored.keys() == stored.keys()
+    for name, row in rescored.items():
+        assert row.keys() == stored[name].keys(), name
+        for policy in row:
+            if policy != "pi" or name not in ("family 3", "U x0.5"):
+                assert row[policy] == planted[name][policy], (name, policy)
+        np.testing.assert_allclose(row["pi"]["per_ic"], stored[name]["pi"]["per_ic"], rtol=1e-12)
+        if "optimum" in row:
+            assert row["pi"]["gap"] == pytest.approx(stored[name]["pi"]["gap"], rel=1e-9)
+    assert "| U x0.5 |" in result.stdout and "| hjbppo | hjb-greedy |" in result.stdout    # the table of every policy
+    with np.load(Path(__file__).resolve().parent / "data" / "ics_public.npz") as public:
+        np.savez(tmp_path / "three.npz", C=public["C"][:3])
+    result = subprocess.run([sys.executable, str(script), "--rescore", "--policies", "pi", "--only", "U x0.5",
+                             "--ics", str(tmp_path / "three.npz"), "--json", str(table)], capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == 2 and "Traceback" not in result.stderr and "PI's scores on" in result.stderr
+
+
 def test_robustness_only_refuses_an_unknown_plant_or_a_missing_table_in_one_line(tmp_path):
     """--only re-scores rows of an existing table: a plant not in the table's list, or no table to update, is one
     usage error (exit 2) before anything is scored."""

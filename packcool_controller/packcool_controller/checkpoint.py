@@ -6,6 +6,8 @@ and (for --resume) the optimiser, RNG and environment state. Writes are atomic (
 
 A plant-aware checkpoint names its ``plant_inputs``: the plant parameters its networks read after
 the state (networks.PLANT_INPUTS); a file without the key (every file before them) has none.
+An actor's checkpoint may carry a ``trigger`` (on, off): its policy cools once the actor's mean rises above
+``on`` and stops once it falls below ``off`` (policies.ActorPolicy); a file without one runs the mean as it is.
 """
 
 from __future__ import annotations
@@ -59,15 +61,19 @@ class Checkpoint:
     extra: dict[str, Any] = field(default_factory=dict)
     path: Path | None = None
     plant_inputs: tuple[str, ...] = ()      # plant parameters the networks read after the state (plant-aware)
+    trigger: tuple[float, float] | None = None   # (on, off) thresholds on the actor's mean (None: the mean itself)
 
 
 def save_checkpoint(path: str | Path, *, algorithm: str, plant: PlantParameters, critic: Critic,
                     actor: Actor | None, steps: int, seed: int, action_std: float, reward_scale: float,
-                    extra: dict[str, Any] | None = None, plant_inputs: tuple[str, ...] = ()) -> Path:
+                    extra: dict[str, Any] | None = None, plant_inputs: tuple[str, ...] = (),
+                    trigger: tuple[float, float] | None = None) -> Path:
     """Write atomically: a crash mid-write leaves the previous file intact."""
     if algorithm not in CHECKPOINT_ALGORITHMS:
         raise ValueError(f"algorithm must be one of {CHECKPOINT_ALGORITHMS}, got {algorithm!r}")
     _check_plant_inputs(plant_inputs, critic.obs_dim, plant, Path(path))
+    if trigger is not None:
+        _check_trigger(trigger, actor is not None, Path(path))
     payload = {
         "format": FORMAT,
         "version": VERSION,
@@ -85,6 +91,8 @@ def save_checkpoint(path: str | Path, *, algorithm: str, plant: PlantParameters,
     }
     if plant_inputs:
         payload["plant_inputs"] = list(plant_inputs)
+    if trigger is not None:
+        payload["trigger"] = [float(trigger[0]), float(trigger[1])]
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     buffer = io.BytesIO()
@@ -137,6 +145,12 @@ def load_checkpoint(path: str | Path, expect_algorithm: str | tuple[str, ...] | 
         plant_inputs = tuple(payload.get("plant_inputs") or ())
         _check_plant_inputs(plant_inputs, obs_dim, plant, path)
         _check_grid(payload.get("grid"), plant, path)
+        trigger = payload.get("trigger")
+        if trigger is not None:
+            _require(isinstance(trigger, (list, tuple)) and len(trigger) == 2, path,
+                     f"trigger must be two numbers (on, off), got {trigger!r}")
+            trigger = (float(trigger[0]), float(trigger[1]))
+            _check_trigger(trigger, payload.get("actor") is not None, path)
         critic_state = payload["critic"]
         critic = Critic(obs_dim, hidden, critic_state["centre"], critic_state["scale"])
         critic.load_state_dict(critic_state)
@@ -162,7 +176,14 @@ def load_checkpoint(path: str | Path, expect_algorithm: str | tuple[str, ...] | 
                       steps=int(payload.get("steps", 0)), seed=int(payload.get("seed", -1)),
                       action_std=float(payload.get("action_std", 0.0)),
                       reward_scale=float(payload.get("reward_scale", 1.0)),
-                      extra=payload.get("extra") or {}, path=path, plant_inputs=plant_inputs)
+                      extra=payload.get("extra") or {}, path=path, plant_inputs=plant_inputs, trigger=trigger)
+
+
+def _check_trigger(trigger: tuple[float, float], has_actor: bool, path: Path) -> None:
+    """A trigger is two finite thresholds on the actor's mean, on >= off, in a checkpoint with an actor."""
+    _require(has_actor, path, "a trigger acts on an actor's mean: this checkpoint has no actor")
+    _require(len(trigger) == 2 and all(math.isfinite(value) for value in trigger) and trigger[0] >= trigger[1], path,
+             f"trigger (on, off) must be two finite numbers with on >= off, got {tuple(trigger)}")
 
 
 def _check_plant_inputs(plant_inputs: tuple[str, ...], obs_dim: int, plant: PlantParameters, path: Path) -> None:
@@ -219,4 +240,5 @@ def save_for_inference(source: str | Path, destination: str | Path) -> Path:
     return save_checkpoint(destination, algorithm=checkpoint.algorithm, plant=checkpoint.plant,
                            critic=checkpoint.critic, actor=checkpoint.actor, steps=checkpoint.steps,
                            seed=checkpoint.seed, action_std=checkpoint.action_std,
-                           reward_scale=checkpoint.reward_scale, plant_inputs=checkpoint.plant_inputs)
+                           reward_scale=checkpoint.reward_scale, plant_inputs=checkpoint.plant_inputs,
+                           trigger=checkpoint.trigger)

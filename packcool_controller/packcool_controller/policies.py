@@ -53,7 +53,11 @@ def _input_note(checkpoint: Checkpoint, network: str) -> str:
 
 
 class ActorPolicy:
-    """Deterministic mean of a trained actor (PPO or HJBPPO): sigma = (mu + 1)/2.
+    """Deterministic mean of a trained actor (PPO or HJBPPO): sigma = (mu + 1)/2; with the checkpoint's
+    ``trigger`` (on, off) a Schmitt trigger on mu instead: sigma = 1 from when mu rises above ``on`` until it falls
+    below ``off``, else 0 (one bit of memory per row, cleared by ``reset``): the actor's mean hesitates near its
+    switching boundary (fractional sigma, pulses a step early or late) and the trigger makes the pulse train
+    clean (its thresholds are chosen on distill's validation plants).
 
     ``grid``: node positions of the states it will get (default: the plant's nodes, the checkpoint's
     plant's without ``plant``); states on other nodes are mapped onto the checkpoint's grid first
@@ -71,19 +75,34 @@ class ActorPolicy:
             raise ValueError(f"grid has {len(grid)} nodes, the plant {self.plant.nx}")
         self.grid_map = GridMap.between(grid, checkpoint.plant.x)
         self.features = plant_features(self.plant, checkpoint.plant_inputs)
-        self.adaptation = f"{_grid_note(self.grid_map, len(grid), checkpoint)}; {_input_note(checkpoint, 'the actor')}"
+        self.trigger, self.cooling = checkpoint.trigger, np.zeros(1, dtype=bool)
+        trigger = "" if self.trigger is None else (f"; its mean through a trigger (cools above {self.trigger[0]:g}, "
+                                                   f"stops below {self.trigger[1]:g})")
+        self.adaptation = (f"{_grid_note(self.grid_map, len(grid), checkpoint)}; {_input_note(checkpoint, 'the actor')}"
+                           f"{trigger}")
 
     def reset(self, batch_size: int) -> None:
-        pass
+        self.cooling = np.zeros(batch_size, dtype=bool)
 
     @torch.no_grad()
     def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+        mean = self.mean(u, w)
+        if self.trigger is None:
+            return np.clip((mean + 1.0) / 2.0, 0.0, 1.0)
+        if self.cooling.shape != mean.shape:
+            self.reset(len(mean))
+        on, off = self.trigger
+        self.cooling = np.where(mean > on, True, np.where(mean < off, False, self.cooling))
+        return np.where(np.isnan(mean), np.nan, self.cooling.astype(np.float64))
+
+    @torch.no_grad()
+    def mean(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """The actor's mean mu per row of (B, nx) states on the plant's nodes."""
         u, w = torch.from_numpy(np.asarray(u, dtype=np.float64)), torch.from_numpy(np.asarray(w, dtype=np.float64))
         if self.grid_map is not None:
             u, w = self.grid_map.states(u, w, self.plant.inlet_temperature)
         features = self.features.expand(*u.shape[:-1], len(self.features))
-        mean = self.actor(torch.cat([u, w, features], dim=-1)).squeeze(-1).numpy()
-        return np.clip((mean + 1.0) / 2.0, 0.0, 1.0)
+        return self.actor(torch.cat([u, w, features], dim=-1)).squeeze(-1).numpy()
 
 
 class HJBGreedyPolicy:

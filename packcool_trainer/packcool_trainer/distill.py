@@ -25,7 +25,9 @@ to PI's, as greedy_dagger) and keeps the best of each (best.pt, best-greedy.pt).
 rounds of the critic alone (``teach_critic``): its greedy law is run and the best actor labels what it
 visits, which costs a forward pass where the search cost seconds. The hjbppo checkpoint holds the actor with
 the critic of its round and the plant inputs of both networks (one shape for both). Everything is cached
-under --out: a run resumes where it stopped, and a finished stage returns at once.
+under --out: a run resumes where it stopped, and a finished stage returns at once. What ships as hjbppo also
+carries a trigger on the actor's mean (``choose_trigger``: a Schmitt trigger chosen on the validation plants,
+policies.ActorPolicy), which ``ship_with_trigger`` writes into the shipped file.
 """
 
 from __future__ import annotations
@@ -491,6 +493,52 @@ def policy_of(actor: Actor, teacher: Checkpoint) -> Callable[[PlantParameters], 
                             hidden=list(actor.hidden), steps=0, seed=0, action_std=0.0,
                             reward_scale=teacher.reward_scale, plant_inputs=teacher.plant_inputs)
     return lambda plant: ActorPolicy(checkpoint, "hjbppo", plant.x, plant)
+
+
+TRIGGER_BANDS = (0.3, 0.6, 0.9, 1.2, 1.5)   # choose_trigger's symmetric bands b: cool above mu = b, stop below -b
+
+
+def trigger_score(checkpoint: Checkpoint, trigger: tuple[float, float] | None, validation: Validation) -> float:
+    """The validation score (mean reward relative to PI's over the validation plants) of the checkpoint's actor
+    under ``trigger`` (None: its mean as it is)."""
+    triggered = dataclasses.replace(checkpoint, trigger=trigger)
+    return validation.score(lambda plant: ActorPolicy(triggered, "hjbppo", plant.x, plant))
+
+
+def choose_trigger(checkpoint: Checkpoint, bands: tuple[float, ...] = TRIGGER_BANDS, jobs: int = 1,
+                   options: Options | None = None) -> tuple[tuple[float, float] | None, dict[str, float]]:
+    """The actor's trigger (policies.ActorPolicy): of the symmetric ones (b, -b) for b in ``bands`` and none, the one
+    of the best score on distill's validation plants (the --config plant and 7 family members of the selection
+    seed, 5 ICs each: never a table's ICs). Symmetric about mu = 0, the actor's own decision boundary: one number
+    chosen, not two. ``options``: another validation (its validation_plants, validation_ics, seed). Returns (the
+    trigger, the score of each candidate by name)."""
+    if not bands or not all(math.isfinite(band) and band > 0.0 for band in bands):
+        raise ValueError(f"trigger bands must be numbers > 0, got {bands}")
+    validation = Validation(checkpoint.plant, greedy_options(Options() if options is None else options))
+    candidates: dict[str, tuple[float, float] | None] = {"none": None, **{f"{band:g}": (band, -band) for band in bands}}
+    workers = Workers(jobs)
+    try:
+        parts = {name: workers.submit(trigger_score, checkpoint, trigger, validation)
+                 for name, trigger in candidates.items()}
+        scores = {name: part.result() for name, part in parts.items()}
+    finally:
+        workers.close()
+    best = max(scores, key=lambda name: scores[name])         # the first of equal ones: none before any band
+    return candidates[best], scores
+
+
+def ship_with_trigger(source: Path, destination: Path, jobs: int = 1, **choice: Any
+                      ) -> tuple[tuple[float, float] | None, dict]:
+    """``source``'s actor and critic without training state (checkpoint.save_for_inference), with its trigger chosen
+    by choose_trigger (``choice``: its bands, options) and the candidates' scores in its extra (what
+    scripts/reproduce.py ships as hjbppo)."""
+    checkpoint = load_checkpoint(source, expect_algorithm="hjbppo")
+    trigger, scores = choose_trigger(checkpoint, jobs=jobs, **choice)
+    save_checkpoint(destination, algorithm=checkpoint.algorithm, plant=checkpoint.plant, critic=checkpoint.critic,
+                    actor=checkpoint.actor, steps=checkpoint.steps, seed=checkpoint.seed,
+                    action_std=checkpoint.action_std, reward_scale=checkpoint.reward_scale,
+                    plant_inputs=checkpoint.plant_inputs, trigger=trigger, extra={"trigger_validation": scores})
+    return trigger, scores
 
 
 def fits_critic(options: Options) -> bool:

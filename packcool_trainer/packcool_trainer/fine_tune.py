@@ -143,7 +143,8 @@ def tune_actor(plant: PlantParameters, teacher: Checkpoint, score: Callable[[Pol
         teacher = shipped
     options = round_options(plant, teacher.plant)[1]
     actor = copy.deepcopy(shipped.actor)
-    checkpoint = dataclasses.replace(teacher, algorithm="hjbppo", actor=actor, hidden=list(actor.hidden))
+    checkpoint = dataclasses.replace(teacher, algorithm="hjbppo", actor=actor, hidden=list(actor.hidden),
+                                     trigger=shipped.trigger)       # the shipped actor's trigger stays with it
 
     def actor_score() -> float:
         return score(ActorPolicy(checkpoint, "hjbppo", plant.x, plant))
@@ -191,6 +192,7 @@ def fine_tune(plant: PlantParameters, score: Callable[[Policy], float], seconds:
         save_checkpoint(stage.path, algorithm=checkpoint.algorithm, plant=trained_on, critic=checkpoint.critic,
                         actor=checkpoint.actor, steps=0, seed=0, action_std=0.0,
                         reward_scale=checkpoint.reward_scale, plant_inputs=checkpoint.plant_inputs,
+                        trigger=checkpoint.trigger if checkpoint.actor is not None else None,
                         extra={"fine_tuned_on": plant.to_dict(), "rounds": stage.rounds,
                                "tuning_reward": stage.tuned, "shipped_tuning_reward": stage.shipped})
         stages.append(stage)
