@@ -136,16 +136,15 @@ def main() -> None:
                 raise ValueError("not a table of plants")
         except (OSError, ValueError) as error:
             parser.error(f"--only, --rescore: {args.json} holds no robustness table to update ({error!r})")
-    for plant_name, plant in variants.items():
-        if args.only and plant_name not in args.only:
-            continue
+    selected = {name: plant for name, plant in variants.items() if not args.only or name in args.only}
+    if args.rescore:
+        problem = rows_scored_on(report, selected, coefficients, default)
+        if problem:
+            parser.error(f"--rescore: {args.json}: {problem}; nothing was scored or written")
+    for plant_name, plant in selected.items():
         row: dict = {"plant": describe(plant.params, default) if plant_name.startswith("family") else plant_name}
         if args.rescore:
-            kept = report.get(plant_name, {})
-            if "pi" not in kept or kept["pi"].get("n") != len(coefficients):
-                parser.error(f"--rescore: {args.json} has no row {plant_name!r} with PI's scores on {len(coefficients)} "
-                             f"ICs (those of --ics) to keep")
-            row = kept
+            row = report[plant_name]
         scale = plant.params.dt / default.dt
         schedules = {}
         for name in policies:
@@ -204,6 +203,21 @@ def main() -> None:
         policies = tuple(name for name in POLICIES if any(name in row for row in report.values()))
     draw(report, policies, args.figure, f"{len(coefficients)} ICs of {args.ics.name}")
     print_table(report, policies)
+
+
+def rows_scored_on(report: dict[str, dict], selected: dict[str, Plant], coefficients: np.ndarray,
+                   default: PlantParameters) -> str | None:
+    """Why --rescore cannot update ``report``'s rows of the ``selected`` plants with scores on ``coefficients``, or
+    None: each row needs PI's scores, and PI scored here again on these ICs must give them (PI is deterministic,
+    so another set or order of ICs shows), before anything is scored or written."""
+    for name, plant in selected.items():
+        kept = report.get(name, {}).get("pi")
+        if not isinstance(kept, dict) or kept.get("n") != len(coefficients):
+            return f"no row {name!r} with PI's scores on {len(coefficients)} ICs (those of --ics) to keep"
+        scores = evaluate_policy(make_policy("pi", plant.params), coefficients, plant.params, plant=plant).per_ic
+        if not np.allclose(scores * plant.params.dt / default.dt, kept["per_ic"], rtol=1e-9, atol=0.0):
+            return f"row {name!r} was not scored on these ICs (PI's scores on them differ from the row's)"
+    return None
 
 
 def best_schedules(schedules: dict[str, tuple[np.ndarray, np.ndarray]], count: int) -> np.ndarray:

@@ -565,18 +565,19 @@ def test_the_shipped_hjbppo_beats_pi_on_the_lumped_plant(data_dir):
 
 
 def test_robustness_rescore_replaces_only_the_policies_it_scores_and_keeps_the_optimum(tmp_path):
-    """--rescore --policies pi on two rows of a copy of docs/robustness.json: PI's scores come out as stored (the
-    same ICs, deterministic), every other policy's and the optimum are kept, the gaps are against that optimum;
-    another number of ICs than the rows were scored on is one usage error."""
+    """--rescore --policies ppo on two rows of a copy of docs/robustness.json: PPO's scores come out as stored (the
+    same ICs, deterministic), every other policy's and the optimum are kept, the gaps are against that optimum.
+    Rows scored on other ICs (another count, another order: PI's scores there differ) or a row missing are one
+    usage error before anything is scored or written."""
     script = Path(__file__).resolve().parent.parent / "scripts" / "robustness.py"
     stored = json.loads((Path(__file__).resolve().parent.parent / "docs" / "robustness.json").read_text())
     table = tmp_path / "table.json"
     planted = json.loads(json.dumps(stored))
     for name in ("family 3", "U x0.5"):
-        planted[name]["pi"]["per_ic"] = [0.0] * len(stored[name]["pi"]["per_ic"])    # to be replaced
-        planted[name]["pi"]["mean"] = planted[name]["pi"]["gap"] = 0.0
+        planted[name]["ppo"]["per_ic"] = [0.0] * len(stored[name]["ppo"]["per_ic"])    # to be replaced
+        planted[name]["ppo"]["mean"] = planted[name]["ppo"]["gap"] = 0.0
     table.write_text(json.dumps(planted))
-    result = subprocess.run([sys.executable, str(script), "--rescore", "--policies", "pi", "--only", "family 3",
+    result = subprocess.run([sys.executable, str(script), "--rescore", "--policies", "ppo", "--only", "family 3",
                              "U x0.5", "--json", str(table), "--figure", str(tmp_path / "table.png")],
                             capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
@@ -585,18 +586,55 @@ def test_robustness_rescore_replaces_only_the_policies_it_scores_and_keeps_the_o
     for name, row in rescored.items():
         assert row.keys() == stored[name].keys(), name
         for policy in row:
-            if policy != "pi" or name not in ("family 3", "U x0.5"):
+            if policy != "ppo" or name not in ("family 3", "U x0.5"):
                 assert row[policy] == planted[name][policy], (name, policy)
-        np.testing.assert_allclose(row["pi"]["per_ic"], stored[name]["pi"]["per_ic"], rtol=1e-12)
+        np.testing.assert_allclose(row["ppo"]["per_ic"], stored[name]["ppo"]["per_ic"], rtol=1e-12)
         if "optimum" in row:
-            assert row["pi"]["gap"] == pytest.approx(stored[name]["pi"]["gap"], rel=1e-9)
+            assert row["ppo"]["gap"] == pytest.approx(stored[name]["ppo"]["gap"], rel=1e-9)
     assert "| U x0.5 |" in result.stdout and "| hjbppo | hjb-greedy |" in result.stdout    # the table of every policy
     with np.load(Path(__file__).resolve().parent / "data" / "ics_public.npz") as public:
         np.savez(tmp_path / "three.npz", C=public["C"][:3])
-    result = subprocess.run([sys.executable, str(script), "--rescore", "--policies", "pi", "--only", "U x0.5",
-                             "--ics", str(tmp_path / "three.npz"), "--json", str(table)], capture_output=True,
-                            text=True, timeout=120)
-    assert result.returncode == 2 and "Traceback" not in result.stderr and "PI's scores on" in result.stderr
+        np.savez(tmp_path / "reversed.npz", C=public["C"][::-1])
+    before = table.read_bytes()
+    missing = {name: row for name, row in rescored.items() if name != "family 5"}
+    (tmp_path / "missing.json").write_text(json.dumps(missing))
+    for ics, only, table_path, fragment in (("three.npz", ["U x0.5"], table, "PI's scores on 3 ICs"),
+                                            ("reversed.npz", ["U x0.5"], table, "not scored on these ICs"),
+                                            ("reversed.npz", ["family 5"], table, "not scored on these ICs"),
+                                            (None, ["U x1.5", "family 5"], tmp_path / "missing.json", "no row 'family 5'")):
+        unchanged = table_path.read_bytes()
+        result = subprocess.run([sys.executable, str(script), "--rescore", "--policies", "hjbppo", "--only", *only,
+                                 *(["--ics", str(tmp_path / ics)] if ics else []), "--json", str(table_path),
+                                 "--figure", str(tmp_path / "x.png")], capture_output=True, text=True, timeout=120)
+        assert result.returncode == 2 and "Traceback" not in result.stderr and fragment in result.stderr, result.stderr
+        assert table_path.read_bytes() == unchanged          # refused before anything was scored or written
+    assert table.read_bytes() == before
+
+
+def test_robustness_rescore_refines_the_optimum_where_a_policy_beats_it(tmp_path):
+    """An IC where the rescored policy scores above the stored optimum: the optimum there is refined from that
+    policy's schedule (at least its score), counted as refined, and every policy's gap is against the new one."""
+    script = Path(__file__).resolve().parent.parent / "scripts" / "robustness.py"
+    stored = json.loads((Path(__file__).resolve().parent.parent / "docs" / "robustness.json").read_text())
+    row = stored["family 3"]
+    lowered = json.loads(json.dumps(stored))
+    optimum = lowered["family 3"]["optimum"]
+    optimum["per_ic"][0] = row["pi"]["per_ic"][0] - 50.0                # below what PI scores on IC 0
+    optimum.pop("refined", None)
+    table = tmp_path / "table.json"
+    table.write_text(json.dumps(lowered))
+    result = subprocess.run([sys.executable, str(script), "--rescore", "--policies", "pi", "--only", "family 3",
+                             "--json", str(table), "--figure", str(tmp_path / "x.png")], capture_output=True, text=True,
+                            timeout=300)
+    assert result.returncode == 0 and "IC 0: pi beat the stored optimum" in result.stderr, result.stderr
+    refined = json.loads(table.read_text())["family 3"]
+    new = np.array(refined["optimum"]["per_ic"])
+    assert refined["optimum"]["refined"] == 1 and new[0] >= row["pi"]["per_ic"][0]
+    np.testing.assert_array_equal(new[1:], row["optimum"]["per_ic"][1:])
+    assert refined["optimum"]["mean"] == pytest.approx(new.mean(), rel=1e-12)
+    for policy in ("hjbppo", "hjb-greedy", "thermostat", "pi"):
+        ours = np.array(refined[policy]["per_ic"][:len(new)])
+        assert refined[policy]["gap"] == pytest.approx(np.mean((new - ours) / np.abs(new)), rel=1e-12), policy
 
 
 def test_robustness_only_refuses_an_unknown_plant_or_a_missing_table_in_one_line(tmp_path):

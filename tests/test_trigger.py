@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 import torch
 
-from packcool_controller.checkpoint import CheckpointError, load_checkpoint, load_for_policy, save_checkpoint
+from packcool_controller.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    load_for_policy,
+    save_checkpoint,
+    save_for_inference,
+)
 from packcool_controller.evaluate import evaluate_policy
 from packcool_controller.policies import make_policy
 from packcool_sim.config import load_plant
@@ -33,11 +39,18 @@ def test_a_trigger_round_trips_and_a_bad_one_is_refused_on_save_and_on_load(tmp_
     for trigger, fragment in (((-1.0, 1.0), "on >= off"), ((float("nan"), 0.0), "finite")):
         with pytest.raises(CheckpointError, match=fragment):
             save_like_shipped(tmp_path / "bad.pt", trigger=trigger)
+    for trigger in ("ab", (0.9, None), (True, False)):
+        with pytest.raises(CheckpointError, match="two numbers"):
+            save_like_shipped(tmp_path / "bad.pt", trigger=trigger)
     with pytest.raises(CheckpointError, match="no actor"):
         save_like_shipped(tmp_path / "bad.pt", actor=None, algorithm="hjb-greedy", trigger=(1.0, 0.0))
+    assert not (tmp_path / "bad.pt").exists()
+    assert load_checkpoint(save_for_inference(tmp_path / "t.pt", tmp_path / "inference.pt")).trigger == (0.5, -0.25)
+    with pytest.raises(CheckpointError, match="on >= off"):     # a trigger set in memory is checked too
+        make_policy("hjbppo", SHIPPED.plant, dataclasses.replace(SHIPPED, trigger=(-1.0, 1.0)))
     good = torch.load(tmp_path / "t.pt", weights_only=True)
     for value, fragment in (([1.0], "two numbers"), ("on", "two numbers"), ([0.0, float("inf")], "finite"),
-                            (["a", "b"], "does not fit")):
+                            (["a", "b"], "two numbers"), ([True, False], "two numbers"), (["0.9", "-0.9"], "two numbers")):
         torch.save(good | {"trigger": value}, tmp_path / "edited.pt")
         with pytest.raises(CheckpointError, match=fragment) as error:
             load_checkpoint(tmp_path / "edited.pt")
@@ -72,6 +85,8 @@ def test_the_policy_cools_from_above_on_until_below_off_and_reset_forgets():
     np.testing.assert_array_equal(policy.cooling, np.zeros(3, dtype=bool))
     policy(np.zeros((2, plant.nx)), np.zeros((2, plant.nx)))          # another batch size starts afresh
     assert policy.cooling.shape == (2,)
+    one = policy(u[0], w[0])                                           # one state of (nx,): one decision
+    assert np.ndim(one) == 0 and one in (0.0, 1.0)
 
 
 def test_choose_trigger_takes_the_best_validation_score_and_ship_writes_it(tmp_path):

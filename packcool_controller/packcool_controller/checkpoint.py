@@ -73,7 +73,7 @@ def save_checkpoint(path: str | Path, *, algorithm: str, plant: PlantParameters,
         raise ValueError(f"algorithm must be one of {CHECKPOINT_ALGORITHMS}, got {algorithm!r}")
     _check_plant_inputs(plant_inputs, critic.obs_dim, plant, Path(path))
     if trigger is not None:
-        _check_trigger(trigger, actor is not None, Path(path))
+        check_trigger(trigger, actor is not None, Path(path))
     payload = {
         "format": FORMAT,
         "version": VERSION,
@@ -147,10 +147,8 @@ def load_checkpoint(path: str | Path, expect_algorithm: str | tuple[str, ...] | 
         _check_grid(payload.get("grid"), plant, path)
         trigger = payload.get("trigger")
         if trigger is not None:
-            _require(isinstance(trigger, (list, tuple)) and len(trigger) == 2, path,
-                     f"trigger must be two numbers (on, off), got {trigger!r}")
+            check_trigger(trigger, payload.get("actor") is not None, path)
             trigger = (float(trigger[0]), float(trigger[1]))
-            _check_trigger(trigger, payload.get("actor") is not None, path)
         critic_state = payload["critic"]
         critic = Critic(obs_dim, hidden, critic_state["centre"], critic_state["scale"])
         critic.load_state_dict(critic_state)
@@ -179,10 +177,14 @@ def load_checkpoint(path: str | Path, expect_algorithm: str | tuple[str, ...] | 
                       extra=payload.get("extra") or {}, path=path, plant_inputs=plant_inputs, trigger=trigger)
 
 
-def _check_trigger(trigger: tuple[float, float], has_actor: bool, path: Path) -> None:
-    """A trigger is two finite thresholds on the actor's mean, on >= off, in a checkpoint with an actor."""
+def check_trigger(trigger: object, has_actor: bool, path: Path) -> None:
+    """A trigger is two finite thresholds (numbers, not strings or booleans) on the actor's mean, on >= off, in a
+    checkpoint with an actor; a CheckpointError otherwise."""
     _require(has_actor, path, "a trigger acts on an actor's mean: this checkpoint has no actor")
-    _require(len(trigger) == 2 and all(math.isfinite(value) for value in trigger) and trigger[0] >= trigger[1], path,
+    _require(isinstance(trigger, (list, tuple)) and len(trigger) == 2 and all(
+        isinstance(value, (int, float)) and not isinstance(value, bool) for value in trigger), path,
+             f"trigger must be two numbers (on, off), got {trigger!r}")
+    _require(all(math.isfinite(value) for value in trigger) and trigger[0] >= trigger[1], path,
              f"trigger (on, off) must be two finite numbers with on >= off, got {tuple(trigger)}")
 
 

@@ -20,6 +20,7 @@ from packcool_controller.checkpoint import (
     Checkpoint,
     CheckpointError,
     check_algorithm,
+    check_trigger,
     load_for_policy,
 )
 from packcool_controller.classical import BangBangPolicy, ConstantPolicy, PIPolicy, Policy, ProbePolicy
@@ -75,7 +76,9 @@ class ActorPolicy:
             raise ValueError(f"grid has {len(grid)} nodes, the plant {self.plant.nx}")
         self.grid_map = GridMap.between(grid, checkpoint.plant.x)
         self.features = plant_features(self.plant, checkpoint.plant_inputs)
-        self.trigger, self.cooling = checkpoint.trigger, np.zeros(1, dtype=bool)
+        self.trigger, self.cooling = checkpoint.trigger, np.zeros(1, dtype=bool)      # starts not cooling
+        if self.trigger is not None:
+            check_trigger(self.trigger, True, checkpoint.path or Path("<checkpoint>"))
         trigger = "" if self.trigger is None else (f"; its mean through a trigger (cools above {self.trigger[0]:g}, "
                                                    f"stops below {self.trigger[1]:g})")
         self.adaptation = (f"{_grid_note(self.grid_map, len(grid), checkpoint)}; {_input_note(checkpoint, 'the actor')}"
@@ -89,11 +92,14 @@ class ActorPolicy:
         mean = self.mean(u, w)
         if self.trigger is None:
             return np.clip((mean + 1.0) / 2.0, 0.0, 1.0)
+        one_state = np.ndim(mean) == 0                    # (nx,) states: one decision, as the mean gives
+        mean = np.atleast_1d(mean)
         if self.cooling.shape != mean.shape:
             self.reset(len(mean))
         on, off = self.trigger
         self.cooling = np.where(mean > on, True, np.where(mean < off, False, self.cooling))
-        return np.where(np.isnan(mean), np.nan, self.cooling.astype(np.float64))
+        sigma = np.where(np.isnan(mean), np.nan, self.cooling.astype(np.float64))
+        return sigma[0] if one_state else sigma
 
     @torch.no_grad()
     def mean(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:

@@ -135,7 +135,8 @@ def tune_actor(plant: PlantParameters, teacher: Checkpoint, score: Callable[[Pol
     """Stage 2: the shipped actor taught the model search on ``plant``, in one checkpoint with ``teacher`` (the
     critic of stage 1) where both read the same inputs, else with the shipped hjbppo's own critic (a plant-aware
     actor beside a single-plant critic: one checkpoint holds one set of plant inputs); the best of it and the
-    shipped actor."""
+    shipped actor. Both are scored with the shipped actor's trigger; the rounds collect under the mean, as the
+    shipped actor was trained (collecting under the trigger was not better: docs/findings.md)."""
     started = time.monotonic()
     shipped = load_for_policy(None, "hjbppo")
     if (shipped.actor.obs_dim, shipped.plant_inputs) != (2 * teacher.plant.nx + len(teacher.plant_inputs),
