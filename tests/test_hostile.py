@@ -153,18 +153,21 @@ def limit_file_size(limit: int):
 
 @pytest.mark.ros
 def test_a_full_disk_is_one_error_line_and_the_record_is_recoverable(tmp_path):
-    """The bag's file can grow to 2 MB only (a write past it fails, as on a full 2 MB disk): one `error:`
-    line, no traceback, summary.json written, and what was flushed before is recoverable."""
+    """The bag's file can grow to 4 MiB only (a write past it fails, as on a full 4 MiB disk; the run writes ~10 MB):
+    one `error:` line, no traceback, summary.json written, and what was flushed before is recoverable. The chunk cut
+    by the failed write is lost; a chunk holds at most about 1 MiB (the recorder closes it past 1 MiB: ~490 states
+    and their commands, on a fast machine every flush), so at least ~3 MiB, ~1,400 states, come back. With a 2 MiB
+    limit that was ~1 MiB, 489 states in one clean-clone run, against the 500 asserted."""
     result = subprocess.run([sys.executable, "run_system.py", "--policy", "pi", "--episodes", "5", "--seed", "0",
                              "--namespace", "/fulldisk", "--out", str(tmp_path / "runs"), "--timeout", "300"],
                             cwd=REPO, capture_output=True, text=True, timeout=360,
-                            preexec_fn=limit_file_size(2 * 1024 * 1024))
+                            preexec_fn=limit_file_size(4 * 1024 * 1024))
     assert result.returncode == 1
     assert "cannot write to" in one_error_line(result.stderr)
     (run_dir,) = (tmp_path / "runs").iterdir()
     json.loads((run_dir / "summary.json").read_text())
     recovered = recover(run_dir / "bag", tmp_path / "recovered")
-    assert recovered.messages > 500 and recovered.per_topic.get("/fulldisk/state", 0) > 500
+    assert recovered.messages > 1000 and recovered.per_topic.get("/fulldisk/state", 0) > 1000
 
 
 def test_an_unwritable_out_or_bag_path_is_refused_before_any_node_starts(tmp_path):
