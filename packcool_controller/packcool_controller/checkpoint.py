@@ -236,11 +236,13 @@ def pretrained_path(policy: str) -> Path:
     return PRETRAINED_DIR / f"{name}.pt"
 
 
-def save_for_inference(source: str | Path, destination: str | Path) -> Path:
-    """The same checkpoint without its training state (optimiser moments, rollout state): what ships."""
-    checkpoint = load_checkpoint(source)
+def save_for_inference(source: str | Path | Checkpoint, destination: str | Path,
+                       extra: dict[str, Any] | None = None) -> Path:
+    """The same checkpoint (a file, or one loaded) without its training state (optimiser moments, rollout state):
+    what ships; ``extra``: what the shipped file says of itself (default: nothing)."""
+    checkpoint = source if isinstance(source, Checkpoint) else load_checkpoint(source)
     return save_checkpoint(destination, algorithm=checkpoint.algorithm, plant=checkpoint.plant,
                            critic=checkpoint.critic, actor=checkpoint.actor, steps=checkpoint.steps,
                            seed=checkpoint.seed, action_std=checkpoint.action_std,
                            reward_scale=checkpoint.reward_scale, plant_inputs=checkpoint.plant_inputs,
-                           trigger=checkpoint.trigger)
+                           trigger=checkpoint.trigger, extra=extra)

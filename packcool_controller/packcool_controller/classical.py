@@ -45,6 +45,12 @@ class ConstantPolicy:
         return np.full(np.shape(u)[0], self.sigma)
 
 
+def hysteresis(value: np.ndarray, on: float | np.ndarray, off: float | np.ndarray, state: np.ndarray) -> np.ndarray:
+    """A Schmitt trigger per row: True where ``value`` is above ``on``, False below ``off``, ``state`` in between
+    (the thermostat's band and the learned actor's trigger, policies.ActorPolicy)."""
+    return np.where(value > on, True, np.where(value < off, False, state))
+
+
 class BangBangPolicy:
     """A thermostat on the mean pack temperature m: sigma = 1 above set_point + band, 0 below set_point - band,
     the previous sigma in between (band 0, the default: 1 when m > set_point, else 0). Set point and band may
@@ -74,8 +80,7 @@ class BangBangPolicy:
             raise ValueError(f"a batch of {self.rows} thermostats got states of shape {np.shape(u)}")
         if self.cooling.shape != m.shape:
             self.reset(m.shape[0])
-        self.cooling = np.where(m > self.set_point + self.band, True,
-                                np.where(m < self.set_point - self.band, False, self.cooling))
+        self.cooling = hysteresis(m, self.set_point + self.band, self.set_point - self.band, self.cooling)
         self.cooling = np.where(self.band == 0.0, m > self.set_point, self.cooling)
         return self.cooling.astype(np.float64)
 

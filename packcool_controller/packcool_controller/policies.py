@@ -23,7 +23,7 @@ from packcool_controller.checkpoint import (
     check_trigger,
     load_for_policy,
 )
-from packcool_controller.classical import BangBangPolicy, ConstantPolicy, PIPolicy, Policy, ProbePolicy
+from packcool_controller.classical import BangBangPolicy, ConstantPolicy, PIPolicy, Policy, ProbePolicy, hysteresis
 from packcool_controller.greedy import greedy_sigma
 from packcool_controller.grids import GridMap
 from packcool_controller.mlp_math import FlatMLP
@@ -97,7 +97,7 @@ class ActorPolicy:
         if self.cooling.shape != mean.shape:
             self.reset(len(mean))
         on, off = self.trigger
-        self.cooling = np.where(mean > on, True, np.where(mean < off, False, self.cooling))
+        self.cooling = hysteresis(mean, on, off, self.cooling)
         sigma = np.where(np.isnan(mean), np.nan, self.cooling.astype(np.float64))
         return sigma[0] if one_state else sigma
 

@@ -49,7 +49,13 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from packcool_controller.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
+from packcool_controller.checkpoint import (
+    Checkpoint,
+    CheckpointError,
+    load_checkpoint,
+    save_checkpoint,
+    save_for_inference,
+)
 from packcool_controller.classical import BangBangPolicy, PIPolicy, Policy, closed_loop, tuned_thermostat
 from packcool_controller.greedy import greedy_sigma
 from packcool_controller.mlp_math import FlatMLP
@@ -534,10 +540,8 @@ def ship_with_trigger(source: Path, destination: Path, jobs: int = 1, **choice: 
     scripts/reproduce.py ships as hjbppo)."""
     checkpoint = load_checkpoint(source, expect_algorithm="hjbppo")
     trigger, scores = choose_trigger(checkpoint, jobs=jobs, **choice)
-    save_checkpoint(destination, algorithm=checkpoint.algorithm, plant=checkpoint.plant, critic=checkpoint.critic,
-                    actor=checkpoint.actor, steps=checkpoint.steps, seed=checkpoint.seed,
-                    action_std=checkpoint.action_std, reward_scale=checkpoint.reward_scale,
-                    plant_inputs=checkpoint.plant_inputs, trigger=trigger, extra={"trigger_validation": scores})
+    save_for_inference(dataclasses.replace(checkpoint, trigger=trigger), destination,
+                       extra={"trigger_validation": scores})
     return trigger, scores
 
 
