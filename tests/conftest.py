@@ -11,11 +11,14 @@ the quick ones.
 
 from __future__ import annotations
 
+import atexit
 import concurrent.futures
 import os
 import random
+import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -28,6 +31,12 @@ REPO = Path(__file__).resolve().parent.parent
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(110, 160)))
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.pop("ROS_LOCALHOST_ONLY", None)
+# Matplotlib's font cache of this run only: the user's (~/.cache/matplotlib) is shared by every venv and clone,
+# and one written while another clone's venv was being removed listed none of matplotlib's own fonts, so every
+# plotting command warned "findfont: ... not found" on stderr (a test that asserts a quiet stderr failed).
+if "MPLCONFIGDIR" not in os.environ:
+    os.environ["MPLCONFIGDIR"] = tempfile.mkdtemp(prefix="packcool-tests-matplotlib-")
+    atexit.register(shutil.rmtree, os.environ["MPLCONFIGDIR"], True)
 
 
 ROS_FIXTURES = {"ros_node", "processes", "plant_node", "ros_context"}
