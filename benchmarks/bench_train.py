@@ -1,24 +1,29 @@
 """Learner throughput: packcool PPO and HJBPPO beside Stable-Baselines3 PPO, same plant and hyperparameters.
 
-    python benchmarks/bench_train.py [--steps 102400] [--json]       (make bench-train)
+    python benchmarks/bench_train.py [--steps 102400] [--repeats 3] [--json]       (make bench-train)
 
 All three train from scratch on the default plant with the paper's hyperparameters: 8 plants x
 128 steps per update, 10 epochs, minibatch 64, 2 x 64 tanh actor and critic, gamma 0.99, clip 0.2,
 gradient-norm clip 0.5, GAE lambda 1 (packcool's default), one torch thread, no validation and no
 logging. SB3 gets the environment exactly as a user would, ``make_vec_env("PackCooling-v0", 8)``.
 Stable-Baselines3 is a benchmark-only extra (``make bench-train`` installs it into the venv).
-Prints steps/s per trainer and the ratios; ``--json`` prints one JSON line instead.
+The three run one after another in each of ``--repeats`` rounds: a ratio is taken within a round (this
+host's speed drifts by tens of percent over minutes) and the median of the rounds is reported, with their
+range and the BLAS kernels that ran. Prints steps/s per trainer and the ratios; ``--json`` prints one JSON
+line instead.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from packcool_sim.cli import quiet_broken_pipe
@@ -55,32 +60,65 @@ def time_stable_baselines3(steps: int) -> float:
     return time.perf_counter() - start
 
 
+def blas_kernels() -> str:
+    """The BLAS the compiled training kernels call (scipy's OpenBLAS) and the core type it runs, as threadpoolctl
+    reports it; OPENBLAS_CORETYPE where the environment sets it."""
+    import scipy.linalg.cython_blas  # noqa: F401  (loaded, so that threadpoolctl sees it)
+    from threadpoolctl import threadpool_info
+
+    found = sorted({f"{pool.get('internal_api')} {pool.get('version')} {pool.get('architecture')}"
+                    for pool in threadpool_info() if pool.get("user_api") == "blas"})
+    forced = os.environ.get("OPENBLAS_CORETYPE")
+    return ", ".join(found) + (f" (OPENBLAS_CORETYPE={forced} in the environment)" if forced else "")
+
+
 @quiet_broken_pipe
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=102_400, help="timesteps per trainer (a multiple of 1024)")
+    parser.add_argument("--repeats", type=int, default=3, help="rounds of the three trainers, one after another "
+                                                             "(a ratio is taken within a round; the median is reported)")
     parser.add_argument("--json", action="store_true", help="print one JSON line")
     args = parser.parse_args(argv)
     if args.steps < 1024 or args.steps % 1024:
         print("error: --steps must be a positive multiple of 1024", file=sys.stderr)
         return 2
+    if args.repeats < 1:
+        print("error: --repeats must be at least 1", file=sys.stderr)
+        return 2
     torch.set_num_threads(1)
+    rounds = []
     with tempfile.TemporaryDirectory() as folder:
-        walls = {"sb3_ppo": time_stable_baselines3(args.steps),
-                 "packcool_ppo": time_packcool("ppo", args.steps, Path(folder)),
-                 "packcool_hjbppo": time_packcool("hjbppo", args.steps, Path(folder))}
-    rates = {name: args.steps / wall for name, wall in walls.items()}
-    result = {"steps": args.steps, "steps_per_second": {k: round(v, 1) for k, v in rates.items()},
-              "ppo_vs_sb3": round(rates["packcool_ppo"] / rates["sb3_ppo"], 2),
-              "hjbppo_vs_sb3": round(rates["packcool_hjbppo"] / rates["sb3_ppo"], 2),
+        for _ in range(args.repeats):
+            walls = {"sb3_ppo": time_stable_baselines3(args.steps),
+                     "packcool_ppo": time_packcool("ppo", args.steps, Path(folder)),
+                     "packcool_hjbppo": time_packcool("hjbppo", args.steps, Path(folder))}
+            rounds.append({name: args.steps / wall for name, wall in walls.items()})
+            if not args.json:
+                rates = rounds[-1]
+                print(f"round {len(rounds)}: " + "  ".join(f"{name} {rate:6.0f} steps/s" for name, rate in rates.items())
+                      + f"  PPO {rates['packcool_ppo'] / rates['sb3_ppo']:.2f}x  "
+                        f"HJBPPO {rates['packcool_hjbppo'] / rates['sb3_ppo']:.2f}x SB3 PPO", flush=True)
+    rates = {name: float(np.median([r[name] for r in rounds])) for name in rounds[0]}
+    ratios = {key: float(np.median([r[name] / r["sb3_ppo"] for r in rounds]))
+              for key, name in (("ppo_vs_sb3", "packcool_ppo"), ("hjbppo_vs_sb3", "packcool_hjbppo"))}
+    result = {"steps": args.steps, "repeats": args.repeats, "blas": blas_kernels(),
+              "steps_per_second": {k: round(v, 1) for k, v in rates.items()},
+              **{key: round(value, 2) for key, value in ratios.items()},
+              "ratio_range": {key: [round(min(r[name] / r["sb3_ppo"] for r in rounds), 2),
+                                    round(max(r[name] / r["sb3_ppo"] for r in rounds), 2)]
+                              for key, name in (("ppo_vs_sb3", "packcool_ppo"), ("hjbppo_vs_sb3", "packcool_hjbppo"))},
               "hjbppo_1m_minutes": round(1e6 / rates["packcool_hjbppo"] / 60, 2)}
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"{args.steps} steps each, paper hyperparameters, 1 torch thread")
-    for name, wall in walls.items():
-        print(f"  {name:16s} {wall:7.1f} s  {rates[name]:8.0f} steps/s  1M steps in {1e6 / rates[name] / 60:5.1f} min")
-    print(f"  packcool PPO / SB3 PPO: {result['ppo_vs_sb3']:.2f}x   packcool HJBPPO / SB3 PPO: {result['hjbppo_vs_sb3']:.2f}x")
+    print(f"{args.steps} steps each, {args.repeats} rounds, paper hyperparameters, 1 torch thread; BLAS: {result['blas']}")
+    for name, rate in rates.items():
+        print(f"  {name:16s} median {rate:8.0f} steps/s  1M steps in {1e6 / rate / 60:5.1f} min")
+    print(f"  median of the rounds' ratios: packcool PPO / SB3 PPO {result['ppo_vs_sb3']:.2f}x "
+          f"(range {result['ratio_range']['ppo_vs_sb3'][0]:.2f}-{result['ratio_range']['ppo_vs_sb3'][1]:.2f}), "
+          f"packcool HJBPPO / SB3 PPO {result['hjbppo_vs_sb3']:.2f}x "
+          f"(range {result['ratio_range']['hjbppo_vs_sb3'][0]:.2f}-{result['ratio_range']['hjbppo_vs_sb3'][1]:.2f})")
     return 0
 
 

@@ -17,7 +17,7 @@ import torch
 from packcool_controller.evaluate import evaluate_policy
 from packcool_controller.initial_conditions import validation_coefficients
 from packcool_controller.policies import ActorPolicy, HJBGreedyPolicy, make_policy
-from packcool_sim.plant import PlantParameters, sample_coefficients
+from packcool_sim.plant import PARALLEL_BATCH_THRESHOLD, PlantParameters, Stepper, sample_coefficients
 from packcool_trainer.config import TrainConfig
 from packcool_trainer.train import Trainer, train
 
@@ -125,6 +125,38 @@ def test_trained_checkpoints_load_as_policies(tmp_path, algorithm):
     for controller in (policy, greedy):
         result = evaluate_policy(controller, coefficients, params)
         assert np.all(np.isfinite(result.per_ic))
+
+
+@pytest.mark.parametrize("algorithm", ["hjbppo", "ppo", "hjb-vi"])
+def test_collection_with_the_plant_step_in_the_act_call_gives_the_same_horizons(algorithm):
+    """The local env's plants stepped inside the act's compiled call (Algorithm.act_and_step) against act, then
+    the env's step_sigma: the same horizons to the bit, through episode ends (autoreset) and a terminated plant;
+    a non-finite action (an actor's) is action_to_sigma's error on both paths; a plant the kernel cannot step in one call takes
+    step_sigma."""
+    params = PlantParameters(episode_steps=40)
+    config = TrainConfig(algorithm=algorithm, seed=5, steps=1024, horizon=128, n_envs=4, validation=False,
+                         critic_process=False)
+    horizons, finished = [], []
+    for compiled in (True, False):
+        trainer = Trainer(config, params)
+        trainer.compiled_collection = compiled
+        assert trainer.source.compiled_record() is not None
+        trainer.source.u[2] = 1e3                 # beyond the blow-up limit within a step: terminated
+        episodes = trainer.collect(0.3) + trainer.collect(0.3)
+        buffer = trainer.buffer
+        horizons.append([buffer.observations, buffer.actions, buffer.log_probs, buffer.rewards, buffer.values,
+                         buffer.next_values, buffer.episode_ends, buffer.greedy, trainer.observation])
+        finished.append(episodes)
+    assert finished[0] == finished[1] and len(finished[0]) > 4
+    assert all(np.array_equal(a, b) for a, b in zip(*horizons))
+    for compiled in (True, False) if algorithm != "hjb-vi" else ():     # (greedy actions are +-1 whatever V is)
+        trainer = Trainer(config, params)
+        trainer.compiled_collection = compiled
+        trainer.algorithm.actor_net.flat.fill_(float("nan"))
+        with pytest.raises(ValueError, match="action must be finite"):
+            trainer.collect(0.3)
+    assert Stepper(PlantParameters(coolant_speed=4.0, stepper_limit=False), substep=True).compiled_record(4) is None
+    assert Stepper(params).compiled_record(PARALLEL_BATCH_THRESHOLD) is None
 
 
 def test_a_critic_at_learning_rate_zero_stays_as_given():

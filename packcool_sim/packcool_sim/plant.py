@@ -463,7 +463,9 @@ def _finish_one(u_out, w_out, iterations, dx, limit):
 
 
 @numba.njit(cache=True, nogil=True)
-def _step_batch_serial(u, w, sigma, u_out, w_out, iterations, rewards, terminated, record):
+def step_batch_serial(u, w, sigma, u_out, w_out, iterations, rewards, terminated, record):
+    """One step of a (B, nx) batch into the outputs (the Stepper's ``advance`` below the parallel threshold); public
+    so that other compiled code can step the plants in the same call (the trainer's collection, after the act)."""
     p = record[0]
     for b in range(u.shape[0]):
         iterations[b] = _step_one(u[b], w[b], sigma[b], u_out[b], w_out[b], p)
@@ -694,6 +696,11 @@ class Stepper:
     def initial_state(self, coefficients: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return initial_state(coefficients, self.params)
 
+    def compiled_record(self, batch: int) -> np.ndarray | None:
+        """The record with which one ``step_batch_serial`` call is this stepper's whole ``advance`` of ``batch`` plants
+        (one step per dt, a serial batch), for compiled callers; None where it is not (substeps, a parallel batch)."""
+        return self.kernel if self.substeps == 1 and batch < PARALLEL_BATCH_THRESHOLD else None
+
     def step(self, u: np.ndarray, w: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         result = self.advance(u, w, sigma)
         if np.ndim(u) == 1:
@@ -719,7 +726,7 @@ class Stepper:
         iterations = np.empty(batch, dtype=np.int64)
         rewards = np.empty(batch)
         terminated = np.empty(batch, dtype=np.bool_)
-        kernel = _step_batch_parallel if batch >= PARALLEL_BATCH_THRESHOLD else _step_batch_serial
+        kernel = _step_batch_parallel if batch >= PARALLEL_BATCH_THRESHOLD else step_batch_serial
         kernel(u, w, sigma, u_out, w_out, iterations, rewards, terminated, self.kernel)
         for _ in range(self.substeps - 1):
             failed = terminated | (iterations < 0)

@@ -16,7 +16,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from packcool_sim.env import action_to_sigma
-from packcool_sim.plant import Plant, PlantParameters, Stepper, sample_coefficients
+from packcool_sim.plant import Plant, PlantParameters, Stepper, Transition, sample_coefficients
 
 
 class PackCoolingVectorEnv(VectorEnv):
@@ -83,7 +83,17 @@ class PackCoolingVectorEnv(VectorEnv):
 
     def step_sigma(self, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """Step with coolant speeds sigma in [0, 1] directly (what controllers produce)."""
-        result = self.stepper.advance(self.u, self.w, sigma)
+        return self.step_transition(sigma, self.stepper.advance(self.u, self.w, sigma))
+
+    def compiled_record(self) -> np.ndarray | None:
+        """The record with which compiled code may advance these plants itself (``plant.step_batch_serial`` on
+        ``u`` and ``w``, then ``step_transition``): packcool's PDE stepper, one call a step; None for another plant."""
+        return self.stepper.compiled_record(self.num_envs) if isinstance(self.stepper, Stepper) else None
+
+    def step_transition(self, sigma: np.ndarray, result: Transition
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """``step_sigma``'s bookkeeping (counters, time limit, autoreset, info) for ``result``, the transition of
+        the plants from ``u``, ``w`` at ``sigma`` (the stepper's ``advance``, or compiled code's equivalent)."""
         self.u, self.w = result.u, result.w
         self.steps += 1
         terminated = result.terminated

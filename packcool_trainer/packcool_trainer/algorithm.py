@@ -20,7 +20,8 @@ import torch
 
 from packcool_controller.mlp_math import FlatMLP
 from packcool_controller.networks import Actor, Critic
-from packcool_sim.plant import PlantParameters
+from packcool_sim.env import action_to_sigma
+from packcool_sim.plant import PlantParameters, Transition, step_batch_serial
 from packcool_trainer.config import TrainConfig
 from packcool_trainer.critic_worker import CriticWorker, usable_cpus
 from packcool_trainer.mlp_kernels import forward, layer_views
@@ -36,6 +37,16 @@ class Actions(NamedTuple):
     values: np.ndarray       # critic V(s), for GAE
 
 
+@numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc"})
+def squared_norm(values: np.ndarray) -> float:
+    """sum(values^2) in float64, the sum in the order the compiler vectorises it (as torch's own norm): 1 us for
+    17k parameters against 13 us for a sequential sum, whose every addition waits for the last."""
+    total = 0.0
+    for i in range(values.shape[0]):
+        total += values[i] * values[i]
+    return total
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def adam_step(parameters: np.ndarray, grad: np.ndarray, exp_avg: np.ndarray, exp_avg_sq: np.ndarray,
               step: np.ndarray, lr: float, beta1: float, beta2: float, eps: float, max_grad_norm: float) -> None:
@@ -44,13 +55,10 @@ def adam_step(parameters: np.ndarray, grad: np.ndarray, exp_avg: np.ndarray, exp
     The clip is nn.utils.clip_grad_norm_'s rule (factor max_norm / (norm + 1e-6), applied only when
     below 1); the step is torch.optim.Adam's arithmetic without weight decay (m, v, the bias
     corrections of step count ``step[0]`` after its increment); tests/test_mlp_math.py pins both.
-    One compiled loop (18 us for a 2 x 64 critic, torch's fused kernel 11-20 us), callable inside the HJB
+    One compiled loop (4.5 us for a 2 x 64 critic, torch's fused kernel 11-20 us), callable inside the HJB
     critic's compiled epochs; error_model="numpy" lets it vectorise (numba's default checks every division).
     """
-    squares = 0.0
-    for i in range(grad.shape[0]):
-        squares += grad[i] * grad[i]
-    factor = max_grad_norm / (np.sqrt(squares) + 1e-6)
+    factor = max_grad_norm / (np.sqrt(squared_norm(grad)) + 1e-6)
     scale = factor if factor < 1.0 else 1.0
     step[0] += 1.0
     # the loop's constants in the parameters' dtype (read back from an array of it), so that a float32
@@ -116,6 +124,24 @@ def act_kernel(actor_flat: np.ndarray, actor_sizes: np.ndarray, critic_flat: np.
         log_probs[c] = -0.5 * z * z + log_normaliser
 
 
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def collect_step_kernel(actor_flat, actor_sizes, critic_flat, critic_sizes, centre, scale, observation, noise, uniform,
+                        std, greedy_probability, coolant_speed, inlet_temperature, dx, actions, log_probs, greedy, values,
+                        u, w, record, sigma, u_out, w_out, iterations, rewards, terminated) -> bool:
+    """One collection step in one call: ``act_kernel``, sigma = clip((a + 1) / 2, 0, 1) (the env's action_to_sigma,
+    in float64), then the plants' step (``plant.step_batch_serial`` with the stepper's record). False, with nothing
+    stepped, where an action is not finite (the caller raises action_to_sigma's error)."""
+    act_kernel(actor_flat, actor_sizes, critic_flat, critic_sizes, centre, scale, observation, noise, uniform, std,
+               greedy_probability, coolant_speed, inlet_temperature, dx, actions, log_probs, greedy, values)
+    for c in range(actions.shape[0]):
+        action = np.float64(actions[c])
+        if not np.isfinite(action):
+            return False
+        sigma[c] = min(max((action + 1.0) / 2.0, 0.0), 1.0)
+    step_batch_serial(u, w, sigma, u_out, w_out, iterations, rewards, terminated, record)
+    return True
+
+
 class FlatAdam:
     """Adam (no weight decay, no amsgrad) with gradient clipping on one flat parameter tensor, in place
     (``adam_step``); the HJB critic's compiled epochs call the same kernel on the same state."""
@@ -169,6 +195,7 @@ class Algorithm:
 
     name = ""
     needs_physics = False       # the update uses the plant drift and B W (the HJB losses)
+    greedy_probability = 0.0    # P(the HJB-greedy action) at collection (Algorithm 3's mixture; HJBPPO schedules it)
 
     def __init__(self, params: PlantParameters, config: TrainConfig, actor: Actor | None, critic: Critic,
                  generator: torch.Generator) -> None:
@@ -185,13 +212,36 @@ class Algorithm:
         self._worker: CriticWorker | None = None
 
     def act(self, observation: np.ndarray, std: float) -> Actions:
-        """The actions for a batch of observations (B, 2 nx) at exploration std ``std`` (one ``act_kernel`` call)."""
-        raise NotImplementedError
+        """The actions for a batch of observations (B, 2 nx) at exploration std ``std`` (one ``act_kernel`` call):
+        the greedy law's where a U(0, 1) draw is below ``greedy_probability``, else a ~ N(mu(s), std)."""
+        outputs = self._act_outputs(observation.shape[0])
+        act_kernel(*self._act_inputs(observation, std), *outputs)
+        return Actions(*outputs[:2], outputs[2], outputs[3])
 
-    def compiled_act(self, observation: np.ndarray, std: float, greedy_probability: float) -> Actions:
-        """``act_kernel`` on the training networks, in the training dtype; the noise comes from the algorithm's
-        generator as in the torch passes it replaced (N(0, 1) per plant for an actor, then U(0, 1) where a greedy
-        action can be taken, one draw per plant and step), so a seed gives the same run."""
+    def act_and_step(self, observation: np.ndarray, u: np.ndarray, w: np.ndarray, std: float, record: np.ndarray
+                     ) -> tuple[Actions, np.ndarray, Transition]:
+        """``act`` at ``observation`` = concat(u, w), then the plants' step from (u, w) at sigma = the env's map of
+        the actions (``action_to_sigma``), in one compiled call (``collect_step_kernel``); ``record`` is the
+        stepper's (``PackCoolingVectorEnv.compiled_record``). The same numbers as ``act`` then ``step_sigma``."""
+        rows = observation.shape[0]
+        outputs = self._act_outputs(rows)
+        sigma, u_out, w_out = np.empty(rows), np.empty_like(u), np.empty_like(w)
+        iterations, rewards, terminated = np.empty(rows, np.int64), np.empty(rows), np.empty(rows, np.bool_)
+        if not collect_step_kernel(*self._act_inputs(observation, std), *outputs, u, w, record, sigma, u_out, w_out,
+                                   iterations, rewards, terminated):
+            action_to_sigma(outputs[0])                   # raises its error for the non-finite action
+        return (Actions(*outputs[:2], outputs[2], outputs[3]), sigma,
+                Transition(u_out, w_out, rewards, terminated, iterations))
+
+    def _act_outputs(self, rows: int) -> tuple[np.ndarray, ...]:
+        """``act_kernel``'s output arrays (actions, log-probabilities, greedy, values) for ``rows`` plants."""
+        dtype = self.critic_net.flat.numpy().dtype
+        return np.empty(rows, dtype), np.empty(rows, dtype), np.empty(rows, np.bool_), np.empty(rows, dtype)
+
+    def _act_inputs(self, observation: np.ndarray, std: float) -> tuple:
+        """``act_kernel``'s inputs on the training networks, in the training dtype; the noise comes from the
+        algorithm's generator as in the torch passes it replaced (N(0, 1) per plant for an actor, then U(0, 1) where
+        a greedy action can be taken, one draw per plant and step), so a seed gives the same run."""
         dtype, rows = self.dtype, observation.shape[0]
         noise = uniform = torch.empty(0, dtype=dtype)
         if self.actor_net is not None:
@@ -200,15 +250,12 @@ class Algorithm:
                 uniform = torch.rand(rows, generator=self.generator, dtype=dtype)
         critic, actor = self.critic_net, self.actor_net
         numpy_dtype = critic.flat.numpy().dtype
-        actions, log_probs, values = (np.empty(rows, numpy_dtype) for _ in range(3))
-        greedy = np.empty(rows, dtype=np.bool_)
-        act_kernel(actor.flat.numpy() if actor is not None else np.empty(0, numpy_dtype),
-                   actor.layer_sizes if actor is not None else critic.layer_sizes, critic.flat.numpy(),
-                   critic.layer_sizes, critic.centre.numpy(), critic.scale.numpy(),
-                   np.ascontiguousarray(observation, dtype=numpy_dtype), noise.numpy(), uniform.numpy(), std,
-                   greedy_probability if actor is not None else 1.0, self.params.coolant_speed,
-                   self.params.inlet_temperature, self.params.dx, actions, log_probs, greedy, values)
-        return Actions(actions, log_probs, greedy, values)
+        return (actor.flat.numpy() if actor is not None else np.empty(0, numpy_dtype),
+                actor.layer_sizes if actor is not None else critic.layer_sizes, critic.flat.numpy(),
+                critic.layer_sizes, critic.centre.numpy(), critic.scale.numpy(),
+                np.ascontiguousarray(observation, dtype=numpy_dtype), noise.numpy(), uniform.numpy(), std,
+                self.greedy_probability if actor is not None else 1.0, self.params.coolant_speed,
+                self.params.inlet_temperature, self.params.dx)
 
     def critic_epochs(self, samples: RolloutSamples, orders: torch.Tensor) -> dict[str, float]:
         """The critic's steps over the minibatches of every epoch's order (one compiled call); mean diagnostics."""

@@ -7,9 +7,7 @@ J = MSE_f + MSE_u + MSE_n (eqs. HJBLoss2, HJBInitLoss, HJBNeumannLoss; packcool_
 
 from __future__ import annotations
 
-import numpy as np
-
-from packcool_trainer.algorithm import Actions, Algorithm
+from packcool_trainer.algorithm import Algorithm
 from packcool_trainer.hjb import HJBCriticMixin, HJBLoss
 
 
@@ -18,12 +16,9 @@ class HJBValueIteration(HJBCriticMixin, Algorithm):
 
     name = "hjb-vi"
     needs_physics = True
+    greedy_probability = 1.0    # the greedy action at every plant
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.hjb_loss = HJBLoss(self.params, self.config.gamma, self.config.residual_scale,
                                 self.config.critic_return_weight, self.dtype)
-
-    def act(self, observation: np.ndarray, std: float) -> Actions:
-        """The greedy action at every plant (one compiled call)."""
-        return self.compiled_act(observation, std, greedy_probability=1.0)

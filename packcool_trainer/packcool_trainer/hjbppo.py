@@ -20,9 +20,6 @@ J = MSE_f + MSE_u + MSE_n for the critic (steps 7-8).
 
 from __future__ import annotations
 
-import numpy as np
-
-from packcool_trainer.algorithm import Actions
 from packcool_trainer.hjb import HJBCriticMixin, HJBLoss
 from packcool_trainer.ppo import PPO
 
@@ -35,7 +32,7 @@ class HJBPPO(HJBCriticMixin, PPO):
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        self.greedy_probability = self.config.greedy_probability
+        self.greedy_probability = self.config.greedy_probability      # Algorithm 3: P(i = 0), the greedy action
         self.imitation_weight = self.config.greedy_imitation_weight   # + w mean(greedy (mu - a)^2), ppo.surrogate_loss
         self.hjb_loss = HJBLoss(self.params, self.config.gamma, self.config.residual_scale,
                                 self.config.critic_return_weight, self.dtype)
@@ -43,7 +40,3 @@ class HJBPPO(HJBCriticMixin, PPO):
     def set_progress(self, progress: float) -> None:
         super().set_progress(progress)
         self.greedy_probability = self.config.greedy_probability_at(progress)
-
-    def act(self, observation: np.ndarray, std: float) -> Actions:
-        """Algorithm 3: i ~ {0, 1}; i = 0 -> greedy action, else a sample of the policy (one compiled call)."""
-        return self.compiled_act(observation, std, self.greedy_probability)

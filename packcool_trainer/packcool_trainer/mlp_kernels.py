@@ -125,7 +125,7 @@ def backward(weights: list, layer_inputs: list, pre_activations: list, slopes: l
                         upstream[k * rows + c, j] *= slope[c, j]
                 for j in range(outputs):
                     upstream[c, j] = (upstream[c, j] - 2.0 * values[c, j] * curvature[j]) * slope[c, j]
-        grad_weights[layer][:] = upstream.T @ layer_inputs[layer]
+        np.dot(upstream.T, layer_inputs[layer], grad_weights[layer])      # into the gradient's view
         grad_bias = grad_biases[layer]
         grad_bias[:] = 0.0
         for c in range(rows):

@@ -16,7 +16,7 @@ import numba
 import numpy as np
 import torch
 
-from packcool_trainer.algorithm import Actions, Algorithm, adam_step
+from packcool_trainer.algorithm import Algorithm, adam_step
 from packcool_trainer.mlp_kernels import backward, forward, layer_views
 from packcool_trainer.rollout import RolloutSamples
 
@@ -162,10 +162,7 @@ class PPO(Algorithm):
     """Plain PPO: Gaussian exploration, critic regressed on GAE returns."""
 
     name = "ppo"
-
-    def act(self, observation: np.ndarray, std: float) -> Actions:
-        """a ~ N(mu(s), std) per plant, its log-probability, and V(s)."""
-        return self.compiled_act(observation, std, greedy_probability=0.0)
+    greedy_probability = 0.0    # a ~ N(mu(s), std) at every plant
 
     imitation_weight = 0.0      # HJBPPO's greedy_imitation_weight; plain PPO has no greedy actions
 

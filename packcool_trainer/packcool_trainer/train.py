@@ -117,8 +117,12 @@ class Trainer:
 
     The source is anything with the vector env's ``reset(seed=...)``, ``step_sigma(sigma)``,
     ``num_envs`` and ``get_state()`` / ``set_state()``: the local batched env for the CLI, the ROS
-    rollout source in the trainer node. Everything else is the same code.
+    rollout source in the trainer node. Everything else is the same code. A source that offers
+    ``compiled_record()`` and ``step_transition`` (the local env on packcool's PDE stepper) has its plants
+    stepped inside the act's compiled call (``compiled_collection``; the same numbers, tests/test_training.py).
     """
+
+    compiled_collection = True      # step a source's plants in the act's compiled call where it offers that
 
     def __init__(self, config: TrainConfig, params: PlantParameters, source: Any | None = None) -> None:
         config.validate()
@@ -156,10 +160,18 @@ class Trainer:
         final_values = np.zeros((buffer.n_steps, buffer.n_envs))
         done_flags = np.zeros((buffer.n_steps, buffer.n_envs), dtype=bool)
         terminal_flags = np.zeros((buffer.n_steps, buffer.n_envs), dtype=bool)
+        # packcool's own plants are stepped inside the act's compiled call; any other source through step_sigma
+        offers = self.compiled_collection and hasattr(self.source, "compiled_record")
+        record = self.source.compiled_record() if offers else None
         for t in range(buffer.n_steps):
-            chosen = self.algorithm.act(self.observation, std)
-            next_observation, reward, terminated, truncated, info = self.source.step_sigma(
-                action_to_sigma(chosen.actions))
+            if record is not None:
+                chosen, sigma, transition = self.algorithm.act_and_step(self.observation, self.source.u,
+                                                                        self.source.w, std, record)
+                next_observation, reward, terminated, truncated, info = self.source.step_transition(sigma, transition)
+            else:
+                chosen = self.algorithm.act(self.observation, std)
+                next_observation, reward, terminated, truncated, info = self.source.step_sigma(
+                    action_to_sigma(chosen.actions))
             buffer.add(self.observation, chosen.actions, chosen.log_probs, reward * scale, chosen.values, chosen.greedy)
             self.running_reward += reward
             done = terminated | truncated
