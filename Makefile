@@ -33,10 +33,13 @@ $(VENV)/.packages-stamp: $(VENV)/.deps-stamp $(SETUP_FILES)
 
 # The compiled (numba) training kernels, plant stepper and PI step, compiled once here into numba's cache
 # (about 30 s) by one short HJBPPO and one short PPO training update and a PI, instead of in a user's first run.
+# A change to any of these files clears the whole cache first: a cached kernel that calls one of another file
+# (the collection step calls plant.step_batch_serial) is not invalidated by numba when only that file changes.
 KERNEL_FILES := $(wildcard packcool_trainer/packcool_trainer/*.py) packcool_sim/packcool_sim/plant.py \
 	packcool_controller/packcool_controller/classical.py
 $(VENV)/.kernels-stamp: $(VENV)/.packages-stamp $(KERNEL_FILES)
 	rm -rf build/kernel-warm-up
+	find $(PACKAGES) -name '*.nbi' -delete -o -name '*.nbc' -delete   # numba checks only a function's own file
 	for algorithm in hjbppo ppo; do \
 		$(VPY) -m packcool_trainer.train --algorithm $$algorithm --steps 1024 --no-validation --no-tensorboard \
 			--no-critic-process --no-progress --out build/kernel-warm-up/$$algorithm > build/kernel-warm-up.log 2>&1 \

@@ -17,7 +17,9 @@ import torch
 from packcool_controller.evaluate import evaluate_policy
 from packcool_controller.initial_conditions import validation_coefficients
 from packcool_controller.policies import ActorPolicy, HJBGreedyPolicy, make_policy
+from packcool_sim.lumped import LumpedPack
 from packcool_sim.plant import PARALLEL_BATCH_THRESHOLD, PlantParameters, Stepper, sample_coefficients
+from packcool_sim.vector_env import PackCoolingVectorEnv
 from packcool_trainer.config import TrainConfig
 from packcool_trainer.train import Trainer, train
 
@@ -131,8 +133,8 @@ def test_trained_checkpoints_load_as_policies(tmp_path, algorithm):
 def test_collection_with_the_plant_step_in_the_act_call_gives_the_same_horizons(algorithm):
     """The local env's plants stepped inside the act's compiled call (Algorithm.act_and_step) against act, then
     the env's step_sigma: the same horizons to the bit, through episode ends (autoreset) and a terminated plant;
-    a non-finite action (an actor's) is action_to_sigma's error on both paths; a plant the kernel cannot step in one call takes
-    step_sigma."""
+    a non-finite action (an actor's) is action_to_sigma's error on both paths; a plant the kernel cannot step in
+    one call, a subclass's own step and another plant take step_sigma."""
     params = PlantParameters(episode_steps=40)
     config = TrainConfig(algorithm=algorithm, seed=5, steps=1024, horizon=128, n_envs=4, validation=False,
                          critic_process=False)
@@ -157,6 +159,25 @@ def test_collection_with_the_plant_step_in_the_act_call_gives_the_same_horizons(
             trainer.collect(0.3)
     assert Stepper(PlantParameters(coolant_speed=4.0, stepper_limit=False), substep=True).compiled_record(4) is None
     assert Stepper(params).compiled_record(PARALLEL_BATCH_THRESHOLD) is None
+
+    class OwnStep(Stepper):                       # a subclass's own advance is what steps its plants
+        def advance(self, u, w, sigma):
+            result = super().advance(u, w, sigma)
+            return dataclasses.replace(result, u=result.u + 1.0)
+
+    class OwnEnv(PackCoolingVectorEnv):
+        def step_sigma(self, sigma):
+            return super().step_sigma(1.0 - sigma)
+
+    for source in (PackCoolingVectorEnv(4, plant=OwnStep(params)), OwnEnv(4, params),
+                   PackCoolingVectorEnv(4, plant=LumpedPack(params))):
+        assert source.compiled_record() is None
+        trainer = Trainer(config, source.params, source=source)
+        calls = []
+        original = source.step_sigma
+        source.step_sigma = lambda sigma: calls.append(sigma) or original(sigma)
+        trainer.collect(0.3)
+        assert len(calls) == config.n_steps and np.all(np.isfinite(trainer.buffer.rewards))
 
 
 def test_a_critic_at_learning_rate_zero_stays_as_given():

@@ -698,8 +698,10 @@ class Stepper:
 
     def compiled_record(self, batch: int) -> np.ndarray | None:
         """The record with which one ``step_batch_serial`` call is this stepper's whole ``advance`` of ``batch`` plants
-        (one step per dt, a serial batch), for compiled callers; None where it is not (substeps, a parallel batch)."""
-        return self.kernel if self.substeps == 1 and batch < PARALLEL_BATCH_THRESHOLD else None
+        (one step per dt, a serial batch), for compiled callers; None where it is not (substeps, a parallel batch,
+        a subclass's own ``advance``)."""
+        plain = type(self).advance is Stepper.advance and self.substeps == 1
+        return self.kernel if plain and batch < PARALLEL_BATCH_THRESHOLD else None
 
     def step(self, u: np.ndarray, w: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         result = self.advance(u, w, sigma)

@@ -87,8 +87,10 @@ class PackCoolingVectorEnv(VectorEnv):
 
     def compiled_record(self) -> np.ndarray | None:
         """The record with which compiled code may advance these plants itself (``plant.step_batch_serial`` on
-        ``u`` and ``w``, then ``step_transition``): packcool's PDE stepper, one call a step; None for another plant."""
-        return self.stepper.compiled_record(self.num_envs) if isinstance(self.stepper, Stepper) else None
+        ``u`` and ``w``, then ``step_transition``): packcool's PDE stepper, one call a step; None for another
+        plant, or where a subclass steps its own way (its ``step_sigma`` or its stepper's ``advance``)."""
+        own = type(self).step_sigma is PackCoolingVectorEnv.step_sigma and isinstance(self.stepper, Stepper)
+        return self.stepper.compiled_record(self.num_envs) if own else None
 
     def step_transition(self, sigma: np.ndarray, result: Transition
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:

@@ -2,9 +2,11 @@
 learning-rate schedule, optimiser state, the compiled collection step and the update's epoch orders (as
 SB3's base classes).
 
-An algorithm writes ``act`` (collection: one compiled call per step, ``act_kernel``), ``critic_epochs`` and
-``actor_epochs`` (all of an update's minibatch steps of one network in one compiled call: packcool_trainer.ppo,
-packcool_trainer.hjb); the epoch orders, the optimisers and their checkpointed state live here once.
+Collection is one compiled call per step, here: ``act`` (``act_kernel``), or ``act_and_step`` where the plants
+are packcool's own (``collect_step_kernel``: the act and the plants' step); an algorithm sets its
+``greedy_probability`` and writes ``critic_epochs`` and ``actor_epochs`` (all of an update's minibatch steps of
+one network in one compiled call: packcool_trainer.ppo, packcool_trainer.hjb); the epoch orders, the
+optimisers and their checkpointed state live here once.
 Gradients come from the closed-form passes of ``packcool_trainer.mlp_kernels``; Adam and gradient clipping act
 on one flat tensor per network (``adam_step``: the arithmetic of torch.optim.Adam and nn.utils.clip_grad_norm_
 in one compiled loop).
@@ -39,8 +41,10 @@ class Actions(NamedTuple):
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc"})
 def squared_norm(values: np.ndarray) -> float:
-    """sum(values^2) in float64, the sum in the order the compiler vectorises it (as torch's own norm): 1 us for
-    17k parameters against 13 us for a sequential sum, whose every addition waits for the last."""
+    """sum(values^2): squares in the values' dtype, summed in float64 in the order the compiler vectorises it (as
+    torch's own norm is): 1 us for 17k parameters against 13 us for a sequential sum, whose every addition waits
+    for the last. The order depends on the CPU's vector width: the last bits of the norm can differ between
+    machines (as BLAS products do), which moves a clipped gradient's float32 scale rarely, by one ulp."""
     total = 0.0
     for i in range(values.shape[0]):
         total += values[i] * values[i]
@@ -214,9 +218,9 @@ class Algorithm:
     def act(self, observation: np.ndarray, std: float) -> Actions:
         """The actions for a batch of observations (B, 2 nx) at exploration std ``std`` (one ``act_kernel`` call):
         the greedy law's where a U(0, 1) draw is below ``greedy_probability``, else a ~ N(mu(s), std)."""
-        outputs = self._act_outputs(observation.shape[0])
-        act_kernel(*self._act_inputs(observation, std), *outputs)
-        return Actions(*outputs[:2], outputs[2], outputs[3])
+        inputs, outputs = self._act_arguments(observation, std)
+        act_kernel(*inputs, *outputs)
+        return Actions(*outputs)
 
     def act_and_step(self, observation: np.ndarray, u: np.ndarray, w: np.ndarray, std: float, record: np.ndarray
                      ) -> tuple[Actions, np.ndarray, Transition]:
@@ -224,24 +228,19 @@ class Algorithm:
         the actions (``action_to_sigma``), in one compiled call (``collect_step_kernel``); ``record`` is the
         stepper's (``PackCoolingVectorEnv.compiled_record``). The same numbers as ``act`` then ``step_sigma``."""
         rows = observation.shape[0]
-        outputs = self._act_outputs(rows)
+        inputs, outputs = self._act_arguments(observation, std)
         sigma, u_out, w_out = np.empty(rows), np.empty_like(u), np.empty_like(w)
         iterations, rewards, terminated = np.empty(rows, np.int64), np.empty(rows), np.empty(rows, np.bool_)
-        if not collect_step_kernel(*self._act_inputs(observation, std), *outputs, u, w, record, sigma, u_out, w_out,
-                                   iterations, rewards, terminated):
+        if not collect_step_kernel(*inputs, *outputs, u, w, record, sigma, u_out, w_out, iterations, rewards,
+                                   terminated):
             action_to_sigma(outputs[0])                   # raises its error for the non-finite action
-        return (Actions(*outputs[:2], outputs[2], outputs[3]), sigma,
-                Transition(u_out, w_out, rewards, terminated, iterations))
+        return Actions(*outputs), sigma, Transition(u_out, w_out, rewards, terminated, iterations)
 
-    def _act_outputs(self, rows: int) -> tuple[np.ndarray, ...]:
-        """``act_kernel``'s output arrays (actions, log-probabilities, greedy, values) for ``rows`` plants."""
-        dtype = self.critic_net.flat.numpy().dtype
-        return np.empty(rows, dtype), np.empty(rows, dtype), np.empty(rows, np.bool_), np.empty(rows, dtype)
-
-    def _act_inputs(self, observation: np.ndarray, std: float) -> tuple:
-        """``act_kernel``'s inputs on the training networks, in the training dtype; the noise comes from the
-        algorithm's generator as in the torch passes it replaced (N(0, 1) per plant for an actor, then U(0, 1) where
-        a greedy action can be taken, one draw per plant and step), so a seed gives the same run."""
+    def _act_arguments(self, observation: np.ndarray, std: float) -> tuple[tuple, tuple[np.ndarray, ...]]:
+        """``act_kernel``'s (inputs, outputs) on the training networks, in the training dtype. The noise comes from
+        the algorithm's generator as in the torch passes it replaced (N(0, 1) per plant for an actor, then U(0, 1)
+        where a greedy action can be taken, one draw per plant and step), so a seed gives the same run; the
+        outputs are (actions, log-probabilities, greedy, values)."""
         dtype, rows = self.dtype, observation.shape[0]
         noise = uniform = torch.empty(0, dtype=dtype)
         if self.actor_net is not None:
@@ -250,12 +249,14 @@ class Algorithm:
                 uniform = torch.rand(rows, generator=self.generator, dtype=dtype)
         critic, actor = self.critic_net, self.actor_net
         numpy_dtype = critic.flat.numpy().dtype
-        return (actor.flat.numpy() if actor is not None else np.empty(0, numpy_dtype),
-                actor.layer_sizes if actor is not None else critic.layer_sizes, critic.flat.numpy(),
-                critic.layer_sizes, critic.centre.numpy(), critic.scale.numpy(),
-                np.ascontiguousarray(observation, dtype=numpy_dtype), noise.numpy(), uniform.numpy(), std,
-                self.greedy_probability if actor is not None else 1.0, self.params.coolant_speed,
-                self.params.inlet_temperature, self.params.dx)
+        inputs = (actor.flat.numpy() if actor is not None else np.empty(0, numpy_dtype),
+                  actor.layer_sizes if actor is not None else critic.layer_sizes, critic.flat.numpy(),
+                  critic.layer_sizes, critic.centre.numpy(), critic.scale.numpy(),
+                  np.ascontiguousarray(observation, dtype=numpy_dtype), noise.numpy(), uniform.numpy(), std,
+                  self.greedy_probability, self.params.coolant_speed, self.params.inlet_temperature, self.params.dx)
+        outputs = (np.empty(rows, numpy_dtype), np.empty(rows, numpy_dtype), np.empty(rows, np.bool_),
+                   np.empty(rows, numpy_dtype))
+        return inputs, outputs
 
     def critic_epochs(self, samples: RolloutSamples, orders: torch.Tensor) -> dict[str, float]:
         """The critic's steps over the minibatches of every epoch's order (one compiled call); mean diagnostics."""

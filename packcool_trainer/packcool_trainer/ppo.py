@@ -162,7 +162,6 @@ class PPO(Algorithm):
     """Plain PPO: Gaussian exploration, critic regressed on GAE returns."""
 
     name = "ppo"
-    greedy_probability = 0.0    # a ~ N(mu(s), std) at every plant
 
     imitation_weight = 0.0      # HJBPPO's greedy_imitation_weight; plain PPO has no greedy actions
 

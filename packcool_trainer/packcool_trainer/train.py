@@ -117,9 +117,9 @@ class Trainer:
 
     The source is anything with the vector env's ``reset(seed=...)``, ``step_sigma(sigma)``,
     ``num_envs`` and ``get_state()`` / ``set_state()``: the local batched env for the CLI, the ROS
-    rollout source in the trainer node. Everything else is the same code. A source that offers
-    ``compiled_record()`` and ``step_transition`` (the local env on packcool's PDE stepper) has its plants
-    stepped inside the act's compiled call (``compiled_collection``; the same numbers, tests/test_training.py).
+    rollout source in the trainer node. Everything else is the same code. A source whose ``compiled_record()``
+    gives a record (the local env on packcool's PDE stepper) has its plants stepped inside the act's compiled
+    call, then ``step_transition`` (``compiled_collection``; the same numbers, tests/test_training.py).
     """
 
     compiled_collection = True      # step a source's plants in the act's compiled call where it offers that
