@@ -116,15 +116,16 @@ def backward(weights: list, layer_inputs: list, pre_activations: list, slopes: l
         if layer < layers - 1:
             pre, slope, values = pre_activations[layer], slopes[layer], layer_inputs[layer + 1]
             outputs = pre.shape[1]
-            curvature = np.empty(outputs, upstream.dtype)
-            for c in range(rows):
-                curvature[:] = 0.0
-                for k in range(1, depth):
+            curvature = np.zeros((rows, outputs), upstream.dtype)      # sum_k p_k g_k, a depth block at a time
+            for k in range(1, depth):
+                tangent_pre, tangent_upstream = pre[k * rows:(k + 1) * rows], upstream[k * rows:(k + 1) * rows]
+                for c in range(rows):
                     for j in range(outputs):
-                        curvature[j] += pre[k * rows + c, j] * upstream[k * rows + c, j]
-                        upstream[k * rows + c, j] *= slope[c, j]
+                        curvature[c, j] += tangent_pre[c, j] * tangent_upstream[c, j]
+                        tangent_upstream[c, j] *= slope[c, j]
+            for c in range(rows):
                 for j in range(outputs):
-                    upstream[c, j] = (upstream[c, j] - 2.0 * values[c, j] * curvature[j]) * slope[c, j]
+                    upstream[c, j] = (upstream[c, j] - 2.0 * values[c, j] * curvature[c, j]) * slope[c, j]
         np.dot(upstream.T, layer_inputs[layer], grad_weights[layer])      # into the gradient's view
         grad_bias = grad_biases[layer]
         grad_bias[:] = 0.0
