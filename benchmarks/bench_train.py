@@ -72,6 +72,12 @@ def blas_kernels() -> str:
     return ", ".join(found) + (f" (OPENBLAS_CORETYPE={forced} in the environment)" if forced else "")
 
 
+def ratios_to_sb3(rates: dict[str, float]) -> dict[str, float]:
+    """packcool PPO's and HJBPPO's steps/s over SB3 PPO's, of one round."""
+    return {"ppo_vs_sb3": rates["packcool_ppo"] / rates["sb3_ppo"],
+            "hjbppo_vs_sb3": rates["packcool_hjbppo"] / rates["sb3_ppo"]}
+
+
 @quiet_broken_pipe
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -95,19 +101,16 @@ def main(argv: list[str] | None = None) -> int:
                      "packcool_hjbppo": time_packcool("hjbppo", args.steps, Path(folder))}
             rounds.append({name: args.steps / wall for name, wall in walls.items()})
             if not args.json:
-                rates = rounds[-1]
+                rates, ratios = rounds[-1], ratios_to_sb3(rounds[-1])
                 print(f"round {len(rounds)}: " + "  ".join(f"{name} {rate:6.0f} steps/s" for name, rate in rates.items())
-                      + f"  PPO {rates['packcool_ppo'] / rates['sb3_ppo']:.2f}x  "
-                        f"HJBPPO {rates['packcool_hjbppo'] / rates['sb3_ppo']:.2f}x SB3 PPO", flush=True)
+                      + f"  PPO {ratios['ppo_vs_sb3']:.2f}x  HJBPPO {ratios['hjbppo_vs_sb3']:.2f}x SB3 PPO", flush=True)
     rates = {name: float(np.median([r[name] for r in rounds])) for name in rounds[0]}
-    ratios = {key: float(np.median([r[name] / r["sb3_ppo"] for r in rounds]))
-              for key, name in (("ppo_vs_sb3", "packcool_ppo"), ("hjbppo_vs_sb3", "packcool_hjbppo"))}
+    per_round = [ratios_to_sb3(r) for r in rounds]
+    ratios = {key: [r[key] for r in per_round] for key in per_round[0]}
     result = {"steps": args.steps, "repeats": args.repeats, "blas": blas_kernels(),
               "steps_per_second": {k: round(v, 1) for k, v in rates.items()},
-              **{key: round(value, 2) for key, value in ratios.items()},
-              "ratio_range": {key: [round(min(r[name] / r["sb3_ppo"] for r in rounds), 2),
-                                    round(max(r[name] / r["sb3_ppo"] for r in rounds), 2)]
-                              for key, name in (("ppo_vs_sb3", "packcool_ppo"), ("hjbppo_vs_sb3", "packcool_hjbppo"))},
+              **{key: round(float(np.median(values)), 2) for key, values in ratios.items()},
+              "ratio_range": {key: [round(min(values), 2), round(max(values), 2)] for key, values in ratios.items()},
               "hjbppo_1m_minutes": round(1e6 / rates["packcool_hjbppo"] / 60, 2)}
     if args.json:
         print(json.dumps(result))
