@@ -7,9 +7,10 @@ All three train from scratch on the default plant with the paper's hyperparamete
 gradient-norm clip 0.5, GAE lambda 1 (packcool's default), one torch thread, no validation and no
 logging. SB3 gets the environment exactly as a user would, ``make_vec_env("PackCooling-v0", 8)``.
 Stable-Baselines3 is a benchmark-only extra (``make bench-train`` installs it into the venv).
-The three run one after another in each of ``--repeats`` rounds: a ratio is taken within a round (this
-host's speed drifts by tens of percent over minutes) and the median of the rounds is reported, with their
-range and the BLAS kernels that ran. Prints steps/s per trainer and the ratios; ``--json`` prints one JSON
+The three run one after another in each of ``--repeats`` rounds, each in a fresh process (as a user runs
+it: nothing one trainer sets, such as packcool's allocator settings, reaches the next): a ratio is taken
+within a round (this host's speed drifts by tens of percent over minutes) and the median of the rounds is
+reported, with their range and the BLAS kernels that ran. Prints steps/s per trainer and the ratios; ``--json`` prints one JSON
 line instead.
 """
 
@@ -18,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -72,6 +74,20 @@ def blas_kernels() -> str:
     return ", ".join(found) + (f" (OPENBLAS_CORETYPE={forced} in the environment)" if forced else "")
 
 
+TRAINERS = {"sb3_ppo": lambda steps, out: time_stable_baselines3(steps),
+            "packcool_ppo": lambda steps, out: time_packcool("ppo", steps, out),
+            "packcool_hjbppo": lambda steps, out: time_packcool("hjbppo", steps, out)}
+
+
+def time_in_a_fresh_process(name: str, steps: int) -> float:
+    """Seconds of one trainer's run in a new interpreter (``--one NAME``), its own output passed through."""
+    result = subprocess.run([sys.executable, __file__, "--one", name, "--steps", str(steps)], stdout=subprocess.PIPE,
+                            text=True)
+    if result.returncode:
+        raise SystemExit(result.returncode)
+    return float(result.stdout.split()[-1])
+
+
 def ratios_to_sb3(rates: dict[str, float]) -> dict[str, float]:
     """packcool PPO's and HJBPPO's steps/s over SB3 PPO's, of one round."""
     return {"ppo_vs_sb3": rates["packcool_ppo"] / rates["sb3_ppo"],
@@ -85,6 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3, help="rounds of the three trainers, one after another "
                                                              "(a ratio is taken within a round; the median is reported)")
     parser.add_argument("--json", action="store_true", help="print one JSON line")
+    parser.add_argument("--one", choices=sorted(TRAINERS), help=argparse.SUPPRESS)   # a round's child: its seconds
     args = parser.parse_args(argv)
     if args.steps < 1024 or args.steps % 1024:
         print("error: --steps must be a positive multiple of 1024", file=sys.stderr)
@@ -92,18 +109,19 @@ def main(argv: list[str] | None = None) -> int:
     if args.repeats < 1:
         print("error: --repeats must be at least 1", file=sys.stderr)
         return 2
-    torch.set_num_threads(1)
+    if args.one:
+        torch.set_num_threads(1)
+        with tempfile.TemporaryDirectory() as folder:
+            print(TRAINERS[args.one](args.steps, Path(folder)))
+        return 0
     rounds = []
-    with tempfile.TemporaryDirectory() as folder:
-        for _ in range(args.repeats):
-            walls = {"sb3_ppo": time_stable_baselines3(args.steps),
-                     "packcool_ppo": time_packcool("ppo", args.steps, Path(folder)),
-                     "packcool_hjbppo": time_packcool("hjbppo", args.steps, Path(folder))}
-            rounds.append({name: args.steps / wall for name, wall in walls.items()})
-            if not args.json:
-                rates, ratios = rounds[-1], ratios_to_sb3(rounds[-1])
-                print(f"round {len(rounds)}: " + "  ".join(f"{name} {rate:6.0f} steps/s" for name, rate in rates.items())
-                      + f"  PPO {ratios['ppo_vs_sb3']:.2f}x  HJBPPO {ratios['hjbppo_vs_sb3']:.2f}x SB3 PPO", flush=True)
+    for _ in range(args.repeats):
+        walls = {name: time_in_a_fresh_process(name, args.steps) for name in TRAINERS}
+        rounds.append({name: args.steps / wall for name, wall in walls.items()})
+        if not args.json:
+            rates, ratios = rounds[-1], ratios_to_sb3(rounds[-1])
+            print(f"round {len(rounds)}: " + "  ".join(f"{name} {rate:6.0f} steps/s" for name, rate in rates.items())
+                  + f"  PPO {ratios['ppo_vs_sb3']:.2f}x  HJBPPO {ratios['hjbppo_vs_sb3']:.2f}x SB3 PPO", flush=True)
     rates = {name: float(np.median([r[name] for r in rounds])) for name in rounds[0]}
     per_round = [ratios_to_sb3(r) for r in rounds]
     ratios = {key: [r[key] for r in per_round] for key in per_round[0]}

@@ -134,3 +134,37 @@ def test_every_option_is_a_trainer_node_parameter_and_reaches_its_config(tmp_pat
     assert result.returncode == 0, result.stderr
     config = TrainConfig(**json.loads(result.stdout.strip().splitlines()[-1]))
     assert config == TrainConfig(**{**values, "horizon": 512, "n_envs": 2})
+
+
+FAULTS_OF_A_REUSED_HORIZON = """
+import resource, sys
+import numpy as np
+def faults():
+    start = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(20):                      # an update's pattern: several 2 MB arrays made, touched and freed
+        arrays = [np.ones(1 << 18) for _ in range(8)]
+        del arrays
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - start
+faults()                                     # glibc's own threshold adjusts on the first frees
+before = faults()
+if sys.argv[1] == "apply":
+    from packcool_trainer.config import TrainConfig
+    TrainConfig().apply_threads()
+    faults()
+print(before, faults())
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's allocator")
+def test_a_training_process_reuses_freed_memory_instead_of_faulting_in_new_pages():
+    """The trainer's process settings keep freed blocks for reuse (``keep_freed_memory``): an update's
+    arrays cost no new page faults after the first (by default glibc returns them and faults them in again)."""
+    counts = {}
+    for mode in ("default", "apply"):
+        result = subprocess.run([sys.executable, "-c", FAULTS_OF_A_REUSED_HORIZON, mode], capture_output=True,
+                                text=True, timeout=120, check=True)
+        counts[mode] = [int(value) for value in result.stdout.split()]
+    default_before, default_after = counts["default"]
+    _, applied = counts["apply"]
+    assert default_before > 10_000 and default_after > 10_000        # 20 x 8 x 512 pages by default
+    assert applied < default_after / 20

@@ -8,6 +8,7 @@ field (``config/trainer.yaml``), so an option exists once and reaches both the s
 from __future__ import annotations
 
 import argparse
+import ctypes
 import dataclasses
 import json
 import math
@@ -15,6 +16,27 @@ from dataclasses import dataclass, field
 from typing import Any, NamedTuple, get_type_hints
 
 from packcool_controller.names import ALGORITHMS
+
+MALLOC_TRIM_THRESHOLD, MALLOC_MMAP_THRESHOLD = -1, -3     # glibc's mallopt parameters (malloc.h)
+
+
+def keep_freed_memory() -> bool:
+    """Let glibc's malloc keep freed blocks for reuse instead of returning them to the OS; False where there is no
+    glibc (the process then allocates as before).
+
+    A training update frees and reallocates the same arrays every time (the horizon's tangents and tensors, 1.6 MB
+    each; the kernels' work arrays). By default glibc maps blocks of that size fresh and unmaps them when freed (or
+    trims the heap's top), so every update touches new pages, each a fault and a zeroing: measured here (a VM) an
+    HJBPPO update 87-89 ms against 66-81 ms with the blocks kept (the tangents 4.5 to 2.0-2.6 ms, the tensors 3.5 to
+    0.7-1.0, the critic's epochs 42 to 36-41). Blocks up to 32 MiB come from the heap, and up to 512 MiB of free heap
+    is kept; the arithmetic is unchanged.
+    """
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    return bool(mallopt(MALLOC_MMAP_THRESHOLD, 32 << 20)) and bool(mallopt(MALLOC_TRIM_THRESHOLD, 512 << 20))
 
 
 def option(default: Any, help: str, **extra: Any) -> Any:
@@ -91,13 +113,15 @@ class TrainConfig:
         """``threads`` intra-op threads in torch, one in the BLAS that the compiled training kernels' products
         call: scipy's OpenBLAS starts one spinning thread per CPU, which on these small matrices only
         contends (measured 7-30x slower with 2, worse beside the critic process), and a different thread
-        count in the critic process would give other sums than one process."""
+        count in the critic process would give other sums than one process. Also keeps freed memory for reuse
+        (``keep_freed_memory``)."""
         import scipy.linalg.cython_blas  # noqa: F401  (loaded now, so that the limit reaches it)
         import torch
         from threadpoolctl import threadpool_limits
 
         torch.set_num_threads(self.threads)
         threadpool_limits(1, user_api="blas")
+        keep_freed_memory()
 
     def validate(self) -> None:
         """Raise ValueError (one line) for an option no run can use."""
