@@ -80,7 +80,7 @@ TRAINERS = {"sb3_ppo": lambda steps, out: time_stable_baselines3(steps),
 
 
 def time_in_a_fresh_process(name: str, steps: int) -> float:
-    """Seconds of one trainer's run in a new interpreter (``--one NAME``), its own output passed through."""
+    """Seconds of one trainer's run in a new interpreter (``--one NAME``; its stderr passed through)."""
     result = subprocess.run([sys.executable, __file__, "--one", name, "--steps", str(steps)], stdout=subprocess.PIPE,
                             text=True)
     if result.returncode:

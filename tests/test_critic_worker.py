@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import functools
+import json
 import os
 import signal
+import subprocess
+import sys
 import time
 from typing import Any, NamedTuple
 
@@ -117,3 +120,97 @@ def test_the_critic_process_waits_out_a_long_collection_without_polling():
         assert max(idle[1:]) < 0.3 * SPIN_SECONDS      # after a long one it blocks
     finally:
         trainer.close()
+
+
+FORKED_AND_SERIAL = """
+import json
+import torch
+from packcool_sim.plant import PlantParameters
+from packcool_trainer.config import TrainConfig
+from packcool_trainer.train import Trainer
+
+def run(critic_process):
+    config = TrainConfig(algorithm="hjbppo", seed=4, horizon=256, n_envs=4, minibatch_size=32, epochs=3,
+                         critic_process=critic_process)
+    trainer = Trainer(config, PlantParameters(episode_steps=40))
+    try:
+        trainer.iterate()
+        worker = trainer.algorithm._worker
+        if worker is not None:
+            assert worker.ready(timeout=120.0)
+        for _ in range(2):
+            trainer.iterate()
+        return (worker.start_method if worker else None, worker.updates if worker else 0,
+                [net.flat.clone() for net in trainer.algorithm.networks()])
+    finally:
+        trainer.close()
+
+serial, forked = run(False), run(True)
+print(json.dumps({"method": forked[0], "updates": forked[1],
+                  "same": all(torch.equal(a, b) for a, b in zip(serial[2], forked[2]))}))
+"""
+
+
+def test_a_forked_critic_process_gives_the_networks_of_one_process_bit_for_bit():
+    """In a fresh interpreter (one thread, no rclpy: what a training CLI is) the worker is forked, and steps the
+    shared critic exactly as one process does (the fork path, which a test session that loaded rclpy avoids)."""
+    result = subprocess.run([sys.executable, "-c", FORKED_AND_SERIAL], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    outcome = json.loads(result.stdout.splitlines()[-1])
+    assert outcome["method"] == "fork" and outcome["updates"] >= 2 and outcome["same"]
+
+
+START_METHODS = """
+import sys, threading
+from packcool_trainer.critic_worker import start_method
+methods = [start_method()]
+stop = threading.Event()
+helper = threading.Thread(target=stop.wait)
+helper.start()
+methods.append(start_method())
+stop.set()
+helper.join()
+import rclpy
+methods.append(start_method())
+print(" ".join(methods))
+"""
+
+CHILDREN_DURING_TRAINING = """
+import json, os, sys, tempfile
+from pathlib import Path
+from packcool_sim.plant import PlantParameters
+from packcool_trainer.config import TrainConfig
+from packcool_trainer.train import train
+
+def children():
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if int((entry / "stat").read_text().rpartition(")")[2].split()[1]) == os.getpid():
+                    found.append((entry / "cmdline").read_bytes().replace(b"\\0", b" ").decode())
+            except (OSError, IndexError, ValueError):
+                pass
+    return found
+
+seen = []
+with tempfile.TemporaryDirectory() as out:
+    config = TrainConfig(algorithm="ppo", steps=512, horizon=256, n_envs=4, out=out, validation=False,
+                         tensorboard=True, checkpoint_interval=10**6)
+    train(config, PlantParameters(episode_steps=40), progress=True, on_update=lambda stats: seen.append(children()))
+print(json.dumps(seen[0]))
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="fork is chosen on Linux only")
+def test_the_worker_is_forked_only_from_one_thread_without_rclpy_and_train_starts_it_before_its_threads():
+    result = subprocess.run([sys.executable, "-c", START_METHODS], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.split() == ["fork", "spawn", "spawn"]
+    # train() with a progress bar and TensorBoard (each a thread) still forks: it starts the worker before them
+    result = subprocess.run([sys.executable, "-c", CHILDREN_DURING_TRAINING], capture_output=True, text=True,
+                            timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    commands = json.loads(result.stdout.splitlines()[-1])
+    workers = [command for command in commands if "resource_tracker" not in command]
+    assert workers and not any("spawn_main" in command for command in workers), commands

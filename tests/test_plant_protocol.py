@@ -86,3 +86,41 @@ def test_pde_and_lumped_plants_meet_the_protocol(data_dir):
         assert np.allclose(step.reward, -plant.dx * np.sum(step.u ** 2, axis=1))
         result = evaluate_policy(make_policy("pi", plant.params), coefficients, plant.params, plant=plant)
         assert result.bounded.all() and np.all(result.max_abs_temperature >= np.abs(u).max(axis=1))
+
+
+class LeakyPack(ExplicitPack):
+    """A user's plant that breaks the protocol: plant 1 turns NaN at its third step (no finish_transition)."""
+
+    def __init__(self, params: PlantParameters, bad_initial_state: bool = False) -> None:
+        super().__init__(params)
+        self.calls, self.bad_initial_state = 0, bad_initial_state
+
+    def initial_state(self, coefficients: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        u, w = super().initial_state(coefficients)
+        if self.bad_initial_state:
+            w[-1, 0] = np.inf
+        return u, w
+
+    def advance(self, u: np.ndarray, w: np.ndarray, sigma: np.ndarray) -> Transition:
+        self.calls += 1
+        result = super().advance(u, w, sigma)
+        if self.calls >= 3:
+            result.u[1, 4] = np.nan
+        return Transition(result.u, result.w, result.reward, result.terminated, result.newton_iterations)
+
+
+def test_a_plant_that_returns_nan_or_inf_is_one_error_naming_the_plant_and_its_rows():
+    """The vector env (training, evaluation) refuses a foreign plant's non-finite state instead of passing it on."""
+    params = PlantParameters(nx=11, dt=0.001, episode_steps=50)
+    env = PackCoolingVectorEnv(3, plant=LeakyPack(params))
+    observation, _ = env.reset(seed=0)
+    for _ in range(2):
+        observation, reward, *_ = env.step_sigma(np.full(3, 0.5))
+    assert np.isfinite(observation).all() and np.isfinite(reward).all()
+    with pytest.raises(ValueError, match=r"LeakyPack\.advance returned NaN or inf for plant\(s\) \[1\]"):
+        env.step_sigma(np.full(3, 0.5))
+    with pytest.raises(ValueError, match=r"LeakyPack\.initial_state returned NaN or inf for plant\(s\) \[2\]"):
+        PackCoolingVectorEnv(3, plant=LeakyPack(params, bad_initial_state=True)).reset(seed=0)
+    with pytest.raises(ValueError, match="must stay finite"):
+        evaluate_policy(make_policy("constant", params, options=OFF), np.zeros((2, params.fourier_modes)), params,
+                        plant=LeakyPack(params))

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import platform
 import subprocess
 import sys
 
@@ -136,35 +138,51 @@ def test_every_option_is_a_trainer_node_parameter_and_reaches_its_config(tmp_pat
     assert config == TrainConfig(**{**values, "horizon": 512, "n_envs": 2})
 
 
-FAULTS_OF_A_REUSED_HORIZON = """
-import resource, sys
+
+MALLOC_STATE = """
+import ctypes, sys
 import numpy as np
-def faults():
-    start = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    for _ in range(20):                      # an update's pattern: several 2 MB arrays made, touched and freed
-        arrays = [np.ones(1 << 18) for _ in range(8)]
-        del arrays
-    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - start
-faults()                                     # glibc's own threshold adjusts on the first frees
-before = faults()
+
+class MallInfo2(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_size_t) for name in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                                      "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+libc = ctypes.CDLL(None)
+libc.mallinfo2.restype = MallInfo2
 if sys.argv[1] == "apply":
     from packcool_trainer.config import TrainConfig
     TrainConfig().apply_threads()
-    faults()
-print(before, faults())
+before = libc.mallinfo2()
+block = np.ones(1 << 19)                  # 4 MiB: above glibc's initial mmap threshold (128 KiB)
+mapped = libc.mallinfo2().hblkhd - before.hblkhd          # bytes the block took in mappings of its own
+del block
+print(mapped, libc.mallinfo2().arena - before.arena)      # what the heap grew by and kept once it is freed
 """
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's allocator")
-def test_a_training_process_reuses_freed_memory_instead_of_faulting_in_new_pages():
-    """The trainer's process settings keep freed blocks for reuse (``keep_freed_memory``): an update's
-    arrays cost no new page faults after the first (by default glibc returns them and faults them in again)."""
-    counts = {}
-    for mode in ("default", "apply"):
-        result = subprocess.run([sys.executable, "-c", FAULTS_OF_A_REUSED_HORIZON, mode], capture_output=True,
-                                text=True, timeout=120, check=True)
-        counts[mode] = [int(value) for value in result.stdout.split()]
-    default_before, default_after = counts["default"]
-    _, applied = counts["apply"]
-    assert default_before > 10_000 and default_after > 10_000        # 20 x 8 x 512 pages by default
-    assert applied < default_after / 20
+def malloc_state(mode: str) -> tuple[int, int]:
+    """(bytes a 4 MiB array took in mappings of its own, what the heap grew by and kept after its free) in a fresh
+    interpreter, without the environment's malloc tunables."""
+    environment = {key: value for key, value in os.environ.items()
+                   if key != "GLIBC_TUNABLES" and not key.startswith("MALLOC_")}
+    result = subprocess.run([sys.executable, "-c", MALLOC_STATE, mode], capture_output=True, text=True, timeout=120,
+                            env=environment)
+    assert result.returncode == 0, result.stderr[-2000:]
+    mapped, heap = map(int, result.stdout.split())
+    return mapped, heap
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's allocator")
+def test_a_training_process_keeps_freed_memory_on_its_heap_for_reuse():
+    """The trainer's process settings (``keep_freed_memory``): a horizon-sized array comes from the heap, not a
+    mapping of its own, and the heap keeps it once freed, so the next update's arrays fault in no new pages."""
+    try:
+        default = malloc_state("default")
+    except AssertionError as error:
+        pytest.skip(f"no mallinfo2 here (glibc < 2.33): {error}")
+    if default[0] < 1 << 22:
+        pytest.skip(f"this allocator maps no 4 MiB block by default ({default})")
+    mapped, heap = malloc_state("apply")
+    assert mapped < 1 << 20                 # served from the heap (M_MMAP_THRESHOLD)
+    assert heap >= 1 << 22                  # and kept there after the free (M_TRIM_THRESHOLD)
+    assert default[1] < 1 << 20

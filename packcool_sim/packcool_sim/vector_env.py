@@ -19,6 +19,20 @@ from packcool_sim.env import action_to_sigma
 from packcool_sim.plant import Plant, PlantParameters, Stepper, Transition, sample_coefficients
 
 
+def _check_finite(plant: Plant, method: str, index: np.ndarray, *arrays: np.ndarray) -> None:
+    """A ValueError naming the plants (rows ``index``) for which a Plant's ``method`` returned NaN or inf: the
+    protocol's plants stay finite (a blow-up ends as terminated with a finite state, ``plant.finish_transition``),
+    and a non-finite state would otherwise reach a learner's buffer or a policy silently."""
+    bad = np.zeros(len(index), dtype=bool)
+    for array in arrays:
+        values = np.asarray(array, dtype=np.float64)
+        bad |= ~np.isfinite(values.reshape(len(index), -1)).all(axis=1)
+    if np.any(bad):
+        raise ValueError(f"{type(plant).__name__}.{method} returned NaN or inf for plant(s) "
+                         f"{[int(i) for i in np.asarray(index)[bad]]}: a Plant's states and rewards must stay finite "
+                         f"(end a blown-up episode as terminated with a finite state: packcool_sim.plant.finish_transition)")
+
+
 class PackCoolingVectorEnv(VectorEnv):
     """``num_envs`` independent PackCooling plants in one batched state."""
 
@@ -54,7 +68,10 @@ class PackCoolingVectorEnv(VectorEnv):
     def _start(self, index: np.ndarray, coefficients: np.ndarray | None = None) -> None:
         if coefficients is None:
             coefficients = np.stack([sample_coefficients(self._rngs[i], self.params) for i in index])
-        self.u[index], self.w[index] = self.stepper.initial_state(coefficients)
+        u, w = self.stepper.initial_state(coefficients)
+        if not isinstance(self.stepper, Stepper):
+            _check_finite(self.stepper, "initial_state", index, u, w)
+        self.u[index], self.w[index] = u, w
         if coefficients.shape[1] != self.coefficients.shape[1]:     # a plant may take more modes than its grid
             self.coefficients = np.zeros((self.num_envs, coefficients.shape[1]))
         self.coefficients[index] = coefficients
@@ -83,7 +100,10 @@ class PackCoolingVectorEnv(VectorEnv):
 
     def step_sigma(self, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """Step with coolant speeds sigma in [0, 1] directly (what controllers produce)."""
-        return self.step_transition(sigma, self.stepper.advance(self.u, self.w, sigma))
+        result = self.stepper.advance(self.u, self.w, sigma)
+        if not isinstance(self.stepper, Stepper):       # packcool's kernel ends a blow-up with a finite state itself
+            _check_finite(self.stepper, "advance", np.arange(self.num_envs), result.u, result.w, result.reward)
+        return self.step_transition(sigma, result)
 
     def compiled_record(self) -> np.ndarray | None:
         """The record with which compiled code may advance these plants itself (``plant.step_batch_serial`` on

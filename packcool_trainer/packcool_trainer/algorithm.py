@@ -296,8 +296,8 @@ class Algorithm:
         return {**actor_stats, **(worker.result() if worker is not None else critic_stats)}
 
     def critic_worker(self) -> CriticWorker | None:
-        """The critic process (started by the trainer's first iteration), or None: no actor, ``critic_process`` off,
-        or one CPU."""
+        """The critic process (started by ``train`` or the trainer's first iteration), or None: no actor,
+        ``critic_process`` off, or one CPU."""
         if self._worker is None and self.actor_net is not None and self.config.critic_process and usable_cpus() > 1:
             self._worker = CriticWorker(type(self), self.params, self.config, self.actor, self.critic,
                                         self.optimizers["critic"].shared_state())

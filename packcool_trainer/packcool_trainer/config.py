@@ -22,21 +22,22 @@ MALLOC_TRIM_THRESHOLD, MALLOC_MMAP_THRESHOLD = -1, -3     # glibc's mallopt para
 
 def keep_freed_memory() -> bool:
     """Let glibc's malloc keep freed blocks for reuse instead of returning them to the OS; False where there is no
-    glibc (the process then allocates as before).
+    glibc's mallopt (the process then allocates as before).
 
     A training update frees and reallocates the same arrays every time (the horizon's tangents and tensors, 1.6 MB
     each; the kernels' work arrays). By default glibc maps blocks of that size fresh and unmaps them when freed (or
-    trims the heap's top), so every update touches new pages, each a fault and a zeroing: measured here (a VM) an
-    HJBPPO update 87-89 ms against 66-81 ms with the blocks kept (the tangents 4.5 to 2.0-2.6 ms, the tensors 3.5 to
-    0.7-1.0, the critic's epochs 42 to 36-41). Blocks up to 32 MiB come from the heap, and up to 512 MiB of free heap
-    is kept; the arithmetic is unchanged.
+    trims its heap's top), so every update faults in and zeroes new pages: ~1,900 faults an HJBPPO update here (a
+    VM), where one process's update took 87-89 ms against 66-81 ms with the blocks kept (interleaved runs; the
+    tangents 4.5 to 2.0-2.6 ms, the tensors 3.5 to 0.7-1.0). Requests under 32 MiB are served from the heap, and up
+    to 512 MiB of its free top is kept; the arithmetic is unchanged. The setting is the process's, for its life.
     """
     try:
         mallopt = ctypes.CDLL(None).mallopt
-    except (OSError, AttributeError):
+    except (OSError, AttributeError, TypeError):        # TypeError: Windows has no CDLL(None)
         return False
     mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
-    return bool(mallopt(MALLOC_MMAP_THRESHOLD, 32 << 20)) and bool(mallopt(MALLOC_TRIM_THRESHOLD, 512 << 20))
+    applied = [mallopt(MALLOC_MMAP_THRESHOLD, 32 << 20), mallopt(MALLOC_TRIM_THRESHOLD, 512 << 20)]
+    return all(applied)
 
 
 def option(default: Any, help: str, **extra: Any) -> Any:

@@ -9,11 +9,11 @@ this (the GIL: an HJBPPO iteration took 400 ms with a thread against 270 ms with
 process: the critic's flat parameters and Adam state live in shared memory, stepped in place by the
 worker and read by the collecting process between updates; the horizon's critic samples are copied
 into shared tensors once per update; one message per update carries the learning rate (the epochs'
-minibatch orders travel with the samples), one message back the critic's mean losses. The worker takes
-1-3 s to import torch and packcool and load its compiled kernels (on the first update's samples, with a
-scratch critic); until it says it is ready the collecting process steps the critic itself (the same
-shared tensors, the same sums), so start-up costs no wait and a run does not depend on when the worker
-came up.
+minibatch orders travel with the samples), one message back the critic's mean losses. The worker loads its
+compiled kernels on the first update's samples, with a scratch critic; until it says it is ready the collecting
+process steps the critic itself (the same shared tensors, the same sums), so start-up costs no wait and a run
+does not depend on when the worker came up. Where it is safe the worker is forked (``start_method``): it then
+has torch and packcool already and is up within ~0.1-0.5 s, where a spawned one first imports them (2-3 s here).
 """
 
 from __future__ import annotations
@@ -37,6 +37,19 @@ from packcool_trainer.rollout import RolloutSamples
 SPIN_SECONDS = 0.25         # how long a wait for the other process polls before it blocks (see receive)
 
 
+def start_method() -> str:
+    """How the critic process starts: "fork" on Linux from a process that runs one Python thread and has not
+    imported rclpy, else "spawn" (a fork would copy DDS's threads mid-flight: the trainer node spawns; so does a
+    process with a progress bar's or TensorBoard's writer thread, which ``train`` starts only after the worker).
+
+    A spawned worker imports torch and packcool again, 2-3 s here while the trainer steps the critic itself: at
+    ~100,000 steps a tenth of an HJBPPO run.
+    """
+    if sys.platform.startswith("linux") and "rclpy" not in sys.modules and threading.active_count() == 1:
+        return "fork"
+    return "spawn"
+
+
 def usable_cpus() -> int:
     """CPUs this process may run on (the affinity mask where the OS has one)."""
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
@@ -51,15 +64,17 @@ class CriticWorker:
 
     def __init__(self, algorithm_class: type, params: PlantParameters, config: TrainConfig, actor: Actor | None,
                  critic: Critic, shared_state: tuple[torch.Tensor, ...]) -> None:
-        context = torch.multiprocessing.get_context("spawn")            # no fork of a process with DDS threads
+        self.start_method = start_method()
+        context = torch.multiprocessing.get_context(self.start_method)
         self._connection, child = context.Pipe()
         self._process = context.Process(
             target=_serve, name="packcool-critic", daemon=True,
             args=(child, algorithm_class, params, config, actor, critic, shared_state))
         # SIGINT (a terminal's Ctrl-C reaches the whole process group) is the parent's to handle: ignored while the
-        # child is spawned, so that it starts with SIGINT ignored (an ignored signal survives exec, and Python keeps
-        # it so) and one during its imports of 1-3 s is no traceback. Not in a ROS node: rclpy's own SIGINT handler
-        # is not Python's and could not be put back (nor from another thread: signal.signal needs the main one).
+        # child is started, so that it starts with SIGINT ignored (an ignored signal survives fork and exec, and
+        # Python keeps it so) and one during a spawned child's imports of 1-3 s is no traceback. Not in a ROS node:
+        # rclpy's own SIGINT handler is not Python's and could not be put back (nor from another thread:
+        # signal.signal needs the main one).
         ros = sys.modules.get("rclpy")
         shield = threading.current_thread() is threading.main_thread() and not (ros is not None and ros.ok())
         previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if shield else None

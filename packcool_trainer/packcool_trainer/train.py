@@ -388,6 +388,7 @@ def train(config: TrainConfig, params: PlantParameters, source: Any | None = Non
         trainer.restore(checkpoint_path)
         print(f"resuming {checkpoint_path} at update {trainer.update_index} ({trainer.timesteps} of {config.steps} steps)",
               file=sys.stderr)
+    trainer.algorithm.critic_worker()      # before the bar's and the logs' threads: a forked critic process is up at once
     validator = Validator(config.algorithm, params, out_dir, trainer.update_index if resumed else None, scored_on) \
         if config.validation else None
     write_run_config(out_dir / "config.json", config, params, trainer.update_index if resumed else None, scored_on)
