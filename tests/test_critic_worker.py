@@ -214,3 +214,49 @@ def test_the_worker_is_forked_only_from_one_thread_without_rclpy_and_train_start
     commands = json.loads(result.stdout.splitlines()[-1])
     workers = [command for command in commands if "resource_tracker" not in command]
     assert workers and not any("spawn_main" in command for command in workers), commands
+
+
+KILLED_TRAINER = """
+import time
+from packcool_sim.plant import PlantParameters
+from packcool_trainer.config import TrainConfig
+from packcool_trainer.train import Trainer
+
+trainer = Trainer(TrainConfig(algorithm="ppo", horizon=256, n_envs=4), PlantParameters(episode_steps=40))
+trainer.iterate()
+worker = trainer.algorithm._worker
+assert worker.ready(timeout=120.0)
+print(worker.start_method, worker._process.pid, flush=True)
+time.sleep(300)
+"""
+
+
+def running(pid: int) -> bool:
+    """Whether process ``pid`` exists and is not a zombie (an orphan's parent may never reap it)."""
+    try:
+        return open(f"/proc/{pid}/stat").read().rpartition(")")[2].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="fork is chosen on Linux only; reads /proc")
+def test_a_forked_critic_process_ends_when_its_trainer_is_killed():
+    """SIGKILL to the trainer (no cleanup runs) ends the forked worker too: it closed its copy of the parent's end
+    of the pipe, so it sees the end of file instead of waiting forever (and holding the trainer's output pipes)."""
+    trainer = subprocess.Popen([sys.executable, "-c", KILLED_TRAINER], stdout=subprocess.PIPE, text=True)
+    pid = None
+    try:
+        method, pid = trainer.stdout.readline().split()
+        pid = int(pid)
+        assert method == "fork" and running(pid)
+        trainer.kill()
+        trainer.wait(timeout=30)
+        deadline = time.monotonic() + 30
+        while running(pid) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not running(pid)
+    finally:
+        trainer.kill()
+        trainer.wait(timeout=30)
+        if pid is not None and running(pid):
+            os.kill(pid, signal.SIGKILL)

@@ -88,39 +88,68 @@ def test_pde_and_lumped_plants_meet_the_protocol(data_dir):
         assert result.bounded.all() and np.all(result.max_abs_temperature >= np.abs(u).max(axis=1))
 
 
-class LeakyPack(ExplicitPack):
-    """A user's plant that breaks the protocol: plant 1 turns NaN at its third step (no finish_transition)."""
 
-    def __init__(self, params: PlantParameters, bad_initial_state: bool = False) -> None:
+class LeakyPack(ExplicitPack):
+    """A user's plant that breaks the protocol (no finish_transition): from its ``bad_step``-th step on, plant 1's
+    u (or its reward) is NaN; with ``bad_restart`` plant 2 ends its episode at step 2 and restarts at an inf state."""
+
+    def __init__(self, params: PlantParameters, bad_step: int = 3, reward: bool = False,
+                 bad_restart: bool = False) -> None:
         super().__init__(params)
-        self.calls, self.bad_initial_state = 0, bad_initial_state
+        self.calls, self.bad_step, self.reward, self.bad_restart = 0, bad_step, reward, bad_restart
+        self.starts = 0
 
     def initial_state(self, coefficients: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         u, w = super().initial_state(coefficients)
-        if self.bad_initial_state:
-            w[-1, 0] = np.inf
+        self.starts += 1
+        if self.bad_restart and self.starts > 1:
+            w[:, 0] = np.inf
         return u, w
 
     def advance(self, u: np.ndarray, w: np.ndarray, sigma: np.ndarray) -> Transition:
         self.calls += 1
         result = super().advance(u, w, sigma)
-        if self.calls >= 3:
-            result.u[1, 4] = np.nan
-        return Transition(result.u, result.w, result.reward, result.terminated, result.newton_iterations)
+        terminated = result.terminated.copy()
+        if self.calls >= self.bad_step:
+            (result.reward if self.reward else result.u[1])[..., 1 if self.reward else 4] = np.nan
+        if self.bad_restart and self.calls == 2:
+            terminated[2] = True
+        return Transition(result.u, result.w, result.reward, terminated, result.newton_iterations)
+
+
+class SubclassedStepper(Stepper):
+    """packcool's stepper with a step of the user's own that goes NaN: checked like any foreign plant."""
+
+    def advance(self, u: np.ndarray, w: np.ndarray, sigma: np.ndarray) -> Transition:
+        result = super().advance(u, w, sigma)
+        result.w[0, 0] = np.nan
+        return result
 
 
 def test_a_plant_that_returns_nan_or_inf_is_one_error_naming_the_plant_and_its_rows():
-    """The vector env (training, evaluation) refuses a foreign plant's non-finite state instead of passing it on."""
+    """The vector env (training, evaluation) refuses a foreign plant's non-finite state or reward instead of passing
+    it on, naming the quantity and the env rows (also for a plant restarted alone by the autoreset)."""
     params = PlantParameters(nx=11, dt=0.001, episode_steps=50)
     env = PackCoolingVectorEnv(3, plant=LeakyPack(params))
     observation, _ = env.reset(seed=0)
     for _ in range(2):
         observation, reward, *_ = env.step_sigma(np.full(3, 0.5))
     assert np.isfinite(observation).all() and np.isfinite(reward).all()
-    with pytest.raises(ValueError, match=r"LeakyPack\.advance returned NaN or inf for plant\(s\) \[1\]"):
+    with pytest.raises(ValueError, match=r"LeakyPack\.advance returned NaN or inf in u for plant\(s\) \[1\]"):
         env.step_sigma(np.full(3, 0.5))
-    with pytest.raises(ValueError, match=r"LeakyPack\.initial_state returned NaN or inf for plant\(s\) \[2\]"):
-        PackCoolingVectorEnv(3, plant=LeakyPack(params, bad_initial_state=True)).reset(seed=0)
+    env = PackCoolingVectorEnv(3, plant=LeakyPack(params, bad_step=1, reward=True))
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"advance returned NaN or inf in reward for plant\(s\) \[1\]"):
+        env.step_sigma(np.full(3, 0.5))
+    env = PackCoolingVectorEnv(3, plant=LeakyPack(params, bad_step=10**6, bad_restart=True))
+    env.reset(seed=0)
+    env.step_sigma(np.full(3, 0.5))
+    with pytest.raises(ValueError, match=r"initial_state returned NaN or inf in w for plant\(s\) \[2\]: .* initial state"):
+        env.step_sigma(np.full(3, 0.5))                     # plant 2's episode ends: its restart alone is bad
+    stepped = PackCoolingVectorEnv(2, plant=SubclassedStepper(params))
+    stepped.reset(seed=0)
+    with pytest.raises(ValueError, match=r"SubclassedStepper\.advance returned NaN or inf in w for plant\(s\) \[0\]"):
+        stepped.step_sigma(np.full(2, 0.5))
     with pytest.raises(ValueError, match="must stay finite"):
         evaluate_policy(make_policy("constant", params, options=OFF), np.zeros((2, params.fourier_modes)), params,
                         plant=LeakyPack(params))

@@ -19,18 +19,27 @@ from packcool_sim.env import action_to_sigma
 from packcool_sim.plant import Plant, PlantParameters, Stepper, Transition, sample_coefficients
 
 
-def _check_finite(plant: Plant, method: str, index: np.ndarray, *arrays: np.ndarray) -> None:
-    """A ValueError naming the plants (rows ``index``) for which a Plant's ``method`` returned NaN or inf: the
-    protocol's plants stay finite (a blow-up ends as terminated with a finite state, ``plant.finish_transition``),
-    and a non-finite state would otherwise reach a learner's buffer or a policy silently."""
+def _check_finite(plant: Plant, method: str, index: np.ndarray, **arrays: np.ndarray) -> None:
+    """A ValueError naming the plants (env rows ``index``) and the quantities for which a Plant's ``method`` returned
+    NaN or inf: the protocol's plants stay finite, and a non-finite state or reward would otherwise reach a
+    learner's buffer or a score silently."""
+    if all(np.isfinite(array).all() for array in arrays.values()):
+        return
     bad = np.zeros(len(index), dtype=bool)
-    for array in arrays:
-        values = np.asarray(array, dtype=np.float64)
-        bad |= ~np.isfinite(values.reshape(len(index), -1)).all(axis=1)
-    if np.any(bad):
-        raise ValueError(f"{type(plant).__name__}.{method} returned NaN or inf for plant(s) "
-                         f"{[int(i) for i in np.asarray(index)[bad]]}: a Plant's states and rewards must stay finite "
-                         f"(end a blown-up episode as terminated with a finite state: packcool_sim.plant.finish_transition)")
+    names = []
+    for name, array in arrays.items():
+        rows = ~np.isfinite(np.asarray(array, dtype=np.float64).reshape(len(index), -1)).all(axis=1)
+        bad |= rows
+        names += [name] if rows.any() else []
+    hint = ("end a blown-up episode as terminated with a finite state: packcool_sim.plant.finish_transition"
+            if method == "advance" else "an initial state must be finite")
+    raise ValueError(f"{type(plant).__name__}.{method} returned NaN or inf in {', '.join(names)} for plant(s) "
+                     f"{[int(i) for i in np.asarray(index)[bad]]}: a Plant's states and rewards must stay finite ({hint})")
+
+
+def _own_method(plant: Plant, method: str) -> bool:
+    """Whether ``plant`` runs packcool's Stepper's own ``method`` (whose kernel ends a blow-up with a finite state)."""
+    return isinstance(plant, Stepper) and getattr(type(plant), method) is getattr(Stepper, method)
 
 
 class PackCoolingVectorEnv(VectorEnv):
@@ -69,8 +78,8 @@ class PackCoolingVectorEnv(VectorEnv):
         if coefficients is None:
             coefficients = np.stack([sample_coefficients(self._rngs[i], self.params) for i in index])
         u, w = self.stepper.initial_state(coefficients)
-        if not isinstance(self.stepper, Stepper):
-            _check_finite(self.stepper, "initial_state", index, u, w)
+        if not _own_method(self.stepper, "initial_state"):
+            _check_finite(self.stepper, "initial_state", index, u=u, w=w)
         self.u[index], self.w[index] = u, w
         if coefficients.shape[1] != self.coefficients.shape[1]:     # a plant may take more modes than its grid
             self.coefficients = np.zeros((self.num_envs, coefficients.shape[1]))
@@ -101,8 +110,8 @@ class PackCoolingVectorEnv(VectorEnv):
     def step_sigma(self, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """Step with coolant speeds sigma in [0, 1] directly (what controllers produce)."""
         result = self.stepper.advance(self.u, self.w, sigma)
-        if not isinstance(self.stepper, Stepper):       # packcool's kernel ends a blow-up with a finite state itself
-            _check_finite(self.stepper, "advance", np.arange(self.num_envs), result.u, result.w, result.reward)
+        if not _own_method(self.stepper, "advance"):
+            _check_finite(self.stepper, "advance", np.arange(self.num_envs), u=result.u, w=result.w, reward=result.reward)
         return self.step_transition(sigma, result)
 
     def compiled_record(self) -> np.ndarray | None:

@@ -13,7 +13,8 @@ minibatch orders travel with the samples), one message back the critic's mean lo
 compiled kernels on the first update's samples, with a scratch critic; until it says it is ready the collecting
 process steps the critic itself (the same shared tensors, the same sums), so start-up costs no wait and a run
 does not depend on when the worker came up. Where it is safe the worker is forked (``start_method``): it then
-has torch and packcool already and is up within ~0.1-0.5 s, where a spawned one first imports them (2-3 s here).
+has torch and packcool already and is up ~1 s after it starts (3-9 updates here), where a spawned one first
+imports them (2-3 s, 14-24 updates).
 """
 
 from __future__ import annotations
@@ -42,8 +43,9 @@ def start_method() -> str:
     imported rclpy, else "spawn" (a fork would copy DDS's threads mid-flight: the trainer node spawns; so does a
     process with a progress bar's or TensorBoard's writer thread, which ``train`` starts only after the worker).
 
-    A spawned worker imports torch and packcool again, 2-3 s here while the trainer steps the critic itself: at
-    ~100,000 steps a tenth of an HJBPPO run.
+    A spawned worker imports torch and packcool again, 2-3 s here while the trainer steps the critic itself
+    (HJBPPO runs of 40,960-102,400 steps: 3-5 % faster forked). Native threads (BLAS pools) do not count:
+    OpenBLAS stops its pool across a fork; Python 3.12+ still warns (DeprecationWarning) of a fork beside them.
     """
     if sys.platform.startswith("linux") and "rclpy" not in sys.modules and threading.active_count() == 1:
         return "fork"
@@ -69,7 +71,8 @@ class CriticWorker:
         self._connection, child = context.Pipe()
         self._process = context.Process(
             target=_serve, name="packcool-critic", daemon=True,
-            args=(child, algorithm_class, params, config, actor, critic, shared_state))
+            args=(child, algorithm_class, params, config, actor, critic, shared_state,
+                  self._connection if self.start_method == "fork" else None))
         # SIGINT (a terminal's Ctrl-C reaches the whole process group) is the parent's to handle: ignored while the
         # child is started, so that it starts with SIGINT ignored (an ignored signal survives fork and exec, and
         # Python keeps it so) and one during a spawned child's imports of 1-3 s is no traceback. Not in a ROS node:
@@ -184,8 +187,12 @@ def _stop(connection, process) -> None:
 
 
 def _serve(connection, algorithm_class: type, params: PlantParameters, config: TrainConfig, actor: Actor | None,
-           critic: Critic, shared_state: tuple[torch.Tensor, ...]) -> None:
-    """The worker's loop: an algorithm of the same class and configuration whose critic steps the shared tensors."""
+           critic: Critic, shared_state: tuple[torch.Tensor, ...], parent_end=None) -> None:
+    """The worker's loop: an algorithm of the same class and configuration whose critic steps the shared tensors.
+    ``parent_end``: a forked child's copy of the parent's end of the pipe, closed at once, so that the parent's
+    death (even by SIGKILL) is an end of file here and the worker exits rather than waiting on its own copy."""
+    if parent_end is not None:
+        parent_end.close()
     signal.signal(signal.SIGINT, signal.SIG_IGN)      # Ctrl-C is the parent's to handle (it stops this process)
     config.apply_threads()
     algorithm = algorithm_class(params, config, actor, critic, torch.Generator())

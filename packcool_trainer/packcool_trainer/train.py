@@ -389,10 +389,14 @@ def train(config: TrainConfig, params: PlantParameters, source: Any | None = Non
         print(f"resuming {checkpoint_path} at update {trainer.update_index} ({trainer.timesteps} of {config.steps} steps)",
               file=sys.stderr)
     trainer.algorithm.critic_worker()      # before the bar's and the logs' threads: a forked critic process is up at once
-    validator = Validator(config.algorithm, params, out_dir, trainer.update_index if resumed else None, scored_on) \
-        if config.validation else None
-    write_run_config(out_dir / "config.json", config, params, trainer.update_index if resumed else None, scored_on)
-    logs = RunLogs(out_dir, trainer, resumed, config.tensorboard)
+    try:
+        validator = Validator(config.algorithm, params, out_dir, trainer.update_index if resumed else None, scored_on) \
+            if config.validation else None
+        write_run_config(out_dir / "config.json", config, params, trainer.update_index if resumed else None, scored_on)
+        logs = RunLogs(out_dir, trainer, resumed, config.tensorboard)
+    except BaseException:
+        trainer.close()                     # the critic process too
+        raise
     bar = tqdm(total=config.steps, initial=min(trainer.timesteps, config.steps), unit="step", disable=not progress,
                desc=f"{config.algorithm} seed {config.seed}", dynamic_ncols=True)
     try:
