@@ -28,7 +28,8 @@ def test_resume_is_bit_identical(tmp_path):
     """A 256-step run resumed to 512 equals a straight 512-step run (fixed learning rates here: an
     annealed schedule spans the --steps of the run, which this extension changes). The resumed half
     restores into the critic process (where there are two CPUs); the other runs keep the critic in this
-    process, which gives the same networks and optimiser state bit for bit (tests/test_critic_worker.py)."""
+    process, which gives the same networks and optimiser state bit for bit (tests/test_critic_worker.py). The first
+    run is cut short as if stopped during its checkpoint's validation: the resumed run scores that checkpoint first."""
     params = PlantParameters(episode_steps=100)
     config = TrainConfig(algorithm="hjbppo", seed=3, steps=512, out=str(tmp_path / "straight"), horizon=128, n_envs=4,
                          epochs=2, minibatch_size=32, checkpoint_interval=2, anneal_lr=False, tensorboard=False,
@@ -36,6 +37,8 @@ def test_resume_is_bit_identical(tmp_path):
     straight = train(config, params, progress=False)
     resumed_config = dataclasses.replace(config, out=str(tmp_path / "resumed"))
     train(dataclasses.replace(resumed_config, steps=256), params, progress=False)
+    for name in ("validation.csv", "best.pt"):    # as if stopped (Ctrl-C) while it scored update 2's checkpoint
+        (tmp_path / "resumed" / name).unlink()
     resumed = train(dataclasses.replace(resumed_config, critic_process=True), params, resume=True, progress=False)
     for a, b in zip(straight.algorithm.actor.parameters(), resumed.algorithm.actor.parameters()):
         assert torch.equal(a, b)

@@ -65,6 +65,7 @@ class Validator:
         self.coefficients = validation_coefficients(params)
         self.csv_path, self.best_path = out_dir / "validation.csv", out_dir / "best.pt"
         self.best = -float("inf")
+        self.last_update = 0            # the last update scored (validation.csv)
         if resume_update is None:
             self.csv_path.unlink(missing_ok=True)
             self.best_path.unlink(missing_ok=True)
@@ -72,8 +73,9 @@ class Validator:
             _truncate_csv(self.csv_path, lambda row: int(row["update"]) <= resume_update)
             if self.csv_path.exists():
                 with self.csv_path.open() as handle:
-                    self.best = max((float(row["validation_reward"]) for row in csv.DictReader(handle)),
-                                    default=-float("inf"))
+                    rows = list(csv.DictReader(handle))
+                self.best = max((float(row["validation_reward"]) for row in rows), default=-float("inf"))
+                self.last_update = max((int(row["update"]) for row in rows), default=0)
 
     def __call__(self, checkpoint: Path, update: int, timesteps: int) -> float:
         score = evaluate_policy(make_policy(self.algorithm, self.params, checkpoint), self.coefficients, self.params,
@@ -394,6 +396,10 @@ def train(config: TrainConfig, params: PlantParameters, source: Any | None = Non
             if config.validation else None
         write_run_config(out_dir / "config.json", config, params, trainer.update_index if resumed else None, scored_on)
         logs = RunLogs(out_dir, trainer, resumed, config.tensorboard)
+        if validator is not None and resumed and validator.last_update < trainer.update_index:
+            # the run stopped while it scored this checkpoint (Ctrl-C during validation): score it now
+            logs.scalar("validation/reward", validator(checkpoint_path, trainer.update_index, trainer.timesteps),
+                        trainer.timesteps)
     except BaseException:
         trainer.close()                     # the critic process too
         raise
