@@ -55,11 +55,12 @@ def role(name: str, round_trips: int, listeners: int) -> None:
         subscription = node.create_subscription(PackState, "/dds_floor/state", lambda data: None, STATE_QOS, raw=True)
         wait, command = AnswerWait(node, subscription), encode_command((0, 0), 0, 0, 0.5, "floor", "controller")
         try:
-            while True:
+            while rclpy.ok():              # rclpy's SIGINT / SIGTERM handler shuts the context down, raising nothing here
                 if wait.next(1.0) is not None:
                     publisher.publish(command)
         except (KeyboardInterrupt, ExternalShutdownException, RCLError):
-            return                         # stopped by measure() (SIGINT) or by its death (SIGTERM)
+            pass                           # stopped by measure() (SIGINT) or by its death (SIGTERM)
+        return
     publisher = node.create_publisher(PackState, "/dds_floor/state", STATE_QOS)
     subscription = node.create_subscription(CoolingCommand, "/dds_floor/command", lambda data: None, COMMAND_QOS,
                                             raw=True)
@@ -102,7 +103,11 @@ def measure(round_trips: int, listeners: int) -> None:
         for process in others:
             process.send_signal(signal.SIGINT)
         for process in others:
-            process.wait(timeout=20)
+            try:
+                process.wait(timeout=20)
+            except subprocess.TimeoutExpired:          # a role that did not stop: not the measurement's concern
+                process.kill()
+                process.wait()
 
 
 @quiet_broken_pipe

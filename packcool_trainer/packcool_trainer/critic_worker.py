@@ -13,8 +13,8 @@ minibatch orders travel with the samples), one message back the critic's mean lo
 compiled kernels on the first update's samples, with a scratch critic; until it says it is ready the collecting
 process steps the critic itself (the same shared tensors, the same sums), so start-up costs no wait and a run
 does not depend on when the worker came up. Where it is safe the worker is forked (``start_method``): it then
-has torch and packcool already and is up ~1 s after it starts (3-9 updates here), where a spawned one first
-imports them (2-3 s, 14-24 updates).
+has torch, packcool and numba's compiler registries already (``load_compiler_registries``) and is up ~0.3 s
+after it starts (ready for the second update here), where a spawned one first imports them (2-3 s, 14-24 updates).
 """
 
 from __future__ import annotations
@@ -52,6 +52,16 @@ def start_method() -> str:
     return "spawn"
 
 
+def load_compiler_registries() -> None:
+    """Load numba's CPU target registries now (what any process's first compiled call loads: ~0.4 s here, most of
+    the first collection's 0.6-0.75 s) so that a forked worker inherits them: its warm-up update then takes
+    ~0.1 s against 0.6 s and it is ready at update 2 instead of 8-10; the trainer pays the same load, only
+    earlier."""
+    from numba.core.registry import cpu_target
+
+    cpu_target.target_context.refresh()
+
+
 def usable_cpus() -> int:
     """CPUs this process may run on (the affinity mask where the OS has one)."""
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
@@ -67,6 +77,8 @@ class CriticWorker:
     def __init__(self, algorithm_class: type, params: PlantParameters, config: TrainConfig, actor: Actor | None,
                  critic: Critic, shared_state: tuple[torch.Tensor, ...]) -> None:
         self.start_method = start_method()
+        if self.start_method == "fork":
+            load_compiler_registries()
         context = torch.multiprocessing.get_context(self.start_method)
         self._connection, child = context.Pipe()
         self._process = context.Process(
