@@ -540,6 +540,9 @@ def test_controller_uses_the_parameters_a_plant_reports_by_name_and_ignores_unkn
                           "heat_capacity, inlet_temperature)") == 1
     assert one_line_count(log, "does not know, ignored: pump_efficiency") == 1
     assert one_line_count(log, "differs from") == 1 and "heat_capacity 2.5 vs 1.0" in log and "Traceback" not in log
+    # its trigger chosen on the model of the configured plant at start, then of the reported one (v dt / dx = 1.5:
+    # modelled in substeps), each said in one line
+    assert one_line_count(log, "hjb-greedy, plant-aware, on this plant's model: trigger") == 2, log
 
 
 def test_parameters_that_change_within_an_episode_are_taken_at_the_next_and_pi_keeps_its_integral(ros_node,

@@ -17,6 +17,7 @@ from packcool_controller.checkpoint import (
     save_for_inference,
 )
 from packcool_controller.evaluate import evaluate_policy
+from packcool_controller.options import ControllerOptions
 from packcool_controller.policies import make_policy
 from packcool_sim.config import load_plant
 from packcool_sim.plant import PlantParameters, Stepper, family_member, initial_state, sample_coefficients
@@ -24,6 +25,7 @@ from packcool_trainer.distill import Options, choose_trigger, ship_with_trigger,
 from packcool_trainer.greedy_dagger import Validation
 
 SHIPPED = load_for_policy(None, "hjbppo")
+OWN_TRIGGER = ControllerOptions(calibration_ics=0)     # the checkpoint's trigger, not one chosen for the plant
 
 
 def save_like_shipped(path, **changes):
@@ -63,8 +65,8 @@ def test_the_policy_cools_from_above_on_until_below_off_and_reset_forgets():
     checkpoint's sigma is (mu + 1) / 2 clipped."""
     plant = family_member(np.random.default_rng(2026), load_plant())
     on, off = 0.9, -0.9
-    policy = make_policy("hjbppo", plant, dataclasses.replace(SHIPPED, trigger=(on, off)))
-    plain = make_policy("hjbppo", plant, dataclasses.replace(SHIPPED, trigger=None))
+    policy = make_policy("hjbppo", plant, dataclasses.replace(SHIPPED, trigger=(on, off)), options=OWN_TRIGGER)
+    plain = make_policy("hjbppo", plant, dataclasses.replace(SHIPPED, trigger=None), options=OWN_TRIGGER)
     stepper = Stepper(plant)
     u, w = initial_state(sample_coefficients(np.random.default_rng(5), plant, 3), plant)
     policy.reset(3)
@@ -123,6 +125,7 @@ def test_the_shipped_trigger_was_chosen_on_validation_and_beats_the_mean_where_i
     rng = np.random.default_rng(2026)                     # scripts/robustness.py's FAMILY_SEED: family 0..3
     plant: PlantParameters = [family_member(rng, load_plant()) for _ in range(4)][3]
     ics = load_initial_conditions(data_dir / "ics_public.npz")[:5]
-    triggered = evaluate_policy(make_policy("hjbppo", plant), ics, plant).mean
-    plain = evaluate_policy(make_policy("hjbppo", plant, dataclasses.replace(SHIPPED, trigger=None)), ics, plant).mean
+    triggered = evaluate_policy(make_policy("hjbppo", plant, options=OWN_TRIGGER), ics, plant).mean
+    plain = evaluate_policy(make_policy("hjbppo", plant, dataclasses.replace(SHIPPED, trigger=None), options=OWN_TRIGGER),
+                            ics, plant).mean
     assert triggered > plain, (triggered, plain)

@@ -204,8 +204,12 @@ class ControllerNode(Node):
         previous = getattr(self, "policy", None)
         if previous is not None and hasattr(previous, "close"):
             previous.close()
-        return make_policy(self.policy_name, plant, self.loaded, grid=grid, options=self.options,
-                           asynchronous=self.mpc_asynchronous)
+        policy = make_policy(self.policy_name, plant, self.loaded, grid=grid, options=self.options,
+                             asynchronous=self.mpc_asynchronous)
+        calibration = getattr(policy, "calibration", None)
+        if calibration is not None and calibration is not getattr(previous, "calibration", None):
+            self.get_logger().info(f"{self.policy_name}, plant-aware, on this plant's model: {calibration.note()}")
+        return policy
 
     def _take(self, plant: ReportedPlant, new_episode: bool) -> str | None:
         """A plant description that differs from the one the policy was built for: adopted now at the start of

@@ -20,7 +20,7 @@ def option(default: Any, help: str, value_range: tuple[float, float], aliases: t
 
 @dataclass(frozen=True)
 class ControllerOptions:
-    """Every tunable option of the classical and model-predictive controllers."""
+    """Every tunable option of the classical and model-predictive controllers, and the learned ones' calibration."""
 
     constant_sigma: float = option(0.18, "constant: the coolant speed (0.18 is the best constant on the default "
                                    "plant)", (0.0, 1.0), aliases=("--sigma",))
@@ -41,6 +41,9 @@ class ControllerOptions:
     probe_limit: float = option(1.5, "probe: no excitation while |mean pack temperature| exceeds this (PI alone "
                                 "brings it back)", (0.0, 1e6))
     probe_seed: int = option(0, "probe: seed of the PRBS", (0, 2**31 - 1))
+    calibration_ics: int = option(24, "plant-aware hjbppo and hjb-greedy: tuning ICs of the plant's model on which "
+                                  "each chooses its trigger for the plant (about a second); 0: the checkpoint's own",
+                                  (0, 10000))
 
     def __post_init__(self) -> None:
         for item in dataclasses.fields(self):

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from packcool_controller.calibration import ACTOR_TRIGGERS, GREEDY_TRIGGERS, Calibration, calibrate
 from packcool_controller.checkpoint import (
     POLICY_ALGORITHMS,
     Checkpoint,
@@ -24,7 +25,7 @@ from packcool_controller.checkpoint import (
     load_for_policy,
 )
 from packcool_controller.classical import BangBangPolicy, ConstantPolicy, PIPolicy, Policy, ProbePolicy, hysteresis
-from packcool_controller.greedy import greedy_sigma
+from packcool_controller.greedy import greedy_sigma, switching_function
 from packcool_controller.grids import GridMap
 from packcool_controller.mlp_math import FlatMLP
 from packcool_controller.names import POLICY_NAMES
@@ -79,10 +80,10 @@ class ActorPolicy:
         self.trigger, self.cooling = checkpoint.trigger, np.zeros(1, dtype=bool)      # starts not cooling
         if self.trigger is not None:
             check_trigger(self.trigger, True, checkpoint.path or Path("<checkpoint>"))
+        self.input_note = f"{_grid_note(self.grid_map, len(grid), checkpoint)}; {_input_note(checkpoint, 'the actor')}"
         trigger = "" if self.trigger is None else (f"; its mean through a trigger (cools above {self.trigger[0]:g}, "
                                                    f"stops below {self.trigger[1]:g})")
-        self.adaptation = (f"{_grid_note(self.grid_map, len(grid), checkpoint)}; {_input_note(checkpoint, 'the actor')}"
-                           f"{trigger}")
+        self.adaptation = f"{self.input_note}{trigger}"
 
     def reset(self, batch_size: int) -> None:
         self.cooling = np.zeros(batch_size, dtype=bool)
@@ -116,7 +117,9 @@ class HJBGreedyPolicy:
 
     ``plant`` is the controlled plant (default: the checkpoint's) and ``grid`` its node positions
     (default plant.x): B W is that plant's v w_x (upwind, with its inlet U), V the critic on the
-    checkpoint's grid at the resampled state (see ``greedy.switching_function``).
+    checkpoint's grid at the resampled state (see ``greedy.switching_function``). ``trigger`` (on, off),
+    set by calibration: a Schmitt trigger on the critic's normalised gain from cooling -grad_W V . B W / |V|
+    (cool once it rises above ``on``, stop once it falls below ``off``) instead of its sign.
     """
 
     def __init__(self, checkpoint: Checkpoint, name: str = "hjb-greedy", plant: PlantParameters | None = None,
@@ -128,18 +131,28 @@ class HJBGreedyPolicy:
             raise ValueError(f"grid has {len(grid)} nodes, the plant {self.plant.nx}")
         self.grid_map = GridMap.between(grid, checkpoint.plant.x)
         self.features = plant_features(self.plant, checkpoint.plant_inputs) if checkpoint.plant_inputs else None
-        self.adaptation = (f"{_grid_note(self.grid_map, len(grid), checkpoint)} for V; B W is the plant's v w_x on "
+        self.trigger, self.cooling = None, np.zeros(1, dtype=bool)
+        self.input_note = (f"{_grid_note(self.grid_map, len(grid), checkpoint)} for V; B W is the plant's v w_x on "
                            f"its {self.plant.nx} nodes (v = {self.plant.coolant_speed:g}, inlet U = "
                            f"{self.plant.inlet_temperature:g}); {_input_note(checkpoint, 'V')}")
+        self.adaptation = self.input_note
 
     def reset(self, batch_size: int) -> None:
-        pass
+        self.cooling = np.zeros(batch_size, dtype=bool)
 
     @torch.no_grad()
     def __call__(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
         observation = torch.from_numpy(np.concatenate([np.asarray(u, dtype=np.float64),
                                                        np.asarray(w, dtype=np.float64)], axis=-1))
-        return greedy_sigma(self.critic, observation, self.plant, self.grid_map, self.features).numpy()
+        if self.trigger is None:
+            return greedy_sigma(self.critic, observation, self.plant, self.grid_map, self.features).numpy()
+        value, switch = switching_function(self.critic, observation, self.plant, self.grid_map, features=self.features)
+        gain = np.atleast_1d((-switch / value.squeeze(-1).abs().clamp_min(1e-12)).numpy())   # V = 0: the sign
+        if self.cooling.shape != gain.shape:
+            self.reset(len(gain))
+        self.cooling = hysteresis(gain, *self.trigger, self.cooling)
+        sigma = np.where(np.isnan(gain), np.nan, self.cooling.astype(np.float64))
+        return sigma[0] if observation.ndim == 1 else sigma
 
 
 def make_policy(name: str, plant: PlantParameters, checkpoint: str | Path | Checkpoint | None = None, *,
@@ -179,9 +192,44 @@ def make_policy(name: str, plant: PlantParameters, checkpoint: str | Path | Chec
         else:
             loaded = load_for_policy(checkpoint, name)
         if name == "hjb-greedy" or (name == "hjb-vi" and loaded.actor is None):
-            return HJBGreedyPolicy(loaded, name, plant, grid)
-        return ActorPolicy(loaded, name, plant.x if grid is None else grid, plant)
+            policy = HJBGreedyPolicy(loaded, name, plant, grid)
+        else:
+            policy = ActorPolicy(loaded, name, plant.x if grid is None else grid, plant)
+        return calibrate_for_plant(policy, name, plant, options.calibration_ics)
     raise ValueError(f"unknown policy {name!r}; choose from {', '.join(POLICY_NAMES)}")
+
+
+CALIBRATED = ("hjbppo", "hjb-greedy")     # plant-aware, they choose their trigger on the plant's model (calibration.py)
+_CALIBRATIONS: dict[tuple, tuple[Checkpoint, Calibration]] = {}
+
+
+def calibrate_for_plant(policy: Policy, name: str, plant: PlantParameters, ics: int, cache: bool = True) -> Policy:
+    """``policy`` (hjbppo or hjb-greedy on a plant-aware checkpoint, built for ``plant``) with the trigger that
+    calibration.calibrate chooses for ``plant`` on ``ics`` tuning ICs; any other policy, or ics 0, as it is.
+    ``cache``: computed once per checkpoint object and plant in a process (the controller node rebuilds its
+    policy when a plant reports itself); a caller whose networks change in place (fine_tune) passes False."""
+    checkpoint = getattr(policy, "checkpoint", None)
+    if name not in CALIBRATED or not ics or checkpoint is None or not checkpoint.plant_inputs:
+        return policy
+    key = (id(checkpoint), name, plant, ics)
+    if not cache or key not in _CALIBRATIONS:
+        if name == "hjb-greedy":
+            fresh, candidates = HJBGreedyPolicy(checkpoint, name, plant), GREEDY_TRIGGERS
+        else:
+            fresh, candidates = ActorPolicy(checkpoint, name, plant.x, plant), ACTOR_TRIGGERS
+        calibration = calibrate(fresh, plant, candidates, ics)
+        if not cache:
+            return _calibrated(policy, calibration)
+        if len(_CALIBRATIONS) >= 64:
+            _CALIBRATIONS.clear()
+        _CALIBRATIONS[key] = (checkpoint, calibration)      # the checkpoint kept alive: its id stays its own
+    return _calibrated(policy, _CALIBRATIONS[key][1])
+
+
+def _calibrated(policy: Policy, calibration: Calibration) -> Policy:
+    policy.trigger, policy.calibration = calibration.trigger, calibration
+    policy.adaptation = f"{policy.input_note}; {calibration.note()}"
+    return policy
 
 
 # ------------------------------------------------------------------------------------------------

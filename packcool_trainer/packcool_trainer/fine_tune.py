@@ -33,7 +33,8 @@ import torch
 
 from packcool_controller.checkpoint import Checkpoint, load_for_policy, save_checkpoint
 from packcool_controller.classical import Policy
-from packcool_controller.policies import ActorPolicy, HJBGreedyPolicy
+from packcool_controller.options import DEFAULT_OPTIONS
+from packcool_controller.policies import ActorPolicy, HJBGreedyPolicy, calibrate_for_plant
 from packcool_sim.plant import PlantParameters
 from packcool_trainer import distill, greedy_dagger
 
@@ -110,8 +111,9 @@ def tune_critic(plant: PlantParameters, score: Callable[[Policy], float], second
     options = dataclasses.replace(options, fit_steps=max(100, round(options.fit_steps * min(1.0, FIT_WEIGHTS / weights))))
     checkpoint = greedy_dagger.as_checkpoint(critic, base, inputs)
 
-    def greedy_score() -> float:
-        return score(HJBGreedyPolicy(checkpoint, plant=plant))
+    def greedy_score() -> float:      # as a controller deploys it: calibrated for the plant (policies.make_policy)
+        policy = HJBGreedyPolicy(checkpoint, plant=plant)
+        return score(calibrate_for_plant(policy, "hjb-greedy", plant, DEFAULT_OPTIONS.calibration_ics, cache=False))
 
     shipped_score = greedy_score()
     generator = torch.Generator().manual_seed(options.seed)
@@ -135,8 +137,8 @@ def tune_actor(plant: PlantParameters, teacher: Checkpoint, score: Callable[[Pol
     """Stage 2: the shipped actor taught the model search on ``plant``, in one checkpoint with ``teacher`` (the
     critic of stage 1) where both read the same inputs, else with the shipped hjbppo's own critic (a plant-aware
     actor beside a single-plant critic: one checkpoint holds one set of plant inputs); the best of it and the
-    shipped actor. Both are scored with the shipped actor's trigger; the rounds collect under the mean, as the
-    shipped actor was trained (collecting under the trigger was not better: docs/findings.md)."""
+    shipped actor. Both are scored as deployed, their trigger calibrated for the plant; the rounds collect under the
+    mean, as the shipped actor was trained (collecting under the trigger was not better: docs/findings.md)."""
     started = time.monotonic()
     shipped = load_for_policy(None, "hjbppo")
     if (shipped.actor.obs_dim, shipped.plant_inputs) != (2 * teacher.plant.nx + len(teacher.plant_inputs),
@@ -147,16 +149,17 @@ def tune_actor(plant: PlantParameters, teacher: Checkpoint, score: Callable[[Pol
     checkpoint = dataclasses.replace(teacher, algorithm="hjbppo", actor=actor, hidden=list(actor.hidden),
                                      trigger=shipped.trigger)       # the shipped actor's trigger stays with it
 
-    def actor_score() -> float:
-        return score(ActorPolicy(checkpoint, "hjbppo", plant.x, plant))
+    def actor_score(candidate: Checkpoint) -> float:      # calibrated for the plant, as a controller deploys it
+        policy = ActorPolicy(candidate, "hjbppo", plant.x, plant)
+        return score(calibrate_for_plant(policy, "hjbppo", plant, DEFAULT_OPTIONS.calibration_ics, cache=False))
 
-    shipped_score = score(ActorPolicy(shipped, "hjbppo", plant.x, plant))
+    shipped_score = actor_score(shipped)
     generator = torch.Generator().manual_seed(options.seed)
 
     def one_round(index: int) -> float:
         distill.run_round(index, actor, teacher, teacher.plant, options, work, plants=[plant])
         fitted = distill.fit(actor, distill.load_rounds(work, index + 1), options, generator)
-        result = actor_score()
+        result = actor_score(checkpoint)
         progress(f"    actor round {index}: {result:10.2f} on the tuning ICs (shipped {shipped_score:.2f}; "
                  f"agreement with the search {fitted['agreement']:.3f})")
         return result
