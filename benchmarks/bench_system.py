@@ -42,7 +42,7 @@ PROFILE: list[Path] = []     # --profile DIR: each node runs under cProfile, its
 def node(module: str, namespace: str, node_file: str | None, **parameters: object) -> list[str]:
     command = node_command(module, namespace, CONFIG, node_file, parameters)
     if PROFILE:
-        command[1:1] = ["-m", "cProfile", "-o", str(PROFILE[0] / f"{namespace.strip('/')}-{module}.prof")]
+        command[1:1] = ["-m", "cProfile", "-o", str(PROFILE[0] / f"{namespace.strip('/').replace('/', '_')}-{module}.prof")]
     return command
 
 

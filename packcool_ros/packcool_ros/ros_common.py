@@ -202,7 +202,7 @@ def drain(subscription: Subscription, handle: Callable[[object], None], limit: i
 
 # The lockstep hot path: how long a node waits for the answer to what it just published outside the executor
 # (AnswerWait), and how long it may stay there before the executor gets a turn (timers, services, other topics).
-ANSWER_WAIT = 0.005
+ANSWER_WAIT = 0.02
 ANSWER_BUDGET = 0.02
 
 
