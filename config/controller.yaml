@@ -7,7 +7,7 @@
 # packcool_controller.options.ControllerOptions;
 # `packcool-controller --help` lists them with their ranges. Set any of them here to override.
 # calibration_ics (24): the plant-aware hjbppo and hjb-greedy choose their trigger on that many tuning ICs
-# of the plant's model at start, about a second (0: the checkpoint's own trigger).
+# of the plant's model at start, 1-3 s on an idle 2-core machine (0: the checkpoint's own trigger).
 # mpc_asynchronous (false): mpc re-plans in a background thread, for a realtime plant (run_system.py
 # sets it from --mode).
 /**:

@@ -107,3 +107,23 @@ def test_a_law_the_model_cannot_run_keeps_its_own_trigger_and_says_why():
     assert "not calibrated" in result.note()
     policy = make_policy("hjbppo", SMALL, checkpoint, options=ControllerOptions(calibration_ics=2))
     assert policy.trigger == checkpoint.trigger and "not calibrated" in policy.adaptation
+
+
+def test_evaluate_says_which_trigger_the_calibration_chose(tmp_path, capsys):
+    """evaluate on two ICs: one line names the calibrated trigger and its JSON carries it; with --calibration-ics 0
+    neither (the checkpoint's trigger)."""
+    import json
+
+    from packcool_controller.evaluate import main
+
+    ics = tmp_path / "two.npz"
+    np.savez(ics, C=sample_coefficients(np.random.default_rng(1), load_plant(), 2))
+    assert main(["--policy", "hjbppo", "--ics", str(ics), "--json", "--calibration-ics", "2"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    noted = [line for line in lines if "plant-aware, on this plant's model: trigger" in line]
+    report = json.loads(lines[-1])
+    assert len(noted) == 1 and "2 tuning ICs" in noted[0]
+    assert tuple(report["trigger"]) in ACTOR_TRIGGERS or report["trigger"] is None
+    assert main(["--policy", "hjbppo", "--ics", str(ics), "--json", "--calibration-ics", "0"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert "trigger" not in json.loads(lines[-1]) and not any("tuning ICs" in line for line in lines)

@@ -7,7 +7,7 @@ sits decides how early or late each coolant pulse comes, and the pulse timing is
 to the optimum off their training plants (docs/findings.md). So, given the plant they control, they choose
 it among a few candidates by one batched episode per candidate from each of the plant's tuning ICs on the
 PDE model of that plant's parameters (initial_conditions.tuning_coefficients: never the ICs that a table
-scores): about a second at the start of a controller, once per plant.
+scores): 1-3 s on an idle 2-core machine at the start of a controller (more under load), once per plant.
 
 The candidates are few on purpose: each is scored on the same tuning ICs, and the more there are, the more
 the best of them is chosen for those ICs' noise.
@@ -56,10 +56,10 @@ def trigger_name(trigger: Trigger) -> str:
 def calibrate(policy, params: PlantParameters, candidates: tuple[Trigger, ...], ics: int) -> Calibration:
     """The candidate trigger under which ``policy`` (an object with a ``trigger`` attribute that its __call__
     reads, and a per-row memory that ``reset`` clears) scores best over one episode from each of ``ics`` tuning
-    ICs of the PDE for ``params``; a candidate under which an episode blows up scores -inf. The triggered
-    candidates run as one batch, thresholds per row; the untriggered one as another. The policy's trigger is
-    left at the choice. A plant beyond the stepper's limit (v dt / dx > 1) is modelled in substeps; where the
-    model still cannot run it the policy keeps its trigger and the Calibration says why."""
+    ICs of the PDE for ``params``; a candidate under which an episode blows up scores -inf. The candidates run
+    as one batch, thresholds per row (NaN: the law untriggered). The policy's trigger is left at the choice. A
+    plant beyond the stepper's limit (v dt / dx > 1) is modelled in substeps; where the model still cannot run
+    it the policy keeps its trigger and the Calibration says why."""
     from packcool_controller.initial_conditions import tuning_coefficients
     from packcool_sim.plant import PlantConfigError, Stepper
 
@@ -75,19 +75,15 @@ def calibrate(policy, params: PlantParameters, candidates: tuple[Trigger, ...], 
 
 def _choose(policy, params: PlantParameters, model, coefficients: np.ndarray, candidates: tuple[Trigger, ...],
             start: float) -> Calibration:
-    """calibrate's scoring on ``model``, one episode per candidate and IC."""
+    """calibrate's scoring on ``model``: one episode per candidate and IC, every candidate in one batch (a row's
+    thresholds NaN: that row untriggered)."""
     ics = len(coefficients)
-    scores: dict[str, float] = {}
-    if None in candidates:
-        policy.trigger = None
-        scores[trigger_name(None)] = float(_mean_bounded(policy, model, coefficients, params.episode_steps, 1)[0])
-    triggered = [trigger for trigger in candidates if trigger is not None]
-    if triggered:
-        policy.trigger = (np.repeat([trigger[0] for trigger in triggered], ics),
-                          np.repeat([trigger[1] for trigger in triggered], ics))
-        rows = np.tile(coefficients, (len(triggered), 1))
-        for trigger, score in zip(triggered, _mean_bounded(policy, model, rows, params.episode_steps, len(triggered))):
-            scores[trigger_name(trigger)] = float(score)
+    on = np.repeat([np.nan if trigger is None else trigger[0] for trigger in candidates], ics)
+    off = np.repeat([np.nan if trigger is None else trigger[1] for trigger in candidates], ics)
+    policy.trigger = (on, off)
+    rows = np.tile(coefficients, (len(candidates), 1))
+    scores = {trigger_name(trigger): float(score) for trigger, score in
+              zip(candidates, _mean_bounded(policy, model, rows, params.episode_steps, len(candidates)))}
     best = max(candidates, key=lambda trigger: scores[trigger_name(trigger)])
     policy.trigger = best
     policy.reset(1)

@@ -209,6 +209,9 @@ class ControllerNode(Node):
         calibration = getattr(policy, "calibration", None)
         if calibration is not None and calibration is not getattr(previous, "calibration", None):
             self.get_logger().info(f"{self.policy_name}, plant-aware, on this plant's model: {calibration.note()}")
+        elif previous is None and hasattr(policy, "trigger") and not self.options.calibration_ics:
+            self.get_logger().info(f"{self.policy_name}: calibration_ics 0: the checkpoint's own trigger "
+                                   f"{policy.trigger if policy.trigger is not None else '(none)'}")
         return policy
 
     def _take(self, plant: ReportedPlant, new_episode: bool) -> str | None:

@@ -115,6 +115,8 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, CheckpointError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    if getattr(policy, "calibration", None) is not None:
+        print(f"{args.policy}, plant-aware, on this plant's model: {policy.calibration.note()}")
     gaps = None if optimal is None else result.per_ic / optimal - 1.0
     gap = None if optimal is None else float(result.mean / np.mean(optimal) - 1.0)
     print(f"policy {args.policy}: {result.mean:.2f} +- {result.std:.2f} over {len(result.per_ic)} ICs"
@@ -128,6 +130,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         report = {"policy": args.policy, "mean": result.mean, "std": result.std,
                   "per_ic": [float(v) for v in result.per_ic]}
+        if getattr(policy, "calibration", None) is not None:
+            report["trigger"] = policy.calibration.trigger
         if optimal is not None:
             report.update(optimal_mean=float(np.mean(optimal)), gap=gap, per_ic_gap=[float(g) for g in gaps])
         print(json.dumps(report))

@@ -99,7 +99,8 @@ class ActorPolicy:
             self.reset(len(mean))
         on, off = self.trigger
         self.cooling = hysteresis(mean, on, off, self.cooling)
-        sigma = np.where(np.isnan(mean), np.nan, self.cooling.astype(np.float64))
+        sigma = np.where(np.isnan(on), np.clip((mean + 1.0) / 2.0, 0.0, 1.0), self.cooling)   # NaN: a row untriggered
+        sigma = np.where(np.isnan(mean), np.nan, sigma)
         return sigma[0] if one_state else sigma
 
     @torch.no_grad()
@@ -150,8 +151,10 @@ class HJBGreedyPolicy:
         gain = np.atleast_1d((-switch / value.squeeze(-1).abs().clamp_min(1e-12)).numpy())   # V = 0: the sign
         if self.cooling.shape != gain.shape:
             self.reset(len(gain))
-        self.cooling = hysteresis(gain, *self.trigger, self.cooling)
-        sigma = np.where(np.isnan(gain), np.nan, self.cooling.astype(np.float64))
+        on, off = self.trigger
+        self.cooling = hysteresis(gain, on, off, self.cooling)
+        sigma = np.where(np.isnan(on), (gain > 0.0).astype(np.float64), self.cooling)        # NaN: the sign law
+        sigma = np.where(np.isnan(gain), np.nan, sigma)
         return sigma[0] if observation.ndim == 1 else sigma
 
 
