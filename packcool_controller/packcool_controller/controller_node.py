@@ -34,7 +34,7 @@ from rclpy.subscription import Subscription
 from packcool_controller.checkpoint import POLICY_ALGORITHMS, CheckpointError, load_for_policy
 from packcool_controller.classical import Policy
 from packcool_controller.names import POLICY_NAMES
-from packcool_controller.policies import ReportedPlant, make_policy, mismatch_warning, unreported_inputs
+from packcool_controller.policies import CALIBRATED, ReportedPlant, make_policy, mismatch_warning, unreported_inputs
 from packcool_controller.ros_options import declare_controller_options
 from packcool_ros.ros_common import (
     CHECKPOINT_QOS,
@@ -209,7 +209,7 @@ class ControllerNode(Node):
         calibration = getattr(policy, "calibration", None)
         if calibration is not None and calibration is not getattr(previous, "calibration", None):
             self.get_logger().info(f"{self.policy_name}, plant-aware, on this plant's model: {calibration.note()}")
-        elif previous is None and hasattr(policy, "trigger") and not self.options.calibration_ics:
+        elif previous is None and self.policy_name in CALIBRATED and not self.options.calibration_ics:
             self.get_logger().info(f"{self.policy_name}: calibration_ics 0: the checkpoint's own trigger "
                                    f"{policy.trigger if policy.trigger is not None else '(none)'}")
         return policy
