@@ -1,6 +1,6 @@
 """ROS system benchmark (prints figures; not a test): closed-loop speed and timing across processes.
 
-    python benchmarks/bench_system.py [--lockstep-steps 5000] [--realtime-seconds 10]
+    python benchmarks/bench_system.py [--lockstep-steps 5000] [--realtime-seconds 10] [--parts training ...]
 
 1. lockstep: sim + PI controller + recorder as separate processes; steps/s over the run (from
    the episode summaries) and the state-to-command latency the sim measures (state published ->
@@ -8,7 +8,10 @@
 2. training over ROS: the trainer node (PPO, lockstep, resets every episode) with 1 and with 4 sims,
    each sim with its recorder, as run_system.py --train runs it, and 4 sims with one recorder for
    all (its ``namespaces``); steps/s of each update after the
-   first (progress.csv: collection and update together), median.
+   first (progress.csv: collection and update together), median, and the CPU time (user + system, from
+   /proc) each kind of node spent per step over those updates: where the work goes. Other load on the
+   machine moves it too (session 30: 4 sims' CPU per step 320 us idle, 705 us beside a 2-process training
+   run), so compare runs of the same minutes only.
 3. realtime at 100 Hz and 1 kHz (rate x real-time factor): steps done against steps expected over
    the interval between two diagnostics messages; how many steps the sim did late (a late timer
    tick catches up) and dropped (more than 10 steps behind).
@@ -36,6 +39,7 @@ REPO = Path(__file__).resolve().parent.parent
 CONFIG = REPO / "config"
 
 
+PARTS = ("dds", "lockstep", "training", "realtime")
 PROFILE: list[Path] = []     # --profile DIR: each node runs under cProfile, its statistics in DIR/<module>.prof
 
 
@@ -127,16 +131,51 @@ def training(logs: Path, sims: int, steps: int, one_recorder: bool = False) -> d
                                                      start_next_episode=False,
                                                      wait_for_nodes=f"{base}/recorder" if one_recorder else "recorder"))
     trainer = group.running[f"trainer{sims}"]
+    samples: list[tuple[int, dict[str, float]]] = []     # (progress rows written, CPU seconds per process) at each row
     try:
-        trainer.wait(timeout=900)
+        deadline = time.monotonic() + 900
+        while trainer.poll() is None and time.monotonic() < deadline:
+            rows = progress_rows(out / "progress.csv")
+            if rows and (not samples or rows != samples[-1][0]):
+                samples.append((rows, {name: cpu_seconds(process.pid) for name, process in group.running.items()}))
+            time.sleep(0.02)
+        if trainer.poll() is None:
+            raise SystemExit(f"trainer with {sims} sim(s) did not finish within 900 s")
     finally:
         group.stop_all()
     if trainer.returncode != 0:
         raise SystemExit(f"trainer with {sims} sim(s) failed: {group.log(f'trainer{sims}')[-2000:]}")
     with (out / "progress.csv").open() as file:
-        rates = [float(row["steps_per_second"]) for row in csv.DictReader(file)][1:]
-    return {"sims": sims, "updates": len(rates), "steps_per_s": float(np.median(rates)),
-            "min": min(rates), "max": max(rates)}
+        table = list(csv.DictReader(file))
+    rates = [float(row["steps_per_second"]) for row in table][1:]
+    result = {"sims": sims, "updates": len(rates), "steps_per_s": float(np.median(rates)),
+              "min": min(rates), "max": max(rates)}
+    if len(samples) >= 2:          # CPU per step between the first update's row and the last row seen alive
+        (first_rows, first), (last_rows, last) = samples[0], samples[-1]
+        steps = int(table[last_rows - 1]["timesteps"]) - int(table[first_rows - 1]["timesteps"])
+        for role in ("trainer", "sim", "recorder"):
+            names = [name for name in last if name.startswith(role)]
+            result[f"cpu_us_{role}"] = 1e6 * sum(last[name] - first[name] for name in names) / steps
+        result["cpu_us"] = sum(result[f"cpu_us_{role}"] for role in ("trainer", "sim", "recorder"))
+    return result
+
+
+def progress_rows(path: Path) -> int:
+    """Rows (updates) written to a progress.csv so far (0 before it exists)."""
+    try:
+        return max(0, path.read_bytes().count(b"\n") - 1)
+    except FileNotFoundError:
+        return 0
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a live process and its reaped children, from /proc (0 where it is gone): the work
+    a node does per step, whatever else the machine runs."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (FileNotFoundError, ProcessLookupError, IndexError):
+        return 0.0
+    return sum(int(value) for value in fields[11:15]) / os.sysconf("SC_CLK_TCK")
 
 
 def realtime(executor, ros_node, logs: Path, rate: float, seconds: float) -> dict[str, float]:
@@ -167,6 +206,7 @@ def main() -> None:
     parser.add_argument("--realtime-seconds", type=float, default=10.0)
     parser.add_argument("--dds-round-trips", type=int, default=5000, help="the DDS floor's round trips; 0: none")
     parser.add_argument("--training-steps", type=int, default=20480, help="per trainer run; 0: no training runs")
+    parser.add_argument("--parts", nargs="+", choices=PARTS, default=list(PARTS), help="what to run (default: all)")
     parser.add_argument("--logs", type=Path, help="keep the node logs and the bag in this folder")
     parser.add_argument("--profile", type=Path, help="run each node under cProfile; its statistics go to this folder "
                         "(read them with python -m pstats)")
@@ -190,19 +230,23 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as folder:
         logs = args.logs or Path(folder)
         logs.mkdir(parents=True, exist_ok=True)
-        for listeners in (0, 1) if args.dds_round_trips else ():
+        for listeners in (0, 1) if args.dds_round_trips and "dds" in args.parts else ():
             dds_floor(args.dds_round_trips, listeners)
-        result = lockstep(executor, ros_node, logs, args.lockstep_steps)
-        print(f"lockstep, sim + PI controller + recorder: {result['steps']} steps in {result['seconds']:.2f} s = "
-              f"{result['steps_per_s']:.0f} steps/s; state-to-command latency p50 {result['latency_p50_ms']:.2f} ms, "
-              f"p99 {result['latency_p99_ms']:.2f} ms", flush=True)
-        for sims, one_recorder in ((1, False), (4, False), (4, True)) if args.training_steps else ():
+        if "lockstep" in args.parts:
+            result = lockstep(executor, ros_node, logs, args.lockstep_steps)
+            print(f"lockstep, sim + PI controller + recorder: {result['steps']} steps in {result['seconds']:.2f} s = "
+                  f"{result['steps_per_s']:.0f} steps/s; state-to-command latency p50 {result['latency_p50_ms']:.2f} "
+                  f"ms, p99 {result['latency_p99_ms']:.2f} ms", flush=True)
+        for sims, one_recorder in ((1, False), (4, False), (4, True)) if args.training_steps and "training" in args.parts else ():
             result = training(logs, sims, args.training_steps, one_recorder)
             recorders = "one recorder" if one_recorder else "recorder(s)"
+            cpu = (f"; CPU per step: trainer {result['cpu_us_trainer']:.0f} us, sims {result['cpu_us_sim']:.0f}, "
+                   f"recorders {result['cpu_us_recorder']:.0f}, all {result['cpu_us']:.0f} us"
+                   if "cpu_us" in result else "")
             print(f"training over ROS (PPO), {sims} sim(s) + {recorders}: {result['steps_per_s']:.0f} steps/s median "
-                  f"over {result['updates']} updates after the first ({result['min']:.0f}-{result['max']:.0f})",
+                  f"over {result['updates']} updates after the first ({result['min']:.0f}-{result['max']:.0f}){cpu}",
                   flush=True)
-        for rate in (100.0, 1000.0):
+        for rate in (100.0, 1000.0) if "realtime" in args.parts else ():
             result = realtime(executor, ros_node, logs, rate, args.realtime_seconds)
             print(f"realtime {rate:.0f} Hz: {result['done']} of {result['expected']:.0f} expected steps in "
                   f"{result['seconds']:.1f} s, missed {result['missed_pct']:.2f}% "

@@ -286,10 +286,20 @@ def test_an_axis_member_changes_one_parameter_within_its_range_on_the_base_grid(
         assert member.dt == DEFAULT.dt or changed == ["coolant_speed"]
         moved.add(changed[0])
     assert moved == set(FAMILY_FACTORS)
+    ends = set()
+    for _ in range(60):                 # at_end: the factor is one of its range's two ends
+        member = axis_member(rng, DEFAULT, at_end=True)
+        changed = [name for name in FAMILY_FACTORS if getattr(member, name) != getattr(DEFAULT, name)]
+        factor = getattr(member, changed[0]) / getattr(DEFAULT, changed[0])
+        assert len(changed) == 1 and min(abs(factor - end) for end in FAMILY_FACTORS[changed[0]]) < 1e-12
+        ends.add((changed[0], round(factor, 6)))
+    assert len(ends) == 2 * len(FAMILY_FACTORS)
     from packcool_trainer import distill
 
     with pytest.raises(ValueError, match="critic_axis_plants must be <= plants"):     # not a hang building them
         distill.Options(plants=2, critic_axis_plants=10**20).validate()
+    with pytest.raises(ValueError, match="critic_edge_plants must be <= plants"):
+        distill.Options(plants=2, critic_edge_plants=3).validate()
 
 
 def test_distill_teaches_a_plant_aware_actor_and_critic_and_resumes(tmp_path):
@@ -307,7 +317,7 @@ def test_distill_teaches_a_plant_aware_actor_and_critic_and_resumes(tmp_path):
     assert distill.main(argv + ["--rounds", "2"]) == 0
     critic_after_two = load_checkpoint(actor_dir / "round-01.pt").critic.state_dict()
     critic_stage = ["--rounds", "3", "--critic-limit-plants", "1", "--critic-axis-plants", "1",
-                    "--critic-flip-probability", "0"]
+                    "--critic-edge-plants", "1", "--critic-flip-probability", "0"]
     assert distill.main(argv + critic_stage + ["--critic-rounds", "1"]) == 0
     assert distill.main(argv + critic_stage + ["--critic-rounds", "2"]) == 0       # the critic stage resumes
     report = json.loads((actor_dir / "report.json").read_text())
@@ -317,8 +327,8 @@ def test_distill_teaches_a_plant_aware_actor_and_critic_and_resumes(tmp_path):
     with np.load(actor_dir / "data" / "critic-round-00.npz") as data:      # labelled by the actor: no search gap
         assert np.all(np.abs(data["gap"]) <= 1.0) and np.all((data["gap"] > 0) == (data["label"] == 1.0))
         features = np.unique(data["observation"][:, 2 * DEFAULT.nx:], axis=0)
-        assert len(features) == 5          # the base plant, 2 family plants, the first again at the stepper limit, and
-        #                                    one axis plant
+        assert len(features) == 6          # the base plant, 2 family plants, the first again at the stepper limit, one
+        #                                    axis plant and one at the family's edge
     best_greedy = max([entry["greedy_validation"] for entry in report["rounds"]]
                       + [entry["validation"] for entry in report["critic_rounds"]])
     stored = load_checkpoint(actor_dir / "best-greedy.pt").extra["greedy_dagger"]        # the best of both stages

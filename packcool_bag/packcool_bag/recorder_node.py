@@ -122,7 +122,7 @@ class RecorderNode(Node):
             self.writer.open()
         except OSError as error:
             raise NodeConfigError(f"bag_path {self.bag_path}: cannot create it: {error.strerror or error}") from None
-        self.batch_interval = declare(self, "batch_interval", 0.005, "seconds the recorder lets messages gather "
+        self.batch_interval = declare(self, "batch_interval", 0.02, "seconds the recorder lets messages gather "
                                       "after it woke for one, to write them together (0: wake for each)", (0.0, 1.0))
         typestore = packcool_typestore()
         self.counts: dict[str, int] = {}
@@ -152,7 +152,8 @@ class RecorderNode(Node):
         def receive(data: bytes, info: dict) -> None:
             """One message woke the recorder: write what has arrived on every topic, then let the next batch
             gather for batch_interval. At the step rate (two topics, 2,000 messages/s and more) a wake-up per
-            message kept a core busy with the executor's waits, on a machine whose other core runs the loop."""
+            message kept a core busy with the executor's waits, on a machine whose other core runs the loop; each
+            wake-up costs two executor waits, so 20 ms (at most 50 a second) cost half the CPU per step of 5 ms."""
             self.held.append((_received(info), topic, data))
             self.write_queued()
             if self.batch_interval:

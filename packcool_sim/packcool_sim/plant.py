@@ -804,14 +804,16 @@ def at_stepper_limit(plant: PlantParameters) -> PlantParameters:
     return plant.replace(dt=dt, episode_steps=int(round(FAMILY_EPISODE_SECONDS / dt)))
 
 
-def axis_member(rng: np.random.Generator, base: PlantParameters | None = None) -> PlantParameters:
+def axis_member(rng: np.random.Generator, base: PlantParameters | None = None, at_end: bool = False) -> PlantParameters:
     """``base`` (default: the paper's plant) with one physical parameter of FAMILY_FACTORS (drawn at even odds)
     scaled within its range (a parameter that is 0 stays 0), on base's grid at the stepper limit (dt = dx / v,
     whatever base's dt): the one-at-a-time variants a robustness table scores (D x0.5 at nx 101, dt 0.01), which
-    the family's all-at-once draws, on their own grids, seldom come near."""
+    the family's all-at-once draws, on their own grids, seldom come near. ``at_end``: the factor at one end of its
+    range (either, at even odds), the family's edge, where a uniform draw seldom lands."""
     base = PlantParameters() if base is None else base
     name = list(FAMILY_FACTORS)[int(rng.integers(len(FAMILY_FACTORS)))]
-    changes = {name: getattr(base, name) * rng.uniform(*FAMILY_FACTORS[name])}
+    factor = FAMILY_FACTORS[name][int(rng.integers(2))] if at_end else rng.uniform(*FAMILY_FACTORS[name])
+    changes = {name: getattr(base, name) * factor}
     dt = base.dx / changes.get("coolant_speed", base.coolant_speed)     # in one replace: a faster v is valid only so
     return base.replace(**changes, dt=dt, episode_steps=int(round(FAMILY_EPISODE_SECONDS / dt)))
 

@@ -192,6 +192,10 @@ class Options:
                                         "plant with one physical parameter scaled within the family's range, on its "
                                         "grid at the stepper limit (the one-at-a-time variants a robustness table "
                                         "scores)")
+    critic_edge_plants: int = option(0, "critic rounds: plants besides those (at most --plants): the --config plant "
+                                        "with one physical parameter at an end of the family's range (x0.5 or x1.5), "
+                                        "on its grid at the stepper limit (the family's edges, where the axis plants' "
+                                        "uniform draws seldom land)")
 
     def validate(self) -> None:
         """A ValueError naming the first option no run can use."""
@@ -200,12 +204,13 @@ class Options:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("critic_fit_steps", "value_steps", "greedy_episodes", "critic_rounds", "critic_limit_plants",
-                     "critic_axis_plants"):
+                     "critic_axis_plants", "critic_edge_plants"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if self.critic_axis_plants > self.plants:
-            raise ValueError(f"critic_axis_plants must be <= plants ({self.plants}): each is a plant's episodes of a "
-                             f"round, besides its family plants; got {self.critic_axis_plants}")
+        for name in ("critic_axis_plants", "critic_edge_plants"):
+            if getattr(self, name) > self.plants:
+                raise ValueError(f"{name} must be <= plants ({self.plants}): each is a plant's episodes of a round, "
+                                 f"besides its family plants; got {getattr(self, name)}")
         if not self.hidden or min(self.hidden) < 1:
             raise ValueError(f"hidden must be one or more widths >= 1, got {self.hidden}")
         if not (math.isfinite(self.rollout_seconds) and self.rollout_seconds > 0.0):
@@ -650,10 +655,11 @@ def teach_critic(out: Path, report: dict, teacher: Checkpoint, actor: Actor, opt
                  validation: Validation, best: float, generator: torch.Generator, workers: Workers | None = None) -> dict:
     """The critic rounds: DAgger of the critic's greedy law with the final actor as its teacher. Each round runs
     the greedy law (flipped with critic_flip_probability) on the --config plant, fresh family plants and
-    critic_limit_plants of them again at the stepper limit, and critic_axis_plants one-at-a-time variants of the
-    --config plant (the family's draws never give the base plant itself: at nx 101 and v dt / dx = 1 the greedy
-    law of a critic fitted on family plants alone cost 1.6 times PI's, better than PI on 6 of the 7 others; the
-    one-at-a-time variants took it past PI on D x0.5; with flips, the states it visited were those where it
+    critic_limit_plants of them again at the stepper limit, critic_axis_plants one-at-a-time variants of the
+    --config plant and critic_edge_plants such variants at the family's edges (the family's draws never give the
+    base plant itself: at nx 101 and v dt / dx = 1 the greedy law of a critic fitted on family plants alone cost
+    1.6 times PI's, better than PI on 6 of the 7 others; the one-at-a-time variants took it past PI on D x0.5;
+    with flips, the states it visited were those where it
     agreed with the actor, 98 %, while unflipped it drifted within 600 steps to where it disagreed on 75 %), has
     the actor label every critic_stride-th state (its decision; as the gap its mean clipped to [-1, 1] in units of
     the search's median gap) and fits the critic on these and as many of the search's labels of the actor's
@@ -680,8 +686,10 @@ def teach_critic(out: Path, report: dict, teacher: Checkpoint, actor: Actor, opt
         """The round's greedy-law episodes under the critic as it is now, a plant's a part."""
         family = round_plants(options.rounds + index, params, dagger_options)
         axis_rng = np.random.default_rng([options.seed, options.rounds + index, 6])
+        edge_rng = np.random.default_rng([options.seed, options.rounds + index, 7])
         plants = ([params] + family + [at_stepper_limit(plant) for plant in family[:options.critic_limit_plants]]
-                  + [axis_member(axis_rng, params) for _ in range(options.critic_axis_plants)])
+                  + [axis_member(axis_rng, params) for _ in range(options.critic_axis_plants)]
+                  + [axis_member(edge_rng, params, at_end=True) for _ in range(options.critic_edge_plants)])
         return [workers.submit(collect_seeded, actor, teacher, plant, behaviour, [options.seed, index, 5, number],
                                options.critic_episodes, greedy_behaviour=True, actor_labels=True)
                 for number, plant in enumerate(plants)]

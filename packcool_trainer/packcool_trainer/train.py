@@ -317,7 +317,10 @@ class RunLogs:
             self.writer = SummaryWriter(str(out_dir / "tensorboard"), purge_step=trainer.timesteps or None)
 
     def write(self, stats: dict[str, float], finished: list[tuple[int, int, float]]) -> None:
+        """One update's row, and a row per finished episode; progress.csv reaches the OS at once (a row per update:
+        `tail -f` and bench_system follow a run live)."""
         self.progress_writer.writerow({key: stats.get(key, float("nan")) for key in PROGRESS_FIELDS})
+        self.progress_file.flush()
         for env_index, timesteps, reward in finished:
             self.episode_count += 1
             self.episode_writer.writerow({"episode": self.episode_count, "timesteps": timesteps, "env": env_index,
