@@ -1,10 +1,10 @@
 """ROS system benchmark (prints figures; not a test): closed-loop speed and timing across processes.
 
-    python benchmarks/bench_system.py [--lockstep-steps 5000] [--realtime-seconds 10] [--parts training ...]
+    python benchmarks/bench_system.py [--lockstep-steps 10000] [--realtime-seconds 10] [--parts training ...]
 
-1. lockstep: sim + PI controller + recorder as separate processes; steps/s over the run (from
-   the episode summaries) and the state-to-command latency the sim measures (state published ->
-   its command received), p50 / p99 from the sim's /diagnostics.
+1. lockstep: sim + PI controller + recorder as separate processes; steps/s over the run (from the
+   sim's total_steps in its once-a-second /diagnostics, after the first episode) and the state-to-command
+   latency the sim measures (state published -> its command received), p50 / p99 from its /diagnostics.
 2. training over ROS: the trainer node (PPO, lockstep, resets every episode) with 1 and with 4 sims,
    each sim with its recorder, as run_system.py --train runs it, and 4 sims with one recorder for
    all (its ``namespaces``); steps/s of each update after the
@@ -100,10 +100,17 @@ def lockstep(executor, ros_node, logs: Path, steps: int) -> dict[str, float]:
     spin_for(executor, 3.0, until=lambda: len(watcher.diagnostics) > first_diagnostics)
     group.stop_all()
     watcher.close()
-    (start, _), (end, _) = watcher.summaries[0], watcher.summaries[-1]    # episode 0 is warm-up
-    measured = (episodes - 1) * 1000
+    # Timed by the sim's own once-a-second diagnostics (its total_steps as they arrive, live): the episode summaries
+    # are latched, and a watcher matched late got them in one burst (once "5000 steps in 0.16 s").
+    total = episodes * 1000
+    running = [(arrival, int(values["total_steps"])) for arrival, values in watcher.diagnostics
+               if 1000 <= int(values["total_steps"]) < total]       # past the warm-up episode, before the end
+    if len(running) < 2 or running[-1][1] == running[0][1]:
+        raise SystemExit(f"lockstep: {len(running)} diagnostics of the sim within its run, two are needed to time it; "
+                         "give more --lockstep-steps")
+    (start, first), (end, last) = running[0], running[-1]
     values = watcher.diagnostics[-1][1]
-    return {"steps": measured, "seconds": end - start, "steps_per_s": measured / (end - start),
+    return {"steps": last - first, "seconds": end - start, "steps_per_s": (last - first) / (end - start),
             "latency_p50_ms": float(values["command_latency_p50_ms"]),
             "latency_p99_ms": float(values["command_latency_p99_ms"])}
 
@@ -148,6 +155,8 @@ def training(logs: Path, sims: int, steps: int, one_recorder: bool = False) -> d
     with (out / "progress.csv").open() as file:
         table = list(csv.DictReader(file))
     rates = [float(row["steps_per_second"]) for row in table][1:]
+    if not rates:
+        raise SystemExit(f"training with {sims} sim(s): one update only; give more --training-steps")
     result = {"sims": sims, "updates": len(rates), "steps_per_s": float(np.median(rates)),
               "min": min(rates), "max": max(rates)}
     if len(samples) >= 2:          # CPU per step between the first update's row and the last row seen alive
@@ -202,7 +211,7 @@ def realtime(executor, ros_node, logs: Path, rate: float, seconds: float) -> dic
 @quiet_broken_pipe
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--lockstep-steps", type=int, default=5000)
+    parser.add_argument("--lockstep-steps", type=int, default=10000, help="sim + PI + recorder steps (>= 3000)")
     parser.add_argument("--realtime-seconds", type=float, default=10.0)
     parser.add_argument("--dds-round-trips", type=int, default=5000, help="the DDS floor's round trips; 0: none")
     parser.add_argument("--training-steps", type=int, default=20480, help="per trainer run; 0: no training runs")
@@ -211,8 +220,14 @@ def main() -> None:
     parser.add_argument("--profile", type=Path, help="run each node under cProfile; its statistics go to this folder "
                         "(read them with python -m pstats)")
     args = parser.parse_args()
-    if 0 < args.dds_round_trips < 10:
+    if args.dds_round_trips < 0 or 0 < args.dds_round_trips < 10:
         parser.error("--dds-round-trips must be 0 (none) or >= 10")
+    if args.lockstep_steps < 3000:
+        parser.error("--lockstep-steps must be >= 3000 (timed by the sim's once-a-second diagnostics)")
+    if args.training_steps < 0 or 0 < args.training_steps < 3072:
+        parser.error("--training-steps must be 0 (none) or >= 3072 (three updates: the first is not counted)")
+    if not args.realtime_seconds >= 2.0:
+        parser.error("--realtime-seconds must be >= 2")
     if args.profile:
         args.profile.mkdir(parents=True, exist_ok=True)
         PROFILE.append(args.profile.resolve())
@@ -234,7 +249,8 @@ def main() -> None:
             dds_floor(args.dds_round_trips, listeners)
         if "lockstep" in args.parts:
             result = lockstep(executor, ros_node, logs, args.lockstep_steps)
-            print(f"lockstep, sim + PI controller + recorder: {result['steps']} steps in {result['seconds']:.2f} s = "
+            print(f"lockstep, sim + PI controller + recorder: {result['steps']} steps in {result['seconds']:.2f} s (by "
+                  "its diagnostics) = "
                   f"{result['steps_per_s']:.0f} steps/s; state-to-command latency p50 {result['latency_p50_ms']:.2f} "
                   f"ms, p99 {result['latency_p99_ms']:.2f} ms", flush=True)
         for sims, one_recorder in ((1, False), (4, False), (4, True)) if args.training_steps and "training" in args.parts else ():
