@@ -179,7 +179,7 @@ def progress_rows(path: Path) -> int:
 
 def cpu_seconds(pid: int) -> float:
     """User + system CPU time of a live process and its reaped children, from /proc (0 where it is gone): the work
-    a node does per step, whatever else the machine runs."""
+    a node does, which other load on the machine still moves (cache and scheduler contention)."""
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     except (FileNotFoundError, ProcessLookupError, IndexError):
