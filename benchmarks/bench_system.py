@@ -41,9 +41,13 @@ CONFIG = REPO / "config"
 
 PARTS = ("dds", "lockstep", "training", "realtime")
 PROFILE: list[Path] = []     # --profile DIR: each node runs under cProfile, its statistics in DIR/<module>.prof
+SLICED: dict[str, float] = {}   # --scheduler-slice S: the loop nodes' scheduler_slice parameter
+LOOP_NODES = ("packcool_sim.sim_node", "packcool_controller.controller_node", "packcool_trainer.trainer_node")
 
 
 def node(module: str, namespace: str, node_file: str | None, **parameters: object) -> list[str]:
+    if module in LOOP_NODES:
+        parameters = SLICED | parameters
     command = node_command(module, namespace, CONFIG, node_file, parameters)
     if PROFILE:
         command[1:1] = ["-m", "cProfile", "-o", str(PROFILE[0] / f"{namespace.strip('/').replace('/', '_')}-{module}.prof")]
@@ -219,7 +223,14 @@ def main() -> None:
     parser.add_argument("--logs", type=Path, help="keep the node logs and the bag in this folder")
     parser.add_argument("--profile", type=Path, help="run each node under cProfile; its statistics go to this folder "
                         "(read them with python -m pstats)")
+    parser.add_argument("--scheduler-slice", type=float, metavar="SECONDS",
+                        help="the sim's, the controller's and the trainer's scheduler_slice parameter (default: "
+                             "theirs, 0.1 ms; 0: the kernel's default slice, as before session 32)")
     args = parser.parse_args()
+    if args.scheduler_slice is not None:
+        if not 0.0 <= args.scheduler_slice <= 0.1:
+            parser.error("--scheduler-slice must be in [0, 0.1] seconds")
+        SLICED["scheduler_slice"] = args.scheduler_slice
     if args.dds_round_trips < 0 or 0 < args.dds_round_trips < 10:
         parser.error("--dds-round-trips must be 0 (none) or >= 10")
     if args.lockstep_steps < 3000:

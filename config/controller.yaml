@@ -10,6 +10,8 @@
 # of the plant's model at start, 1-3 s on an idle 2-core machine (0: the checkpoint's own trigger).
 # mpc_asynchronous (false): mpc re-plans in a background thread, for a realtime plant (run_system.py
 # sets it from --mode).
+# scheduler_slice (0.0001 s): the kernel's time slice for this node's threads (Linux 6.12+), as the sim's
+# (config/sim.yaml): a state is answered at once, not after another busy process's slice; 0: the kernel's.
 /**:
   ros__parameters:
     policy: hjbppo             # hjbppo, hjb-greedy, ppo, hjb-vi, constant, pi, bang-bang, mpc

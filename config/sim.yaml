@@ -13,6 +13,7 @@
     retransmit_interval: 0.1   # [wall s] lockstep: republish an unanswered state (late joiners)
     startup_grace: 30.0        # [wall s] the watchdog waits this long for the very first command
     max_command_lag: 5         # realtime: a command may answer a state at most this many steps old
+    scheduler_slice: 0.0001    # [s] this node's time slice (Linux 6.12+ EEVDF): woken, it preempts a busy task at once; 0: kernel's
     wait_for_subscribers: 0    # publish step 0 once this many state subscribers + a command publisher match
     wait_for_nodes: ""         # ...and once these nodes (e.g. recorder,controller) subscribe, all subscriptions matched
     plant_model: pde           # pde (the PDE stepper) or lumped (N cells in a coolant loop, scipy ODEs)

@@ -79,16 +79,17 @@ SHIPPED: dict[str, tuple[tuple[int, ...], int, list[str]]] = {
 # that actor in critic rounds, in the four phases this recipe grew in (each resumes the run): 8 rounds as
 # session 18 ran them, 6 with 6 of each round's plants again at the stepper limit, 8 more without the greedy
 # law's flips, and 8 with 6 one-at-a-time variants of the base plant besides (session 22: they took hjb-greedy
-# past PI on D x0.5) and 6 more at the family's edges (x0.5 or x1.5 of one parameter; session 30: U x1.5 within
-# 8 % of its optimum); the final critic round ships as hjb-greedy (docs/findings.md, "The plant-aware critic's
-# greedy law", "More critic rounds", "Axis plants", "Edge plants").
+# past PI on D x0.5), 6 more at the family's edges (x0.5 or x1.5 of one parameter; session 30: U x1.5 within
+# 8 % of its optimum) and 6 family members at its corners (two or three parameters at an end at once; session 31);
+# the final critic round ships as hjb-greedy (docs/findings.md, "The plant-aware critic's greedy law", "More
+# critic rounds", "Axis plants", "Edge plants", "Corner plants").
 FAMILY = ["--rounds", "12", "--plants", "12", "--episodes", "16", "--greedy-episodes", "4", "--stride", "16",
           "--teacher", "search", "--search-tail", "100", "--loss", "gap-logistic"]
 CRITIC_PHASES = [["--critic-rounds", "8"],
                  ["--critic-rounds", "14", "--critic-limit-plants", "6"],
                  ["--critic-rounds", "22", "--critic-limit-plants", "6", "--critic-flip-probability", "0"],
                  ["--critic-rounds", "30", "--critic-limit-plants", "6", "--critic-flip-probability", "0",
-                  "--critic-axis-plants", "6", "--critic-edge-plants", "6"]]
+                  "--critic-axis-plants", "6", "--critic-edge-plants", "6", "--critic-corner-plants", "6"]]
 FAMILY_SHIPS = {"hjbppo": f"round-{int(FAMILY[FAMILY.index('--rounds') + 1]) - 1:02d}.pt",
                 "hjb-greedy": f"critic-round-{int(CRITIC_PHASES[-1][1]) - 1:02d}.pt"}
 

@@ -300,6 +300,31 @@ def test_an_axis_member_changes_one_parameter_within_its_range_on_the_base_grid(
         distill.Options(plants=2, critic_axis_plants=10**20).validate()
     with pytest.raises(ValueError, match="critic_edge_plants must be <= plants"):
         distill.Options(plants=2, critic_edge_plants=3).validate()
+    with pytest.raises(ValueError, match="critic_corner_plants must be <= plants"):
+        distill.Options(plants=2, critic_corner_plants=3).validate()
+
+
+def test_a_corner_member_has_two_or_three_parameters_at_their_ends_within_the_family_grids():
+    """corner_member: a family member with 2 or 3 of the family's factors exactly at an end of their range (both
+    counts, every parameter and both ends drawn), on a grid of the family's ranges within the stepper limit, and
+    one the stepper runs."""
+    from packcool_sim.plant import FAMILY_DT, FAMILY_FACTORS, FAMILY_NODES, corner_member
+
+    rng = np.random.default_rng(5)
+    counts, ends = set(), set()
+    for _ in range(300):
+        member = corner_member(rng, DEFAULT)
+        at_end = [(name, end) for name in FAMILY_FACTORS for end in FAMILY_FACTORS[name]
+                  if abs(getattr(member, name) / getattr(DEFAULT, name) - end) < 1e-12]
+        assert all(low - 1e-12 <= getattr(member, name) / getattr(DEFAULT, name) <= high + 1e-12
+                   for name, (low, high) in FAMILY_FACTORS.items())
+        assert FAMILY_NODES[0] <= member.nx <= FAMILY_NODES[1] and FAMILY_DT[0] <= member.dt <= FAMILY_DT[1]
+        assert member.coolant_speed * member.dt / member.dx <= 1.0 + 1e-9
+        counts.add(len(at_end))
+        ends.update(at_end)
+    assert counts == {2, 3} and len(ends) == 2 * len(FAMILY_FACTORS)
+    u, w = initial_state(np.ones((1, 10)), member)
+    assert np.all(np.isfinite(Stepper(member).advance(u, w, np.ones(1)).u))
 
 
 def test_distill_teaches_a_plant_aware_actor_and_critic_and_resumes(tmp_path):
@@ -317,7 +342,7 @@ def test_distill_teaches_a_plant_aware_actor_and_critic_and_resumes(tmp_path):
     assert distill.main(argv + ["--rounds", "2"]) == 0
     critic_after_two = load_checkpoint(actor_dir / "round-01.pt").critic.state_dict()
     critic_stage = ["--rounds", "3", "--critic-limit-plants", "1", "--critic-axis-plants", "1",
-                    "--critic-edge-plants", "1", "--critic-flip-probability", "0"]
+                    "--critic-edge-plants", "1", "--critic-corner-plants", "1", "--critic-flip-probability", "0"]
     assert distill.main(argv + critic_stage + ["--critic-rounds", "1"]) == 0
     assert distill.main(argv + critic_stage + ["--critic-rounds", "2"]) == 0       # the critic stage resumes
     report = json.loads((actor_dir / "report.json").read_text())
@@ -327,8 +352,8 @@ def test_distill_teaches_a_plant_aware_actor_and_critic_and_resumes(tmp_path):
     with np.load(actor_dir / "data" / "critic-round-00.npz") as data:      # labelled by the actor: no search gap
         assert np.all(np.abs(data["gap"]) <= 1.0) and np.all((data["gap"] > 0) == (data["label"] == 1.0))
         features = np.unique(data["observation"][:, 2 * DEFAULT.nx:], axis=0)
-        assert len(features) == 6          # the base plant, 2 family plants, the first again at the stepper limit, one
-        #                                    axis plant and one at the family's edge
+        assert len(features) == 7          # the base plant, 2 family plants, the first again at the stepper limit, one
+        #                                    axis plant, one at the family's edge and one at a corner
     best_greedy = max([entry["greedy_validation"] for entry in report["rounds"]]
                       + [entry["validation"] for entry in report["critic_rounds"]])
     stored = load_checkpoint(actor_dir / "best-greedy.pt").extra["greedy_dagger"]        # the best of both stages

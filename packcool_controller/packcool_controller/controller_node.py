@@ -49,6 +49,7 @@ from packcool_ros.ros_common import (
     NodeConfigError,
     all_finite,
     declare,
+    declare_scheduler_slice,
     diagnostic_array,
     drain,
     heard_by,
@@ -69,6 +70,7 @@ class ControllerNode(Node):
 
     def __init__(self) -> None:
         super().__init__("controller", **NODE_OPTIONS)
+        declare_scheduler_slice(self)
         self.configured = declare_plant_parameters(self, stepper_limit=False)
         self.policy_name = declare(self, "policy", "hjbppo", f"one of {', '.join(POLICY_NAMES)}")
         self.checkpoint_path = declare(self, "checkpoint", "", "checkpoint file; empty = the shipped one")

@@ -818,6 +818,24 @@ def axis_member(rng: np.random.Generator, base: PlantParameters | None = None, a
     return base.replace(**changes, dt=dt, episode_steps=int(round(FAMILY_EPISODE_SECONDS / dt)))
 
 
+def corner_member(rng: np.random.Generator, base: PlantParameters | None = None) -> PlantParameters:
+    """A family member (family_member's draw) with two or three of its FAMILY_FACTORS (even odds; which ones
+    drawn) at an end of their range, each end at even odds: the family's corners, where several parameters are
+    extreme at once (session 30: hjb-greedy 10.2 % from the optimum on a member with C x0.51 and k x0.59),
+    which neither the uniform draws nor the one-at-a-time edge variants reach. Where v's upper end passes the
+    stepper limit on the member's grid, dt is cut to the limit, and below FAMILY_DT's least the grid coarsened."""
+    member = family_member(rng, base)
+    base = PlantParameters() if base is None else base
+    names = list(FAMILY_FACTORS)
+    chosen = rng.choice(len(names), size=int(rng.integers(2, 4)), replace=False)
+    changes = {names[i]: getattr(base, names[i]) * FAMILY_FACTORS[names[i]][int(rng.integers(2))] for i in chosen}
+    speed = changes.get("coolant_speed", member.coolant_speed)
+    dt = max(FAMILY_DT[0], min(member.dt, member.dx / speed))
+    nx = min(member.nx, int(math.floor(1.0 / (speed * dt) + 1e-9)) + 1)
+    return member.replace(**changes, nx=nx, dt=dt, episode_steps=int(round(FAMILY_EPISODE_SECONDS / dt)),
+                          fourier_modes=min(member.fourier_modes, nx))
+
+
 def family_member(rng: np.random.Generator, base: PlantParameters | None = None) -> PlantParameters:
     """One plant of the family around ``base`` (default: the paper's plant): D, R, U, k, C, v at 0.5-1.5 times
     base, a within FAMILY_HEAT_OFFSET of base's (plus the base load LINEAR_BASE_LOAD for the other kind: a

@@ -39,6 +39,7 @@ from packcool_ros.ros_common import (
     AnswerWait,
     NodeConfigError,
     declare,
+    declare_scheduler_slice,
     diagnostic_array,
     drain,
     float_array,
@@ -67,6 +68,7 @@ class SimNode(Node):
 
     def __init__(self) -> None:
         super().__init__("sim", **NODE_OPTIONS)
+        declare_scheduler_slice(self)
         self.params = declare_plant_parameters(self)
         self.mode = declare(self, "mode", "lockstep", "lockstep or realtime")
         if self.mode not in MODES:

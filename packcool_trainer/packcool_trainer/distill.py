@@ -63,7 +63,15 @@ from packcool_controller.networks import PLANT_INPUTS, Actor, Critic, default_no
 from packcool_controller.policies import ActorPolicy
 from packcool_sim.cli import quiet_broken_pipe
 from packcool_sim.config import load_plant
-from packcool_sim.plant import PlantParameters, Stepper, at_stepper_limit, axis_member, initial_state, sample_coefficients
+from packcool_sim.plant import (
+    PlantParameters,
+    Stepper,
+    at_stepper_limit,
+    axis_member,
+    corner_member,
+    initial_state,
+    sample_coefficients,
+)
 from packcool_trainer import greedy_dagger
 from packcool_trainer.config import option
 from packcool_trainer.greedy_dagger import (
@@ -196,6 +204,9 @@ class Options:
                                         "with one physical parameter at an end of the family's range (x0.5 or x1.5), "
                                         "on its grid at the stepper limit (the family's edges, where the axis plants' "
                                         "uniform draws seldom land)")
+    critic_corner_plants: int = option(0, "critic rounds: plants besides those (at most --plants): family members "
+                                          "with two or three physical parameters at an end of their range at once "
+                                          "(the family's corners, which the other draws seldom reach)")
 
     def validate(self) -> None:
         """A ValueError naming the first option no run can use."""
@@ -204,10 +215,10 @@ class Options:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("critic_fit_steps", "value_steps", "greedy_episodes", "critic_rounds", "critic_limit_plants",
-                     "critic_axis_plants", "critic_edge_plants"):
+                     "critic_axis_plants", "critic_edge_plants", "critic_corner_plants"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("critic_axis_plants", "critic_edge_plants"):
+        for name in ("critic_axis_plants", "critic_edge_plants", "critic_corner_plants"):
             if getattr(self, name) > self.plants:
                 raise ValueError(f"{name} must be <= plants ({self.plants}): each is a plant's episodes of a round, "
                                  f"besides its family plants; got {getattr(self, name)}")
@@ -656,11 +667,11 @@ def teach_critic(out: Path, report: dict, teacher: Checkpoint, actor: Actor, opt
     """The critic rounds: DAgger of the critic's greedy law with the final actor as its teacher. Each round runs
     the greedy law (flipped with critic_flip_probability) on the --config plant, fresh family plants and
     critic_limit_plants of them again at the stepper limit, critic_axis_plants one-at-a-time variants of the
-    --config plant and critic_edge_plants such variants at the family's edges (the family's draws never give the
-    base plant itself: at nx 101 and v dt / dx = 1 the greedy law of a critic fitted on family plants alone cost
-    1.6 times PI's, better than PI on 6 of the 7 others; the one-at-a-time variants took it past PI on D x0.5;
-    with flips, the states it visited were those where it
-    agreed with the actor, 98 %, while unflipped it drifted within 600 steps to where it disagreed on 75 %), has
+    --config plant, critic_edge_plants such variants at the family's edges and critic_corner_plants family members
+    with several parameters at their ends (the family's draws never give the base plant itself: at nx 101 and
+    v dt / dx = 1 the greedy law of a critic fitted on family plants alone cost 1.6 times PI's, better than PI on 6
+    of the 7 others; the one-at-a-time variants took it past PI on D x0.5; with flips, the states it visited were
+    those where it agreed with the actor, 98 %, while unflipped it drifted within 600 steps to where it disagreed on 75 %), has
     the actor label every critic_stride-th state (its decision; as the gap its mean clipped to [-1, 1] in units of
     the search's median gap) and fits the critic on these and as many of the search's labels of the actor's
     rounds, drawn at random (all of those outnumbered the actor's labels ten to one, and the greedy law stayed
@@ -687,9 +698,11 @@ def teach_critic(out: Path, report: dict, teacher: Checkpoint, actor: Actor, opt
         family = round_plants(options.rounds + index, params, dagger_options)
         axis_rng = np.random.default_rng([options.seed, options.rounds + index, 6])
         edge_rng = np.random.default_rng([options.seed, options.rounds + index, 7])
+        corner_rng = np.random.default_rng([options.seed, options.rounds + index, 8])
         plants = ([params] + family + [at_stepper_limit(plant) for plant in family[:options.critic_limit_plants]]
                   + [axis_member(axis_rng, params) for _ in range(options.critic_axis_plants)]
-                  + [axis_member(edge_rng, params, at_end=True) for _ in range(options.critic_edge_plants)])
+                  + [axis_member(edge_rng, params, at_end=True) for _ in range(options.critic_edge_plants)]
+                  + [corner_member(corner_rng, params) for _ in range(options.critic_corner_plants)])
         return [workers.submit(collect_seeded, actor, teacher, plant, behaviour, [options.seed, index, 5, number],
                                options.critic_episodes, greedy_behaviour=True, actor_labels=True)
                 for number, plant in enumerate(plants)]

@@ -32,6 +32,7 @@ from packcool_ros.ros_common import (
     begin_closing,
     check_command_line_parameters,
     declare,
+    declare_scheduler_slice,
     prepare_node,
     stopped_by_signal,
 )
@@ -47,6 +48,7 @@ NODE_ONLY = ("n_envs",)     # set from the number of simulators, not a parameter
 class TrainerNode(Node):
     def __init__(self) -> None:
         super().__init__("trainer", **NODE_OPTIONS)
+        declare_scheduler_slice(self)
         self.params = declare_plant_parameters(self)
         values = {}
         for item, kind in config_fields():
