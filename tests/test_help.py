@@ -48,6 +48,7 @@ def test_node_help_lists_each_parameter_once(help_output, command):
     assert not FORBIDDEN.search(text), FORBIDDEN.search(text)
     if command == "packcool-trainer":
         assert {"algorithm", "gae_lambda", "critic_process", "sims", "plant.nx"} <= set(names)
+    assert ("scheduler_slice" in names) == (command in ("packcool-sim", "packcool-controller", "packcool-trainer"))
 
 
 @pytest.mark.parametrize("command", CLIS, ids=lambda command: " ".join(Path(part).name for part in command[1:]))

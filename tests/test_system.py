@@ -137,14 +137,15 @@ def test_scheduler_slice_is_granted_to_every_thread_and_inherited_and_zero_resto
     script = textwrap.dedent("""
         import threading, time
         from pathlib import Path
-        from packcool_ros.ros_common import request_scheduler_slice
+        from packcool_ros.scheduling import request_scheduler_slice
         def slice_now():
             line = [l for l in Path(f"/proc/self/task/{threading.get_native_id()}/sched").read_text().splitlines()
                     if l.startswith("se.slice")]
             return int(line[0].split(":")[1]) if line else None
         before = slice_now()
         sleeper = threading.Thread(target=time.sleep, args=(1.0,)); sleeper.start()
-        print(request_scheduler_slice(0.0003))
+        taken, outcome = request_scheduler_slice(0.0003)
+        print(taken, outcome)
         later = []
         thread = threading.Thread(target=lambda: later.append(slice_now())); thread.start(); thread.join()
         print(before, slice_now(), later[0])
@@ -154,7 +155,7 @@ def test_scheduler_slice_is_granted_to_every_thread_and_inherited_and_zero_resto
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60, cwd=REPO)
     assert result.returncode == 0, result.stderr
     outcome, values, restored = result.stdout.strip().splitlines()
-    assert "requested on" in outcome and "(" not in outcome, outcome          # no thread refused it
+    assert outcome.startswith("True ") and "requested on" in outcome and "refused" not in outcome, outcome
     before, now, inherited = values.split()
     if before == "None":
         pytest.skip("this kernel does not report scheduler slices in /proc")
@@ -166,11 +167,11 @@ def test_bad_commands_rejected_counted_and_state_untouched(ros_node, processes):
     namespace = "/badcmd"
     listener = Listener(ros_node, namespace)
     publisher = ros_node.create_publisher(CoolingCommand, f"{namespace}/cooling_command", COMMAND_QOS)
-    processes.start("sim", node_command("packcool_sim.sim_node", namespace, node_file="sim.yaml"))
+    processes.start("sim", node_command("packcool_sim.sim_node", namespace, "scheduler_slice:=2e-4", node_file="sim.yaml"))
     assert spin_until(ros_node, lambda: listener.states and publisher.get_subscription_count() > 0, 60)
     slices = thread_slices(processes.running["sim"].pid)
-    if slices:                           # the kernel reports slices (scheduler debugging): every thread has the short one
-        assert set(slices) == {100_000}, slices
+    if slices:                           # the kernel reports slices (scheduler debugging): every thread has the one asked
+        assert set(slices) == {200_000}, slices
     first = listener.states[0]
     for sigma, step in ((float("nan"), 0), (float("inf"), 0), (-3.0, 0), (7.0, 0), (0.5, 5)):
         command = CoolingCommand(episode=first.episode, step=step, sigma=sigma, policy="test")

@@ -49,13 +49,13 @@ from packcool_ros.ros_common import (
     NodeConfigError,
     all_finite,
     declare,
-    declare_scheduler_slice,
     diagnostic_array,
     drain,
     heard_by,
     node_names,
     run_node,
 )
+from packcool_ros.scheduling import declare_scheduler_slice
 from packcool_ros.wire import State, WireError, decode_state, encode_command
 from packcool_sim.authenticity import RunKey, command_topic
 from packcool_sim.cli import quiet_broken_pipe

@@ -12,9 +12,9 @@ import dataclasses
 import inspect
 import math
 import os
+import re
 import signal
 import sys
-import threading
 import time
 from contextlib import ExitStack
 from dataclasses import dataclass
@@ -152,6 +152,9 @@ def declare(node: Node, name: str, default: object, description: str,
 _COMMAND_LINE: list[str] = []
 
 
+SCIENTIFIC = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
+
+
 def _command_line_overrides() -> dict[str, tuple[str, object]]:
     """-p NAME:=VALUE items of the node's --ros-args: name -> (text, value as rcl parses it, YAML)."""
     overrides, in_ros_args = {}, False
@@ -164,9 +167,12 @@ def _command_line_overrides() -> dict[str, tuple[str, object]]:
         elif in_ros_args and item in ("-p", "--param"):
             name, _, text = next(items, "").partition(":=")
             try:
-                overrides[name] = (text, yaml.safe_load(text))
+                value = yaml.safe_load(text)
             except yaml.YAMLError:
-                overrides[name] = (text, text)
+                value = text
+            if isinstance(value, str) and SCIENTIFIC.fullmatch(text):
+                value = float(text)        # YAML 1.1 reads 1e-4 as a string; rcl (and YAML 1.2) as a number
+            overrides[name] = (text, value)
     return overrides
 
 
@@ -363,69 +369,6 @@ def die_with_parent() -> None:
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
     if os.getppid() != int(parent):          # it died before the signal was armed
         raise SystemExit(1)
-
-
-SCHED_SETATTR = {"x86_64": 314, "aarch64": 274}     # the syscall's number (glibc has no wrapper)
-
-
-class _SchedAttr(ctypes.Structure):
-    """struct sched_attr, its first version (SCHED_ATTR_SIZE_VER0, 48 bytes)."""
-    _fields_ = [("size", ctypes.c_uint32), ("sched_policy", ctypes.c_uint32), ("sched_flags", ctypes.c_uint64),
-                ("sched_nice", ctypes.c_int32), ("sched_priority", ctypes.c_uint32), ("sched_runtime", ctypes.c_uint64),
-                ("sched_deadline", ctypes.c_uint64), ("sched_period", ctypes.c_uint64)]
-
-
-def request_scheduler_slice(seconds: float) -> str:
-    """Ask the kernel for a time slice of ``seconds`` on every thread of this process (threads started later
-    inherit it): on Linux's EEVDF scheduler (6.12 and later) a task woken with a shorter slice than the running
-    one's preempts it, so a loop node answers a message at once instead of after the slice of whatever busy
-    process (a recorder writing a batch) holds its core. Fair-share CPU is unchanged: no privilege needed, no
-    starvation. Returns what happened, in a few words, for the node's log; never raises."""
-    number = SCHED_SETATTR.get(os.uname().machine) if sys.platform.startswith("linux") else None
-    if number is None:
-        return f"not supported on {sys.platform} {os.uname().machine}"
-    libc = ctypes.CDLL(None, use_errno=True)
-    changed, problems = 0, set()
-    for entry in os.scandir("/proc/self/task"):
-        tid = int(entry.name)
-        try:
-            policy = os.sched_getscheduler(tid)
-            if policy not in (os.SCHED_OTHER, os.SCHED_BATCH):
-                continue                                  # real-time or idle: chosen by someone on purpose
-            attr = _SchedAttr(size=ctypes.sizeof(_SchedAttr), sched_policy=policy,
-                              sched_nice=os.getpriority(os.PRIO_PROCESS, tid), sched_runtime=int(seconds * 1e9))
-        except OSError:                                   # the thread ended meanwhile
-            continue
-        if libc.syscall(number, tid, ctypes.byref(attr), 0) == 0:
-            changed += 1
-        else:
-            problems.add(os.strerror(ctypes.get_errno()))
-    slice_ns = _reported_slice()
-    granted = f", the kernel reports {slice_ns / 1e3:.0f} us" if slice_ns is not None else ""
-    return (f"{seconds * 1e3:g} ms scheduler slice requested on {changed} threads{granted}"
-            + (f" ({'; '.join(sorted(problems))} on others)" if problems else ""))
-
-
-def declare_scheduler_slice(node: Node) -> None:
-    """The loop nodes' (sim, controller) ``scheduler_slice`` parameter, applied to the node's threads at once."""
-    seconds = declare(node, "scheduler_slice", 0.0001, "seconds the kernel lets another busy task on this core run "
-                      "before this node's threads may (EEVDF, Linux 6.12+; clamped to 0.1-100 ms): short, so that the "
-                      "loop answers a message at once (session 32, lockstep beside a recorder: p99 1.84-2.19 -> "
-                      "1.18-1.56 ms); 0: the kernel's default", (0.0, 0.1))
-    if seconds:
-        outcome = request_scheduler_slice(seconds)
-        (node.get_logger().warn if "(" in outcome else node.get_logger().debug)(f"scheduler_slice: {outcome}")
-
-
-def _reported_slice() -> int | None:
-    """This thread's slice in ns from /proc (kernels with scheduler debugging), if it says."""
-    try:
-        for line in Path(f"/proc/self/task/{threading.get_native_id()}/sched").read_text().splitlines():
-            if line.startswith("se.slice"):
-                return int(line.split(":")[1])
-    except (OSError, ValueError, IndexError):
-        pass
-    return None
 
 
 def prepare_node(module: ModuleType, argv: list[str]) -> int | None:

@@ -823,7 +823,8 @@ def corner_member(rng: np.random.Generator, base: PlantParameters | None = None)
     drawn) at an end of their range, each end at even odds: the family's corners, where several parameters are
     extreme at once (session 30: hjb-greedy 10.2 % from the optimum on a member with C x0.51 and k x0.59),
     which neither the uniform draws nor the one-at-a-time edge variants reach. Where v's upper end passes the
-    stepper limit on the member's grid, dt is cut to the limit, and below FAMILY_DT's least the grid coarsened."""
+    stepper limit on the member's grid, dt is cut to the limit, and below FAMILY_DT's least the grid coarsened
+    (below FAMILY_NODES' least only for a base more than ~6.7 times the default's speed)."""
     member = family_member(rng, base)
     base = PlantParameters() if base is None else base
     names = list(FAMILY_FACTORS)

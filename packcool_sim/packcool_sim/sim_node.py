@@ -39,7 +39,6 @@ from packcool_ros.ros_common import (
     AnswerWait,
     NodeConfigError,
     declare,
-    declare_scheduler_slice,
     diagnostic_array,
     drain,
     float_array,
@@ -47,6 +46,7 @@ from packcool_ros.ros_common import (
     node_names,
     run_node,
 )
+from packcool_ros.scheduling import declare_scheduler_slice
 from packcool_ros.wire import Command, StateEncoder, WireError, decode_command
 from packcool_sim.authenticity import RunKey, command_topic
 from packcool_sim.cli import quiet_broken_pipe

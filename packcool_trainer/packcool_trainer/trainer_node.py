@@ -32,10 +32,10 @@ from packcool_ros.ros_common import (
     begin_closing,
     check_command_line_parameters,
     declare,
-    declare_scheduler_slice,
     prepare_node,
     stopped_by_signal,
 )
+from packcool_ros.scheduling import declare_scheduler_slice
 from packcool_sim.cli import quiet_broken_pipe
 from packcool_sim.ros_plant import declare_plant_parameters
 from packcool_trainer.config import TrainConfig, config_fields
