@@ -8,7 +8,7 @@
 ``--recipe paper`` (default) is the paper's protocol with our defaults. ``--recipe shipped`` trains
 what ``packcool_controller/pretrained`` holds into runs/pretrained: PPO and HJB-VI with the trainer
 (``SHIPPED``), the plant-aware HJBPPO actor and HJB-greedy critic with packcool_trainer.distill
-(``FAMILY`` and ``CRITIC_PHASES``; ``--recipe family`` runs that part alone, about 60 minutes on 2
+(``FAMILY`` and ``CRITIC_PHASES``; ``--recipe family`` runs that part alone, 45-63 minutes on 2
 cores, ``--jobs`` processes), and draws PPO's
 validation curves and the shipped HJBPPO's trajectory (docs/*_shipped.png).
 
