@@ -6,8 +6,9 @@
    sim's total_steps in its once-a-second /diagnostics, after the first episode) and the state-to-command
    latency the sim measures (state published -> its command received), p50 / p99 from its /diagnostics.
 2. training over ROS: the trainer node (PPO, lockstep, resets every episode) with 1 and with 4 sims,
-   each sim with its recorder, as run_system.py --train runs it, and 4 sims with one recorder for
-   all (its ``namespaces``); steps/s of each update after the
+   each sim with its recorder, as run_system.py --train runs it, 4 sims with one recorder for
+   all (its ``namespaces``), and those 4 sims in one process (the sim node's ``namespaces``); steps/s of each
+   update after the
    first (progress.csv: collection and update together), median, and the CPU time (user + system, from
    /proc) each kind of node spent per step over those updates: where the work goes. Other load on the
    machine moves it too (session 30: 4 sims' CPU per step 320 us idle, 705 us beside a 2-process training
@@ -119,29 +120,35 @@ def lockstep(executor, ros_node, logs: Path, steps: int) -> dict[str, float]:
             "latency_p99_ms": float(values["command_latency_p99_ms"])}
 
 
-def training(logs: Path, sims: int, steps: int, one_recorder: bool = False) -> dict[str, float]:
-    """``one_recorder``: one recorder for all the sims (its ``namespaces``), else one beside each."""
+def training(logs: Path, sims: int, steps: int, one_recorder: bool = False, one_process: bool = False) -> dict[str, float]:
+    """``one_recorder``: one recorder for all the sims (its ``namespaces``), else one beside each; ``one_process``:
+    the sims in one process (the sim node's ``namespaces``), else a process each."""
     import csv
 
-    base = f"/bench_train{sims}{'r' if one_recorder else ''}"
+    tag = f"{sims}{'r' if one_recorder else ''}{'p' if one_process else ''}"
+    base = f"/bench_train{tag}"
     namespaces = [f"{base}/sim{index}" for index in range(sims)]
-    out = logs / f"training{sims}{'r' if one_recorder else ''}"
+    out = logs / f"training{tag}"
     group = NodeProcesses(logs, cwd=REPO)
     if one_recorder:
-        group.start(f"recorder_train{sims}r", node("packcool_bag.recorder_node", base, None,
-                                                   bag_path=str(logs / f"bag_train{sims}r"),
-                                                   namespaces=[f"sim{index}" for index in range(sims)]))
+        group.start(f"recorder_train{tag}", node("packcool_bag.recorder_node", base, None,
+                                                 bag_path=str(logs / f"bag_train{tag}"),
+                                                 namespaces=[f"sim{index}" for index in range(sims)]))
     for index, namespace in enumerate([] if one_recorder else namespaces):
         group.start(f"recorder_train{sims}_{index}", node("packcool_bag.recorder_node", namespace, None,
                                                           bag_path=str(logs / f"bag_train{sims}_{index}")))
-    group.start(f"trainer{sims}", node("packcool_trainer.trainer_node", base, "trainer.yaml", algorithm="ppo",
+    group.start(f"trainer{tag}", node("packcool_trainer.trainer_node", base, "trainer.yaml", algorithm="ppo",
                                        steps=steps, out=str(out), sims=namespaces, validation=False,
                                        tensorboard=False))
-    for index, namespace in enumerate(namespaces):
+    waits = f"{base}/recorder" if one_recorder else "recorder"
+    if one_process:
+        group.start(f"sim_train{tag}", node("packcool_sim.sim_node", base, "sim.yaml", episodes=0,
+                                            start_next_episode=False, wait_for_nodes=waits,
+                                            namespaces=[f"sim{index}" for index in range(sims)]))
+    for index, namespace in enumerate([] if one_process else namespaces):
         group.start(f"sim_train{sims}_{index}", node("packcool_sim.sim_node", namespace, "sim.yaml", episodes=0,
-                                                     start_next_episode=False,
-                                                     wait_for_nodes=f"{base}/recorder" if one_recorder else "recorder"))
-    trainer = group.running[f"trainer{sims}"]
+                                                     start_next_episode=False, wait_for_nodes=waits))
+    trainer = group.running[f"trainer{tag}"]
     samples: list[tuple[int, dict[str, float]]] = []     # (progress rows written, CPU seconds per process) at each row
     try:
         deadline = time.monotonic() + 900
@@ -155,7 +162,7 @@ def training(logs: Path, sims: int, steps: int, one_recorder: bool = False) -> d
     finally:
         group.stop_all()
     if trainer.returncode != 0:
-        raise SystemExit(f"trainer with {sims} sim(s) failed: {group.log(f'trainer{sims}')[-2000:]}")
+        raise SystemExit(f"trainer with {sims} sim(s) failed: {group.log(f'trainer{tag}')[-2000:]}")
     with (out / "progress.csv").open() as file:
         table = list(csv.DictReader(file))
     rates = [float(row["steps_per_second"]) for row in table][1:]
@@ -264,13 +271,15 @@ def main() -> None:
                   "its diagnostics) = "
                   f"{result['steps_per_s']:.0f} steps/s; state-to-command latency p50 {result['latency_p50_ms']:.2f} "
                   f"ms, p99 {result['latency_p99_ms']:.2f} ms", flush=True)
-        for sims, one_recorder in ((1, False), (4, False), (4, True)) if args.training_steps and "training" in args.parts else ():
-            result = training(logs, sims, args.training_steps, one_recorder)
-            recorders = "one recorder" if one_recorder else "recorder(s)"
+        runs = ((1, False, False), (4, False, False), (4, True, False), (4, True, True))
+        for sims, one_recorder, one_process in runs if args.training_steps and "training" in args.parts else ():
+            result = training(logs, sims, args.training_steps, one_recorder, one_process)
+            recorders = ("in one process " if one_process else "") + ("+ one recorder" if one_recorder else
+                                                                       "+ recorder(s)")
             cpu = (f"; CPU per step: trainer {result['cpu_us_trainer']:.0f} us, sims {result['cpu_us_sim']:.0f}, "
                    f"recorders {result['cpu_us_recorder']:.0f}, all {result['cpu_us']:.0f} us"
                    if "cpu_us" in result else "")
-            print(f"training over ROS (PPO), {sims} sim(s) + {recorders}: {result['steps_per_s']:.0f} steps/s median "
+            print(f"training over ROS (PPO), {sims} sim(s) {recorders}: {result['steps_per_s']:.0f} steps/s median "
                   f"over {result['updates']} updates after the first ({result['min']:.0f}-{result['max']:.0f}){cpu}",
                   flush=True)
         for rate in (100.0, 1000.0) if "realtime" in args.parts else ():

@@ -449,6 +449,15 @@ def test_the_recorder_refuses_namespaces_that_are_no_relative_names_and_creates_
     assert not (tmp_path / "bag").exists()
 
 
+@pytest.mark.parametrize("namespaces", ["['/abs']", "['sim 0']", "['a', 'a']", "[]"])
+@pytest.mark.ros
+def test_a_sim_process_refuses_plant_namespaces_that_are_no_relative_names(tmp_path, namespaces):
+    result = subprocess.run([sys.executable, "-m", "packcool_sim.sim_node", "--ros-args", "-r", "__ns:=/badns",
+                             "--params-file", str(REPO / "config" / "plant.yaml"), "-p", f"namespaces:={namespaces}"],
+                            capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert result.returncode == 2 and "namespaces" in one_error_line(result)
+
+
 # ---------------------------------------------------------------------------------------------- --help
 NODE_MODULES = {"packcool-sim": "packcool_sim.sim_node", "packcool-controller": "packcool_controller.controller_node",
                 "packcool-trainer": "packcool_trainer.trainer_node", "packcool-recorder": "packcool_bag.recorder_node"}

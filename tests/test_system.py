@@ -305,8 +305,10 @@ def test_recorder_sigterm_finalises_and_sigkill_keeps_all_but_the_last_second(ro
     assert len(steps) >= sent - rate * 1.0
 
 
-def test_several_sims_side_by_side_and_trainer_sees_every_transition_once(ros_node, processes, tmp_path):
-    """Two sims, one trainer, one recorder for both (``namespaces``): every state the trainer took is in the bag."""
+@pytest.mark.parametrize("one_process", [False, True])
+def test_several_sims_side_by_side_and_trainer_sees_every_transition_once(ros_node, processes, tmp_path, one_process):
+    """Two sims (two processes, or one with the sim node's ``namespaces``), one trainer, one recorder for both (its
+    ``namespaces``): every state the trainer took is in the bag."""
     namespaces = ["/p1", "/p2"]
     listeners = [Listener(ros_node, ns) for ns in namespaces]
     processes.start("recorder", node_command("packcool_bag.recorder_node", "/", f"bag_path:={tmp_path / 'bag'}",
@@ -317,7 +319,10 @@ def test_several_sims_side_by_side_and_trainer_sees_every_transition_once(ros_no
 
     assert spin_until(ros_node, lambda: all(recorded(f"{ns}/state") and recorded(f"{ns}/cooling_command")
                                             for ns in namespaces), 60), processes.log("recorder")
-    for ns in namespaces:
+    if one_process:
+        processes.start("sims", node_command("packcool_sim.sim_node", "/", "command_timeout:=300.0",
+                                             "clock_topic:=clock", "namespaces:=[p1, p2]", node_file="sim.yaml"))
+    for ns in [] if one_process else namespaces:
         processes.start(f"sim{ns[1:]}", node_command("packcool_sim.sim_node", ns, "command_timeout:=300.0",
                                                      f"clock_topic:={ns}/clock", node_file="sim.yaml"))
     # the test's own listeners must be matched before the trainer starts the episodes, or they miss the first states

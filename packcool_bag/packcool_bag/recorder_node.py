@@ -23,7 +23,6 @@ Start it before the plant, or give the plant a way to wait for it (docs/plant-in
 from __future__ import annotations
 
 import bisect
-import re
 import sys
 import time
 from datetime import datetime
@@ -51,6 +50,7 @@ from packcool_ros.ros_common import (
     TRAINING_STATS_QOS,
     NodeConfigError,
     declare,
+    relative_namespaces,
     run_node,
     take,
 )
@@ -75,7 +75,6 @@ DEFAULT_TOPICS = [name for name in TOPICS if name != "/clock"]
 # A message received within this window before a batch is taken waits for the next batch, so that one which
 # reached its queue late (its listener thread preempted on a loaded machine) is still written in time order.
 REORDER_WINDOW_NS = 50_000_000
-RELATIVE_NAMESPACE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*")   # e.g. sim0, fleet/sim1
 
 
 def _received(info: dict) -> int:
@@ -109,10 +108,7 @@ class RecorderNode(Node):
             raise NodeConfigError(f"parameter topics: unknown topic(s) {unknown}; known: {list(TOPICS)}")
         spaces = declare(self, "namespaces", [""], "record the relative topics under each of these namespaces, "
                          "relative to the recorder's (\"\": its own), e.g. [sim0, sim1]: one recorder for several sims")
-        if not spaces or not all(space == "" or RELATIVE_NAMESPACE.fullmatch(space) for space in spaces):
-            raise NodeConfigError(f"parameter namespaces: {spaces!r}: give relative names (sim0, fleet/sim1) or \"\"")
-        if len(set(spaces)) != len(spaces):
-            raise NodeConfigError(f"parameter namespaces: {spaces!r} names one twice")
+        relative_namespaces("namespaces", spaces)
         if self.bag_path.exists():
             raise NodeConfigError(f"bag_path {self.bag_path} already exists; choose a new folder")
         self.closed = True                  # until the writer is open: nothing to finalise

@@ -258,6 +258,40 @@ class AnswerWait:
                 return
 
 
+class SharedAnswerWait(AnswerWait):
+    """One AnswerWait for several nodes of one process (a sim process running several plants): each node waits
+    here on every node's subscription, so that the answers to all of them are handled as they come; a node's own
+    AnswerWait would hold the others' until ANSWER_WAIT passed."""
+
+    def __init__(self, node: Node, handlers: Sequence[tuple[Subscription, Callable[[object], bool]]]) -> None:
+        super().__init__(node, *(subscription for subscription, _ in handlers))
+        self.handlers = {subscription.handle.pointer: handle for subscription, handle in handlers}
+
+    def run(self, handle: Callable[[object], bool] | None = None) -> None:
+        """Pass each message of every subscription to its own handler (``handle`` is not used), each wait within
+        ANSWER_WAIT of the last, for at most ANSWER_BUDGET seconds."""
+        deadline = time.monotonic() + ANSWER_BUDGET
+        while (remaining := deadline - time.monotonic()) > 0:
+            ready = self.wait(min(ANSWER_WAIT, remaining))
+            if not ready:
+                return
+            for subscription in ready:
+                drain(subscription, self.handlers[subscription.handle.pointer])
+
+
+RELATIVE_NAMESPACE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*")   # e.g. sim0, fleet/sim1
+
+
+def relative_namespaces(name: str, spaces: list[str]) -> list[str]:
+    """A parameter's list of namespaces relative to the node's ("" for its own), checked: one or more, each a
+    relative name, none twice; else a NodeConfigError."""
+    if not spaces or not all(space == "" or RELATIVE_NAMESPACE.fullmatch(space) for space in spaces):
+        raise NodeConfigError(f"parameter {name}: {spaces!r}: give relative names (sim0, fleet/sim1) or \"\"")
+    if len(set(spaces)) != len(spaces):
+        raise NodeConfigError(f"parameter {name}: {spaces!r} names one twice")
+    return spaces
+
+
 def node_names(text: str, namespace: str) -> list[str]:
     """Comma-separated node names, each made fully qualified in ``namespace`` (``recorder`` -> ``/pack/recorder``)."""
     prefix = namespace.rstrip("/")
@@ -470,19 +504,22 @@ def warn_root_namespace(node: Node) -> None:
                                "uses /pack (add --ros-args -r __ns:=/pack)")
 
 
-def run_node(factory: Callable[[], Node], args: Iterable[str] | None = None) -> int:
-    """--help or: init, build, spin until SIGINT/SIGTERM, shut down cleanly. Exit 2 on a configuration error."""
+def run_node(factory: Callable[[], Node | list[Node]], args: Iterable[str] | None = None) -> int:
+    """--help or: init, build the node (or the nodes of one process), spin until SIGINT/SIGTERM, shut down
+    cleanly. Exit 2 on a configuration error."""
     argv = list(args) if args is not None else sys.argv
     code = prepare_node(sys.modules[factory.__module__], argv)
     if code is not None:
         return code
-    node = None
+    nodes: list[Node] = []
     try:
-        node = factory()
-        check_command_line_parameters(node)
-        warn_root_namespace(node)
+        built = factory()
+        nodes = built if isinstance(built, list) else [built]
         executor = SingleThreadedExecutor()
-        executor.add_node(node)
+        for node in nodes:
+            check_command_line_parameters(node)
+            warn_root_namespace(node)
+            executor.add_node(node)
         executor.spin()
     except NodeConfigError as error:
         print(f"error: {error}", file=sys.stderr, flush=True)
@@ -494,7 +531,7 @@ def run_node(factory: Callable[[], Node], args: Iterable[str] | None = None) -> 
             raise       # a fault; after a stop signal it is the interrupted conversion (see _stop_requested)
     finally:
         begin_closing()
-        if node is not None:
+        for node in nodes:
             close = getattr(node, "close", None)
             if close is not None:
                 close()

@@ -9,6 +9,7 @@ current episode at most ``max_command_lag`` steps old. In both, no valid command
 ``command_timeout`` wall seconds applies ``fail_safe_sigma`` (default 1.0, full cooling) and
 raises a WARN diagnostic until commands return. The first sender whose command is applied commands
 the plant; another sender is refused while that one is live (see docs/plant-interface.md).
+With ``namespaces`` one process runs several plants, a sim node each (a trainer's sims; docs/system.md).
 
     python -m packcool_sim.sim_node --ros-args -r __ns:=/pack --params-file config/plant.yaml --params-file config/sim.yaml
 """
@@ -38,12 +39,14 @@ from packcool_ros.ros_common import (
     STATE_QOS,
     AnswerWait,
     NodeConfigError,
+    SharedAnswerWait,
     declare,
     diagnostic_array,
     drain,
     float_array,
     heard_by,
     node_names,
+    relative_namespaces,
     run_node,
 )
 from packcool_ros.scheduling import declare_scheduler_slice
@@ -64,10 +67,14 @@ MALFORMED = Command(0, 0, math.nan, "", "", "")   # what a refusal names for byt
 
 
 class SimNode(Node):
-    """One simulated pack; several run side by side under different namespaces."""
+    """One simulated pack; several run side by side under different namespaces, in processes of their own or,
+    with ``namespaces``, in one process (sim_nodes)."""
 
-    def __init__(self) -> None:
-        super().__init__("sim", **NODE_OPTIONS)
+    def __init__(self, namespace: str | None = None) -> None:
+        """``namespace``: this node's, in place of the process's (one of several plants of one process)."""
+        local = {} if namespace is None else {"cli_args": ["--ros-args", "-r", f"__ns:={namespace}"]}
+        super().__init__("sim", **NODE_OPTIONS, **local)
+        plant_namespaces(self)                  # declared on each plant's node too: -p namespaces is no unknown name
         declare_scheduler_slice(self)
         self.params = declare_plant_parameters(self)
         self.mode = declare(self, "mode", "lockstep", "lockstep or realtime")
@@ -467,9 +474,43 @@ class SimNode(Node):
         self.diagnostics_publisher.publish(diagnostic_array(self, self.get_fully_qualified_name(), level, text, values))
 
 
+def plant_namespaces(node: Node) -> list[str]:
+    """The namespaces of the plants this process runs, relative to its own ("": one plant, in its namespace)."""
+    return relative_namespaces("namespaces", declare(
+        node, "namespaces", [""], "run one plant under each of these namespaces, relative to the process's (\"\": "
+        "its own), each its own sim node with these parameters in this one process, e.g. [sim0, sim1, sim2, sim3] "
+        "for a trainer's sims (seeds included: a trainer's resets give each plant its own episodes)"))
+
+
+def sim_nodes() -> SimNode | list[SimNode]:
+    """The process's sim node, or with ``namespaces`` one per plant: their commands are waited for together in
+    lockstep (SharedAnswerWait), so that a trainer's commands to all of them are answered at one wake-up (4 sims
+    in one process took half the CPU per step of 4 processes; docs/findings.md)."""
+    probe = Node("sim", **NODE_OPTIONS)       # the sim's name and namespace: its parameters resolve as the sim's
+    try:
+        spaces, base = plant_namespaces(probe), probe.get_namespace().rstrip("/")
+    finally:
+        probe.destroy_node()
+    if spaces == [""]:
+        return SimNode()
+    nodes: list[SimNode] = []
+    try:
+        for space in spaces:
+            nodes.append(SimNode(f"{base}/{space}" if space else base or "/"))
+    except Exception:
+        for node in nodes:
+            node.destroy_node()
+        raise
+    if nodes[0].mode == "lockstep":
+        shared = SharedAnswerWait(nodes[0], [(node.command_subscription, node.on_command) for node in nodes])
+        for node in nodes:
+            node.answer_wait = shared
+    return nodes
+
+
 @quiet_broken_pipe
 def main(args: list[str] | None = None) -> None:
-    sys.exit(run_node(SimNode, args))
+    sys.exit(run_node(sim_nodes, args))
 
 
 if __name__ == "__main__":
