@@ -449,13 +449,19 @@ def test_the_recorder_refuses_namespaces_that_are_no_relative_names_and_creates_
     assert not (tmp_path / "bag").exists()
 
 
-@pytest.mark.parametrize("namespaces", ["['/abs']", "['sim 0']", "['a', 'a']", "[]"])
+@pytest.mark.parametrize("namespaces", ["['/abs']", "['sim 0']", "['a', 'a']", "[]", "file: []"])
 @pytest.mark.ros
 def test_a_sim_process_refuses_plant_namespaces_that_are_no_relative_names(tmp_path, namespaces):
+    """On the command line, or in a parameter file ("file: ..."; an empty YAML list reaches the node as None)."""
+    given = ["-p", f"namespaces:={namespaces}"]
+    if namespaces.startswith("file: "):
+        (tmp_path / "sims.yaml").write_text(f"/**:\n  ros__parameters:\n    namespaces: {namespaces[6:]}\n")
+        given = ["--params-file", str(tmp_path / "sims.yaml")]
     result = subprocess.run([sys.executable, "-m", "packcool_sim.sim_node", "--ros-args", "-r", "__ns:=/badns",
-                             "--params-file", str(REPO / "config" / "plant.yaml"), "-p", f"namespaces:={namespaces}"],
+                             "--params-file", str(REPO / "config" / "plant.yaml"), *given],
                             capture_output=True, text=True, timeout=60, cwd=tmp_path)
-    assert result.returncode == 2 and "namespaces" in one_error_line(result)
+    line = one_error_line(result)
+    assert result.returncode == 2 and "namespaces" in line and "None" not in line
 
 
 # ---------------------------------------------------------------------------------------------- --help

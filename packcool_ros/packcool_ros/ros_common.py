@@ -285,7 +285,9 @@ RELATIVE_NAMESPACE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*
 def relative_namespaces(name: str, spaces: list[str]) -> list[str]:
     """A parameter's list of namespaces relative to the node's ("" for its own), checked: one or more, each a
     relative name, none twice; else a NodeConfigError."""
-    if not spaces or not all(space == "" or RELATIVE_NAMESPACE.fullmatch(space) for space in spaces):
+    if not spaces:                  # an empty YAML list arrives as None
+        raise NodeConfigError(f"parameter {name}: give one or more namespaces (\"\" for the node's own)")
+    if not all(space == "" or RELATIVE_NAMESPACE.fullmatch(space) for space in spaces):
         raise NodeConfigError(f"parameter {name}: {spaces!r}: give relative names (sim0, fleet/sim1) or \"\"")
     if len(set(spaces)) != len(spaces):
         raise NodeConfigError(f"parameter {name}: {spaces!r} names one twice")

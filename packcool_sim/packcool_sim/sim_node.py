@@ -313,9 +313,10 @@ class SimNode(Node):
         now = time.monotonic()
         if now - self.last_reject_log >= 1.0:
             self.last_reject_log = now
-            self.get_logger().warn(f"rejected command from {message.controller_id or 'an unnamed sender'} (episode "
-                                   f"{message.episode}, step {message.step}, sigma {message.sigma!r}): {reason}; "
-                                   f"{self.rejected_total} rejected so far")
+            what = ("rejected bytes that are no command" if message is MALFORMED else
+                    f"rejected command from {message.controller_id or 'an unnamed sender'} (episode {message.episode}, "
+                    f"step {message.step}, sigma {message.sigma!r})")
+            self.get_logger().warn(f"{what}: {reason}; {self.rejected_total} rejected so far")
 
     def on_commands(self, data: bytes) -> None:
         """This command and every one queued behind it (a flood must not delay the controller's); in lockstep, then
