@@ -263,7 +263,7 @@ class SharedAnswerWait(AnswerWait):
     here on every node's subscription, so that the answers to all of them are handled as they come; a node's own
     AnswerWait would hold the others' until ANSWER_WAIT passed."""
 
-    def __init__(self, node: Node, handlers: Sequence[tuple[Subscription, Callable[[object], bool]]]) -> None:
+    def __init__(self, node: Node, handlers: Sequence[tuple[Subscription, Callable[[object], None]]]) -> None:
         super().__init__(node, *(subscription for subscription, _ in handlers))
         self.handlers = {subscription.handle.pointer: handle for subscription, handle in handlers}
 
