@@ -35,11 +35,15 @@ def run(config: TrainConfig, iterations: int) -> Run:
     trainer = Trainer(config, PlantParameters(episode_steps=40))
     process, alive = None, False
     try:
-        stats = [trainer.iterate()[0]]
+        rows = trainer.iterate()
         worker = trainer.algorithm._worker
         if worker is not None:
             assert worker.ready(timeout=120.0)
-        stats += [trainer.iterate()[0] for _ in range(iterations - 1)]
+        for _ in range(iterations - 1):
+            rows += trainer.iterate()
+        rows += trainer.sync()                      # (collection overlaps the last update's critic)
+        stats = [row for row, _ in rows]
+        assert [row["update"] for row in stats] == list(range(1, iterations + 1))
         if worker is not None:
             assert worker.updates == iterations - 1 or worker.updates == iterations   # (up already at the first)
             process = worker._process
@@ -115,6 +119,7 @@ def test_the_critic_process_waits_out_a_long_collection_without_polling():
             before = cpu_seconds(worker._process.pid)
             time.sleep(2 * SPIN_SECONDS + 0.2)          # a collection longer than the spin
             idle.append(cpu_seconds(worker._process.pid) - before)
+        trainer.sync()
         assert worker.updates >= 3
         assert idle[0] > 0.2 * SPIN_SECONDS           # after a short wait (the warm-up's reply) it polls
         assert max(idle[1:]) < 0.3 * SPIN_SECONDS      # after a long one it blocks
@@ -140,6 +145,7 @@ def run(critic_process):
             assert worker.ready(timeout=120.0)
         for _ in range(2):
             trainer.iterate()
+        trainer.sync()
         return (worker.start_method if worker else None, worker.updates if worker else 0,
                 [net.flat.clone() for net in trainer.algorithm.networks()])
     finally:

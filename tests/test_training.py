@@ -60,6 +60,21 @@ def test_resume_is_bit_identical(tmp_path):
     assert best == pytest.approx(max(scores), abs=1e-6)
 
 
+def test_a_checkpoint_keeps_the_critic_that_the_next_collection_reads(tmp_path):
+    """With overlap_collection the next horizon reads the critic of one update before; a resumed run must too."""
+    params = PlantParameters(episode_steps=40)
+    config = TrainConfig(algorithm="hjbppo", seed=3, horizon=128, n_envs=4, epochs=2, minibatch_size=32,
+                         validation=False, critic_process=False)
+    trainer = Trainer(config, params)
+    trainer.iterate()
+    trainer.iterate()
+    trainer.save(tmp_path / "checkpoint.pt")
+    resumed = Trainer(config, params)
+    resumed.restore(tmp_path / "checkpoint.pt")
+    assert torch.equal(resumed.algorithm.collection_critic, trainer.algorithm.collection_critic)
+    assert not torch.equal(resumed.algorithm.collection_critic, resumed.algorithm.critic_net.flat)
+
+
 def test_a_resume_with_other_learning_options_says_so_and_keeps_the_earlier_ones(tmp_path, capsys):
     """Resuming with another learning rate notes the change (not the longer --steps, which a resume
     is for) and config.json keeps the options the first updates used."""
@@ -181,6 +196,50 @@ def test_collection_with_the_plant_step_in_the_act_call_gives_the_same_horizons(
         source.step_sigma = lambda sigma: calls.append(sigma) or original(sigma)
         trainer.collect(0.3)
         assert len(calls) == config.n_steps and np.all(np.isfinite(trainer.buffer.rewards))
+
+
+def test_overlapped_collection_reads_the_critic_of_the_update_before_and_changes_nothing_else():
+    """overlap_collection: the next horizon is gathered while the critic's update finishes. PPO (its values taken
+    again from the updated critic) and HJBPPO with a frozen critic give the networks and rows of Algorithm 2's
+    order bit for bit; a trained HJBPPO critic's greedy actions read the critic as the last update began."""
+    params = PlantParameters(episode_steps=40)
+
+    def config(algorithm: str, overlap: bool, **extra) -> TrainConfig:
+        return TrainConfig(algorithm=algorithm, seed=2, horizon=128, n_envs=4, minibatch_size=32, epochs=2,
+                           critic_process=False, overlap_collection=overlap, validation=False, **extra)
+
+    def run(algorithm: str, overlap: bool, **extra) -> tuple[Trainer, list[dict]]:
+        trainer = Trainer(config(algorithm, overlap, **extra), params)
+        rows = trainer.iterate() + trainer.iterate() + trainer.iterate() + trainer.sync()
+        drop = ("steps_per_second", "wall_seconds")
+        return trainer, [{key: "nan" if value != value else value for key, value in row.items() if key not in drop}
+                         for row, _ in rows]
+
+    for algorithm, extra in (("ppo", {}), ("hjbppo", {"critic_lr": 0.0})):
+        (overlapped, overlapped_rows), (ordered, ordered_rows) = run(algorithm, True, **extra), run(algorithm, False, **extra)
+        assert overlapped.algorithm.overlaps and not ordered.algorithm.overlaps
+        assert [row["update"] for row in overlapped_rows] == [1, 2, 3] and overlapped_rows == ordered_rows
+        for mine, theirs in zip(overlapped.algorithm.networks(), ordered.algorithm.networks()):
+            assert torch.equal(mine.flat, theirs.flat)
+    # the values act_kernel takes at collection are the numbers critic_values computes (the bootstrap's retake)
+    ordered.collect(0.3)
+    assert np.array_equal(ordered.buffer.values, ordered.algorithm.critic_values(ordered.buffer.observations))
+
+    trainer = Trainer(config("hjbppo", True), params)
+    algorithm = trainer.algorithm
+    before = algorithm.critic_net.flat.clone()
+    trainer.iterate()                             # update 1: its critic stepped (here, in this process)
+    assert torch.equal(algorithm.collection_critic, before) and not torch.equal(algorithm.critic_net.flat, before)
+    trainer.gather(0.3)
+    gathered = trainer.buffer.values.copy()
+    live = algorithm.critic_values(trainer.buffer.observations)
+    algorithm.critic_net.flat, current = before.clone(), algorithm.critic_net.flat
+    earlier = algorithm.critic_values(trainer.buffer.observations)
+    algorithm.critic_net.flat = current
+    assert np.allclose(gathered, earlier, rtol=1e-5, atol=1e-6) and not np.allclose(gathered, live, rtol=1e-5, atol=1e-6)
+    trainer.sync()
+    trainer.bootstrap()
+    assert np.array_equal(trainer.buffer.values, live)
 
 
 def test_a_critic_at_learning_rate_zero_stays_as_given():

@@ -146,6 +146,21 @@ def collect_step_kernel(actor_flat, actor_sizes, critic_flat, critic_sizes, cent
     return True
 
 
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def values_kernel(critic_flat: np.ndarray, critic_sizes: np.ndarray, centre: np.ndarray, scale: np.ndarray,
+                  observations: np.ndarray, values: np.ndarray) -> None:
+    """values[t] = V(observations[t]) for a horizon (n_steps, n_envs, D), one step's rows per pass, normalised and
+    passed as ``act_kernel`` passes them."""
+    rows, width = observations.shape[1], observations.shape[2]
+    weights, biases = layer_views(critic_flat, critic_sizes)
+    inputs = np.empty((rows, width), centre.dtype)
+    for t in range(observations.shape[0]):
+        for c in range(rows):
+            for j in range(width):
+                inputs[c, j] = (observations[t, c, j] - centre[j]) / scale[j]
+        values[t] = forward(weights, biases, inputs, 1)[0]
+
+
 class FlatAdam:
     """Adam (no weight decay, no amsgrad) with gradient clipping on one flat parameter tensor, in place
     (``adam_step``); the HJB critic's compiled epochs call the same kernel on the same state."""
@@ -214,6 +229,12 @@ class Algorithm:
             self.optimizers["actor"] = FlatAdam(self.actor_net.flat, config.actor_lr)
         self.base_rates = {"critic": config.critic_lr, "actor": config.actor_lr}
         self._worker: CriticWorker | None = None
+        self._critic_update: CriticWorker | dict[str, float] | None = None   # begun, not yet finished (its stats)
+        # ``overlap_collection``: the next horizon is collected while the critic's update finishes, so collection
+        # reads a copy of the critic taken as each critic update begins (the live one is being stepped meanwhile);
+        # None (the live critic) until the first update
+        self.overlaps = config.overlap_collection and self.actor_net is not None
+        self.collection_critic: torch.Tensor | None = None
 
     def act(self, observation: np.ndarray, std: float) -> Actions:
         """The actions for a batch of observations (B, 2 nx) at exploration std ``std`` (one ``act_kernel`` call):
@@ -237,7 +258,8 @@ class Algorithm:
         return Actions(*outputs), sigma, Transition(u_out, w_out, rewards, terminated, iterations)
 
     def _act_arguments(self, observation: np.ndarray, std: float) -> tuple[tuple, tuple[np.ndarray, ...]]:
-        """``act_kernel``'s (inputs, outputs) on the training networks, in the training dtype. The noise comes from
+        """``act_kernel``'s (inputs, outputs) on the training networks (the critic: ``collection_critic`` where
+        collection overlaps the critic's update), in the training dtype. The noise comes from
         the algorithm's generator as in the torch passes it replaced (N(0, 1) per plant for an actor, then U(0, 1)
         where a greedy action can be taken, one draw per plant and step), so a seed gives the same run; the
         outputs are (actions, log-probabilities, greedy, values)."""
@@ -249,8 +271,9 @@ class Algorithm:
                 uniform = torch.rand(rows, generator=self.generator, dtype=dtype)
         critic, actor = self.critic_net, self.actor_net
         numpy_dtype = critic.flat.numpy().dtype
+        critic_flat = (self.collection_critic if self.collection_critic is not None else critic.flat).numpy()
         inputs = (actor.flat.numpy() if actor is not None else np.empty(0, numpy_dtype),
-                  actor.layer_sizes if actor is not None else critic.layer_sizes, critic.flat.numpy(),
+                  actor.layer_sizes if actor is not None else critic.layer_sizes, critic_flat,
                   critic.layer_sizes, critic.centre.numpy(), critic.scale.numpy(),
                   np.ascontiguousarray(observation, dtype=numpy_dtype), noise.numpy(), uniform.numpy(), std,
                   self.greedy_probability, self.params.coolant_speed, self.params.inlet_temperature, self.params.dx)
@@ -268,14 +291,24 @@ class Algorithm:
         raise NotImplementedError
 
     def update(self, buffer: RolloutBuffer, std: float) -> dict[str, float]:
-        """``epochs`` passes over the horizon in shuffled minibatches; mean diagnostics.
+        """One whole update (``begin_update``, then ``finish_update``); the actor's and the critic's mean diagnostics."""
+        actor_stats = self.begin_update(buffer, std)
+        return {**actor_stats, **self.finish_update()}
+
+    def begin_update(self, buffer: RolloutBuffer, std: float) -> dict[str, float]:
+        """``epochs`` passes over the horizon in shuffled minibatches: the critic's begun, the actor's run; the
+        actor's mean diagnostics (``finish_update`` gives the critic's).
 
         One permutation per epoch, drawn from the algorithm's generator, orders the minibatches of
         both networks. The actor's and the critic's steps each read their own network only (the
         advantages were fixed at collection), so the critic's run in the critic process where there
-        is one (``critic_worker``), beside the actor's, with the same results as one after the other.
-        Minibatches arrive in network input units (the horizon is normalised once).
+        is one (``critic_worker``), beside the actor's, with the same results as one after the other;
+        where collection overlaps (``overlaps``) they go on through the next horizon's collection, which reads
+        the critic as it was when they began (``collection_critic``). Minibatches arrive in network input units
+        (the horizon is normalised once).
         """
+        if self._critic_update is not None:
+            raise RuntimeError("the previous update's critic is not finished (finish_update)")
         samples = buffer.samples(self.dtype, normalise=self.critic_net.normalise, anchor=self.minibatch_anchor())
         orders = torch.stack([torch.randperm(samples.actions.shape[0], generator=self.generator)
                               for _ in range(self.config.epochs)])
@@ -283,17 +316,38 @@ class Algorithm:
         if samples.critic_inputs is not None:     # the critic's observations are row 0 of its stacked inputs
             critic_samples = critic_samples._replace(observations=None)
         if self.actor_net is None:
-            return self.critic_epochs(critic_samples, orders)
+            self._critic_update = self.critic_epochs(critic_samples, orders)
+            return {}
+        if self.overlaps:
+            self.collection_critic = self.critic_net.flat.clone()
         worker = self.critic_worker()
         if worker is not None and not worker.ready(critic_samples, orders):   # until it is up, the critic steps here
             worker = None
         if worker is not None:
             worker.start(critic_samples, orders, self.optimizers["critic"].lr)
+            self._critic_update = worker
         else:
-            critic_stats = self.critic_epochs(critic_samples, orders)
+            self._critic_update = self.critic_epochs(critic_samples, orders)
         actor_samples = samples._replace(rewards=None, returns=None, critic_inputs=None)
-        actor_stats = self.actor_epochs(actor_samples, orders, std)
-        return {**actor_stats, **(worker.result() if worker is not None else critic_stats)}
+        return self.actor_epochs(actor_samples, orders, std)
+
+    def finish_update(self) -> dict[str, float]:
+        """The critic's mean diagnostics of the update ``begin_update`` began, once its steps are done (waits for
+        the critic process); {} where none is in flight."""
+        critic_update, self._critic_update = self._critic_update, None
+        if isinstance(critic_update, CriticWorker):
+            return critic_update.result()
+        return critic_update or {}
+
+    def critic_values(self, observations: np.ndarray) -> np.ndarray:
+        """V of the training critic at a horizon's observations (n_steps, n_envs, 2 nx), a step's plants at a time
+        as ``act_kernel`` takes them at collection (the same arithmetic: the same numbers, tests/test_critic_worker.py)."""
+        critic = self.critic_net
+        flat = critic.flat.numpy()
+        values = np.empty(observations.shape[:2], flat.dtype)
+        values_kernel(flat, critic.layer_sizes, critic.centre.numpy(), critic.scale.numpy(),
+                      np.ascontiguousarray(observations, dtype=flat.dtype), values)
+        return values
 
     def critic_worker(self) -> CriticWorker | None:
         """The critic process (started by ``train`` or the trainer's first iteration), or None: no actor,

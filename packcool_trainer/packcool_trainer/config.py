@@ -66,6 +66,9 @@ class TrainConfig:
                              "kernels' BLAS always runs one)")
     critic_process: bool = option(True, "PPO/HJBPPO: the critic's minibatch steps run in a second process beside "
                                         "the actor's (a core each, same results as one process); needs 2 CPUs")
+    overlap_collection: bool = option(True, "PPO/HJBPPO: collect the next horizon while the critic's update "
+                                            "finishes (HJBPPO's greedy actions then read the critic of one update "
+                                            "earlier; PPO's numbers are unchanged); off: Algorithm 2's order")
     dtype: str = option("float32", "training arithmetic: float32 (about 1.5x faster) or float64; checkpoints and "
                                    "controllers are float64 either way", choices=("float32", "float64"))
     # hyperparameters

@@ -9,7 +9,9 @@ this (the GIL: an HJBPPO iteration took 400 ms with a thread against 270 ms with
 process: the critic's flat parameters and Adam state live in shared memory, stepped in place by the
 worker and read by the collecting process between updates; the horizon's critic samples are copied
 into shared tensors once per update; one message per update carries the learning rate (the epochs'
-minibatch orders travel with the samples), one message back the critic's mean losses. The worker loads its
+minibatch orders travel with the samples), one message back the critic's mean losses; where collection
+overlaps the critic's update (``overlap_collection``) the collecting process reads its own copy of the critic
+meanwhile (``Algorithm.collection_critic``). The worker loads its
 compiled kernels on the first update's samples, with a scratch critic; until it says it is ready the collecting
 process steps the critic itself (the same shared tensors, the same sums), so start-up costs no wait and a run
 does not depend on when the worker came up. Where it is safe the worker is forked (``start_method``): it then

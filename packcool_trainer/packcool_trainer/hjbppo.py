@@ -16,6 +16,14 @@ recipe: the critic is the shipped HJB-greedy critic held fixed (``init_checkpoin
 The update, top to bottom: advantages by GAE from the HJB-trained critic; then for each epoch and
 minibatch, (1) the clipped surrogate step on the actor (Algorithm 2 steps 4-6), (2) one step on
 J = MSE_f + MSE_u + MSE_n for the critic (steps 7-8).
+
+Choice (the order of Algorithm 2's loop): with ``overlap_collection`` (the default) the next horizon is
+collected while the critic's steps finish in the critic process, so that horizon's greedy actions read the
+critic as it was when its last update began, one update older than Algorithm 2's; GAE's values are taken
+again from the updated critic before the advantages (train.Trainer.bootstrap). The critic's epochs are the
+longest part of an update, so this hides the collection behind them (HJBPPO ~1.25x faster; the seeds'
+results against ``--no-overlap-collection``, Algorithm 2's order: docs/findings.md). With a frozen critic (the
+shipped recipe) nothing changes.
 """
 
 from __future__ import annotations

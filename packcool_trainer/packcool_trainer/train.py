@@ -143,6 +143,11 @@ class Trainer:
         self.recent_rewards: deque[float] = deque(maxlen=20)
         self.wall_seconds = 0.0
         self.best_validation = float("nan")     # best score on the validation ICs, set by train()
+        self._open_row: tuple[dict[str, float], list[tuple[int, int, float]]] | None = None   # its critic in flight
+        self._finished_rows: list[tuple[dict[str, float], list[tuple[int, int, float]]]] = []
+        self._final_observations: dict[int, np.ndarray] = {}
+        self._done_flags = np.zeros((config.n_steps, config.n_envs), dtype=bool)
+        self._terminal_flags = np.zeros((config.n_steps, config.n_envs), dtype=bool)
 
     @property
     def progress(self) -> float:
@@ -154,14 +159,20 @@ class Trainer:
 
     # ---------------------------------------------------------------- collection
     def collect(self, std: float) -> list[tuple[int, int, float]]:
-        """Fill the buffer with one horizon at exploration std ``std``; returns finished episodes
-        as (env, timesteps, reward)."""
-        buffer, critic, scale = self.buffer, self.algorithm.critic_net, self.config.reward_scale
+        """Fill the buffer with one horizon at exploration std ``std`` and its bootstrap values; returns finished
+        episodes as (env, timesteps, reward)."""
+        finished = self.gather(std)
+        self.bootstrap()
+        return finished
+
+    def gather(self, std: float) -> list[tuple[int, int, float]]:
+        """Step the plants through one horizon into the buffer (values as the collection critic gives them);
+        ``bootstrap`` then adds the values that GAE needs past each step. Reads no parameter of the training
+        critic, so it may run while a critic update finishes (``overlap_collection``)."""
+        buffer, scale = self.buffer, self.config.reward_scale
         buffer.reset()
         finished: list[tuple[int, int, float]] = []
-        final_values = np.zeros((buffer.n_steps, buffer.n_envs))
-        done_flags = np.zeros((buffer.n_steps, buffer.n_envs), dtype=bool)
-        terminal_flags = np.zeros((buffer.n_steps, buffer.n_envs), dtype=bool)
+        self._final_observations = {}
         # packcool's own plants are stepped inside the act's compiled call; any other source through step_sigma
         offers = self.compiled_collection and hasattr(self.source, "compiled_record")
         record = self.source.compiled_record() if offers else None
@@ -178,36 +189,53 @@ class Trainer:
             self.running_reward += reward
             done = terminated | truncated
             if np.any(done):
-                final_values[t] = critic.forward(self._tensor(info["final_obs"]))[0].numpy()
+                self._final_observations[t] = info["final_obs"]
                 for env_index in np.flatnonzero(done):
                     self.episodes += 1
                     finished.append((int(env_index), self.timesteps + (t + 1) * buffer.n_envs,
                                      float(self.running_reward[env_index])))
                     self.recent_rewards.append(float(self.running_reward[env_index]))
                     self.running_reward[env_index] = 0.0
-            done_flags[t], terminal_flags[t] = done, terminated
+            self._done_flags[t], self._terminal_flags[t] = done, terminated
             self.observation = next_observation
-        last_value = critic.forward(self._tensor(self.observation))[0].numpy()
-        following = np.concatenate([buffer.values[1:], last_value[None]])
-        next_values = np.where(done_flags, np.where(terminal_flags, 0.0, final_values), following)
-        for t in range(buffer.n_steps):
-            buffer.set_next(t, next_values[t], done_flags[t].astype(np.float64))
         self.timesteps += buffer.n_steps * buffer.n_envs
         return finished
 
+    def bootstrap(self) -> None:
+        """The values past each step of the gathered horizon (0 at a terminal state, V(final observation) at a
+        truncation, else the next step's), from the training critic as it is now; where collection read an
+        earlier copy of a critic in training, the horizon's own values are taken again first."""
+        buffer, critic, algorithm = self.buffer, self.algorithm.critic_net, self.algorithm
+        if algorithm.overlaps and algorithm.base_rates["critic"] > 0.0:
+            buffer.values[:] = algorithm.critic_values(buffer.observations)
+        final_values = np.zeros((buffer.n_steps, buffer.n_envs))
+        for t, final_observation in self._final_observations.items():
+            final_values[t] = critic.forward(self._tensor(final_observation))[0].numpy()
+        last_value = critic.forward(self._tensor(self.observation))[0].numpy()
+        following = np.concatenate([buffer.values[1:], last_value[None]])
+        done_flags, terminal_flags = self._done_flags, self._terminal_flags
+        next_values = np.where(done_flags, np.where(terminal_flags, 0.0, final_values), following)
+        for t in range(buffer.n_steps):
+            buffer.set_next(t, next_values[t], done_flags[t].astype(np.float64))
+
     # ---------------------------------------------------------------- one iteration
-    def iterate(self) -> tuple[dict[str, float], list[tuple[int, int, float]]]:
-        """One PPO iteration: schedules, collection, advantages, update (one std for both)."""
+    def iterate(self) -> list[tuple[dict[str, float], list[tuple[int, int, float]]]]:
+        """One PPO iteration: schedules, collection, advantages, update (one std for both). Returns the rows
+        (statistics, finished episodes) of the updates whose critic has finished: this one's, or with
+        ``overlap_collection`` the previous one's (this update's critic goes on through the next collection;
+        ``sync`` waits for it)."""
         start = time.perf_counter()
         self.algorithm.critic_worker()          # starting up beside this collection (its first updates: here)
         progress = self.progress
         self.algorithm.set_progress(progress)
         std = self.config.action_std(self.episodes)
-        finished = self.collect(std)
-        if self.algorithm.needs_physics:
+        finished = self.gather(std)
+        if self.algorithm.needs_physics:        # (no network involved: before the wait)
             self.buffer.compute_physics(lambda observations: physics_terms(observations, self.params))
+        self._finish_critic()                   # the previous update's, which ran beside this collection
+        self.bootstrap()
         self.buffer.compute_advantages(self.config.gamma, self.config.gae_lambda)
-        stats = self.algorithm.update(self.buffer, std)
+        stats = self.algorithm.begin_update(self.buffer, std)
         self.update_index += 1
         elapsed = time.perf_counter() - start
         self.wall_seconds += elapsed
@@ -219,7 +247,26 @@ class Trainer:
             "steps_per_second": self.buffer.n_steps * self.buffer.n_envs / elapsed,
             "wall_seconds": self.wall_seconds,
         })
-        return stats, finished
+        self._open_row = (stats, finished)
+        if not self.algorithm.overlaps:
+            self._finish_critic()
+        return self._take_rows()
+
+    def sync(self) -> list[tuple[dict[str, float], list[tuple[int, int, float]]]]:
+        """Wait for the critic update in flight (if any): the networks are then the update's; its row is returned."""
+        self._finish_critic()
+        return self._take_rows()
+
+    def _finish_critic(self) -> None:
+        if self._open_row is not None:
+            stats, finished = self._open_row
+            self._open_row = None
+            stats.update(self.algorithm.finish_update())
+            self._finished_rows.append((stats, finished))
+
+    def _take_rows(self) -> list[tuple[dict[str, float], list[tuple[int, int, float]]]]:
+        rows, self._finished_rows = self._finished_rows, []
+        return rows
 
     def close(self) -> None:
         """Stop the algorithm's critic process (if any); the trainer can still save checkpoints."""
@@ -227,6 +274,8 @@ class Trainer:
 
     # ---------------------------------------------------------------- checkpoints
     def save(self, path: Path) -> Path:
+        """A training checkpoint at ``path`` (after the critic update in flight, whose row ``sync`` then returns)."""
+        self._finish_critic()
         self.algorithm.write_back()
         extra = {
             "config": self.config.to_dict(), "update": self.update_index, "episodes": self.episodes,
@@ -237,6 +286,8 @@ class Trainer:
             "source": {key: torch.from_numpy(value) if isinstance(value, np.ndarray) else value
                        for key, value in self.source.get_state().items()},
         }
+        if self.algorithm.collection_critic is not None:
+            extra["collection_critic"] = self.algorithm.collection_critic.clone()
         return save_checkpoint(path, algorithm=self.algorithm.name, plant=self.params, critic=self.algorithm.critic,
                                actor=self.algorithm.actor, steps=self.timesteps, seed=self.config.seed,
                                action_std=self.config.action_std(self.episodes),
@@ -263,6 +314,10 @@ class Trainer:
         if self.algorithm.actor is not None and loaded.actor is not None:
             self.algorithm.actor.load_state_dict(loaded.actor.state_dict())
         self.algorithm.read_from_modules()
+        if self.algorithm.overlaps:   # the critic the next collection reads (the current one if the run kept none)
+            saved, flat = extra.get("collection_critic"), self.algorithm.critic_net.flat
+            usable = isinstance(saved, torch.Tensor) and saved.shape == flat.shape
+            self.algorithm.collection_critic = saved.to(flat.dtype).clone() if usable else None
         self.algorithm.generator.set_state(extra["generator"])
         self.timesteps, self.update_index, self.episodes = loaded.steps, int(extra["update"]), int(extra["episodes"])
         self.wall_seconds = float(extra["wall_seconds"])
@@ -410,13 +465,17 @@ def train(config: TrainConfig, params: PlantParameters, source: Any | None = Non
                desc=f"{config.algorithm} seed {config.seed}", dynamic_ncols=True)
     try:
         while trainer.timesteps < config.steps:
-            stats, finished = trainer.iterate()
-            logs.write(stats, finished)
-            if on_update is not None:
-                on_update(stats)
-            bar.update(stats["timesteps"] - bar.n)
-            bar.set_postfix(reward=f"{stats['mean_episode_reward']:.0f}", std=f"{stats['action_std']:.2f}")
-            if trainer.update_index % config.checkpoint_interval == 0 or trainer.timesteps >= config.steps:
+            rows = trainer.iterate()
+            due = trainer.update_index % config.checkpoint_interval == 0 or trainer.timesteps >= config.steps
+            if due:                         # the checkpoint holds the update's critic, and its row goes first
+                rows += trainer.sync()
+            for stats, finished in rows:
+                logs.write(stats, finished)
+                if on_update is not None:
+                    on_update(stats)
+                bar.update(stats["timesteps"] - bar.n)
+                bar.set_postfix(reward=f"{stats['mean_episode_reward']:.0f}", std=f"{stats['action_std']:.2f}")
+            if due:
                 logs.flush()
                 trainer.save(checkpoint_path)
                 if on_checkpoint is not None:
