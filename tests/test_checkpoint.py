@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import struct
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +50,14 @@ def test_corrupt_truncated_and_mismatched_files_give_one_line_errors(tmp_path):
     data = good.read_bytes()
     (tmp_path / "truncated.pt").write_bytes(data[: len(data) // 2])
     (tmp_path / "garbage.pt").write_bytes(np.random.default_rng(0).bytes(5000))
+    with zipfile.ZipFile(good) as archive:     # four bytes inside the largest tensor's data: a wrong weight, silently
+        member = max(archive.infolist(), key=lambda info: info.file_size)
+        archive.fp.seek(member.header_offset + 26)
+        name_length, extra_length = struct.unpack("<HH", archive.fp.read(4))
+    start = member.header_offset + 30 + name_length + extra_length + member.compress_size // 2
+    flipped = bytearray(data)
+    flipped[start:start + 4] = bytes(255 - byte for byte in flipped[start:start + 4])
+    (tmp_path / "flipped.pt").write_bytes(bytes(flipped))
     torch.save({"hello": 1}, tmp_path / "foreign.pt")
     payload = torch.load(good, weights_only=True)
     payload["network"]["obs_dim"] = 100
@@ -57,6 +67,7 @@ def test_corrupt_truncated_and_mismatched_files_give_one_line_errors(tmp_path):
         payload[network][buffer][:] = value
         torch.save(payload, tmp_path / f"{network}-{buffer}.pt")
     for name, fragment in [("truncated.pt", "corrupt or truncated"), ("garbage.pt", "corrupt or truncated"),
+                           ("flipped.pt", "fails its CRC check"),
                            ("foreign.pt", "not a packcool checkpoint"), ("mismatch.pt", "does not match"),
                            ("missing.pt", "not found"), ("actor-scale.pt", "normalisation"),
                            ("critic-centre.pt", "normalisation")]:

@@ -517,13 +517,16 @@ def test_controller_uses_the_parameters_a_plant_reports_by_name_and_ignores_unkn
     listener = ros_node.create_subscription(CoolingCommand, f"{namespace}/cooling_command", commands.append,
                                             COMMAND_QOS)
     publisher = ros_node.create_publisher(PackState, f"{namespace}/state", STATE_QOS)
-    processes.start("controller", controller_command(namespace, "policy:=hjb-greedy"))
+    # 4 tuning ICs: the two calibrations this test sees (at start, then for the reported plant) are what it checks,
+    # not their quality; with the default 24 the second (a 101-node plant in substeps) took 51 s under a CI run
+    # beside two other jobs and outlasted a 60 s wait for the first command
+    processes.start("controller", controller_command(namespace, "policy:=hjb-greedy", "calibration_ics:=4"))
     assert spin_until(ros_node, lambda: publisher.get_subscription_count() > 0 and listener.get_publisher_count() > 0,
                       90), processes.log("controller")
     names = ["coolant_speed", "pump_efficiency", "resistance", "heat_capacity", "inlet_temperature"]
     values = [1.5, 0.9, 2.0, 2.5, -4.0]
     step = 0
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 180
     while not commands and time.monotonic() < deadline:   # until the controller's reader has matched ours
         publisher.publish(PackState(episode=0, step=step, dt=0.01, dx=0.01, u=[0.5] * 101, w=[-4.0] * 101,
                                     plant="named", parameter_names=names, parameter_values=values))

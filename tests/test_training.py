@@ -215,15 +215,22 @@ def test_overlapped_collection_reads_the_critic_of_the_update_before_and_changes
         return trainer, [{key: "nan" if value != value else value for key, value in row.items() if key not in drop}
                          for row, _ in rows]
 
+    losses = {"ppo": ("policy_loss", "clip_fraction", "entropy", "value_loss"),
+              "hjbppo": ("policy_loss", "clip_fraction", "entropy", "value_loss", "mse_f", "mse_u", "mse_n",
+                         "hjb_residual_mean_abs")}
     for algorithm, extra in (("ppo", {}), ("hjbppo", {"critic_lr": 0.0})):
         (overlapped, overlapped_rows), (ordered, ordered_rows) = run(algorithm, True, **extra), run(algorithm, False, **extra)
         assert overlapped.algorithm.overlaps and not ordered.algorithm.overlaps
         assert [row["update"] for row in overlapped_rows] == [1, 2, 3] and overlapped_rows == ordered_rows
+        assert all(np.isfinite(row[key]) for row in overlapped_rows for key in losses[algorithm])
         for mine, theirs in zip(overlapped.algorithm.networks(), ordered.algorithm.networks()):
             assert torch.equal(mine.flat, theirs.flat)
-    # the values act_kernel takes at collection are the numbers critic_values computes (the bootstrap's retake)
-    ordered.collect(0.3)
-    assert np.array_equal(ordered.buffer.values, ordered.algorithm.critic_values(ordered.buffer.observations))
+        # the values act_kernel takes at collection are the numbers critic_values computes (the bootstrap's retake)
+        ordered.collect(0.3)
+        assert np.array_equal(ordered.buffer.values, ordered.algorithm.critic_values(ordered.buffer.observations))
+    # a trained HJBPPO critic: the first update is Algorithm 2's to the bit, the second's collection reads the lag
+    (overlapped, overlapped_rows), (ordered, ordered_rows) = run("hjbppo", True), run("hjbppo", False)
+    assert overlapped_rows[0] == ordered_rows[0] and overlapped_rows[1:] != ordered_rows[1:]
 
     trainer = Trainer(config("hjbppo", True), params)
     algorithm = trainer.algorithm

@@ -7,7 +7,8 @@ sits decides how early or late each coolant pulse comes, and the pulse timing is
 to the optimum off their training plants (docs/findings.md). So, given the plant they control, they choose
 it among a few candidates by one batched episode per candidate from each of the plant's tuning ICs on the
 PDE model of that plant's parameters (initial_conditions.tuning_coefficients: never the ICs that a table
-scores): 1-3 s on an idle 2-core machine at the start of a controller (more under load), once per plant.
+scores): 1-4 s on an idle 2-core machine at the start of a controller (hjb-greedy on a 201-node plant 13 s;
+more under load), once per plant.
 
 The candidates are few on purpose: each is scored on the same tuning ICs, and the more there are, the more
 the best of them is chosen for those ICs' noise.
@@ -26,8 +27,11 @@ Trigger = tuple[float, float] | None      # (on, off) on the law's score; None: 
 
 ACTOR_TRIGGERS: tuple[Trigger, ...] = (None, (0.3, -0.3), (0.6, -0.6), (0.9, -0.9), (1.2, -1.2), (1.5, -1.5),
                                        (1.2, -0.45), (0.9, -0.3))
+# hjb-greedy's: the sign law, bands, shifts toward cooling, and (session 34) late starts that cool until the gain is
+# gone, (0.1-0.3, 0): chosen on 7 of the 20 robustness plants' tuning ICs, none worse on fresh ICs (docs/findings.md)
 GREEDY_TRIGGERS: tuple[Trigger, ...] = (None, (0.03, -0.03), (0.05, -0.05), (-0.02, -0.02), (-0.04, -0.04),
-                                        (-0.06, -0.06), (0.01, -0.05), (-0.01, -0.07))
+                                        (-0.06, -0.06), (0.01, -0.05), (-0.01, -0.07), (0.1, 0.0), (0.2, 0.0),
+                                        (0.3, 0.0))
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ import io
 import math
 import os
 import tempfile
+import zipfile
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -122,11 +123,25 @@ def _require(condition: bool, path: Path, message: str) -> None:
         raise CheckpointError(f"{path}: {message}")
 
 
+def _damaged_member(path: Path) -> str | None:
+    """The first member of a checkpoint's zip archive whose bytes fail their CRC (torch.load does not check them:
+    a flipped bit in a tensor loads as a slightly different weight), or None; a file that is no zip archive is
+    torch.load's to judge."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return archive.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError):
+        return None
+
+
 def load_checkpoint(path: str | Path, expect_algorithm: str | tuple[str, ...] | None = None) -> Checkpoint:
     """Load and validate; every failure is a CheckpointError with a one-line message."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: checkpoint file not found")
+    damaged = _damaged_member(path)
+    if damaged is not None:
+        raise CheckpointError(f"{path}: corrupt checkpoint ({damaged} fails its CRC check)")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises many types for corrupt or truncated files; its text misleads here

@@ -79,27 +79,19 @@ def adam_step(parameters: np.ndarray, grad: np.ndarray, exp_avg: np.ndarray, exp
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def act_kernel(actor_flat: np.ndarray, actor_sizes: np.ndarray, critic_flat: np.ndarray, critic_sizes: np.ndarray,
-               centre: np.ndarray, scale: np.ndarray, observation: np.ndarray, noise: np.ndarray, uniform: np.ndarray,
-               std: float, greedy_probability: float, coolant_speed: float, inlet_temperature: float, dx: float,
-               actions: np.ndarray, log_probs: np.ndarray, greedy: np.ndarray, values: np.ndarray) -> None:
-    """One collection step for a batch of observations (B, 2 nx), in one compiled call: the actor's mean mu, the
-    critic's value V and, where a greedy action can be taken, its switching function grad_W V . B W (the critic's
-    derivative along (0, B W), B W the upwind v w_x with the inlet U, as packcool_controller.greedy), then Algorithm
-    3's choice a = -sign(grad_W V . B W) where uniform < greedy_probability, else a = mu + std noise, and
-    log N(a; mu, std). No actor (``actor_flat`` empty): every action greedy, log-probability 0. The arithmetic is
-    that of the torch passes (mlp_math, greedy.switching_function, ppo.gaussian_log_prob) in the arrays' dtype."""
+def critic_pass(critic_flat: np.ndarray, critic_sizes: np.ndarray, centre: np.ndarray, scale: np.ndarray,
+                observation: np.ndarray, with_switch: bool, speed: float, inlet: float, step: float
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(inputs (2 B, D), critic outputs) at a batch of observations (B, 2 nx) as collection passes them: the rows
+    normalised, and ``with_switch`` the tangent rows (0, B W) after them, B W the upwind v w_x with the inlet U
+    (as packcool_controller.greedy); the outputs are V (B,) then, with the tangents, grad_W V . B W (B,). The
+    constants come in the networks' dtype."""
     rows, nx = observation.shape[0], observation.shape[1] // 2
     inputs = np.empty((2 * rows, observation.shape[1]), centre.dtype)
     for c in range(rows):
         for j in range(observation.shape[1]):
             inputs[c, j] = (observation[c, j] - centre[j]) / scale[j]
-    wants_switch = greedy_probability > 0.0 or actor_flat.shape[0] == 0     # (no actor: every action greedy)
-    # the constants in the networks' dtype (read back from an array of it), as the torch passes' arithmetic
-    constants = np.array((coolant_speed, inlet_temperature, dx, std, -np.log(std) - 0.5 * np.log(2.0 * np.pi)
-                          )).astype(centre.dtype)
-    speed, inlet, step, spread, log_normaliser = constants
-    if wants_switch:
+    if with_switch:
         for c in range(rows):
             upstream = inlet
             for j in range(nx):
@@ -108,7 +100,28 @@ def act_kernel(actor_flat: np.ndarray, actor_sizes: np.ndarray, critic_flat: np.
                 inputs[rows + c, nx + j] = slope / scale[nx + j]
                 upstream = observation[c, nx + j]
     weights, biases = layer_views(critic_flat, critic_sizes)
-    critic_out = forward(weights, biases, inputs if wants_switch else inputs[:rows], 2 if wants_switch else 1)[0]
+    return inputs, forward(weights, biases, inputs if with_switch else inputs[:rows], 2 if with_switch else 1)[0]
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def act_kernel(actor_flat: np.ndarray, actor_sizes: np.ndarray, critic_flat: np.ndarray, critic_sizes: np.ndarray,
+               centre: np.ndarray, scale: np.ndarray, observation: np.ndarray, noise: np.ndarray, uniform: np.ndarray,
+               std: float, greedy_probability: float, coolant_speed: float, inlet_temperature: float, dx: float,
+               actions: np.ndarray, log_probs: np.ndarray, greedy: np.ndarray, values: np.ndarray) -> None:
+    """One collection step for a batch of observations (B, 2 nx), in one compiled call: the actor's mean mu, the
+    critic's value V and, where a greedy action can be taken, its switching function grad_W V . B W (the critic's
+    derivative along (0, B W), ``critic_pass``), then Algorithm 3's choice a = -sign(grad_W V . B W) where
+    uniform < greedy_probability, else a = mu + std noise, and log N(a; mu, std). No actor (``actor_flat``
+    empty): every action greedy, log-probability 0. The arithmetic is that of the torch passes (mlp_math,
+    greedy.switching_function, ppo.gaussian_log_prob) in the arrays' dtype."""
+    rows = observation.shape[0]
+    wants_switch = greedy_probability > 0.0 or actor_flat.shape[0] == 0     # (no actor: every action greedy)
+    # the constants in the networks' dtype (read back from an array of it), as the torch passes' arithmetic
+    constants = np.array((coolant_speed, inlet_temperature, dx, std, -np.log(std) - 0.5 * np.log(2.0 * np.pi)
+                          )).astype(centre.dtype)
+    speed, inlet, step, spread, log_normaliser = constants
+    inputs, critic_out = critic_pass(critic_flat, critic_sizes, centre, scale, observation, wants_switch, speed, inlet,
+                                     step)
     values[:] = critic_out[:rows]
     if actor_flat.shape[0] == 0:
         for c in range(rows):
@@ -148,17 +161,16 @@ def collect_step_kernel(actor_flat, actor_sizes, critic_flat, critic_sizes, cent
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def values_kernel(critic_flat: np.ndarray, critic_sizes: np.ndarray, centre: np.ndarray, scale: np.ndarray,
-                  observations: np.ndarray, values: np.ndarray) -> None:
-    """values[t] = V(observations[t]) for a horizon (n_steps, n_envs, D), one step's rows per pass, normalised and
-    passed as ``act_kernel`` passes them."""
-    rows, width = observations.shape[1], observations.shape[2]
-    weights, biases = layer_views(critic_flat, critic_sizes)
-    inputs = np.empty((rows, width), centre.dtype)
+                  observations: np.ndarray, with_switch: bool, coolant_speed: float, inlet_temperature: float, dx: float,
+                  values: np.ndarray) -> None:
+    """values[t] = V(observations[t]) for a horizon (n_steps, n_envs, D), each step's rows passed as ``act_kernel``
+    passes them (``critic_pass``, with the tangent rows where it has them): the same numbers."""
+    constants = np.array((coolant_speed, inlet_temperature, dx)).astype(centre.dtype)
+    speed, inlet, step = constants
+    rows = observations.shape[1]
     for t in range(observations.shape[0]):
-        for c in range(rows):
-            for j in range(width):
-                inputs[c, j] = (observations[t, c, j] - centre[j]) / scale[j]
-        values[t] = forward(weights, biases, inputs, 1)[0]
+        values[t] = critic_pass(critic_flat, critic_sizes, centre, scale, observations[t], with_switch, speed, inlet,
+                                step)[1][:rows]
 
 
 class FlatAdam:
@@ -341,12 +353,14 @@ class Algorithm:
 
     def critic_values(self, observations: np.ndarray) -> np.ndarray:
         """V of the training critic at a horizon's observations (n_steps, n_envs, 2 nx), a step's plants at a time
-        as ``act_kernel`` takes them at collection (the same arithmetic: the same numbers, tests/test_critic_worker.py)."""
+        as ``act_kernel`` passes them at collection (the same numbers, tests/test_training.py)."""
         critic = self.critic_net
         flat = critic.flat.numpy()
         values = np.empty(observations.shape[:2], flat.dtype)
+        with_switch = self.greedy_probability > 0.0 or self.actor_net is None
         values_kernel(flat, critic.layer_sizes, critic.centre.numpy(), critic.scale.numpy(),
-                      np.ascontiguousarray(observations, dtype=flat.dtype), values)
+                      np.ascontiguousarray(observations, dtype=flat.dtype), with_switch, self.params.coolant_speed,
+                      self.params.inlet_temperature, self.params.dx, values)
         return values
 
     def critic_worker(self) -> CriticWorker | None:

@@ -175,7 +175,7 @@ class PPO(Algorithm):
             orders.numpy(), config.minibatch_size, std, config.clip, config.mean_bound_penalty, self.imitation_weight,
             optimizer.lr, optimizer.betas[0], optimizer.betas[1], optimizer.eps, config.max_grad_norm,
             self.base_rates["actor"] > 0.0)
-        return {"policy_loss": loss, "clip_fraction": clip_fraction}
+        return {"policy_loss": loss, "clip_fraction": clip_fraction, "entropy": gaussian_entropy(std)}
 
     def actor_loss(self, mean: torch.Tensor, batch: RolloutSamples, std: float) -> tuple[float, torch.Tensor, float]:
         """(loss, d loss / d mu, clip fraction) at actor means ``mean``, with this run's options."""
@@ -191,8 +191,3 @@ class PPO(Algorithm):
                             optimizer.lr, optimizer.betas[0], optimizer.betas[1], optimizer.eps, config.max_grad_norm,
                             self.base_rates["critic"] > 0.0)
         return {"value_loss": loss}
-
-    def update(self, buffer, std: float) -> dict[str, float]:
-        stats = super().update(buffer, std)
-        stats["entropy"] = gaussian_entropy(std)
-        return stats

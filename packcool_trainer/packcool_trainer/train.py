@@ -237,6 +237,9 @@ class Trainer:
         self.buffer.compute_advantages(self.config.gamma, self.config.gae_lambda)
         stats = self.algorithm.begin_update(self.buffer, std)
         self.update_index += 1
+        self._open_row = (stats, finished)
+        if not self.algorithm.overlaps:         # (its critic's time is this iteration's)
+            self._finish_critic()
         elapsed = time.perf_counter() - start
         self.wall_seconds += elapsed
         stats.update({
@@ -247,9 +250,6 @@ class Trainer:
             "steps_per_second": self.buffer.n_steps * self.buffer.n_envs / elapsed,
             "wall_seconds": self.wall_seconds,
         })
-        self._open_row = (stats, finished)
-        if not self.algorithm.overlaps:
-            self._finish_critic()
         return self._take_rows()
 
     def sync(self) -> list[tuple[dict[str, float], list[tuple[int, int, float]]]]:
