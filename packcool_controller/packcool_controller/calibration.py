@@ -7,8 +7,8 @@ sits decides how early or late each coolant pulse comes, and the pulse timing is
 to the optimum off their training plants (docs/findings.md). So, given the plant they control, they choose
 it among a few candidates by one batched episode per candidate from each of the plant's tuning ICs on the
 PDE model of that plant's parameters (initial_conditions.tuning_coefficients: never the ICs that a table
-scores): 1-4 s on an idle 2-core machine at the start of a controller (hjb-greedy on a 201-node plant 13 s;
-more under load), once per plant.
+scores): at the start of a controller on an idle 2-core machine hjbppo 1-4 s, hjb-greedy 3-8 s (a 201-node plant
+7-13 s; more under load), once per plant.
 
 The candidates are few on purpose: each is scored on the same tuning ICs, and the more there are, the more
 the best of them is chosen for those ICs' noise.

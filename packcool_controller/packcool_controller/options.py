@@ -42,8 +42,8 @@ class ControllerOptions:
                                 "brings it back)", (0.0, 1e6))
     probe_seed: int = option(0, "probe: seed of the PRBS", (0, 2**31 - 1))
     calibration_ics: int = option(24, "plant-aware hjbppo and hjb-greedy: tuning ICs of the plant's model on which "
-                                  "each chooses its trigger for the plant at start (24: 1-4 s on an idle 2-core "
-                                  "machine, in proportion to the count); 0: the checkpoint's own", (0, 500))
+                                  "each chooses its trigger for the plant at start (24: 1-8 s on an idle 2-core "
+                                  "machine, more with more); 0: the checkpoint's own", (0, 500))
 
     def __post_init__(self) -> None:
         for item in dataclasses.fields(self):
